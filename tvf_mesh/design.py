@@ -1,0 +1,257 @@
+"""Gain design: the paper's LMIs (cvxpy), F, F~, Gamma, K1, K2, S, with certificates.
+
+Every function returns gains plus the numbers that prove the conditions of the theorem used
+(eigenvalues, LMI margins); tests assert those, never stored matrices.
+
+LMI normalisation (the paper leaves it open). eq:lmi (X = P^-1) and eq:lmi_stabilication (X = Q) are
+the same LMI  X A + A^T X - 2 C^T C < 0;  eq:lmi_stabilication_state is its dual with (A^T, B^T).
+Any feasible X can be scaled towards large values, which makes F = -X^-1 C^T small and the observer
+slow (the paper's printed Q gives A+FC poles at -0.07 +- 1j). We solve
+
+    minimise trace(X)  s.t.  X >= q_min I,  X A + A^T X - 2 C^T C + 2 decay X <= -margin I
+
+which picks the smallest X (fastest observer) the floor q_min allows; `decay` > 0 additionally
+certifies Re eig(A + F C) <= -decay.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.signal as ssig
+
+from tvf_mesh.errors import DesignError
+from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray, ObserverSpec, Scenario
+
+# Paper, Example 1 (printed to 3-4 digits).
+PAPER_EXAMPLE1: dict[str, list[list[float]]] = {
+    "Q": [
+        [7.314, -0.000, -0.000, -0.000, 0.000, 0.000],
+        [-0.000, 7.314, -0.000, -0.000, 0.000, -0.000],
+        [-0.000, -0.000, 7.412, -0.000, 0.000, -0.487],
+        [-0.000, -0.000, -0.000, 7.314, -0.000, -0.000],
+        [0.000, 0.000, 0.000, -0.000, 7.314, -0.000],
+        [0.000, -0.000, -0.487, -0.000, -0.000, 7.412],
+    ],
+    "F": [
+        [-0.1367, -0.0000, -0.0000, -0.0000, 0.0000],
+        [-0.0000, -0.1367, -0.0000, -0.0000, 0.0000],
+        [-0.0000, -0.0000, -0.1355, -0.0000, 0.0000],
+        [-0.0000, -0.0000, -0.0000, -0.1367, -0.0000],
+        [0.0000, 0.0000, 0.0000, -0.0000, -0.1367],
+        [0.0000, -0.0000, -0.0089, -0.0000, -0.0000],
+    ],
+    "K2": [
+        [-111.3, 21.8, 10.7, -13.8, -11.3, -11.0],
+        [56.3, -159.0, -10.9, -1.8, -25.5, -2.5],
+        [107.6, -78.1, -71.1, 29.2, -32.4, -56.7],
+    ],
+    "S": [
+        [2319.3, -422.9, -383.7, 21.1, -7.4, 21.7],
+        [-422.9, 2453.7, 186.0, -11.3, 9.3, -16.2],
+        [-383.7, 186.0, 1167.9, -6.1, 3.1, 3.9],
+        [21.1, -11.3, -6.1, 24.6, -0.7, -0.2],
+        [-7.4, 9.3, 3.1, -0.7, 19.5, -1.0],
+        [21.7, -16.2, 3.9, -0.2, -1.0, 16.9],
+    ],
+    "K1": [[-3, 0, 0, 0, 0, 0], [0, -3, 0, 0, 0, 0], [0, 0, -3, 0, 0, 0]],
+}
+GAINS_PRESETS = ("paper_example1",)
+
+
+def _sym(M: FloatArray) -> FloatArray:
+    return np.asarray(0.5 * (M + M.T), dtype=np.float64)
+
+
+def _eigs(M: FloatArray) -> list[complex]:
+    return [complex(z) for z in np.linalg.eigvals(M)]
+
+
+def _max_eig_sym(M: FloatArray) -> float:
+    return float(np.linalg.eigvalsh(_sym(M)).max())
+
+
+def observer_lmi_lhs(X: FloatArray, A: FloatArray, C: FloatArray) -> FloatArray:
+    """X A + A^T X - 2 C^T C (eq:lmi with X = P^-1, eq:lmi_stabilication with X = Q)."""
+    return _sym(X @ A + A.T @ X - 2.0 * C.T @ C)
+
+
+def solve_observer_lmi(A: FloatArray, C: FloatArray, spec: ObserverSpec, label: str = "Q") -> FloatArray:
+    """Smallest-trace X > 0 with X A + A^T X - 2 C^T C < 0 (see module docstring)."""
+    import cvxpy as cp  # heavy import kept local: agents that load gains never need it
+
+    n = A.shape[0]
+    X = cp.Variable((n, n), symmetric=True)
+    lhs = X @ A + A.T @ X - 2.0 * C.T @ C + 2.0 * spec.decay * X
+    cons = [X >> spec.q_min * np.eye(n), 0.5 * (lhs + lhs.T) << -spec.margin * np.eye(n)]
+    prob = cp.Problem(cp.Minimize(cp.trace(X)), cons)
+    status = "not solved"
+    for solver in ("CLARABEL", "SCS"):
+        try:
+            prob.solve(solver=solver)
+        except Exception as exc:  # solver missing or numerical failure: try the next one
+            status = f"{solver}: {exc}"
+            continue
+        status = str(prob.status)
+        if prob.status in ("optimal", "optimal_inaccurate") and X.value is not None:
+            break
+    if X.value is None or prob.status not in ("optimal", "optimal_inaccurate"):
+        raise DesignError(
+            f"LMI for {label} ({label} A + A^T {label} - 2 C^T C + 2*{spec.decay} {label} <= "
+            f"-{spec.margin} I, {label} >= {spec.q_min} I) is infeasible: solver status {status}. "
+            "Expected (A, C) detectable; lower observer.decay or observer.margin."
+        )
+    Xv = _sym(np.asarray(X.value, dtype=np.float64))
+    # The interior-point answer can sit a hair outside the margin; certify the strict LMI.
+    if _max_eig_sym(observer_lmi_lhs(Xv, A, C)) >= 0 or np.linalg.eigvalsh(Xv).min() <= 0:
+        raise DesignError(f"LMI for {label}: solver returned {prob.status} but the strict LMI fails")
+    return Xv
+
+
+def place_k2(A: FloatArray, B: FloatArray, poles: tuple[complex, ...]) -> FloatArray:
+    """K2 with eig(A + B K2) = poles (scipy's place_poles returns K for A - B K)."""
+    try:
+        res = ssig.place_poles(A, B, np.array(poles, dtype=np.complex128))
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise DesignError(f"K2 pole placement at {list(poles)} failed: {exc}") from exc
+    return np.asarray(-res.gain_matrix, dtype=np.float64)
+
+
+def lqr_k2(A: FloatArray, B: FloatArray, qd: tuple[float, ...], rd: tuple[float, ...]) -> FloatArray:
+    n, p = B.shape
+    Qw = np.diag(qd) if qd else np.eye(n)
+    Rw = np.diag(rd) if rd else np.eye(p)
+    try:
+        X = sla.solve_continuous_are(A, B, Qw, Rw)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise DesignError(f"K2 by LQR failed (expected (A, B) stabilizable): {exc}") from exc
+    return np.asarray(-np.linalg.solve(Rw, B.T @ X), dtype=np.float64)
+
+
+def solve_s(Acl: FloatArray, rhs: float) -> FloatArray:
+    """S > 0 with S Acl + Acl^T S = -rhs I (eq:S); needs Acl Hurwitz."""
+    if np.max(np.linalg.eigvals(Acl).real) >= 0:
+        raise DesignError("eq:S needs A + B K2 Hurwitz; it is not (check the K2 design)")
+    S = sla.solve_continuous_lyapunov(Acl.T, -rhs * np.eye(Acl.shape[0]))
+    return _sym(np.asarray(S, dtype=np.float64))
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Everything a protocol step needs, plus where it came from."""
+
+    K1: FloatArray
+    K2: FloatArray
+    F: FloatArray  # n x q (output protocols); for state protocols F = B F~ (n x n)
+    Gamma: FloatArray  # q x q (output) or n x n (state)
+    Q: FloatArray  # the LMI matrix whose quadratic form is rho_i (Q, P^-1 or Q~^-1)
+    S: FloatArray
+    F_tilde: FloatArray | None = None  # p x n (state protocols)
+    Q_tilde: FloatArray | None = None
+    source: str = "designed"
+    certificate: dict[str, Any] = field(default_factory=dict)
+
+
+def certificate(
+    A: FloatArray, B: FloatArray, C: FloatArray, g: Gains, state: bool
+) -> dict[str, Any]:
+    """The defining properties of each gain, as numbers."""
+    Acl = A + B @ g.K2
+    cert: dict[str, Any] = {
+        "eig_A_BK2": _eigs(Acl),
+        "max_re_eig_A_BK2": float(np.max(np.linalg.eigvals(Acl).real)),
+        "eig_S": [float(x) for x in np.linalg.eigvalsh(g.S)],
+        "max_eig_S_lmi": _max_eig_sym(g.S @ Acl + Acl.T @ g.S),
+    }
+    if state:
+        assert g.Q_tilde is not None and g.F_tilde is not None
+        Acl_obs = A + B @ g.F_tilde
+        cert["eig_A_BFt"] = _eigs(Acl_obs)
+        cert["max_re_eig_A_BFt"] = float(np.max(np.linalg.eigvals(Acl_obs).real))
+        cert["max_eig_Qt_lmi"] = _max_eig_sym(A @ g.Q_tilde + g.Q_tilde @ A.T - 2 * B @ B.T)
+        cert["eig_Qt"] = [float(x) for x in np.linalg.eigvalsh(g.Q_tilde)]
+    else:
+        Acl_obs = A + g.F @ C
+        cert["eig_A_FC"] = _eigs(Acl_obs)
+        cert["max_re_eig_A_FC"] = float(np.max(np.linalg.eigvals(Acl_obs).real))
+        cert["max_eig_Q_lmi"] = _max_eig_sym(observer_lmi_lhs(g.Q, A, C))
+        cert["eig_Q"] = [float(x) for x in np.linalg.eigvalsh(g.Q)]
+        # How far the printed/designed F is from the theorem's F = -Q^-1 C^T.
+        cert["F_residual"] = float(np.abs(g.F + np.linalg.solve(g.Q, C.T)).max())
+    ok = cert["max_re_eig_A_BK2"] < 0 and cert["max_eig_S_lmi"] < 0 and min(cert["eig_S"]) > 0
+    if state:
+        ok = ok and cert["max_eig_Qt_lmi"] < 0 and min(cert["eig_Qt"]) > 0
+    else:
+        ok = ok and cert["max_eig_Q_lmi"] < 0 and min(cert["eig_Q"]) > 0 and cert["F_residual"] < 1e-3
+    cert["conditions_hold"] = bool(ok)
+    return cert
+
+
+def design(scenario: Scenario, K1: FloatArray | None = None) -> Gains:
+    """All gains of the scenario's protocol; K1 from the file or fitted from the shape."""
+    dyn, spec = scenario.dynamics, scenario.design
+    A, B, C = dyn.A, dyn.B, dyn.C
+    state = scenario.protocol.name in STATE_PROTOCOLS
+    if K1 is None and spec.k1 is None:
+        from tvf_mesh.shapes import fit_k1
+
+        K1 = fit_k1(scenario.shape, A, B, scenario.simulation.duration)
+    elif K1 is None:
+        K1 = spec.k1
+    K1 = np.asarray(K1, dtype=np.float64)
+
+    if spec.gains_preset is not None:
+        if spec.gains_preset != "paper_example1":
+            raise DesignError(f"[design] gains_preset: expected one of {GAINS_PRESETS}, got {spec.gains_preset!r}")
+        P = {k: np.array(v, dtype=np.float64) for k, v in PAPER_EXAMPLE1.items()}
+        if state or P["K2"].shape != B.T.shape or P["F"].shape != C.T.shape:
+            raise DesignError(
+                "[design] gains_preset 'paper_example1': expected an output protocol on the Example 1 "
+                f"dynamics (n=6, p=3, q=5), got n={dyn.n}, p={dyn.p}, q={dyn.q}, protocol "
+                f"{scenario.protocol.name}"
+            )
+        g = Gains(K1=P["K1"], K2=P["K2"], F=P["F"], Gamma=np.eye(dyn.q), Q=_sym(P["Q"]), S=_sym(P["S"]),
+                  source="paper_example1")
+        return _with_cert(A, B, C, g, state)
+
+    if spec.k2.method == "poles":
+        K2 = place_k2(A, B, spec.k2.poles)
+    else:
+        K2 = lqr_k2(A, B, spec.k2.lqr_q, spec.k2.lqr_r)
+    S = solve_s(A + B @ K2, spec.s_rhs)
+    if state:
+        # eq:lmi_stabilication_state is eq:lmi for the dual pair (A^T, B^T).
+        Qt = solve_observer_lmi(A.T, B.T, spec.observer, label="Q~")
+        Qti = np.linalg.inv(Qt)
+        Ft = -B.T @ Qti
+        g = Gains(K1=K1, K2=K2, F=B @ Ft, Gamma=_sym(Qti @ B @ B.T @ Qti), Q=_sym(Qti), S=S,
+                  F_tilde=Ft, Q_tilde=Qt)
+    else:
+        Q = solve_observer_lmi(A, C, spec.observer, label="Q")
+        g = Gains(K1=K1, K2=K2, F=-np.linalg.solve(Q, C.T), Gamma=np.eye(dyn.q), Q=Q, S=S)
+    if scenario.protocol.gamma == "identity" and not state:
+        pass  # already the theorem's choice
+    return _with_cert(A, B, C, g, state)
+
+
+def _with_cert(A: FloatArray, B: FloatArray, C: FloatArray, g: Gains, state: bool) -> Gains:
+    return Gains(**{**g.__dict__, "certificate": certificate(A, B, C, g, state)})
+
+
+def gains_to_json(g: Gains) -> dict[str, Any]:
+    def m(x: FloatArray | None) -> Any:
+        return None if x is None else np.asarray(x).tolist()
+
+    cert = {
+        k: ([[z.real, z.imag] for z in v] if isinstance(v, list) and v and isinstance(v[0], complex) else v)
+        for k, v in g.certificate.items()
+    }
+    return {
+        "source": g.source,
+        "K1": m(g.K1), "K2": m(g.K2), "F": m(g.F), "Gamma": m(g.Gamma), "Q": m(g.Q), "S": m(g.S),
+        "F_tilde": m(g.F_tilde), "Q_tilde": m(g.Q_tilde),
+        "certificate": cert,
+    }

@@ -1,0 +1,39 @@
+"""One exception hierarchy. Every message says what was expected and what was found."""
+
+from __future__ import annotations
+
+
+class TvfError(Exception):
+    """Root of every error tvf_mesh raises on purpose."""
+
+
+class TopologyError(TvfError):
+    """A topology file is malformed: names the file, the field, what was expected and what was found."""
+
+
+class ExpressionError(TopologyError):
+    """An expression of t (shape, leader input) is unsafe or malformed."""
+
+
+class AssumptionError(TvfError):
+    """An assumption of the chosen theorem fails: names the assumption and the offending agents/edges."""
+
+    def __init__(self, message: str, failures: list[str] | None = None) -> None:
+        super().__init__(message)
+        self.failures: list[str] = list(failures or [])
+
+
+class DesignError(TvfError):
+    """A gain design step failed (infeasible LMI with solver status, placement failure, ...)."""
+
+
+class SimulationError(TvfError):
+    """The simulator cannot run the request (bad option, numerical divergence)."""
+
+
+class RecordingError(TvfError):
+    """An MCAP file cannot be written or read as a tvf_mesh run."""
+
+
+class WireError(TvfError):
+    """A wire message was rejected by the decoder."""

@@ -1,0 +1,1 @@
+"""Protocol steps of the paper, pure and compiled; see `core`."""

@@ -1,0 +1,515 @@
+"""Metrics and figures of a run: one set of metric definitions for the simulator and the report.
+
+:func:`series_metrics` is THE definition of the numbers a run is judged by; the simulator calls it on
+its full-rate arrays, :func:`run_metrics` on the samples read back from an MCAP run file. The figures
+(:func:`make_plots`) are the paper's: tracking error, estimation errors, coupling gains and formation
+snapshots through the shape changes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tvf_mesh.errors import RecordingError, TvfError
+from tvf_mesh.progress import Progress
+from tvf_mesh.recording import AgentSeries, RunData
+
+FloatArray = NDArray[np.float64]
+
+WINDOW_S = 10.0
+"""Length of the "last 10 s" windows of the metrics."""
+C_GROWTH = 1.1
+"""c_bounded: allowed growth of max_i c_i from the first to the second half of the run."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Metric definitions
+# ----------------------------------------------------------------------------------------------
+
+
+def _max_or_none(values: FloatArray) -> float | None:
+    """Max of the non-NaN values (±inf kept), None when there are none."""
+    v = values[~np.isnan(values)]
+    return float(np.max(v)) if v.size else None
+
+
+def _last_or_none(values: FloatArray) -> float | None:
+    v = values[~np.isnan(values)]
+    return float(v[-1]) if v.size else None
+
+
+def series_metrics(
+    t: FloatArray,
+    err: FloatArray,
+    c: FloatArray,
+    leader_est: FloatArray | None,
+    segment_starts: Sequence[float],
+    t_end: float,
+) -> dict[str, Any]:
+    """The run metrics from time series sampled at ``t`` (K,), increasing.
+
+    Arguments: ``err`` (K,) the tracking (or formation) error to judge, usually max over followers;
+    ``c`` (K, N) the followers' coupling gains (N may be 0); ``leader_est`` (K,) ‖w_0 − x_0‖ or None;
+    ``segment_starts`` the start times of the shape segments; ``t_end`` the end of the run. Samples after
+    ``t_end`` are ignored; NaN samples of err are ignored (e.g. no aligned data yet).
+
+    Returns a dict:
+
+    * ``tracking_error_final``: err at the last sample (last non-NaN sample with t ≤ t_end);
+    * ``tracking_error_max_last_10s``: max of err over t ∈ [t_end − 10, t_end];
+    * ``segments``: one ``{"start", "end", "max_last_10s"}`` per shape segment
+      [start_k, start_{k+1}) ∩ [0, t_end] (the last one ends at t_end, inclusive): max of err over the
+      last 10 s of the segment, [max(start_k, end_k − 10), end_k); a segment shorter than 10 s uses the
+      whole segment; None when no sample falls in the window. Starts ≥ t_end are dropped; when the first
+      start is > 0 a segment [0, first start) is prepended; no starts means one segment [0, t_end];
+    * ``c_final``: c_i at the last sample (list, one per follower), ``c_max``: max of all c_i(t)
+      (None when N = 0);
+    * ``c_bounded``: all c samples are finite AND max_i c_i grows by less than 10 % over the second half
+      of the run: max over t ∈ [t_end/2, t_end] ≤ 1.1 × max over t ∈ [0, t_end/2] + 1e-9 (True when
+      N = 0: nothing to bound). An adaptive gain that keeps integrating a persistent error fails this;
+      one that has settled (ċ_i → 0) passes;
+    * ``leader_estimation_error_final``: leader_est at the last sample (None without it).
+    """
+    t = np.asarray(t, dtype=np.float64)
+    err = np.asarray(err, dtype=np.float64)
+    c = np.asarray(c, dtype=np.float64)
+    if t.ndim != 1 or t.size == 0:
+        raise TvfError(f"series_metrics: expected t of shape (K,) with K ≥ 1, got shape {t.shape}")
+    k = t.shape[0]
+    if err.shape != (k,):
+        raise TvfError(f"series_metrics: expected err of shape ({k},), got {err.shape}")
+    if c.ndim == 1 and c.shape[0] == k:
+        c = c[:, None]
+    if c.ndim != 2 or c.shape[0] != k:
+        raise TvfError(f"series_metrics: expected c of shape ({k}, N), got {c.shape}")
+    if leader_est is not None:
+        leader_est = np.asarray(leader_est, dtype=np.float64)
+        if leader_est.shape != (k,):
+            raise TvfError(f"series_metrics: expected leader_est of shape ({k},), got {leader_est.shape}")
+    t_end = float(t_end)
+    if not math.isfinite(t_end):
+        raise TvfError(f"series_metrics: expected a finite t_end, got {t_end}")
+
+    keep = t <= t_end + 1e-9
+    if not keep.any():
+        keep[0] = True  # every sample after t_end: judge the first one rather than nothing
+    t, err, c = t[keep], err[keep], c[keep]
+    if leader_est is not None:
+        leader_est = leader_est[keep]
+
+    def window_max(lo: float, hi: float, closed: bool) -> float | None:
+        m = (t >= lo - 1e-9) & ((t <= hi + 1e-9) if closed else (t < hi - 1e-9))
+        return _max_or_none(err[m])
+
+    last10 = window_max(t_end - WINDOW_S, t_end, True)
+    if last10 is None:
+        last10 = _last_or_none(err)
+
+    starts = sorted({max(float(s), 0.0) for s in segment_starts if float(s) < t_end})
+    if not starts or starts[0] > 0.0:
+        starts.insert(0, 0.0)
+    segments: list[dict[str, Any]] = []
+    for idx, start in enumerate(starts):
+        last = idx == len(starts) - 1
+        end = t_end if last else starts[idx + 1]
+        lo = max(start, end - WINDOW_S)
+        segments.append({"start": start, "end": end, "max_last_10s": window_max(lo, end, last)})
+
+    n = c.shape[1]
+    c_finite = bool(np.all(np.isfinite(c)))
+    if n == 0:
+        c_final: list[float] = []
+        c_max: float | None = None
+        c_bounded = True
+    else:
+        c_final = [float(v) for v in c[-1]]
+        c_max = float(np.max(c)) if c_finite else _max_or_none(c.ravel())
+        if not c_finite:
+            c_bounded = False
+        else:
+            cmax_t = np.max(c, axis=1)
+            half = t_end / 2.0
+            first = cmax_t[t <= half + 1e-9]
+            second = cmax_t[t >= half - 1e-9]
+            if first.size == 0 or second.size == 0:
+                c_bounded = True  # not enough samples to see growth
+            else:
+                c_bounded = bool(np.max(second) <= C_GROWTH * np.max(first) + 1e-9)
+
+    return {
+        "tracking_error_final": _last_or_none(err),
+        "tracking_error_max_last_10s": last10,
+        "segments": segments,
+        "c_final": c_final,
+        "c_max": c_max,
+        "c_bounded": c_bounded,
+        "leader_estimation_error_final": None if leader_est is None else _last_or_none(leader_est),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# From a run file
+# ----------------------------------------------------------------------------------------------
+
+
+def _interp(t_ref: FloatArray, t: FloatArray, values: FloatArray) -> FloatArray:
+    """values (K,) or (K, d) sampled at t, linearly interpolated at t_ref, per column."""
+    if values.ndim == 1:
+        return np.asarray(np.interp(t_ref, t, values), dtype=np.float64)
+    out = np.empty((t_ref.shape[0], values.shape[1]))
+    for j in range(values.shape[1]):
+        out[:, j] = np.interp(t_ref, t, values[:, j])
+    return out
+
+
+def _valid(s: AgentSeries) -> NDArray[np.bool_]:
+    return np.isfinite(s.t)
+
+
+def _field(s: AgentSeries, name: str) -> FloatArray:
+    arr = s.get(name)
+    if arr is None:
+        raise RecordingError(
+            f"agent {s.id} ({s.role}): expected telemetry field {name!r}, found {sorted(s.fields)}"
+        )
+    return arr
+
+
+def _followers(run: RunData) -> list[AgentSeries]:
+    ids = run.followers
+    if not ids:
+        raise RecordingError(f"run file {run.path}: expected telemetry of at least one follower, found none")
+    return [run.agents[i] for i in ids]
+
+
+def _leader(run: RunData) -> AgentSeries | None:
+    lid = run.leader
+    if lid is None:
+        return None
+    s = run.agents[lid]
+    return s if len(s) > 0 else None
+
+
+def _timeline(run: RunData) -> FloatArray:
+    """Reference times: the first follower's sample times inside the span every agent covers."""
+    series = [*_followers(run)]
+    leader = _leader(run)
+    if leader is not None:
+        series.append(leader)
+    spans = []
+    for s in series:
+        tt = s.t[_valid(s)]
+        if tt.size == 0:
+            raise RecordingError(f"run file {run.path}: agent {s.id}: expected telemetry samples, found none")
+        spans.append((float(tt[0]), float(tt[-1])))
+    lo = max(a for a, _ in spans)
+    hi = min(b for _, b in spans)
+    first = series[0]
+    t0 = first.t[_valid(first)]
+    t_ref = t0[(t0 >= lo - 1e-9) & (t0 <= hi + 1e-9)]
+    if t_ref.size == 0:
+        raise RecordingError(
+            f"run file {run.path}: expected the agents' telemetry to overlap in time, "
+            f"found spans {dict(zip([s.id for s in series], spans, strict=True))}"
+        )
+    return np.asarray(t_ref, dtype=np.float64)
+
+
+def _at(s: AgentSeries, name: str, t_ref: FloatArray) -> FloatArray:
+    m = _valid(s)
+    return _interp(t_ref, s.t[m], _field(s, name)[m])
+
+
+def formation_states(run: RunData, t_ref: FloatArray) -> FloatArray:
+    """x̄_i = x_i − h_i of every follower at t_ref: (K, N, n)."""
+    return np.stack([_at(s, "x", t_ref) - _at(s, "h", t_ref) for s in _followers(run)], axis=1)
+
+
+def tracking_errors(run: RunData) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(t (K,), per-follower errors (K, N), max over followers (K,)).
+
+    With a leader: e_i = ‖x_i − h_i − x_0‖, x_0 linearly interpolated at the sample times.
+    Leaderless: the formation error e_i = ‖x̄_i − mean_j x̄_j‖, x̄ = x − h (the formation is reached up to
+    a common trajectory, so the error is taken about the followers' mean).
+
+    Followers and leader need not share sample times (networked runs): every series is interpolated
+    onto the first follower's sample times that lie inside the span all agents cover (no extrapolation).
+    """
+    t_ref = _timeline(run)
+    xbar = formation_states(run, t_ref)
+    leader = _leader(run)
+    if leader is not None:
+        x0 = _at(leader, "x", t_ref)
+        if x0.shape[1] != xbar.shape[2]:
+            raise RecordingError(
+                f"run file {run.path}: expected leader x of dimension {xbar.shape[2]}, got {x0.shape[1]}"
+            )
+        ref = x0[:, None, :]
+    else:
+        ref = np.mean(xbar, axis=1, keepdims=True)
+    per = np.linalg.norm(xbar - ref, axis=2)
+    return t_ref, per, np.max(per, axis=1)
+
+
+def _coupling(run: RunData, t_ref: FloatArray) -> FloatArray:
+    cols = []
+    for s in _followers(run):
+        if s.get("c") is None:
+            return np.zeros((t_ref.shape[0], 0))
+        cols.append(_at(s, "c", t_ref))
+    return np.stack(cols, axis=1)
+
+
+def _leader_estimation(run: RunData, t_ref: FloatArray | None = None) -> tuple[FloatArray, FloatArray] | None:
+    """(t, ‖w_0 − x_0‖) of the leader (on its own times, or t_ref), None without leader or w_0."""
+    leader = _leader(run)
+    if leader is None:
+        return None
+    w = leader.get("w")
+    if w is None or w.shape[1] == 0:
+        return None
+    m = _valid(leader)
+    e = np.linalg.norm(w[m] - _field(leader, "x")[m], axis=1)
+    t = leader.t[m]
+    if t_ref is None:
+        return t, e
+    return t_ref, np.asarray(np.interp(t_ref, t, e), dtype=np.float64)
+
+
+def _segment_starts(run: RunData) -> list[float]:
+    segs = run.manifest.get("segments") or []
+    if not isinstance(segs, list):
+        raise RecordingError(
+            f"run file {run.path}: manifest.segments: expected a list of times, got {segs!r}"
+        )
+    return [float(s) for s in segs]
+
+
+def run_metrics(run: RunData) -> dict[str, Any]:
+    """:func:`series_metrics` on the recorded samples (t_end = last aligned sample time), plus
+    ``samples`` (aligned sample count), ``agents`` (agents with telemetry), ``truncated``."""
+    t, _, err = tracking_errors(run)
+    c = _coupling(run, t)
+    le = _leader_estimation(run, t)
+    m = series_metrics(t, err, c, None if le is None else le[1], _segment_starts(run), float(t[-1]))
+    m["samples"] = int(t.shape[0])
+    m["agents"] = len(run.agents)
+    m["truncated"] = run.truncated
+    return m
+
+
+# ----------------------------------------------------------------------------------------------
+# Figures
+# ----------------------------------------------------------------------------------------------
+
+_MARKERS = ["o", "s", "^", "D", "v", "P", "X", "<", ">", "h", "p", "8"]
+
+
+def _new_figure(rows: int = 1, height: float = 4.0) -> Any:
+    from matplotlib.figure import Figure  # Agg via Figure.savefig: no pyplot global state
+
+    fig = Figure(figsize=(8.0, height * rows), layout="constrained")
+    axes = fig.subplots(rows, 1, squeeze=False)[:, 0]
+    return fig, list(axes)
+
+
+def _mark_segments(ax: Any, starts: Sequence[float], t_end: float) -> None:
+    for s in starts:
+        if 0.0 < s < t_end:
+            ax.axvline(s, color="0.6", linestyle="--", linewidth=0.8)
+
+
+def _semilogy(ax: Any, t: FloatArray, y: FloatArray, **kw: Any) -> bool:
+    """Plot y on a log axis, dropping non-positive samples; False when nothing positive."""
+    yy = np.where(y > 0, y, np.nan)
+    ax.plot(t, yy, **kw)
+    return bool(np.any(yy > 0))
+
+
+def _finish_log(ax: Any, any_positive: bool) -> None:
+    if any_positive:
+        ax.set_yscale("log")
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def _snapshot_indices(run: RunData, t: FloatArray) -> list[int]:
+    rep = run.manifest.get("report") or {}
+    times = rep.get("snapshots") if isinstance(rep, dict) else None
+    if times:
+        idx = [int(np.argmin(np.abs(t - float(s)))) for s in times]
+    else:
+        idx = [0]
+        for s in _segment_starts(run):
+            before = np.nonzero(t < s - 1e-9)[0]
+            if s > t[0] and before.size:
+                idx.append(int(before[-1]))  # just before the switch
+        late = np.nonzero(t <= t[-1] - 2.0 + 1e-9)[0]
+        if late.size:
+            idx.append(int(late[-1]))
+        idx.append(t.shape[0] - 1)
+    return sorted(set(idx))
+
+
+def _position(run: RunData, n: int) -> tuple[int, int]:
+    rep = run.manifest.get("report") or {}
+    pos = rep.get("position", [0, 1]) if isinstance(rep, dict) else [0, 1]
+    if not isinstance(pos, list) or len(pos) != 2 or not all(isinstance(v, int) and 0 <= v < n for v in pos):
+        raise RecordingError(
+            f"run file {run.path}: manifest.report.position: "
+            f"expected two state indices in [0, {n}), got {pos!r}"
+        )
+    return int(pos[0]), int(pos[1])
+
+
+def make_plots(run: RunData, outdir: str | Path, *, progress: bool | None = None) -> list[Path]:
+    """Write the figures of a run into outdir (created): tracking_error.png, estimation_error.png,
+    coupling.png, snapshots.png (a figure without data to draw is skipped). Returns the paths."""
+    out = Path(outdir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RecordingError(f"cannot create figure directory {out}: {e.strerror or e}") from e
+    paths: list[Path] = []
+    starts = _segment_starts(run)
+    followers = _followers(run)
+    leader = _leader(run)
+    t, per, _ = tracking_errors(run)
+    t_end = float(t[-1])
+    with Progress(4, "report: plots", enabled=progress) as bar:
+        # 1. tracking error
+        fig, (ax,) = _new_figure()
+        pos = False
+        for k, s in enumerate(followers):
+            pos |= _semilogy(ax, t, per[:, k], label=f"follower {s.id}", linewidth=1.0)
+        _finish_log(ax, pos)
+        _mark_segments(ax, starts, t_end)
+        ax.set_xlabel("t (s)")
+        if leader is not None:
+            ax.set_ylabel(r"$\|x_i - h_i - x_0\|$")
+            ax.set_title("Tracking error")
+        else:
+            ax.set_ylabel(r"$\|\bar x_i - \mathrm{mean}_j \bar x_j\|$")
+            ax.set_title("Formation error (leaderless)")
+        ax.legend(fontsize="small", ncol=2)
+        ax.grid(True, which="both", alpha=0.3)
+        paths.append(_save(fig, out / "tracking_error.png"))
+        bar.update()
+
+        # 2. estimation errors
+        le = _leader_estimation(run)
+        has_w = all(s.get("w") is not None and _field(s, "w").shape[1] > 0 for s in followers)
+        rows = int(le is not None) + int(has_w)
+        if rows:
+            fig, axes = _new_figure(rows, 3.5)
+            r = 0
+            if le is not None:
+                ax = axes[r]
+                r += 1
+                _finish_log(ax, _semilogy(ax, le[0], le[1], color="k", linewidth=1.0))
+                ax.set_ylabel(r"$\|w_0 - x_0\|$")
+                ax.set_title("Leader observer error")
+                _mark_segments(ax, starts, t_end)
+                ax.grid(True, which="both", alpha=0.3)
+            if has_w:
+                ax = axes[r]
+                pos = False
+                for s in followers:
+                    m = _valid(s)
+                    err_w = np.linalg.norm(
+                        _field(s, "w")[m] - (_field(s, "x")[m] - _field(s, "h")[m]), axis=1
+                    )
+                    pos |= _semilogy(ax, s.t[m], err_w, label=f"follower {s.id}", linewidth=1.0)
+                _finish_log(ax, pos)
+                ax.set_ylabel(r"$\|w_i - \bar x_i\|$, $\bar x_i = x_i - h_i$")
+                ax.set_title("Follower observer error")
+                ax.legend(fontsize="small", ncol=2)
+                _mark_segments(ax, starts, t_end)
+                ax.grid(True, which="both", alpha=0.3)
+            axes[-1].set_xlabel("t (s)")
+            paths.append(_save(fig, out / "estimation_error.png"))
+        bar.update()
+
+        # 3. coupling gains
+        if all(s.get("c") is not None for s in followers):
+            fig, (ax,) = _new_figure()
+            for s in followers:
+                m = _valid(s)
+                ax.plot(s.t[m], _field(s, "c")[m], label=f"follower {s.id}", linewidth=1.0)
+            _mark_segments(ax, starts, t_end)
+            ax.set_xlabel("t (s)")
+            ax.set_ylabel(r"$c_i$")
+            ax.set_title("Adaptive coupling gains")
+            ax.legend(fontsize="small", ncol=2)
+            ax.grid(True, alpha=0.3)
+            paths.append(_save(fig, out / "coupling.png"))
+        bar.update()
+
+        # 4. formation snapshots on the position plane
+        x_f = np.stack([_at(s, "x", t) for s in followers], axis=1)  # (K, N, n)
+        i, j = _position(run, x_f.shape[2])
+        x_l = _at(leader, "x", t) if leader is not None else None
+        fig, (ax,) = _new_figure(1, 6.0)
+        for k in range(x_f.shape[1]):
+            ax.plot(x_f[:, k, i], x_f[:, k, j], color=f"C{k % 10}", linewidth=0.5, alpha=0.35)
+        if x_l is not None:
+            ax.plot(x_l[:, i], x_l[:, j], color="k", linewidth=0.5, alpha=0.35)
+        for q, idx in enumerate(_snapshot_indices(run, t)):
+            ring = np.concatenate([x_f[idx], x_f[idx, :1]], axis=0)
+            ax.plot(ring[:, i], ring[:, j], color="0.3", linewidth=1.0)
+            for k, s in enumerate(followers):
+                ax.plot(
+                    x_f[idx, k, i],
+                    x_f[idx, k, j],
+                    linestyle="none",
+                    marker=_MARKERS[k % len(_MARKERS)],
+                    color=f"C{k % 10}",
+                    label=f"follower {s.id}" if q == 0 else None,
+                )
+            if x_l is not None:
+                ax.plot(
+                    x_l[idx, i],
+                    x_l[idx, j],
+                    linestyle="none",
+                    marker="*",
+                    markersize=14,
+                    color="k",
+                    label="leader" if q == 0 else None,
+                )
+            ax.annotate(
+                f"t={t[idx]:.4g}",
+                (float(np.mean(x_f[idx, :, i])), float(np.max(x_f[idx, :, j]))),
+                textcoords="offset points",
+                xytext=(0, 8),
+                ha="center",
+                fontsize="small",
+            )
+        ax.set_xlabel(f"x[{i}]")
+        ax.set_ylabel(f"x[{j}]")
+        ax.set_title("Formation snapshots")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize="small", ncol=2)
+        ax.grid(True, alpha=0.3)
+        paths.append(_save(fig, out / "snapshots.png"))
+        bar.update()
+    return paths
+
+
+__all__ = [
+    "C_GROWTH",
+    "WINDOW_S",
+    "formation_states",
+    "make_plots",
+    "run_metrics",
+    "series_metrics",
+    "tracking_errors",
+]

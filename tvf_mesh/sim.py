@@ -1,0 +1,581 @@
+"""Centralised fixed-step simulator: every follower runs `protocols.core.tick`, the function a
+networked agent runs, inside one compiled loop over steps, agents and edges.
+
+Per step k (t_k = k dt): measure, publish messages, (record), every follower ticks with the data its
+in-edges delivered, then plants advance exactly (ZOH) under the held inputs (the unicycle with RK4
+sub-steps of its linearising inner loop) and the leader's observer advances exactly.
+
+Links: each edge can carry a constant delay (whole steps) and Bernoulli loss with sample-and-hold
+(a lost sample leaves the receiver with the last one it got), seeded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tvf_mesh.design import Gains, gains_to_json
+from tvf_mesh.errors import SimulationError
+from tvf_mesh.protocols import core
+from tvf_mesh.protocols.core import Params, jit
+from tvf_mesh.scenario import PROTOCOLS, STATE_PROTOCOLS, FloatArray, Scenario
+from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
+
+UNICYCLE_SUBSTEPS = 2
+
+
+def build_params(scenario: Scenario, gains: Gains, variant: str | None = None, dt: float = 1e-3) -> Params:
+    """Flatten scenario + gains into the constant tuple the compiled protocol step takes."""
+    dyn = scenario.dynamics
+    spec = scenario.protocol
+    A, B, C = dyn.A, dyn.B, dyn.C
+    n, p = dyn.n, dyn.p
+    state = spec.name in STATE_PROTOCOLS
+    if state:
+        Cm = np.eye(n)
+        Fm = np.asarray(gains.F, dtype=np.float64)  # = B F~
+    else:
+        Cm = np.asarray(C, dtype=np.float64)
+        Fm = np.asarray(gains.F, dtype=np.float64)
+    r = Cm.shape[0]
+    Q = np.asarray(gains.Q, dtype=np.float64)
+    Gam = np.asarray(gains.Gamma, dtype=np.float64)
+    FC = Fm @ Cm
+    Rq = np.linalg.inv(Cm @ np.linalg.solve(Q, Cm.T))
+    var = variant or spec.variant
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = A + FC
+    M[n:, :n] = FC
+    M[n:, n:] = A
+    Ed, Pd = zoh(M, np.eye(2 * n), dt)
+    rho_mode = {"output": core.RHO_OUTPUT, "oracle": core.RHO_ORACLE, "zero": core.RHO_ZERO}[spec.rho]
+
+    def c(a: Any) -> FloatArray:
+        return np.ascontiguousarray(np.asarray(a, dtype=np.float64))
+
+    return Params(
+        proto=PROTOCOLS.index(spec.name), n=n, p=p, r=r,
+        A=c(A), B=c(B), Cm=c(Cm), Fm=c(Fm), K1=c(gains.K1), K2=c(gains.K2), Q=c(Q),
+        BtQ=c(B.T @ Q), BtS=c(B.T @ gains.S), FC=c(FC), AFC=c(A + FC), Mc=c(Cm.T @ Gam @ Cm),
+        Gam=c(Gam), Rq=c(0.5 * (Rq + Rq.T)),
+        beta=float(spec.beta), delta=float(spec.delta), eps=float(spec.epsilon),
+        continuous=(var == "continuous"), rho_mode=rho_mode, k_edge=float(spec.k_edge),
+        norm_fc=float(np.linalg.norm(FC, 2)), norm_a=float(np.linalg.norm(A, 2)),
+        norm_bbq=float(np.linalg.norm(B @ B.T @ Q, 2)),
+        dt_exp=float(dt), Ed=c(Ed), Pd=c(Pd),
+    )
+
+
+@dataclass(frozen=True)
+class LinkImpairment:
+    """Per-link receive-path impairment in the simulator (seeded)."""
+
+    delay: float = 0.0  # s, constant, rounded to whole steps
+    loss: float = 0.0  # Bernoulli drop probability per sample (sample-and-hold)
+    seed: int = 0
+
+    def active(self) -> bool:
+        return self.delay > 0 or self.loss > 0
+
+
+@dataclass
+class SimResult:
+    summary: dict[str, Any]
+    t: FloatArray  # full-rate step times (K,)
+    err: FloatArray  # max_i tracking (or formation) error per step (K,)
+    leader_est: FloatArray  # ||w0 - x0|| per step (K,) (NaN when not defined)
+    c: FloatArray  # adaptive gains per step, sampled at record times (Kr, N)
+    final_state: dict[str, FloatArray] = field(default_factory=dict)
+
+
+@jit
+def _kernel(
+    P: Params, plant: int, Phi: FloatArray, Gam: FloatArray, um: float, uJ: float, uL: float,
+    has_leader: bool, x0: FloatArray, q0: FloatArray, w0: FloatArray,
+    Pho: FloatArray, Gou: FloatArray, Goy: FloatArray,
+    X: FloatArray, QV: FloatArray, S: FloatArray, EC: FloatArray,
+    indptr: np.ndarray, esrc: np.ndarray, ea: FloatArray, eleader: np.ndarray,
+    dsteps: np.ndarray, ploss: FloatArray, hold: FloatArray, hist: FloatArray, hist_pos: int,
+    lossr: FloatArray,
+    h_chunk: FloatArray, u0_chunk: FloatArray, k0: int, dt: float, rec_every: int, record: bool,
+    err_out: FloatArray, lest_out: FloatArray,
+    rec_t: FloatArray, rec_x: FloatArray, rec_h: FloatArray, rec_u: FloatArray, rec_s: FloatArray,
+    rec_c: FloatArray, rec_err: FloatArray, rec_x0: FloatArray, rec_w0: FloatArray, rec_u0: FloatArray,
+    sub_out: np.ndarray,
+) -> tuple[int, int]:
+    N = X.shape[0]
+    n = P.n
+    p = P.p
+    r = P.r
+    E = ea.shape[0]
+    K = h_chunk.shape[0]
+    H = hist.shape[0]
+    proto = P.proto
+    twoobs = proto >= 5
+    state_meas = proto == 4 or proto == 6
+    msg_now = np.zeros((N + 1, 2 * n))
+    erel = np.zeros((E, n))
+    U = np.zeros((N, p))
+    MEAS = np.zeros((N, n))
+    ORACLE = np.zeros((N, n))
+    xbar = np.zeros((N, n))
+    y0 = np.zeros(r)
+    xn = np.zeros(n)
+    emax_deg = 0
+    for i in range(N):
+        if indptr[i + 1] - indptr[i] > emax_deg:
+            emax_deg = indptr[i + 1] - indptr[i]
+    ws = np.zeros(core.workspace_size(n, p, emax_deg))
+    nrec = 0
+    for k in range(K):
+        kg = k0 + k
+        t = kg * dt
+        # 1. measure (unicycle: the hand state is the linear model's state)
+        if plant == 1:
+            for i in range(N):
+                unicycle_hand(QV[i], uL, X[i])
+            if has_leader:
+                unicycle_hand(q0, uL, x0)
+        # 2. publish
+        for i in range(N):
+            core.message(proto, n, S[i], h_chunk[k, i], msg_now[i])
+        for kk in range(2 * n):
+            msg_now[N, kk] = 0.0
+        if twoobs and has_leader:
+            for kk in range(n):
+                msg_now[N, kk] = w0[kk]
+        # 3. link layer: history ring (delay) and sample-and-hold (loss)
+        hist_pos = (hist_pos + 1) % H
+        for j in range(N + 1):
+            for kk in range(2 * n):
+                hist[hist_pos, j, kk] = msg_now[j, kk]
+        for e in range(E):
+            src = esrc[e]
+            j = N if src < 0 else src
+            if ploss[e] > 0.0 and lossr[k, e] < ploss[e]:
+                continue
+            d = dsteps[e]
+            if d > kg:
+                d = kg  # before the first delayed sample arrives: the earliest one
+            if d >= H:
+                d = H - 1
+            pos = (hist_pos - d) % H
+            for kk in range(2 * n):
+                hold[e, kk] = hist[pos, j, kk]
+        # 4. metrics at t_k
+        emax = 0.0
+        for i in range(N):
+            for kk in range(n):
+                xbar[i, kk] = X[i, kk] - h_chunk[k, i, kk]
+        if not has_leader:
+            for kk in range(n):
+                xn[kk] = 0.0
+            for i in range(N):
+                for kk in range(n):
+                    xn[kk] += xbar[i, kk] / N
+        for i in range(N):
+            acc = 0.0
+            for kk in range(n):
+                ref = x0[kk] if has_leader else xn[kk]
+                dlt = xbar[i, kk] - ref
+                acc += dlt * dlt
+            ei = math.sqrt(acc)
+            if ei > emax:
+                emax = ei
+            if record and kg % rec_every == 0:
+                rec_err[nrec, i] = ei
+        err_out[k] = emax
+        if twoobs and has_leader:
+            acc = 0.0
+            for kk in range(n):
+                acc += (w0[kk] - x0[kk]) ** 2
+            lest_out[k] = math.sqrt(acc)
+        else:
+            lest_out[k] = np.nan
+        # 5. relative measurements (sensors, not network)
+        if proto <= 4:
+            for i in range(N):
+                for e in range(indptr[i], indptr[i + 1]):
+                    src = esrc[e]
+                    for kk in range(r):
+                        acc = 0.0
+                        for jj in range(n):
+                            xj = x0[jj] if src < 0 else X[src, jj]
+                            acc += P.Cm[kk, jj] * (X[i, jj] - xj)
+                        erel[e, kk] = acc
+        # 6. follower ticks (own measurement, held neighbour data)
+        for i in range(N):
+            if state_meas:
+                for kk in range(n):
+                    MEAS[i, kk] = X[i, kk]
+            else:
+                for kk in range(r):
+                    acc = 0.0
+                    for jj in range(n):
+                        acc += P.Cm[kk, jj] * X[i, jj]
+                    MEAS[i, kk] = acc
+            if P.rho_mode == core.RHO_ORACLE:
+                # the paper's literal rho_i needs the true state: simulator-only reference
+                lo = indptr[i]
+                hi = indptr[i + 1]
+                if proto == 2:
+                    for kk in range(n):
+                        ORACLE[i, kk] = xbar[i, kk] - (x0[kk] if has_leader else 0.0) - S[i, n + kk]
+                elif proto == 3:
+                    for kk in range(n):
+                        ORACLE[i, kk] = 0.0
+                    for e in range(lo, hi):
+                        src = esrc[e]
+                        for kk in range(n):
+                            ORACLE[i, kk] += ea[e] * (
+                                (S[i, n + kk] - S[src, n + kk]) - (xbar[i, kk] - xbar[src, kk])
+                            )
+        core.tick_batch(P, MEAS, h_chunk[k], S, indptr, ea, hold, erel, eleader, EC, ORACLE, dt, U, ws, sub_out)
+        if proto <= 1:
+            for i in range(N):
+                lo = indptr[i]
+                hi = indptr[i + 1]
+                if hi > lo:
+                    acc = 0.0
+                    for e in range(lo, hi):
+                        acc += EC[e]
+                    S[i, 2 * n] = acc / (hi - lo)
+        # 7. record (t and c always: c_bounded needs the series; the rest only for an MCAP)
+        if kg % rec_every == 0:
+            rec_t[nrec] = t
+            for i in range(N):
+                rec_c[nrec, i] = S[i, 2 * n]
+        if record and kg % rec_every == 0:
+            for i in range(N):
+                for kk in range(n):
+                    rec_x[nrec, i, kk] = X[i, kk]
+                    rec_h[nrec, i, kk] = h_chunk[k, i, kk]
+                for kk in range(p):
+                    rec_u[nrec, i, kk] = U[i, kk]
+                for kk in range(S.shape[1]):
+                    rec_s[nrec, i, kk] = S[i, kk]
+            for kk in range(n):
+                rec_x0[nrec, kk] = x0[kk]
+                rec_w0[nrec, kk] = w0[kk]
+            for kk in range(p):
+                rec_u0[nrec, kk] = u0_chunk[k, kk]
+        if kg % rec_every == 0:
+            nrec += 1
+        # 8. plants and the leader's observer
+        for i in range(N):
+            if plant == 1:
+                unicycle_step(QV[i], U[i], um, uJ, uL, dt, 2)
+            else:
+                for kk in range(n):
+                    acc = 0.0
+                    for jj in range(n):
+                        acc += Phi[kk, jj] * X[i, jj]
+                    for jj in range(p):
+                        acc += Gam[kk, jj] * U[i, jj]
+                    xn[kk] = acc
+                for kk in range(n):
+                    X[i, kk] = xn[kk]
+        if has_leader:
+            for kk in range(r):
+                acc = 0.0
+                for jj in range(n):
+                    acc += P.Cm[kk, jj] * x0[jj]
+                y0[kk] = acc
+            if twoobs:
+                for kk in range(n):
+                    acc = 0.0
+                    for jj in range(n):
+                        acc += Pho[kk, jj] * w0[jj]
+                    for jj in range(p):
+                        acc += Gou[kk, jj] * u0_chunk[k, jj]
+                    for jj in range(r):
+                        acc += Goy[kk, jj] * y0[jj]
+                    xn[kk] = acc
+                for kk in range(n):
+                    w0[kk] = xn[kk]
+            if plant == 1:
+                unicycle_step(q0, u0_chunk[k], um, uJ, uL, dt, 2)
+            else:
+                for kk in range(n):
+                    acc = 0.0
+                    for jj in range(n):
+                        acc += Phi[kk, jj] * x0[jj]
+                    for jj in range(p):
+                        acc += Gam[kk, jj] * u0_chunk[k, jj]
+                    xn[kk] = acc
+                for kk in range(n):
+                    x0[kk] = xn[kk]
+    return nrec, hist_pos
+
+
+def _leader_observer_zoh(P: Params, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """w0' = (A + Fm Cm) w0 + B u0 - Fm y0, exact for u0, y0 held over dt."""
+    n, p, r = P.n, P.p, P.r
+    Bo = np.hstack([P.B, -P.Fm])
+    Pho, G = zoh(P.AFC, Bo, dt)
+    return Pho, np.ascontiguousarray(G[:, :p]), np.ascontiguousarray(G[:, p : p + r])
+
+
+def initial_state(scenario: Scenario) -> dict[str, FloatArray]:
+    """x_i(0), x_0(0), c_i(0), headings: seeded, in a documented order (followers, leader, c, theta)."""
+    ini = scenario.initial
+    rng = np.random.default_rng(ini.seed)
+    N, n = scenario.graph.N, scenario.dynamics.n
+    X = ini.x.sample(rng, (N, n))
+    x0 = ini.x.sample(rng, (n,))
+    if ini.leader_x is not None:
+        x0 = np.array(ini.leader_x, dtype=np.float64)
+    c0 = scenario.protocol.c0.sample(rng, (N,))
+    theta = ini.theta.sample(rng, (N + 1,))
+    return {"X": X, "x0": x0, "c0": c0, "theta": theta}
+
+
+def _csr(scenario: Scenario) -> tuple[np.ndarray, np.ndarray, FloatArray, np.ndarray]:
+    g = scenario.graph
+    idx = {a: k for k, a in enumerate(g.followers)}
+    rows: list[list[tuple[int, float, bool]]] = [[] for _ in range(g.N)]
+    for e in g.edges:
+        if e.dst not in idx:
+            continue  # edges into the leader: refused by the checks; ignored here
+        if e.src == g.leader:
+            rows[idx[e.dst]].append((-1, e.weight, True))
+        else:
+            rows[idx[e.dst]].append((idx[e.src], e.weight, False))
+    indptr = np.zeros(g.N + 1, dtype=np.int64)
+    src: list[int] = []
+    w: list[float] = []
+    lead: list[bool] = []
+    for i, row in enumerate(rows):
+        for s_, a, ld in row:
+            src.append(s_)
+            w.append(a)
+            lead.append(ld)
+        indptr[i + 1] = len(src)
+    return indptr, np.array(src, dtype=np.int64), np.array(w, dtype=np.float64), np.array(lead, dtype=np.bool_)
+
+
+def simulate(
+    scenario: Scenario,
+    gains: Gains,
+    *,
+    duration: float | None = None,
+    dt: float | None = None,
+    variant: str | None = None,
+    link: LinkImpairment | None = None,
+    out: str | Path | None = None,
+    record_rate: float | None = None,
+    progress: bool | None = None,
+) -> SimResult:
+    """Run the scenario; optionally write an MCAP with the recorder's channel layout."""
+    from tvf_mesh.progress import Progress
+    from tvf_mesh.report import series_metrics
+
+    wall0 = time.perf_counter()
+    T = float(duration if duration is not None else scenario.simulation.duration)
+    h = float(dt if dt is not None else scenario.simulation.dt)
+    if not (math.isfinite(T) and T > 0):
+        raise SimulationError(f"--duration: expected a positive number of seconds, got {T}")
+    if not (math.isfinite(h) and 0 < h <= T):
+        raise SimulationError(f"--dt: expected 0 < dt <= duration ({T}), got {h}")
+    if variant not in (None, "discontinuous", "continuous"):
+        raise SimulationError(f"--variant: expected discontinuous or continuous, got {variant!r}")
+    link = link or LinkImpairment()
+    if not (0.0 <= link.loss < 1.0) or link.delay < 0:
+        raise SimulationError(f"link impairment: expected delay >= 0 and 0 <= loss < 1, got {link}")
+    P = build_params(scenario, gains, variant, dt=h)
+    dyn = scenario.dynamics
+    N, n, p = scenario.graph.N, dyn.n, dyn.p
+    steps = int(round(T / h))
+    rate = float(record_rate if record_rate is not None else scenario.simulation.record_rate)
+    rec_every = max(1, int(round(1.0 / (rate * h)))) if rate > 0 else steps + 1
+    record = out is not None
+
+    ini = initial_state(scenario)
+    X = np.ascontiguousarray(ini["X"].copy())
+    x0 = np.ascontiguousarray(ini["x0"].copy())
+    has_leader = scenario.graph.leader is not None
+    plant = 1 if dyn.plant == "unicycle" else 0
+    um = uJ = uL = 1.0
+    QV = np.zeros((N, 5))
+    q0 = np.zeros(5)
+    if plant == 1:
+        assert dyn.unicycle is not None
+        um, uJ, uL = dyn.unicycle.mass, dyn.unicycle.inertia, dyn.unicycle.hand
+        for i in range(N):
+            QV[i] = unicycle_from_hand(X[i], float(ini["theta"][i]), uL)
+        q0 = unicycle_from_hand(x0, float(ini["theta"][N]), uL)
+    Phi, Gm = zoh(dyn.A, dyn.B, h)
+    Pho, Gou, Goy = _leader_observer_zoh(P, h)
+    S = np.zeros((N, 2 * n + 1))
+    S[:, 2 * n] = ini["c0"]
+    w0 = np.zeros(n)
+    indptr, esrc, ea, eleader = _csr(scenario)
+    E = ea.shape[0]
+    EC = np.full(E, float(scenario.protocol.c_edge0))
+    dsteps = np.full(E, int(round(link.delay / h)), dtype=np.int64)
+    ploss = np.full(E, float(link.loss))
+    Hh = int(dsteps.max(initial=0)) + 1
+    hold = np.zeros((E, 2 * n))
+    hist = np.zeros((Hh, N + 1, 2 * n))
+    hist_pos = 0
+    rng = np.random.default_rng(link.seed)
+
+    chunk = int(max(256, min(20000, 4_000_000 // max(1, N * n))))
+    err = np.empty(steps)
+    lest = np.empty(steps)
+    sub = np.zeros(3, dtype=np.int64)
+    rec: dict[str, list[FloatArray]] = {k: [] for k in ("t", "x", "h", "u", "s", "c", "err", "x0", "w0", "u0")}
+    bar = Progress(steps, "simulate", enabled=progress)
+    k0 = 0
+    while k0 < steps:
+        K = min(chunk, steps - k0)
+        tk = (k0 + np.arange(K)) * h
+        hc = np.ascontiguousarray(scenario.shape.evaluate(tk))
+        uc = np.ascontiguousarray(
+            np.zeros((K, p)) if scenario.leader_input.zero else scenario.leader_input.evaluate(tk)
+        )
+        lossr = rng.random((K, E)) if link.loss > 0 else np.zeros((1, 1))
+        nc = (K + rec_every - 1) // rec_every + 1
+        nr = nc if record else 1
+        bufs = {
+            "t": np.zeros(nc), "x": np.zeros((nr, N, n)), "h": np.zeros((nr, N, n)),
+            "u": np.zeros((nr, N, p)), "s": np.zeros((nr, N, 2 * n + 1)), "c": np.zeros((nc, N)),
+            "err": np.zeros((nr, N)), "x0": np.zeros((nr, n)), "w0": np.zeros((nr, n)), "u0": np.zeros((nr, p)),
+        }
+        nrec, hist_pos = _kernel(
+            P, plant, Phi, Gm, um, uJ, uL, has_leader, x0, q0, w0, Pho, Gou, Goy,
+            X, QV, S, EC, indptr, esrc, ea, eleader, dsteps, ploss, hold, hist, hist_pos, lossr,
+            hc, uc, k0, h, rec_every, record, err[k0 : k0 + K], lest[k0 : k0 + K],
+            bufs["t"], bufs["x"], bufs["h"], bufs["u"], bufs["s"], bufs["c"], bufs["err"],
+            bufs["x0"], bufs["w0"], bufs["u0"], sub,
+        )
+        for key, arr in bufs.items():
+            if record or key in ("t", "c"):
+                rec[key].append(arr[:nrec].copy())
+        if not np.isfinite(err[k0 + K - 1]):
+            raise SimulationError(
+                f"simulation diverged at t = {(k0 + K) * h:.3f} s (non-finite state); "
+                "expected finite gains and dt small enough for the plant"
+            )
+        k0 += K
+        bar.update(K)
+    bar.close()
+
+    t = np.arange(steps) * h
+    c_rec = np.concatenate(rec["c"])
+    c_t = np.concatenate(rec["t"])
+    summary = series_metrics(
+        t, err, _resample(c_t, c_rec, t),
+        lest if has_leader and P.proto >= 5 else None,
+        scenario.shape.segment_starts(), float(t[-1]),
+    )
+    summary.update(
+        {
+            "scenario": scenario.name,
+            "protocol": scenario.protocol.name,
+            "variant": "continuous" if P.continuous else "discontinuous",
+            "duration": T,
+            "dt": h,
+            "steps": steps,
+            "link": {"delay": link.delay, "loss": link.loss, "seed": link.seed},
+            "rk4_substeps_mean": float(sub[0]) / max(1, steps * N),
+            "rk4_substeps_max": int(sub[1]),
+            "exp_euler_fraction": float(sub[2]) / max(1, steps * N),
+            "wall_s": time.perf_counter() - wall0,
+        }
+    )
+    if out is not None:
+        _write_mcap(Path(out), scenario, gains, P, rec, summary)
+        summary["out"] = str(out)
+    summary["wall_s"] = time.perf_counter() - wall0
+    final = {"X": X.copy(), "x0": x0.copy(), "S": S.copy(), "w0": w0.copy(), "EC": EC.copy()}
+    return SimResult(summary=summary, t=t, err=err, leader_est=lest, c=c_rec, final_state=final)
+
+
+def _resample(tc: FloatArray, c: FloatArray, t: FloatArray) -> FloatArray:
+    """c sampled at record times, held to the full-rate grid (series_metrics wants one time base)."""
+    idx = np.clip(np.searchsorted(tc, t, side="right") - 1, 0, tc.shape[0] - 1)
+    return np.asarray(c[idx], dtype=np.float64)
+
+
+def manifest(scenario: Scenario, gains: Gains, settings: dict[str, Any], source: str) -> dict[str, Any]:
+    import importlib.metadata as md
+
+    versions = {}
+    for pkg in ("tvf_mesh", "numpy", "scipy", "numba", "cvxpy", "mcap", "msgpack", "eclipse-zenoh"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            versions[pkg] = None
+    spec = scenario.protocol
+    return {
+        "format": "tvf_mesh.run/1",
+        "source": source,
+        "swarm": scenario.name,
+        "scenario": {"name": scenario.name, "path": scenario.path, "toml": scenario.source_text},
+        "protocol": {
+            "name": spec.name, "variant": settings.get("variant", spec.variant), "beta": spec.beta,
+            "delta": spec.delta, "epsilon": spec.epsilon, "rho": spec.rho,
+        },
+        "gains": gains_to_json(gains),
+        "settings": settings,
+        "segments": list(scenario.shape.segment_starts()),
+        "followers": list(scenario.graph.followers),
+        "leader": scenario.graph.leader,
+        "plant": scenario.dynamics.plant,
+        "report": {"position": list(scenario.report.position), "snapshots": list(scenario.report.snapshots)},
+        "versions": versions,
+    }
+
+
+def _write_mcap(
+    path: Path, scenario: Scenario, gains: Gains, P: Params, rec: dict[str, list[FloatArray]],
+    summary: dict[str, Any],
+) -> None:
+    from tvf_mesh.recording import RunWriter
+
+    data = {k: np.concatenate(v) for k, v in rec.items()}
+    n = P.n
+    settings = {
+        "dt": summary["dt"], "duration": summary["duration"], "variant": summary["variant"],
+        "record_rate": 1.0 / max(1e-12, float(np.median(np.diff(data["t"])))) if data["t"].size > 1 else 0.0,
+        "link": summary["link"],
+    }
+    man = manifest(scenario, gains, settings, "simulator")
+    man["summary_at_write"] = json.loads(json.dumps(summary, default=float))
+    swarm = scenario.name
+    g = scenario.graph
+    Cm = P.Cm
+    two = P.proto >= 5
+    t0_ns = 0
+    with RunWriter(path, man) as wr:
+        for k in range(data["t"].shape[0]):
+            t = float(data["t"][k])
+            stamp = t0_ns + int(round(t * 1e9))
+            if g.leader is not None:
+                x0 = data["x0"][k]
+                wr.write_telemetry(swarm, g.leader, {
+                    "id": g.leader, "role": "leader", "seq": k, "t": t,
+                    "x": x0.tolist(), "y": (scenario.dynamics.C @ x0).tolist(),
+                    "w": data["w0"][k].tolist() if two else [], "u": data["u0"][k].tolist(),
+                }, stamp, stamp)
+            for i, aid in enumerate(g.followers):
+                x = data["x"][k, i]
+                s = data["s"][k, i]
+                wr.write_telemetry(swarm, aid, {
+                    "id": aid, "role": "follower", "seq": k, "t": t,
+                    "x": x.tolist(), "y": (Cm @ x if Cm.shape[0] != n else scenario.dynamics.C @ x).tolist(),
+                    "h": data["h"][k, i].tolist(), "u": data["u"][k, i].tolist(),
+                    "w": s[:n].tolist() if two else [], "v": s[n : 2 * n].tolist(),
+                    "c": float(data["c"][k, i]), "tracking_error": float(data["err"][k, i]),
+                }, stamp, stamp)
+
+
+def with_variant(scenario: Scenario, variant: str) -> Scenario:
+    return replace(scenario, protocol=replace(scenario.protocol, variant=variant))  # type: ignore[arg-type]
