@@ -42,9 +42,7 @@ def sample_times(
     least `margin` away from every segment start (so central differences never straddle a switch)."""
     starts = [s for s in shape.segment_starts() if s < t_end]
     edges = [*starts, t_end]
-    spans = [
-        (a + margin, b - margin) for a, b in itertools.pairwise(edges) if b - a > 2 * margin
-    ]
+    spans = [(a + margin, b - margin) for a, b in itertools.pairwise(edges) if b - a > 2 * margin]
     if not spans:
         raise ValueError(f"expected t_end > {2 * margin:g} inside a segment, got t_end = {t_end:g}")
     lengths = np.array([b - a for a, b in spans])

@@ -82,6 +82,7 @@ File format (all tables except [dynamics], [agents], [shape] and [protocol] are 
                                  # n poles (strings parsed by complex(), or numbers), closed under
                                  # conjugation, real part < 0
     # or k2 = {method = "lqr", q = [n numbers >= 0], r = [p numbers > 0]}  (diagonals)
+    # default (no k2): {method = "lqr", q = [1, ..., 1], r = [1, ..., 1]}
     observer = {q_min = 1.0, margin = 1e-3, decay = 0.0}   # q_min > 0, margin >= 0, decay >= 0
     k1 = [[...], ...]            # optional explicit K1 (p x n); default: fitted from the shape
     s_rhs = 1.0                  # > 0: S (A+BK2) + (A+BK2)^T S = -s_rhs I
@@ -298,7 +299,7 @@ class _Table:
     def matrix(self, key: str, rows: int | None, cols: int | None, label: str) -> FloatArray:
         """A rectangular matrix of finite numbers; `label` names the expected shape, e.g. "n x n = 6 x 6"."""
         v = self.data[key]
-        expected = f"a {label} matrix (array of rows of numbers)"
+        expected = f"a {label} matrix (an array of rows of numbers)"
         if not isinstance(v, list) or not v or not all(isinstance(r, list) for r in v):
             raise self.err(key, expected, v)
         widths = {len(r) for r in v if isinstance(r, list)}
@@ -419,12 +420,12 @@ def _dynamics(file: str, raw: object) -> Dynamics:
         for k in ("A", "B", "C"):
             if not tab.has(k):
                 raise tab.err(k, "a matrix (or a preset: " + ", ".join(PRESETS) + ")", got="nothing")
-        A = tab.matrix("A", None, None, "square n x n")
+        A = tab.matrix("A", None, None, "square (n x n)")
         n = A.shape[0]
         if A.shape[1] != n:
-            raise tab.err("A", "a square n x n matrix", got=f"a {A.shape[0]} x {A.shape[1]} matrix")
-        B = tab.matrix("B", n, None, f"n x p = {n} x p")
-        C = tab.matrix("C", None, n, f"q x n = q x {n}")
+            raise tab.err("A", "a square (n x n) matrix", got=f"a {A.shape[0]} x {A.shape[1]} matrix")
+        B = tab.matrix("B", n, None, f"(n x p) = ({n} x p)")
+        C = tab.matrix("C", None, n, f"(q x n) = (q x {n})")
     plant = tab.string("plant", "linear", ("linear", "unicycle"))
     uni: UnicycleParams | None = None
     if plant == "unicycle":
@@ -724,7 +725,8 @@ def v_str(z: complex) -> str:
 def _design(file: str, raw: object, dyn: Dynamics) -> DesignSpec:
     tab = _Table(file, "design", raw, ("k2", "observer", "k1", "s_rhs", "gains_preset"))
     d = DesignSpec()
-    k2 = d.k2
+    # No k2 given: LQR with identity weights, a design that exists whenever (A, B) is stabilizable.
+    k2 = K2Spec(method="lqr", lqr_q=(1.0,) * dyn.n, lqr_r=(1.0,) * dyn.p)
     if tab.has("k2"):
         m = tab.data["k2"].get("method", "poles") if isinstance(tab.data["k2"], dict) else None
         if m == "poles":
@@ -751,7 +753,7 @@ def _design(file: str, raw: object, dyn: Dynamics) -> DesignSpec:
             margin=sub.number("margin", obs.margin, lo=0.0),
             decay=sub.number("decay", obs.decay, lo=0.0),
         )
-    k1 = tab.matrix("k1", dyn.p, dyn.n, f"p x n = {dyn.p} x {dyn.n}") if tab.has("k1") else None
+    k1 = tab.matrix("k1", dyn.p, dyn.n, f"(p x n) = ({dyn.p} x {dyn.n})") if tab.has("k1") else None
     gp: str | None = None
     if tab.has("gains_preset"):
         gp = tab.string("gains_preset", choices=tuple(GAINS_PRESETS))

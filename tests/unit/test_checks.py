@@ -26,11 +26,14 @@ from tvf_mesh.topology import load_scenario, parse_scenario
 ROOT = Path(__file__).resolve().parents[2]
 TOPOLOGIES = sorted((ROOT / "topologies").glob("*.toml"))
 
-EX1_EDGES = ("[[0, 1, 1.0], [0, 4, 1.0], [1, 2, 1.0], [2, 3, 1.0], [3, 1, 1.0], [4, 5, 1.0], [5, 6, 1.0],"
-             " [6, 4, 1.0], [3, 6, 1.0]]")
+EX1_EDGES = (
+    "[[0, 1, 1.0], [0, 4, 1.0], [1, 2, 1.0], [2, 3, 1.0], [3, 1, 1.0], [4, 5, 1.0], [5, 6, 1.0],"
+    " [6, 4, 1.0], [3, 6, 1.0]]"
+)
 HEXAGON = (
     'constants = { r = 2.0, w = 2.0 }\ncomponents = ["-r*cos(w*t+phi) + r*sin(w*t+phi)", "2*r*sin(w*t+phi)",'
-    ' "2*r*cos(w*t+phi)", "w*r*cos(w*t+phi) + w*r*sin(w*t+phi)", "2*w*r*cos(w*t+phi)", "-2*w*r*sin(w*t+phi)"]\n'
+    ' "2*r*cos(w*t+phi)", "w*r*cos(w*t+phi) + w*r*sin(w*t+phi)", "2*w*r*cos(w*t+phi)", '
+    '"-2*w*r*sin(w*t+phi)"]\n'
     'phases = ["(k-1)*pi/3", "(k-1)*pi/3", "(k-1)*pi/3", "(k-1)*pi/3", "(k-1)*pi/3", "(k-1)*pi/3"]'
 )
 
@@ -45,9 +48,11 @@ def scenario(
     shape: str = HEXAGON,
 ) -> Scenario:
     agents = ("leader = 0\n" if leader else "") + "followers = [1, 2, 3, 4, 5, 6]"
-    text = (f"[dynamics]\n{dynamics}\n[agents]\n{agents}\n[graph]\n{edges}\n[shape]\n{shape}\n"
-            f"[leader_input]\nu0 = {u0}\n[protocol]\nname = \"{protocol}\"\n{extra_protocol}\n"
-            "[simulation]\nduration = 20.0\ndt = 0.001\n")
+    text = (
+        f"[dynamics]\n{dynamics}\n[agents]\n{agents}\n[graph]\n{edges}\n[shape]\n{shape}\n"
+        f'[leader_input]\nu0 = {u0}\n[protocol]\nname = "{protocol}"\n{extra_protocol}\n'
+        "[simulation]\nduration = 20.0\ndt = 0.001\n"
+    )
     return parse_scenario(text, "t.toml")
 
 
@@ -55,7 +60,9 @@ def failures(s: Scenario, K1: np.ndarray | None = None) -> list[str]:
     with pytest.raises(AssumptionError) as info:
         require_assumptions(s, K1)
     msg = str(info.value)
-    assert msg.startswith(f"t.toml: protocol {s.protocol.name}: {len(info.value.failures)} assumption(s) fail:")
+    assert msg.startswith(
+        f"t.toml: protocol {s.protocol.name}: {len(info.value.failures)} assumption(s) fail:"
+    )
     for f in info.value.failures:
         assert f in msg
     return info.value.failures
@@ -80,11 +87,15 @@ def test_pbh_tests() -> None:
 
 def test_undetectable_scenario_is_rejected() -> None:
     # C sees axes 1, 2 (position and velocity) but not axis 3: the harmonic mode +-1j of axis 3 is hidden
-    dyn = ("A = [[0,0,0,1,0,0],[0,0,0,0,1,0],[0,0,0,0,0,1],[-1,0,0,0,0,0],[0,-1,0,0,0,0],[0,0,-1,0,0,0]]\n"
-           "B = [[0,0,0],[0,0,0],[0,0,0],[1,0,0],[0,1,0],[0,0,1]]\n"
-           "C = [[1,0,0,0,0,0],[0,1,0,0,0,0],[0,0,0,1,0,0],[0,0,0,0,1,0]]")
+    dyn = (
+        "A = [[0,0,0,1,0,0],[0,0,0,0,1,0],[0,0,0,0,0,1],[-1,0,0,0,0,0],[0,-1,0,0,0,0],[0,0,-1,0,0,0]]\n"
+        "B = [[0,0,0],[0,0,0],[0,0,0],[1,0,0],[0,1,0],[0,0,1]]\n"
+        "C = [[1,0,0,0,0,0],[0,1,0,0,0,0],[0,0,0,1,0,0],[0,0,0,0,1,0]]"
+    )
     s = scenario(dynamics=dyn)
-    assert failures(s) == ["Assumption '(A, C) detectable' fails: unobservable modes with Re >= 0: 0+1j, 0-1j"]
+    assert failures(s) == [
+        "Assumption '(A, C) detectable' fails: unobservable modes with Re >= 0: 0+1j, 0-1j"
+    ]
     # the state version needs only (A, B) stabilizable
     require_assumptions(scenario("directed_tracking_state", dynamics=dyn))
 
@@ -93,7 +104,9 @@ def test_undetectable_scenario_is_rejected() -> None:
 
 
 def test_no_spanning_tree() -> None:
-    edges = "edges = [[0, 1, 1.0], [1, 2, 1.0], [2, 3, 1.0], [3, 1, 1.0], [4, 5, 1.0], [5, 6, 1.0], [6, 4, 1.0]]"
+    edges = (
+        "edges = [[0, 1, 1.0], [1, 2, 1.0], [2, 3, 1.0], [3, 1, 1.0], [4, 5, 1.0], [5, 6, 1.0], [6, 4, 1.0]]"
+    )
     assert failures(scenario(edges=edges)) == [
         "Assumption 'directed spanning tree rooted at the leader' fails: followers 4, 5, 6 are not reachable "
         "from leader 0"
@@ -109,8 +122,12 @@ def test_edges_into_the_leader_are_named() -> None:
 
 def test_undirected_tracking_needs_symmetric_followers() -> None:
     ring = "[1, 2, 1.0], [2, 3, 1.0], [3, 4, 1.0], [4, 5, 1.0], [5, 6, 1.0], [6, 1, 1.0]"
-    require_assumptions(scenario("undirected_tracking", f"edges = [[0, 1, 1.0]]\nundirected_edges = [{ring}]"))
-    s = scenario("undirected_tracking", f"edges = [[0, 1, 1.0], [1, 3, 1.0], [4, 2, 2.0]]\nundirected_edges = [{ring}]")
+    require_assumptions(
+        scenario("undirected_tracking", f"edges = [[0, 1, 1.0]]\nundirected_edges = [{ring}]")
+    )
+    s = scenario(
+        "undirected_tracking", f"edges = [[0, 1, 1.0], [1, 3, 1.0], [4, 2, 2.0]]\nundirected_edges = [{ring}]"
+    )
     assert failures(s) == [
         "Assumption 'follower subgraph undirected' fails: asymmetric pairs: a_3,1 = 1 but a_1,3 = 0; "
         "a_2,4 = 2 but a_4,2 = 0"
@@ -125,16 +142,23 @@ def test_undirected_stabilization_connected_and_leaderless() -> None:
         "Assumption 'undirected graph connected' fails: 2 components {1, 2, 3}, {4, 5, 6}"
     ]
     got = failures(scenario("undirected_stabilization", tri + "\nedges = [[0, 1, 1.0]]", leader=True))
-    assert "Assumption 'no leader (stabilization protocol)' fails: undirected_stabilization is leaderless; "\
-           "leader 0 is given" in got
-    assert "Assumption 'graph undirected' fails: asymmetric pairs" not in " ".join(got)  # leader edges ignored
+    assert (
+        "Assumption 'no leader (stabilization protocol)' fails: undirected_stabilization is leaderless; "
+        "leader 0 is given" in got
+    )
+    assert "Assumption 'graph undirected' fails: asymmetric pairs" not in " ".join(
+        got
+    )  # leader edges ignored
 
 
 def test_directed_stabilization_strongly_connected() -> None:
-    two_cycles = "edges = [[1, 2, 1.0], [2, 3, 1.0], [3, 1, 1.0], [4, 5, 1.0], [5, 6, 1.0], [6, 4, 1.0], [3, 4, 1.0]]"
+    two_cycles = (
+        "edges = [[1, 2, 1.0], [2, 3, 1.0], [3, 1, 1.0], [4, 5, 1.0], [5, 6, 1.0], [6, 4, 1.0], [3, 4, 1.0]]"
+    )
     for proto in ("directed_stabilization", "directed_stabilization_state"):
         assert failures(scenario(proto, two_cycles, leader=False)) == [
-            "Assumption 'graph strongly connected' fails: 2 strongly connected components {1, 2, 3}, {4, 5, 6}; "
+            "Assumption 'graph strongly connected' fails: 2 strongly connected components {1, 2, 3}, {4, "
+            "5, 6}; "
             "e.g. 1 is not reachable from 4"
         ]
 
@@ -148,7 +172,9 @@ def test_directed_full_access() -> None:
 def test_leader_protocol_without_leader() -> None:
     edges = "edges = [[1, 2, 1.0], [2, 3, 1.0], [3, 4, 1.0], [4, 5, 1.0], [5, 6, 1.0], [6, 1, 1.0]]"
     got = failures(scenario("directed_tracking", edges, leader=False))
-    assert got == ["Assumption 'a leader exists' fails: directed_tracking tracks a leader; [agents] leader is missing"]
+    assert got == [
+        "Assumption 'a leader exists' fails: directed_tracking tracks a leader; [agents] leader is missing"
+    ]
 
 
 # ------------------------------------------------------------------ leader input, c0, beta
@@ -168,8 +194,10 @@ def test_beta_positive_and_u0_zero() -> None:
     got = failures(scenario("bounded_input_tracking"))  # beta defaults to 0
     assert got[0] == "Assumption 'beta > 0' fails: beta = 0"
     got = failures(scenario("directed_tracking", u0='["0", "0", "where(t > 5, 1, 0)"]'))
-    assert got == ["Assumption 'leader input u0 = 0' fails: directed_tracking needs u0 = 0; max ||u0(t)|| = 1 "
-                   "at t = 5.001"]
+    assert got == [
+        "Assumption 'leader input u0 = 0' fails: directed_tracking needs u0 = 0; max ||u0(t)|| = 1 "
+        "at t = 5.001"
+    ]
 
 
 def test_c0_support() -> None:
@@ -199,7 +227,9 @@ def test_shape_violating_h_dynamics() -> None:
     K1 = fit_k1(s.shape, s.dynamics.A, s.dynamics.B, s.simulation.duration)
     got = failures(s, K1)
     assert len(got) == 1
-    assert got[0].startswith("Assumption 'shape satisfies dh/dt = (A + B K1) h' fails: max relative residual ")
+    assert got[0].startswith(
+        "Assumption 'shape satisfies dh/dt = (A + B K1) h' fails: max relative residual "
+    )
     assert "> 0.0001, worst at t = " in got[0] and "for follower " in got[0]
 
 
@@ -216,8 +246,11 @@ def test_all_failures_listed_together() -> None:
     s = scenario("bounded_input_tracking", edges, u0='["9", "0", "0"]', extra_protocol="beta = 1.0")
     got = failures(s)
     names = [g.split("'")[1] for g in got]
-    assert names == ["leader receives no information from followers", "directed spanning tree rooted at the leader",
-                     "leader input bounded by beta"]
+    assert names == [
+        "leader receives no information from followers",
+        "directed spanning tree rooted at the leader",
+        "leader input bounded by beta",
+    ]
     assert "followers 2, 3, 4, 5, 6 are not reachable from leader 0" in got[1]
 
 
@@ -235,7 +268,8 @@ def test_shipped_topologies_pass(path: Path) -> None:
 
 @st.composite
 def tree_graphs(draw: st.DrawFn) -> Graph:
-    """Followers 1..N, each with a parent among the leader 0 and the followers placed before it, plus noise."""
+    """Followers 1..N, each with a parent among the leader 0 and the followers placed before it, plus "
+    "noise."""
     n = draw(st.integers(1, 9))
     order = draw(st.permutations(list(range(1, n + 1))))
     edges: dict[tuple[int, int], float] = {}
@@ -246,8 +280,9 @@ def tree_graphs(draw: st.DrawFn) -> Graph:
     for a, b in extra:
         if a != b:
             edges.setdefault((a, b), 1.0)
-    return Graph(followers=tuple(range(1, n + 1)), edges=tuple(Edge(s, d, w) for (s, d), w in edges.items()),
-                 leader=0)
+    return Graph(
+        followers=tuple(range(1, n + 1)), edges=tuple(Edge(s, d, w) for (s, d), w in edges.items()), leader=0
+    )
 
 
 @given(tree_graphs())
@@ -275,8 +310,10 @@ def test_random_unreachable_followers_are_named(g: Graph, data: st.DataObject) -
     assert c.offenders == tuple(str(u) for u in U)
     who = "follower" if k == 1 else "followers"
     verb = "is" if k == 1 else "are"
-    assert c.message() == (f"Assumption '{SPANNING_TREE}' fails: {who} {', '.join(map(str, U))} {verb} not "
-                           "reachable from leader 0")
+    assert c.message() == (
+        f"Assumption '{SPANNING_TREE}' fails: {who} {', '.join(map(str, U))} {verb} not "
+        "reachable from leader 0"
+    )
 
 
 @given(st.integers(2, 8), st.data())

@@ -55,7 +55,9 @@ def test_values(src: str, expected: float) -> None:
 
 
 def test_vectorised_functions_match_numpy() -> None:
-    np.testing.assert_allclose(ev("-r*cos(w*t) + r*sin(w*t)", t=T), -2 * np.cos(0.5 * T) + 2 * np.sin(0.5 * T))
+    np.testing.assert_allclose(
+        ev("-r*cos(w*t) + r*sin(w*t)", t=T), -2 * np.cos(0.5 * T) + 2 * np.sin(0.5 * T)
+    )
     np.testing.assert_array_equal(ev("where(t < 0, -1, t**2)", t=T), np.where(T < 0, -1.0, T**2))
     np.testing.assert_allclose(ev("exp(-2*t) + abs(sin(t/2))", t=T), np.exp(-2 * T) + np.abs(np.sin(T / 2)))
 

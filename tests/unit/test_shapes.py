@@ -60,13 +60,17 @@ def test_wrong_k1_gives_a_large_located_residual() -> None:
     assert rep.absolute == pytest.approx(3 * np.linalg.norm(h[:3]), rel=1e-6)
     assert rep.relative == pytest.approx(rep.absolute / rep.scale)
     assert rep.relative > SHAPE_RESIDUAL_TOL
-    assert shape_residual(s.shape, A, B, np.zeros((3, 6)), s.simulation.duration) == (rep.absolute, rep.t,
-                                                                                       rep.follower)
+    assert shape_residual(s.shape, A, B, np.zeros((3, 6)), s.simulation.duration) == (
+        rep.absolute,
+        rep.t,
+        rep.follower,
+    )
 
 
 def test_quadratic_shape_cannot_be_fitted_in_a_harmonic_system() -> None:
     text = (
-        '[dynamics]\npreset = "example1"\n[agents]\nleader = 0\nfollowers = [1]\n[graph]\nedges = [[0, 1, 1.0]]\n'
+        '[dynamics]\npreset = "example1"\n[agents]\nleader = 0\nfollowers = [1]\n[graph]\nedges = [[0, 1, '
+        "1.0]]\n"
         '[shape]\ncomponents = ["t**2", "0", "0", "2*t", "0", "0"]\nphases = ["0"]\n'
         '[protocol]\nname = "directed_tracking"\n[simulation]\nduration = 10.0\ndt = 0.01\n'
     )
