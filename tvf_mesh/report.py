@@ -371,6 +371,104 @@ def _position(run: RunData, n: int) -> tuple[int, int]:
     return int(pos[0]), int(pos[1])
 
 
+_SNAPSHOT_COLS = 4
+"""Panels per row of snapshots.png."""
+
+
+def _time_label(v: float) -> str:
+    """A snapshot time for a panel title: enough digits to tell 199.95 from 200, no float noise."""
+    return f"{v:.6g}"
+
+
+def _snapshot_figure(
+    run: RunData, t: FloatArray, followers: Sequence[AgentSeries], leader: AgentSeries | None
+) -> Any:
+    """snapshots.png: a grid of panels (up to :data:`_SNAPSHOT_COLS` per row), one per snapshot time.
+
+    Each panel shows, on the position plane manifest.report.position, the followers (one marker per
+    follower) joined by a closed polygon in follower order, the leader (black pentagram) and the desired
+    shape h_i + x_0 (faint hollow markers). Leaderless runs use the followers' mean of x̄ = x − h in
+    place of x_0. Every panel is centred on that reference with one common half-width, so the shapes
+    are comparable across panels.
+    """
+    from matplotlib.figure import Figure  # Agg via Figure.savefig: no pyplot global state
+    from matplotlib.lines import Line2D
+
+    x_f = np.stack([_at(s, "x", t) for s in followers], axis=1)  # (K, N, n)
+    i, j = _position(run, x_f.shape[2])
+    h_f = np.stack([_at(s, "h", t) for s in followers], axis=1)  # (K, N, n)
+    x_l = _at(leader, "x", t) if leader is not None else None
+    idxs = _snapshot_indices(run, t)
+
+    def centre(idx: int) -> FloatArray:
+        if x_l is not None:
+            return np.asarray(x_l[idx, [i, j]], dtype=np.float64)
+        return np.asarray(np.mean(x_f[idx] - h_f[idx], axis=0)[[i, j]], dtype=np.float64)
+
+    centres = {idx: centre(idx) for idx in idxs}
+    desired = {idx: h_f[idx][:, [i, j]] + centres[idx][None, :] for idx in idxs}  # (N, 2)
+    spread = 0.0
+    for idx in idxs:
+        pts = np.concatenate([x_f[idx][:, [i, j]], desired[idx]], axis=0) - centres[idx][None, :]
+        finite = pts[np.isfinite(pts)]
+        if finite.size:
+            spread = max(spread, float(np.max(np.abs(finite))))
+    half = 1.12 * spread if spread > 0.0 else 1.0
+
+    n_panels = len(idxs)
+    cols = min(_SNAPSHOT_COLS, n_panels)
+    rows = math.ceil(n_panels / cols)
+    fig = Figure(figsize=(2.9 * cols + 0.4, 2.9 * rows + 0.9), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False)
+    for q in range(n_panels, rows * cols):
+        axes[q // cols, q % cols].set_visible(False)
+    n_f = len(followers)
+    for q, idx in enumerate(idxs):
+        ax = axes[q // cols, q % cols]
+        cx, cy = (float(v) for v in centres[idx])
+        pos = x_f[idx][:, [i, j]]
+        ring = np.concatenate([pos, pos[:1]], axis=0)
+        ax.plot(ring[:, 0], ring[:, 1], color="0.35", linewidth=1.0, zorder=2)
+        for k in range(n_f):
+            marker = _MARKERS[k % len(_MARKERS)]
+            color = f"C{k % 10}"
+            ax.plot(
+                desired[idx][k, 0], desired[idx][k, 1], linestyle="none", marker=marker, markersize=9,
+                markerfacecolor="none", markeredgecolor=color, markeredgewidth=1.0, alpha=0.45, zorder=1,
+            )
+            ax.plot(
+                pos[k, 0], pos[k, 1], linestyle="none", marker=marker, markersize=6, color=color, zorder=3
+            )
+        if x_l is not None:
+            ax.plot(cx, cy, linestyle="none", marker="*", markersize=12, color="k", zorder=4)
+        ax.set_xlim(cx - half, cx + half)
+        ax.set_ylim(cy - half, cy + half)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_title(f"t = {_time_label(float(t[idx]))}", fontsize="medium")
+        ax.tick_params(labelsize="x-small")
+        ax.grid(True, alpha=0.3)
+        if q // cols == rows - 1 or q + cols >= n_panels:
+            ax.set_xlabel(f"x[{i}]", fontsize="small")
+        if q % cols == 0:
+            ax.set_ylabel(f"x[{j}]", fontsize="small")
+
+    handles: list[Any] = [
+        Line2D([], [], linestyle="none", marker=_MARKERS[k % len(_MARKERS)], color=f"C{k % 10}",
+               label=f"follower {s.id}")
+        for k, s in enumerate(followers)
+    ]
+    if x_l is not None:
+        handles.append(Line2D([], [], linestyle="none", marker="*", markersize=12, color="k", label="leader"))
+    ref = "x_0" if x_l is not None else r"\mathrm{mean}_j \bar x_j"
+    handles.append(
+        Line2D([], [], linestyle="none", marker="o", markersize=9, markerfacecolor="none",
+               markeredgecolor="0.3", alpha=0.6, label=rf"desired $h_i + {ref}$")
+    )
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 8), fontsize="small")
+    fig.suptitle("Formation snapshots")
+    return fig
+
+
 def make_plots(run: RunData, outdir: str | Path, *, progress: bool | None = None) -> list[Path]:
     """Write the figures of a run into outdir (created): tracking_error.png, estimation_error.png,
     coupling.png, snapshots.png (a figure without data to draw is skipped). Returns the paths."""
@@ -454,51 +552,8 @@ def make_plots(run: RunData, outdir: str | Path, *, progress: bool | None = None
             paths.append(_save(fig, out / "coupling.png"))
         bar.update()
 
-        # 4. formation snapshots on the position plane
-        x_f = np.stack([_at(s, "x", t) for s in followers], axis=1)  # (K, N, n)
-        i, j = _position(run, x_f.shape[2])
-        x_l = _at(leader, "x", t) if leader is not None else None
-        fig, (ax,) = _new_figure(1, 6.0)
-        for k in range(x_f.shape[1]):
-            ax.plot(x_f[:, k, i], x_f[:, k, j], color=f"C{k % 10}", linewidth=0.5, alpha=0.35)
-        if x_l is not None:
-            ax.plot(x_l[:, i], x_l[:, j], color="k", linewidth=0.5, alpha=0.35)
-        for q, idx in enumerate(_snapshot_indices(run, t)):
-            ring = np.concatenate([x_f[idx], x_f[idx, :1]], axis=0)
-            ax.plot(ring[:, i], ring[:, j], color="0.3", linewidth=1.0)
-            for k, s in enumerate(followers):
-                ax.plot(
-                    x_f[idx, k, i],
-                    x_f[idx, k, j],
-                    linestyle="none",
-                    marker=_MARKERS[k % len(_MARKERS)],
-                    color=f"C{k % 10}",
-                    label=f"follower {s.id}" if q == 0 else None,
-                )
-            if x_l is not None:
-                ax.plot(
-                    x_l[idx, i],
-                    x_l[idx, j],
-                    linestyle="none",
-                    marker="*",
-                    markersize=14,
-                    color="k",
-                    label="leader" if q == 0 else None,
-                )
-            ax.annotate(
-                f"t={t[idx]:.4g}",
-                (float(np.mean(x_f[idx, :, i])), float(np.max(x_f[idx, :, j]))),
-                textcoords="offset points",
-                xytext=(0, 8),
-                ha="center",
-                fontsize="small",
-            )
-        ax.set_xlabel(f"x[{i}]")
-        ax.set_ylabel(f"x[{j}]")
-        ax.set_title("Formation snapshots")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.legend(fontsize="small", ncol=2)
-        ax.grid(True, alpha=0.3)
+        # 4. formation snapshots on the position plane: one panel per snapshot time
+        fig = _snapshot_figure(run, t, followers, leader)
         paths.append(_save(fig, out / "snapshots.png"))
         bar.update()
     return paths
