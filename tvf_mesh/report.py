@@ -373,6 +373,8 @@ def _position(run: RunData, n: int) -> tuple[int, int]:
 
 _SNAPSHOT_COLS = 4
 """Panels per row of snapshots.png."""
+_MARGIN = 1.12
+"""Snapshot panel half-width over the largest offset from the centre it has to show."""
 
 
 def _time_label(v: float) -> str:
@@ -407,13 +409,20 @@ def _snapshot_figure(
 
     centres = {idx: centre(idx) for idx in idxs}
     desired = {idx: h_f[idx][:, [i, j]] + centres[idx][None, :] for idx in idxs}  # (N, 2)
-    spread = 0.0
-    for idx in idxs:
-        pts = np.concatenate([x_f[idx][:, [i, j]], desired[idx]], axis=0) - centres[idx][None, :]
-        finite = pts[np.isfinite(pts)]
-        if finite.size:
-            spread = max(spread, float(np.max(np.abs(finite))))
-    half = 1.12 * spread if spread > 0.0 else 1.0
+
+    def spread(idx: int, with_followers: bool = True) -> float:
+        pts = np.concatenate([x_f[idx][:, [i, j]], desired[idx]] if with_followers else [desired[idx]])
+        d = np.abs(pts - centres[idx][None, :])
+        d = d[np.isfinite(d)]
+        return float(np.max(d)) if d.size else 0.0
+
+    # One half-width for all panels. The followers of the initial sample (arbitrary initial states, no
+    # formation yet) do not set it: if they do not fit, that one panel gets its own, wider half-width.
+    common = max(spread(idx, with_followers=idx != 0) for idx in idxs)
+    common_hw = _MARGIN * common if common > 0.0 else 1.0
+    half = {idx: common_hw for idx in idxs}
+    if 0 in half and spread(0) > common:
+        half[0] = _MARGIN * spread(0)
 
     n_panels = len(idxs)
     cols = min(_SNAPSHOT_COLS, n_panels)
@@ -433,18 +442,30 @@ def _snapshot_figure(
             marker = _MARKERS[k % len(_MARKERS)]
             color = f"C{k % 10}"
             ax.plot(
-                desired[idx][k, 0], desired[idx][k, 1], linestyle="none", marker=marker, markersize=9,
-                markerfacecolor="none", markeredgecolor=color, markeredgewidth=1.0, alpha=0.45, zorder=1,
+                desired[idx][k, 0],
+                desired[idx][k, 1],
+                linestyle="none",
+                marker=marker,
+                markersize=9,
+                markerfacecolor="none",
+                markeredgecolor=color,
+                markeredgewidth=1.0,
+                alpha=0.45,
+                zorder=1,
             )
             ax.plot(
                 pos[k, 0], pos[k, 1], linestyle="none", marker=marker, markersize=6, color=color, zorder=3
             )
         if x_l is not None:
             ax.plot(cx, cy, linestyle="none", marker="*", markersize=12, color="k", zorder=4)
-        ax.set_xlim(cx - half, cx + half)
-        ax.set_ylim(cy - half, cy + half)
+        hw = half[idx]
+        ax.set_xlim(cx - hw, cx + hw)
+        ax.set_ylim(cy - hw, cy + hw)
         ax.set_aspect("equal", adjustable="box")
-        ax.set_title(f"t = {_time_label(float(t[idx]))}", fontsize="medium")
+        title = f"t = {_time_label(float(t[idx]))}"
+        if hw != common_hw:
+            title += " (wider view)"
+        ax.set_title(title, fontsize="medium")
         ax.tick_params(labelsize="x-small")
         ax.grid(True, alpha=0.3)
         if q // cols == rows - 1 or q + cols >= n_panels:
@@ -453,16 +474,31 @@ def _snapshot_figure(
             ax.set_ylabel(f"x[{j}]", fontsize="small")
 
     handles: list[Any] = [
-        Line2D([], [], linestyle="none", marker=_MARKERS[k % len(_MARKERS)], color=f"C{k % 10}",
-               label=f"follower {s.id}")
+        Line2D(
+            [],
+            [],
+            linestyle="none",
+            marker=_MARKERS[k % len(_MARKERS)],
+            color=f"C{k % 10}",
+            label=f"follower {s.id}",
+        )
         for k, s in enumerate(followers)
     ]
     if x_l is not None:
         handles.append(Line2D([], [], linestyle="none", marker="*", markersize=12, color="k", label="leader"))
     ref = "x_0" if x_l is not None else r"\mathrm{mean}_j \bar x_j"
     handles.append(
-        Line2D([], [], linestyle="none", marker="o", markersize=9, markerfacecolor="none",
-               markeredgecolor="0.3", alpha=0.6, label=rf"desired $h_i + {ref}$")
+        Line2D(
+            [],
+            [],
+            linestyle="none",
+            marker="o",
+            markersize=9,
+            markerfacecolor="none",
+            markeredgecolor="0.3",
+            alpha=0.6,
+            label=rf"desired $h_i + {ref}$",
+        )
     )
     fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 8), fontsize="small")
     fig.suptitle("Formation snapshots")
