@@ -103,9 +103,14 @@ def simulate_numpy(
             meas = yi - C @ h[i]
 
             def f(
-                wi: FloatArray, vi: FloatArray, ci: float,
-                wj: list[FloatArray] = wj, vj: list[FloatArray] = vj, aij: list[float] = aij,
-                drive: FloatArray = drive, meas: FloatArray = meas,
+                wi: FloatArray,
+                vi: FloatArray,
+                ci: float,
+                wj: list[FloatArray] = wj,
+                vj: list[FloatArray] = vj,
+                aij: list[float] = aij,
+                drive: FloatArray = drive,
+                meas: FloatArray = meas,
             ) -> tuple[FloatArray, FloatArray, float]:
                 eta = np.zeros(n)
                 psi = np.zeros(n)

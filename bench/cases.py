@@ -29,13 +29,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import scenarios  # noqa: E402
-from baseline_numpy import simulate_numpy  # noqa: E402
-from instrument import TIMERS, gather_shape_seconds, instrumented, kernel_tick_probe  # noqa: E402
+import scenarios
+from baseline_numpy import simulate_numpy
+from instrument import TIMERS, gather_shape_seconds, instrumented, kernel_tick_probe
 
-from tvf_mesh.design import Gains, design  # noqa: E402
-from tvf_mesh.scenario import Scenario  # noqa: E402
-from tvf_mesh.sim import SimResult, simulate  # noqa: E402
+from tvf_mesh.design import Gains, design
+from tvf_mesh.scenario import Scenario
+from tvf_mesh.sim import SimResult, simulate
 
 
 def rss_mib() -> float:
@@ -88,7 +88,13 @@ def case_baseline(quick: bool) -> dict[str, Any]:
     t0 = time.perf_counter()
     res = simulate(sc, g, duration=horizon, progress=False)
     wall_c = time.perf_counter() - t0
-    out: dict[str, Any] = {"case": "baseline", "source": src, "sim_s": horizon, "dt": dt, "agents": sc.graph.N}
+    out: dict[str, Any] = {
+        "case": "baseline",
+        "source": src,
+        "sim_s": horizon,
+        "dt": dt,
+        "agents": sc.graph.N,
+    }
     last = res.t >= horizon - window - 1e-9
     out["compiled"] = {"wall_s": wall_c, "err_window_max": float(res.err[last].max())}
     for method in ("rk4", "euler"):
@@ -98,7 +104,8 @@ def case_baseline(quick: bool) -> dict[str, Any]:
             "wall_s": b.wall_s,
             "s_per_agent_step": b.wall_s / (b.steps * b.agents),
             "err_window_max": emax,
-            "rel_diff_vs_compiled": abs(emax - out["compiled"]["err_window_max"]) / out["compiled"]["err_window_max"],
+            "rel_diff_vs_compiled": abs(emax - out["compiled"]["err_window_max"])
+            / out["compiled"]["err_window_max"],
             "max_abs_err_diff_whole_run": float(np.abs(b.err - res.err).max()),
             "c_final_max_abs_diff": float(np.abs(b.c - res.final_state["S"][:, -1]).max()),
         }
@@ -124,11 +131,21 @@ def case_example1(quick: bool) -> dict[str, Any]:
     probe = kernel_tick_probe(sc, g, res.final_state, float(res.t[-1]), reps=2000 if quick else 50000)
     steps = res.t.shape[0]
     return {
-        "case": "example1", "source": src, "sim_s": duration, "dt": sc.simulation.dt, "steps": steps,
-        "agents": sc.graph.N, "edges": len(sc.graph.edges), "wall_s": wall, "walls_s": walls,
-        "warmup_s": warm, "split_s": split, "tick_probe": probe,
+        "case": "example1",
+        "source": src,
+        "sim_s": duration,
+        "dt": sc.simulation.dt,
+        "steps": steps,
+        "agents": sc.graph.N,
+        "edges": len(sc.graph.edges),
+        "wall_s": wall,
+        "walls_s": walls,
+        "warmup_s": warm,
+        "split_s": split,
+        "tick_probe": probe,
         "ticks_est_s": probe["s_per_tick"] * steps * sc.graph.N,
-        "run": _run_summary(res), "rss_mib": rss_mib(),
+        "run": _run_summary(res),
+        "rss_mib": rss_mib(),
     }
 
 
@@ -149,12 +166,27 @@ def case_large(quick: bool) -> dict[str, Any]:
     b = simulate_numpy(sc, g, b_steps * dt, dt=dt, method="rk4")
     hearers = sum(1 for e in sc.graph.edges if e.src == sc.graph.leader)
     return {
-        "case": "large", "sim_s": duration, "dt": dt, "steps": steps, "agents": sc.graph.N,
-        "edges": len(sc.graph.edges), "leader_hearers": hearers, "build_s": build_s, "design_s": design_s,
-        "warmup_s": warm, "wall_s": wall, "split_s": split, "tick_probe": probe,
+        "case": "large",
+        "sim_s": duration,
+        "dt": dt,
+        "steps": steps,
+        "agents": sc.graph.N,
+        "edges": len(sc.graph.edges),
+        "leader_hearers": hearers,
+        "build_s": build_s,
+        "design_s": design_s,
+        "warmup_s": warm,
+        "wall_s": wall,
+        "split_s": split,
+        "tick_probe": probe,
         "ticks_est_s": probe["s_per_tick"] * steps * sc.graph.N,
-        "baseline_rk4": {"steps": b.steps, "wall_s": b.wall_s, "s_per_agent_step": b.wall_s / (b.steps * b.agents)},
-        "run": _run_summary(res), "rss_mib": rss,
+        "baseline_rk4": {
+            "steps": b.steps,
+            "wall_s": b.wall_s,
+            "s_per_agent_step": b.wall_s / (b.steps * b.agents),
+        },
+        "run": _run_summary(res),
+        "rss_mib": rss,
     }
 
 

@@ -118,9 +118,23 @@ def gather_shape_seconds(shape: Shape, grids: list[FloatArray]) -> tuple[float, 
 
 @numba.njit(cache=True, nogil=True)
 def _tick_loop(
-    P: core.Params, MEAS: FloatArray, H: FloatArray, S0: FloatArray, S: FloatArray, indptr: np.ndarray,
-    ea: FloatArray, emsg: FloatArray, erel: FloatArray, eleader: np.ndarray, EC: FloatArray,
-    ORACLE: FloatArray, dt: float, U: FloatArray, ws: FloatArray, stats: np.ndarray, reps: int,
+    P: core.Params,
+    MEAS: FloatArray,
+    H: FloatArray,
+    S0: FloatArray,
+    S: FloatArray,
+    indptr: np.ndarray,
+    ea: FloatArray,
+    emsg: FloatArray,
+    erel: FloatArray,
+    eleader: np.ndarray,
+    EC: FloatArray,
+    ORACLE: FloatArray,
+    dt: float,
+    U: FloatArray,
+    ws: FloatArray,
+    stats: np.ndarray,
+    reps: int,
 ) -> None:
     for _ in range(reps):
         S[:, :] = S0
@@ -148,8 +162,23 @@ def kernel_tick_probe(
         else:
             emsg[e] = S0[esrc[e], : 2 * n]
     deg = int(np.diff(indptr).max())
-    args = (P, MEAS, H, S0, S0.copy(), indptr, ea, emsg, np.zeros((E, n)), eleader, np.ones(E),
-            np.zeros((N, n)), dt, np.zeros((N, P.p)), np.zeros(core.workspace_size(n, P.p, deg)))
+    args = (
+        P,
+        MEAS,
+        H,
+        S0,
+        S0.copy(),
+        indptr,
+        ea,
+        emsg,
+        np.zeros((E, n)),
+        eleader,
+        np.ones(E),
+        np.zeros((N, n)),
+        dt,
+        np.zeros((N, P.p)),
+        np.zeros(core.workspace_size(n, P.p, deg)),
+    )
     _tick_loop(*args, np.zeros(3, dtype=np.int64), 1)  # compile / load from cache
     stats = np.zeros(3, dtype=np.int64)
     t0 = time.perf_counter()

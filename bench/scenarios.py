@@ -89,9 +89,7 @@ def example1_programmatic(duration: float = 200.0) -> Scenario:
         Segment(150.0, ((1,), (2,), (3,), (4,), (5,), (6,))),
     )
     shape = Shape(base=HexagonBase(np.arange(6) * np.pi / 3), segments=segments, n_base=6)
-    graph = Graph(
-        followers=(1, 2, 3, 4, 5, 6), edges=tuple(Edge(a, b, 1.0) for a, b in EX1_EDGES), leader=0
-    )
+    graph = Graph(followers=(1, 2, 3, 4, 5, 6), edges=tuple(Edge(a, b, 1.0) for a, b in EX1_EDGES), leader=0)
     return _scenario("example1", graph, shape, duration)
 
 

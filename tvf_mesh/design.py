@@ -87,11 +87,11 @@ def solve_observer_lmi(A: FloatArray, C: FloatArray, spec: ObserverSpec, label: 
     X = cp.Variable((n, n), symmetric=True)
     lhs = X @ A + A.T @ X - 2.0 * C.T @ C + 2.0 * spec.decay * X
     cons = [X >> spec.q_min * np.eye(n), 0.5 * (lhs + lhs.T) << -spec.margin * np.eye(n)]
-    prob = cp.Problem(cp.Minimize(cp.trace(X)), cons)
+    prob = cp.Problem(cp.Minimize(cp.trace(X)), cons)  # type: ignore[attr-defined]
     status = "not solved"
     for solver in ("CLARABEL", "SCS"):
         try:
-            prob.solve(solver=solver)
+            prob.solve(solver=solver)  # type: ignore[no-untyped-call]
         except Exception as exc:  # solver missing or numerical failure: try the next one
             status = f"{solver}: {exc}"
             continue
@@ -225,15 +225,20 @@ def design(scenario: Scenario, K1: FloatArray | None = None) -> Gains:
     if state:
         # eq:lmi_stabilication_state is eq:lmi for the dual pair (A^T, B^T).
         Qt = solve_observer_lmi(A.T, B.T, spec.observer, label="Q~")
-        Qti = np.linalg.inv(Qt)
+        Qti = np.asarray(np.linalg.inv(Qt), dtype=np.float64)
         Ft = -B.T @ Qti
-        g = Gains(K1=K1, K2=K2, F=B @ Ft, Gamma=_sym(Qti @ B @ B.T @ Qti), Q=_sym(Qti), S=S,
-                  F_tilde=Ft, Q_tilde=Qt)
+        Gam = np.eye(dyn.n) if scenario.protocol.gamma == "identity" else _sym(Qti @ B @ B.T @ Qti)
+        g = Gains(K1=K1, K2=K2, F=np.asarray(B @ Ft, dtype=np.float64), Gamma=Gam, Q=_sym(Qti), S=S,
+                  F_tilde=np.asarray(Ft, dtype=np.float64), Q_tilde=Qt)
     else:
         Q = solve_observer_lmi(A, C, spec.observer, label="Q")
-        g = Gains(K1=K1, K2=K2, F=-np.linalg.solve(Q, C.T), Gamma=np.eye(dyn.q), Q=Q, S=S)
-    if scenario.protocol.gamma == "identity" and not state:
-        pass  # already the theorem's choice
+        if scenario.protocol.gamma == "state":
+            raise DesignError(
+                f"[protocol] gamma: expected 'auto' or 'identity' for the output protocol "
+                f"{scenario.protocol.name}, got 'state' (Gamma = Q~^-1 B B^T Q~^-1 belongs to Cor 2 / Cor 3)"
+            )
+        g = Gains(K1=K1, K2=K2, F=np.asarray(-np.linalg.solve(Q, C.T), dtype=np.float64), Gamma=np.eye(dyn.q),
+                  Q=Q, S=S)
     return _with_cert(A, B, C, g, state)
 
 

@@ -316,7 +316,7 @@ def _kernel(
 
 def _leader_observer_zoh(P: Params, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """w0' = (A + Fm Cm) w0 + B u0 - Fm y0, exact for u0, y0 held over dt."""
-    n, p, r = P.n, P.p, P.r
+    p, r = P.p, P.r
     Bo = np.hstack([P.B, -P.Fm])
     Pho, G = zoh(P.AFC, Bo, dt)
     return Pho, np.ascontiguousarray(G[:, :p]), np.ascontiguousarray(G[:, p : p + r])
@@ -435,7 +435,7 @@ def simulate(
     k0 = 0
     while k0 < steps:
         K = min(chunk, steps - k0)
-        tk = (k0 + np.arange(K)) * h
+        tk = np.asarray((k0 + np.arange(K)) * h, dtype=np.float64)
         hc = np.ascontiguousarray(scenario.shape.evaluate(tk))
         uc = np.ascontiguousarray(
             np.zeros((K, p)) if scenario.leader_input.zero else scenario.leader_input.evaluate(tk)
@@ -467,7 +467,7 @@ def simulate(
         bar.update(K)
     bar.close()
 
-    t = np.arange(steps) * h
+    t = np.asarray(np.arange(steps) * h, dtype=np.float64)
     c_rec = np.concatenate(rec["c"])
     c_t = np.concatenate(rec["t"])
     summary = series_metrics(
@@ -507,7 +507,7 @@ def _resample(tc: FloatArray, c: FloatArray, t: FloatArray) -> FloatArray:
 def manifest(scenario: Scenario, gains: Gains, settings: dict[str, Any], source: str) -> dict[str, Any]:
     import importlib.metadata as md
 
-    versions = {}
+    versions: dict[str, str | None] = {}
     for pkg in ("tvf_mesh", "numpy", "scipy", "numba", "cvxpy", "mcap", "msgpack", "eclipse-zenoh"):
         try:
             versions[pkg] = md.version(pkg)

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, NamedTuple, TypeVar
+from typing import Any, NamedTuple, TypeVar, cast
 
 import numba
 import numpy as np
@@ -40,13 +40,13 @@ _F = TypeVar("_F", bound=Callable[..., Any])
 
 def jit(fn: _F) -> _F:
     """numba.njit with an on-disk cache, typed for mypy."""
-    out: _F = numba.njit(cache=True, nogil=True)(fn)
+    out = cast(_F, numba.njit(cache=True, nogil=True)(fn))
     return out
 
 
 def jit_inline(fn: _F) -> _F:
     """Small hot helpers: inlined at numba IR level so array reference counting is pruned."""
-    out: _F = numba.njit(cache=True, nogil=True, inline="always")(fn)
+    out = cast(_F, numba.njit(cache=True, nogil=True, inline="always")(fn))
     return out
 
 
@@ -303,7 +303,7 @@ def rhs(
         if P.continuous:
             dc -= P.eps * (c - 1.0)
         ds[2 * n] = dc
-        return gain
+        return float(gain)
 
     # Relative-output / relative-state protocols: v only.
     for k in range(n):
@@ -376,7 +376,7 @@ def rhs(
             acc += P.Fm[k, i] * m[i]
         ds[n + k] += gain * acc
     ds[2 * n] = dc
-    return gain
+    return float(gain)
 
 
 @jit

@@ -1,0 +1,93 @@
+"""`tvf` end to end, as real processes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import ROOT, TOPOLOGIES
+
+TVF = [sys.executable, "-m", "tvf_mesh.cli"]
+
+
+def run(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*TVF, *args], capture_output=True, text=True, cwd=cwd, timeout=240)
+
+
+def test_design_json_certificate():
+    p = run("design", str(TOPOLOGIES / "example1.toml"), "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    cert = out["certificate"]
+    assert cert["conditions_hold"] is True
+    assert cert["max_re_eig_A_BK2"] == pytest.approx(-1.0, abs=1e-6)
+    assert cert["max_re_eig_A_FC"] < -0.4
+    assert cert["max_eig_Q_lmi"] < 0 and cert["max_eig_S_lmi"] < 0
+    assert min(cert["eig_Q"]) >= 1 - 1e-6 and min(cert["eig_S"]) > 0
+    assert {"K1", "K2", "F", "Gamma", "Q", "S"} <= out.keys()
+    assert all(a["ok"] for a in out["assumptions"])
+
+
+def test_simulate_record_and_report(tmp_path: Path):
+    mcap = tmp_path / "run.mcap"
+    p = run("simulate", str(TOPOLOGIES / "directed_tracking.toml"), "--duration", "20", "--out", str(mcap), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    for key in ("tracking_error_final", "tracking_error_max_last_10s", "segments", "c_final", "c_bounded",
+                "leader_estimation_error_final", "wall_s"):
+        assert key in s
+    assert s["tracking_error_final"] < 0.1  # converging from ~17 at t = 0
+    r = run("report", str(mcap), "--json", "--plots", str(tmp_path / "plots"))
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    # the report recomputes the metrics from the recorded samples: same numbers up to sampling
+    assert m["tracking_error_final"] == pytest.approx(s["tracking_error_final"], rel=0.05, abs=1e-3)
+    # (the report's window ends at the last recorded sample, 1/record_rate before the simulator's)
+    assert m["tracking_error_max_last_10s"] == pytest.approx(s["tracking_error_max_last_10s"], rel=0.05)
+    assert m["c_bounded"] is True
+    names = sorted(Path(x).name for x in m["plots"])
+    assert names == ["coupling.png", "estimation_error.png", "snapshots.png", "tracking_error.png"]
+    assert all(Path(x).stat().st_size > 10_000 for x in m["plots"])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--duration", "-1"], "--duration: expected a positive number, got '-1'"),
+        (["--dt", "abc"], "--dt: expected a positive number, got 'abc'"),
+        (["--loss", "1.5"], "--loss: expected a probability in [0, 1) or a percentage, got '1.5'"),
+        (["--delay", "5 parsecs"], "--delay: expected a duration like 20ms or 0.02, got '5 parsecs'"),
+        (["--variant", "smooth"], "invalid choice: 'smooth'"),
+    ],
+)
+def test_bad_flags_are_refused_with_message(args, message):
+    p = run("simulate", str(TOPOLOGIES / "example1.toml"), *args)
+    assert p.returncode == 2
+    assert message in p.stderr
+
+
+def test_bad_topology_file_message(tmp_path: Path):
+    bad = tmp_path / "bad.toml"
+    text = (TOPOLOGIES / "example1.toml").read_text().replace("[graph]", "[graph]\ncolour = 'blue'", 1)
+    bad.write_text(text)
+    p = run("design", str(bad))
+    assert p.returncode == 2
+    assert "bad.toml" in p.stderr and "colour" in p.stderr
+
+
+def test_dt_larger_than_duration(tmp_path: Path):
+    p = run("simulate", str(TOPOLOGIES / "example1.toml"), "--duration", "0.5", "--dt", "1")
+    assert p.returncode == 2
+    assert "--dt: expected 0 < dt <= duration (0.5), got 1.0" in p.stderr
+
+
+def test_demo_writes_report_and_figures(tmp_path: Path):
+    p = run("demo", "--out-dir", str(tmp_path / "demo"), "--duration", "20")
+    assert p.returncode == 0, p.stderr
+    rep = json.loads((tmp_path / "demo" / "report.json").read_text())
+    assert rep["simulator"]["tracking_error_final"] < 0.1
+    assert (tmp_path / "demo" / "snapshots.png").stat().st_size > 10_000
