@@ -61,7 +61,11 @@ def timed_split(sc: Scenario, g: Gains, duration: float) -> tuple[float, SimResu
         "_kernel": sec.get("_kernel", 0.0),
         "metrics": sec.get("series_metrics", 0.0) + sec.get("_resample", 0.0),
     }
-    split["other"] = wall - sum(split.values())
+    # simulate may evaluate the next chunk's inputs in a thread while the kernel runs: then the
+    # pieces overlap and their sum exceeds the wall time.
+    rest = wall - sum(split.values())
+    split["other"] = max(0.0, rest)
+    split["overlap"] = max(0.0, -rest)
     split["chunks"] = TIMERS.calls.get("_kernel", 0)
     base_s, gather_s = gather_shape_seconds(sc.shape, list(TIMERS.shape_grids))
     split["shape.base_only"] = base_s

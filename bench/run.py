@@ -26,6 +26,27 @@ HERE = Path(__file__).resolve().parent
 GIB = 1024.0  # MiB
 
 
+def provenance() -> str:
+    """Commit, whether tvf_mesh/ has uncommitted edits, and a hash of the files measured."""
+    import hashlib
+
+    root = HERE.parent
+
+    def git(*args: str) -> str:
+        p = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=False)
+        return p.stdout.strip() if p.returncode == 0 else "?"
+
+    files = ("tvf_mesh/sim.py", "tvf_mesh/scenario.py", "tvf_mesh/protocols/core.py")
+    h = hashlib.sha256()
+    for f in files:
+        h.update((root / f).read_bytes())
+    dirty = git("status", "--porcelain", "--", "tvf_mesh")
+    return (
+        f"commit {git('rev-parse', '--short', 'HEAD')}{' + uncommitted edits' if dirty else ''}, "
+        f"sha256(sim, scenario, core) {h.hexdigest()[:12]}"
+    )
+
+
 def run_case(case: str, quick: bool) -> dict[str, Any]:
     cmd = [sys.executable, str(HERE / "cases.py"), case] + (["--quick"] if quick else [])
     env = dict(os.environ, TVF_PROGRESS="0")
@@ -142,6 +163,10 @@ def split_lines(r: dict[str, Any]) -> list[str]:
         f"  metrics                 {pc(sp['metrics'])}",
         f"  other (setup, buffers)  {pc(sp['other'])}",
     ]
+    if sp.get("overlap", 0.0) > 0.0:
+        out.append(
+            f"  (pieces overlap by {sp['overlap']:.3f} s: inputs evaluated concurrently with the kernel)"
+        )
     g = sp.get("shape.gather_alternative")
     if isinstance(g, float) and g == g:  # not NaN
         out.append(f"  (h by index gather instead of Shape.evaluate's einsum: {g:.3f} s on the same grids)")
@@ -155,6 +180,7 @@ def main() -> int:
     ap.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
     a = ap.parse_args()
     res: dict[str, dict[str, Any]] = {}
+    prov = provenance()
     for case in ("baseline", "example1", "large"):
         print(f"[bench] running {case}{' (quick)' if a.quick else ''} ...", file=sys.stderr, flush=True)
         try:
@@ -169,6 +195,7 @@ def main() -> int:
         f"tvf_mesh benchmarks {'(quick) ' if a.quick else ''}{_dt.datetime.now().isoformat(timespec='seconds')}"
         f"  {platform.python_version()}  cpus={os.cpu_count()}"
     )
+    print(f"measured: {prov}")
     print(f"example 1 from: {res['example1']['source']}")
     print(_fmt_row(header, widths))
     print(_fmt_row(["-" * w for w in widths], widths))
@@ -199,7 +226,7 @@ def main() -> int:
             f"  [{tag}] {name}: {detail}{' (quick run: wall targets are for the full run)' if ok is None else ''}"
         )
     if a.json:
-        a.json.write_text(json.dumps(res, indent=1, default=float))
+        a.json.write_text(json.dumps({"provenance": prov, **res}, indent=1, default=float))
     return 1 if (a.strict and not ok_all) else 0
 
 

@@ -176,7 +176,7 @@ class Shape:
         for k in range(len(self.segments)):
             mask = seg == k
             if np.any(mask):
-                out[mask] = np.einsum("ib,tbn->tin", self.mixing(k), b[mask])
+                out[mask] = np.matmul(self.mixing(k), b[mask])
         return out
 
 

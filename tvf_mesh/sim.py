@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -120,6 +121,10 @@ def _kernel(
     twoobs = proto >= 5
     state_meas = proto == 4 or proto == 6
     msg_now = np.zeros((N + 1, 2 * n))
+    ideal = H == 1
+    for e in range(E):
+        if ploss[e] > 0.0:
+            ideal = False
     erel = np.zeros((E, n))
     U = np.zeros((N, p))
     MEAS = np.zeros((N, n))
@@ -151,11 +156,20 @@ def _kernel(
             for kk in range(n):
                 msg_now[N, kk] = w0[kk]
         # 3. link layer: history ring (delay) and sample-and-hold (loss)
-        hist_pos = (hist_pos + 1) % H
-        for j in range(N + 1):
-            for kk in range(2 * n):
-                hist[hist_pos, j, kk] = msg_now[j, kk]
+        if ideal:
+            for e in range(E):
+                src = esrc[e]
+                j = N if src < 0 else src
+                for kk in range(2 * n):
+                    hold[e, kk] = msg_now[j, kk]
+        else:
+            hist_pos = (hist_pos + 1) % H
+            for j in range(N + 1):
+                for kk in range(2 * n):
+                    hist[hist_pos, j, kk] = msg_now[j, kk]
         for e in range(E):
+            if ideal:
+                break
             src = esrc[e]
             j = N if src < 0 else src
             if ploss[e] > 0.0 and lossr[k, e] < ploss[e]:
@@ -432,40 +446,54 @@ def simulate(
     sub = np.zeros(3, dtype=np.int64)
     rec: dict[str, list[FloatArray]] = {k: [] for k in ("t", "x", "h", "u", "s", "c", "err", "x0", "w0", "u0")}
     bar = Progress(steps, "simulate", enabled=progress)
-    k0 = 0
-    while k0 < steps:
-        K = min(chunk, steps - k0)
-        tk = np.asarray((k0 + np.arange(K)) * h, dtype=np.float64)
+    def inputs(start: int) -> tuple[FloatArray, FloatArray]:
+        K = min(chunk, steps - start)
+        tk = np.asarray((start + np.arange(K)) * h, dtype=np.float64)
         hc = np.ascontiguousarray(scenario.shape.evaluate(tk))
         uc = np.ascontiguousarray(
             np.zeros((K, p)) if scenario.leader_input.zero else scenario.leader_input.evaluate(tk)
         )
-        lossr = rng.random((K, E)) if link.loss > 0 else np.zeros((1, 1))
-        nc = (K + rec_every - 1) // rec_every + 1
-        nr = nc if record else 1
-        bufs = {
-            "t": np.zeros(nc), "x": np.zeros((nr, N, n)), "h": np.zeros((nr, N, n)),
-            "u": np.zeros((nr, N, p)), "s": np.zeros((nr, N, 2 * n + 1)), "c": np.zeros((nc, N)),
-            "err": np.zeros((nr, N)), "x0": np.zeros((nr, n)), "w0": np.zeros((nr, n)), "u0": np.zeros((nr, p)),
-        }
-        nrec, hist_pos = _kernel(
-            P, plant, Phi, Gm, um, uJ, uL, has_leader, x0, q0, w0, Pho, Gou, Goy,
-            X, QV, S, EC, indptr, esrc, ea, eleader, dsteps, ploss, hold, hist, hist_pos, lossr,
-            hc, uc, k0, h, rec_every, record, err[k0 : k0 + K], lest[k0 : k0 + K],
-            bufs["t"], bufs["x"], bufs["h"], bufs["u"], bufs["s"], bufs["c"], bufs["err"],
-            bufs["x0"], bufs["w0"], bufs["u0"], sub,
-        )
-        for key, arr in bufs.items():
-            if record or key in ("t", "c"):
-                rec[key].append(arr[:nrec].copy())
-        if not np.isfinite(err[k0 + K - 1]):
-            raise SimulationError(
-                f"simulation diverged at t = {(k0 + K) * h:.3f} s (non-finite state); "
-                "expected finite gains and dt small enough for the plant"
+        return hc, uc
+
+    # h(t) and u0(t) of the next chunk are evaluated on a worker thread while the compiled kernel
+    # (which releases the GIL) runs the current one.
+    pool = ThreadPoolExecutor(max_workers=1)
+    try:
+        pending = pool.submit(inputs, 0)
+        k0 = 0
+        while k0 < steps:
+            K = min(chunk, steps - k0)
+            hc, uc = pending.result()
+            if k0 + K < steps:
+                pending = pool.submit(inputs, k0 + K)
+            lossr = rng.random((K, E)) if link.loss > 0 else np.zeros((1, 1))
+            nc = (K + rec_every - 1) // rec_every + 1
+            nr = nc if record else 1
+            bufs = {
+                "t": np.zeros(nc), "x": np.zeros((nr, N, n)), "h": np.zeros((nr, N, n)),
+                "u": np.zeros((nr, N, p)), "s": np.zeros((nr, N, 2 * n + 1)), "c": np.zeros((nc, N)),
+                "err": np.zeros((nr, N)), "x0": np.zeros((nr, n)), "w0": np.zeros((nr, n)), "u0": np.zeros((nr, p)),
+            }
+            nrec, hist_pos = _kernel(
+                P, plant, Phi, Gm, um, uJ, uL, has_leader, x0, q0, w0, Pho, Gou, Goy,
+                X, QV, S, EC, indptr, esrc, ea, eleader, dsteps, ploss, hold, hist, hist_pos, lossr,
+                hc, uc, k0, h, rec_every, record, err[k0 : k0 + K], lest[k0 : k0 + K],
+                bufs["t"], bufs["x"], bufs["h"], bufs["u"], bufs["s"], bufs["c"], bufs["err"],
+                bufs["x0"], bufs["w0"], bufs["u0"], sub,
             )
-        k0 += K
-        bar.update(K)
-    bar.close()
+            for key, arr in bufs.items():
+                if record or key in ("t", "c"):
+                    rec[key].append(arr[:nrec].copy())
+            if not np.isfinite(err[k0 + K - 1]):
+                raise SimulationError(
+                    f"simulation diverged at t = {(k0 + K) * h:.3f} s (non-finite state); "
+                    "expected finite gains and dt small enough for the plant"
+                )
+            k0 += K
+            bar.update(K)
+        bar.close()
+    finally:
+        pool.shutdown(cancel_futures=True)
 
     t = np.asarray(np.arange(steps) * h, dtype=np.float64)
     c_rec = np.concatenate(rec["c"])

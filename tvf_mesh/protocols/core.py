@@ -38,9 +38,14 @@ from tvf_mesh.scenario import FloatArray
 _F = TypeVar("_F", bound=Callable[..., Any])
 
 
+# Reassociation and FMA contraction let LLVM vectorise the small dot products; no finite-math
+# assumptions (nnan/ninf stay off) so the divergence checks on NaN/Inf keep working.
+FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
+
+
 def jit(fn: _F) -> _F:
     """numba.njit with an on-disk cache, typed for mypy."""
-    out = cast(_F, numba.njit(cache=True, nogil=True)(fn))
+    out = cast(_F, numba.njit(cache=True, nogil=True, fastmath=FASTMATH)(fn))
     return out
 
 
@@ -635,11 +640,17 @@ def _tick_tracking_fast(
     if P.continuous:
         dc -= P.eps * (c - 1.0)
     # z+ = Ed z + Pd f; both are block lower-triangular ([[*, 0], [*, *]]).
-    for k in range(n2):
+    Ed = P.Ed
+    Pd = P.Pd
+    for k in range(n):
         acc = 0.0
-        jmax = n if k < n else n2
-        for j in range(jmax):
-            acc += P.Ed[k, j] * S[i, j] + P.Pd[k, j] * ws[oF + j]
+        for j in range(n):
+            acc += Ed[k, j] * S[i, j] + Pd[k, j] * ws[oF + j]
+        ws[oZN + k] = acc
+    for k in range(n, n2):
+        acc = 0.0
+        for j in range(n2):
+            acc += Ed[k, j] * S[i, j] + Pd[k, j] * ws[oF + j]
         ws[oZN + k] = acc
     for k in range(n2):
         S[i, k] = ws[oZN + k]
