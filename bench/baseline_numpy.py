@@ -81,7 +81,7 @@ def simulate_numpy(
     Gou, Goy = Go[:, :p], Go[:, p:]
 
     steps = round(duration / dt)
-    t = np.arange(steps) * dt
+    t: FloatArray = np.arange(steps, dtype=np.float64) * dt
     H = scenario.shape.evaluate(t)  # (K, N, n)
     U0 = np.zeros((steps, p)) if scenario.leader_input.zero else scenario.leader_input.evaluate(t)
     err = np.empty(steps)

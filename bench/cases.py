@@ -102,7 +102,7 @@ def case_baseline(quick: bool) -> dict[str, Any]:
     last = res.t >= horizon - window - 1e-9
     out["compiled"] = {"wall_s": wall_c, "err_window_max": float(res.err[last].max())}
     for method in ("rk4", "euler"):
-        b = simulate_numpy(sc, g, horizon, dt=dt, method=method)  # type: ignore[arg-type]
+        b = simulate_numpy(sc, g, horizon, dt=dt, method=method)
         emax = float(b.err[last].max())
         out[method] = {
             "wall_s": b.wall_s,

@@ -83,13 +83,13 @@ def instrumented(scenario: Scenario) -> Iterator[Scenario]:
     )
     saved = (sim_mod._kernel, sim_mod._resample, report_mod.series_metrics)
     sim_mod._kernel = _timed("_kernel", saved[0])
-    sim_mod._resample = _timed("_resample", saved[1])  # type: ignore[assignment]
-    report_mod.series_metrics = _timed("series_metrics", saved[2])  # type: ignore[assignment]
+    sim_mod._resample = _timed("_resample", saved[1])
+    report_mod.series_metrics = _timed("series_metrics", saved[2])
     TIMERS.reset()
     try:
         yield timed
     finally:
-        sim_mod._kernel, sim_mod._resample, report_mod.series_metrics = saved  # type: ignore[assignment]
+        sim_mod._kernel, sim_mod._resample, report_mod.series_metrics = saved
 
 
 def gather_shape_seconds(shape: Shape, grids: list[FloatArray]) -> tuple[float, float]:

@@ -169,7 +169,9 @@ def split_lines(r: dict[str, Any]) -> list[str]:
         )
     g = sp.get("shape.gather_alternative")
     if isinstance(g, float) and g == g:  # not NaN
-        out.append(f"  (h by index gather instead of Shape.evaluate's einsum: {g:.3f} s on the same grids)")
+        out.append(
+            f"  (h by index gather instead of Shape.evaluate's mixing product: {g:.3f} s on the same grids)"
+        )
     return out
 
 
@@ -199,8 +201,8 @@ def main() -> int:
     print(f"example 1 from: {res['example1']['source']}")
     print(_fmt_row(header, widths))
     print(_fmt_row(["-" * w for w in widths], widths))
-    for r in rows:
-        print(_fmt_row(r, widths))
+    for cells in rows:
+        print(_fmt_row(cells, widths))
     print("ratio = (numpy RK4 baseline s per follower-step on ex1) / (row's s per follower-step)")
     for key in ("example1", "large"):
         r = res[key]

@@ -173,10 +173,21 @@ class Shape:
         seg = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(starts) - 1)
         n_f = len(self.segments[0].groups)
         out = np.empty((t.shape[0], n_f, b.shape[2]))
-        for k in range(len(self.segments)):
+        for k, sg in enumerate(self.segments):
             mask = seg == k
-            if np.any(mask):
-                out[mask] = np.matmul(self.mixing(k), b[mask])
+            if not np.any(mask):
+                continue
+            bm = b[mask]
+            # Gather, not a dense (N x n_base) product: most followers take one base shape, and a
+            # dense mixing costs N * n_base per sample (1000 followers: 98 % of the run).
+            single = [i for i, grp in enumerate(sg.groups) if len(grp) == 1]
+            part = np.empty((bm.shape[0], n_f, b.shape[2]))
+            if single:
+                part[:, single] = bm[:, [sg.groups[i][0] - 1 for i in single]]
+            for i, grp in enumerate(sg.groups):
+                if len(grp) > 1:
+                    part[:, i] = bm[:, [g - 1 for g in grp]].mean(axis=1)
+            out[mask] = part
         return out
 
 
