@@ -15,7 +15,7 @@ import json
 import math
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -603,7 +603,3 @@ def _write_mcap(
                     "w": s[:n].tolist() if two else [], "v": s[n : 2 * n].tolist(),
                     "c": float(data["c"][k, i]), "tracking_error": float(data["err"][k, i]),
                 }, stamp, stamp)
-
-
-def with_variant(scenario: Scenario, variant: str) -> Scenario:
-    return replace(scenario, protocol=replace(scenario.protocol, variant=variant))  # type: ignore[arg-type]

@@ -113,14 +113,6 @@ class Params(NamedTuple):
     Pd: FloatArray  # (2n, 2n)
 
 
-def has_w(proto: int) -> bool:
-    return proto >= DIRECTED_TRACKING
-
-
-def per_edge_gain(proto: int) -> bool:
-    return proto <= UNDIRECTED_STABILIZATION
-
-
 @jit_inline
 def _matvec(M: FloatArray, x: FloatArray, out: FloatArray) -> None:
     rows, cols = M.shape
