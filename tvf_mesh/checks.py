@@ -39,6 +39,7 @@ RANK_TOL = 1e-9  # relative singular-value tolerance of the PBH rank tests
 
 # Check names (also the names in AssumptionError messages).
 FOLLOWERS = "at least one follower"
+WHOLE_GRAPH = "the whole graph is described"
 LEADER_PRESENT = "a leader exists"
 NO_LEADER = "no leader (stabilization protocol)"
 STABILIZABLE = "(A, B) stabilizable"
@@ -331,6 +332,14 @@ def check_assumptions(scenario: Scenario, K1: FloatArray | None = None) -> list[
     checks: list[Check] = []
 
     checks.append(Check(FOLLOWERS, g.N >= 1, f"{g.N} followers", () if g.N >= 1 else ("followers",)))
+    if g.external:
+        # One agent's row: the graph assumptions are global properties no single row can show.
+        checks.append(Check(
+            WHOLE_GRAPH, False,
+            f"single-agent view ([agents] external = {list(g.external)}): graph assumptions need the "
+            "whole topology file", tuple(str(a) for a in g.external),
+        ))
+        return checks
     if proto in LEADER_PROTOCOLS:
         ok = g.leader is not None
         checks.append(

@@ -142,18 +142,13 @@ def simulate_cmd(
     return res.summary
 
 
-def cmd_report(path: str, as_json: bool, plots: str | None) -> int:
-    from tvf_mesh.recording import read_run
-    from tvf_mesh.report import make_plots, run_metrics
-
-    run = read_run(path)
-    m = run_metrics(run)
-    if plots:
-        m["plots"] = [str(p) for p in make_plots(run, plots)]
+def cmd_report(path: str, as_json: bool, plots: str | None, compare: bool = False) -> int:
+    m = report_metrics(path, compare, plots)
     if as_json:
         print(_dump(m))
     else:
         _print_metrics(m)
+        _print_network(m)
     return 0
 
 
@@ -194,6 +189,124 @@ def cmd_demo(out_dir: str, duration: float | None) -> int:
     return 0
 
 
+def _net_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh transport")
+    g.add_argument("--mode", choices=["peer", "client", "router"], default="peer",
+                   help="Zenoh session mode (default peer: loopback, multicast scouting, no router)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/10.0.0.1:7447")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file (flags override it)")
+    g.add_argument("--no-scouting", action="store_true", help="disable multicast scouting")
+
+
+def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
+    p.add_argument("--gains", metavar="JSON", help="gains file (tvf design --json); default: design locally")
+    p.add_argument("--rate", type=_positive("--rate"), default=200.0, help="tick rate in Hz (default 200)")
+    p.add_argument("--variant", choices=["discontinuous", "continuous"], default="continuous",
+                   help="z(.) variant (default continuous: the discontinuous one chatters at 1/rate)")
+    p.add_argument("--wait", type=_positive("--wait"), default=30.0,
+                   help="seconds to wait for in-neighbours / the epoch / awaited members")
+    if timed:
+        p.add_argument("--duration", type=_positive("--duration"), help="swarm seconds to run (default: until SIGINT)")
+        p.add_argument("--telemetry-rate", type=_positive("--telemetry-rate"), default=50.0, metavar="HZ",
+                       help="telemetry samples per second (default 50; every tick at most)")
+        p.add_argument("--realtime", choices=["auto", "on", "off"], default="auto",
+                       help="run the tick thread SCHED_FIFO (auto: when permitted)")
+        p.add_argument("--phase", type=float, default=None, metavar="F",
+                       help="tick phase as a fraction of the period in [0, 0.5) (default: spread by id)")
+    p.add_argument("--log-level", default="INFO")
+    _net_args(p)
+
+
+def _settings(args: argparse.Namespace) -> Any:
+    from tvf_mesh.agents.runtime import RunSettings
+    from tvf_mesh.transport import NetConfig
+
+    net = NetConfig(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
+                    config_file=args.zenoh_config, scouting=not args.no_scouting)
+    members: tuple[str, ...] = ()
+    if getattr(args, "await_members", None):
+        members = tuple(m.strip() for m in args.await_members.split(",") if m.strip())
+    return RunSettings(
+        rate=args.rate, variant=args.variant, duration=getattr(args, "duration", None), wait=args.wait,
+        telemetry_rate=getattr(args, "telemetry_rate", 50.0), realtime=getattr(args, "realtime", "auto"),
+        start_lead=getattr(args, "start_lead", 1.0),
+        await_members=members, net=net, phase=getattr(args, "phase", None),
+    )
+
+
+def _settings_router(args: argparse.Namespace) -> Any:
+    from tvf_mesh.agents.runtime import RunSettings
+    from tvf_mesh.transport import NetConfig
+
+    return RunSettings(net=NetConfig(mode="router", connect=tuple(args.connect), listen=tuple(args.listen),
+                                     config_file=args.zenoh_config, scouting=not args.no_scouting))
+
+
+def cmd_swarm(path: str, out: str, settings: Any, compare: bool, as_json: bool, row_ids: Sequence[int]) -> int:
+    from tvf_mesh.agents.launch import run_swarm
+    from tvf_mesh.local import row_toml
+    from tvf_mesh.topology import load_scenario
+
+    rows: dict[int, str] = {}
+    if row_ids:
+        sc = load_scenario(path)
+        d = Path(out).parent / f"{Path(out).stem}.rows"
+        d.mkdir(parents=True, exist_ok=True)
+        for i in row_ids:
+            f = d / f"follower-{i}.toml"
+            f.write_text(row_toml(sc, i))
+            rows[i] = str(f)
+    res = run_swarm(path, out, settings, rows=rows)
+    print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s")
+    print(f"run: {res.out}   logs: {res.run_dir / (res.out.stem + '.logs')}")
+    report = res.run_dir / f"{res.out.stem}.report.json"
+    m = report_metrics(str(res.out), compare, None)
+    report.write_text(_dump(m) + "\n")
+    if as_json:
+        print(_dump(m))
+    else:
+        _print_metrics(m)
+        _print_network(m)
+    print(f"report: {report}")
+    return 0
+
+
+def report_metrics(path: str, compare: bool, plots: str | None) -> dict[str, Any]:
+    from tvf_mesh.netreport import compare_sim, network_metrics
+    from tvf_mesh.recording import read_run
+    from tvf_mesh.report import make_plots, run_metrics
+
+    run = read_run(path)
+    m = run_metrics(run)
+    if run.manifest.get("source") == "network":
+        m.update(network_metrics(run))
+        if compare:
+            m.update(compare_sim(run, m))
+    elif compare:
+        raise TvfError(f"{path}: --compare-sim: expected a networked run (manifest source 'network'), "
+                       f"got source {run.manifest.get('source')!r}")
+    if plots:
+        m["plots"] = [str(p) for p in make_plots(run, plots)]
+    return m
+
+
+def _print_network(m: dict[str, Any]) -> None:
+    def f(x: Any, unit: str = "") -> str:
+        return "n/a" if x is None else f"{x:.4g}{unit}"
+
+    if "processes" not in m:
+        return
+    age = m.get("link_age_ms") or {}
+    print(f"processes: {m['processes']}   observer delivery (lowest link): {f(m.get('observer_delivery_min'))}"
+          f"   recorded fraction: {f(m.get('recorded_fraction'))}")
+    print(f"link age (receive - send): median {f(age.get('median'), ' ms')}, p99 {f(age.get('p99'), ' ms')};"
+          f" tick jitter p99 {f(m.get('tick_jitter_p99_ms'), ' ms')}; deadline misses {f(m.get('deadline_miss_fraction'))}")
+    if "sim_tracking_error_max_last_10s" in m:
+        print(f"digital twin: network {f(m.get('tracking_error_max_last_10s'))} vs simulator "
+              f"{f(m.get('sim_tracking_error_max_last_10s'))} over the last 10 s (ratio {f(m.get('ratio_to_sim'))})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tvf", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -221,6 +334,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", metavar="DIR")
+    p.add_argument("--compare-sim", action="store_true",
+                   help="re-run the simulator with the run's settings and measured link ages/losses")
+
+    p = sub.add_parser("agent", help="run one follower (or the leader) as this process")
+    p.add_argument("file")
+    p.add_argument("--id", type=int, required=True, dest="agent_id")
+    _run_args(p)
+
+    p = sub.add_parser("leader", help="run the leader: x0 under u0(t), observer w0; fixes the epoch")
+    p.add_argument("file")
+    p.add_argument("--await", dest="await_members", metavar="IDS",
+                   help="comma-separated members (ids, 'recorder') whose tokens to await before t = 0")
+    p.add_argument("--start-lead", type=_positive("--start-lead"), default=1.0,
+                   help="seconds between fixing the epoch and t = 0")
+    _run_args(p)
+
+    p = sub.add_parser("record", help="record every message of the swarm to MCAP")
+    p.add_argument("file")
+    p.add_argument("--out", required=True)
+    _run_args(p, timed=False)
+
+    p = sub.add_parser("router", help="run a Zenoh router (for deployments without zenohd)")
+    p.add_argument("--log-level", default="INFO")
+    _net_args(p)
+
+    p = sub.add_parser("swarm", help="local multi-process swarm: recorder, leader, one process per follower")
+    p.add_argument("file")
+    p.add_argument("--out", default=None, help="run file (default runs/<scenario>/run.mcap)")
+    p.add_argument("--compare-sim", action="store_true", help="report against the digital twin")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--row-only", default="", metavar="IDS",
+                   help="comma-separated followers started from their single-agent file (tvf export-row)")
+    p.add_argument("--start-lead", type=_positive("--start-lead"), default=1.0)
+    _run_args(p)
+
+    p = sub.add_parser("export-row", help="write one follower's single-agent topology file")
+    p.add_argument("file")
+    p.add_argument("--id", type=int, required=True, dest="agent_id")
+    p.add_argument("--out", help="default: stdout")
 
     p = sub.add_parser("demo", help="Example 1: design, simulate, report and figures")
     p.add_argument("--out-dir", default="runs/example1")
@@ -245,7 +397,34 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"wall: {s['wall_s']:.2f} s" + (f"; run: {s['out']}" if "out" in s else ""))
             return 0
         if args.cmd == "report":
-            return cmd_report(args.file, args.json, args.plots)
+            return cmd_report(args.file, args.json, args.plots, args.compare_sim)
+        if args.cmd in ("agent", "leader", "record", "router"):
+            from tvf_mesh.agents import launch
+
+            st = _settings(args)
+            if args.cmd == "agent":
+                return launch.cmd_agent(args.file, args.agent_id, args.gains, st)
+            if args.cmd == "leader":
+                return launch.cmd_leader(args.file, args.gains, st)
+            if args.cmd == "record":
+                return launch.cmd_record(args.file, args.out, args.gains, st)
+            return launch.cmd_router(_settings_router(args))
+        if args.cmd == "swarm":
+            from tvf_mesh.topology import load_scenario
+
+            out = args.out or str(Path("runs") / load_scenario(args.file).name / "run.mcap")
+            ids = [int(x) for x in args.row_only.split(",") if x.strip()] if args.row_only else []
+            return cmd_swarm(args.file, out, _settings(args), args.compare_sim, args.json, ids)
+        if args.cmd == "export-row":
+            from tvf_mesh.local import row_toml
+            from tvf_mesh.topology import load_scenario
+
+            text = row_toml(load_scenario(args.file), args.agent_id)
+            if args.out:
+                Path(args.out).write_text(text)
+            else:
+                print(text, end="")
+            return 0
         if args.cmd == "demo":
             return cmd_demo(args.out_dir, args.duration)
     except TvfError as exc:

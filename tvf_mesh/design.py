@@ -260,3 +260,31 @@ def gains_to_json(g: Gains) -> dict[str, Any]:
         "F_tilde": m(g.F_tilde), "Q_tilde": m(g.Q_tilde),
         "certificate": cert,
     }
+
+
+def gains_from_json(d: Any, where: str = "gains") -> Gains:
+    """Inverse of :func:`gains_to_json` (certificate kept as written). DesignError names a bad field."""
+    if not isinstance(d, dict):
+        raise DesignError(f"{where}: expected a JSON object of gain matrices, got {type(d).__name__}")
+
+    def m(key: str, required: bool = True) -> FloatArray | None:
+        v = d.get(key)
+        if v is None:
+            if required:
+                raise DesignError(f"{where}: field {key!r}: expected a matrix (list of rows), got nothing")
+            return None
+        try:
+            a = np.array(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise DesignError(f"{where}: field {key!r}: expected a numeric matrix, got {v!r:.80}") from None
+        if a.ndim != 2 or not np.all(np.isfinite(a)):
+            raise DesignError(f"{where}: field {key!r}: expected a finite 2-D matrix, got shape {a.shape}")
+        return a
+
+    K1, K2, F, Gam, Q, S = (m(k) for k in ("K1", "K2", "F", "Gamma", "Q", "S"))
+    assert K1 is not None and K2 is not None and F is not None and Gam is not None and Q is not None and S is not None
+    cert = d.get("certificate")
+    return Gains(
+        K1=K1, K2=K2, F=F, Gamma=Gam, Q=Q, S=S, F_tilde=m("F_tilde", False), Q_tilde=m("Q_tilde", False),
+        source=str(d.get("source", "file")), certificate=dict(cert) if isinstance(cert, dict) else {},
+    )

@@ -37,3 +37,11 @@ class RecordingError(TvfError):
 
 class WireError(TvfError):
     """A wire message was rejected by the decoder."""
+
+
+class TransportError(TvfError):
+    """A Zenoh session cannot be configured or opened, or a swarm member never showed up."""
+
+
+class AgentError(TvfError):
+    """An agent process cannot start or run (missing in-neighbours, no epoch, bad settings)."""

@@ -92,6 +92,25 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         },
         "required": ["id", "seq", "t", "w", "v"],
     },
+    "tvf.Stats": {
+        "$schema": "http://json-schema.org/draft-07/schema#",
+        "title": "tvf.Stats",
+        "description": "An agent's periodic and final statistics: tick timing, messages sent, links.",
+        "type": "object",
+        "properties": {
+            "id": {"type": "integer"},
+            "seq": {"type": "integer"},
+            "t": _NUM,
+            "role": {"type": "string"},
+            "final": {"type": "boolean"},
+            "pid": {"type": "integer"},
+            "host": {"type": "string"},
+            "tick": {"type": "object", "additionalProperties": _NUM},
+            "sent": {"type": "object", "additionalProperties": {"type": "integer"}},
+            "links": {"type": "object", "additionalProperties": {"type": "object"}},
+        },
+        "required": ["id", "seq"],
+    },
     "tvf.Link": {
         "$schema": "http://json-schema.org/draft-07/schema#",
         "title": "tvf.Link",
@@ -112,7 +131,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_\-.]+$")
 _TOPIC = re.compile(
-    r"^tvf/(?P<swarm>[^/]+)/(?:(?P<kind>telemetry|obs)/(?P<id>-?\d+)|link/(?P<dst>-?\d+)/(?P<src>-?\d+))$"
+    r"^tvf/(?P<swarm>[^/]+)/(?:(?P<kind>telemetry|obs|stats)/(?P<id>-?\d+)|link/(?P<dst>-?\d+)/(?P<src>-?\d+))$"
 )
 
 
@@ -140,6 +159,11 @@ def observer_topic(swarm: str, agent_id: int) -> str:
     return f"tvf/{_check_swarm(swarm)}/obs/{_check_id('agent id', agent_id)}"
 
 
+def stats_topic(swarm: str, agent_id: int) -> str:
+    """``tvf/<swarm>/stats/<id>``."""
+    return f"tvf/{_check_swarm(swarm)}/stats/{_check_id('agent id', agent_id)}"
+
+
 def link_topic(swarm: str, dst: int, src: int) -> str:
     """``tvf/<swarm>/link/<dst>/<src>`` (statistics of what dst receives from src)."""
     return f"tvf/{_check_swarm(swarm)}/link/{_check_id('dst', dst)}/{_check_id('src', src)}"
@@ -147,10 +171,10 @@ def link_topic(swarm: str, dst: int, src: int) -> str:
 
 @dataclass(frozen=True)
 class TopicInfo:
-    """A parsed tvf topic: kind is "telemetry", "obs" or "link"; ids are ints."""
+    """A parsed tvf topic: kind is "telemetry", "obs", "stats" or "link"; ids are ints."""
 
     swarm: str
-    kind: Literal["telemetry", "obs", "link"]
+    kind: Literal["telemetry", "obs", "stats", "link"]
     agent_id: int  # the agent (telemetry/obs) or dst (link)
     src: int | None = None
 
@@ -161,7 +185,7 @@ def parse_topic(topic: str) -> TopicInfo | None:
     if m is None:
         return None
     if m.group("kind") is not None:
-        kind: Literal["telemetry", "obs"] = "telemetry" if m.group("kind") == "telemetry" else "obs"
+        kind = cast(Literal["telemetry", "obs", "stats"], m.group("kind"))
         return TopicInfo(m.group("swarm"), kind, int(m.group("id")))
     return TopicInfo(m.group("swarm"), "link", int(m.group("dst")), int(m.group("src")))
 
@@ -378,6 +402,12 @@ class RunWriter:
         """Write a ``tvf.Observer`` message."""
         self.write(observer_topic(swarm, agent_id), "tvf.Observer", msg, log_time_ns, publish_time_ns)
 
+    def write_stats(
+        self, swarm: str, agent_id: int, msg: Mapping[str, Any], log_time_ns: int, publish_time_ns: int
+    ) -> None:
+        """Write a ``tvf.Stats`` message."""
+        self.write(stats_topic(swarm, agent_id), "tvf.Stats", msg, log_time_ns, publish_time_ns)
+
     def write_link(
         self,
         swarm: str,
@@ -488,6 +518,7 @@ class RunData:
     observers: dict[int, TopicSeries] = field(default_factory=dict)
     links: dict[tuple[int, int], TopicSeries] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    stats: dict[int, list[dict[str, Any]]] = field(default_factory=dict)  # raw tvf.Stats messages per agent
     truncated: bool = False
     problems: tuple[str, ...] = ()
 
@@ -706,6 +737,7 @@ def read_run(path: str | Path, *, progress: bool | None = None) -> RunData:
     agents: dict[int, AgentSeries] = {}
     observers: dict[int, TopicSeries] = {}
     links: dict[tuple[int, int], TopicSeries] = {}
+    stats: dict[int, list[dict[str, Any]]] = {}
     for topic, r in raw.items():
         info = parse_topic(topic)
         if info is None or (isinstance(swarm, str) and info.swarm != swarm):
@@ -714,6 +746,8 @@ def read_run(path: str | Path, *, progress: bool | None = None) -> RunData:
             agents[info.agent_id] = _agent(topic, info.agent_id, r)
         elif info.kind == "obs":
             observers[info.agent_id] = _series(topic, r)
+        elif info.kind == "stats":
+            stats[info.agent_id] = sorted(r.msgs, key=lambda m: int(m.get("seq", -1)))
         elif info.src is not None:
             links[(info.agent_id, info.src)] = _series(topic, r)
     return RunData(
@@ -724,6 +758,7 @@ def read_run(path: str | Path, *, progress: bool | None = None) -> RunData:
         observers=observers,
         links=links,
         metadata=metadata,
+        stats=dict(sorted(stats.items())),
         truncated=not complete,
         problems=tuple(problems),
     )
@@ -744,5 +779,6 @@ __all__ = [
     "observer_topic",
     "parse_topic",
     "read_run",
+    "stats_topic",
     "telemetry_topic",
 ]

@@ -98,6 +98,9 @@ class Graph:
     followers: tuple[int, ...]
     edges: tuple[Edge, ...]
     leader: int | None = None
+    # Single-agent view ([agents] external): in-neighbours named by the edges but not described in
+    # the file. Such a file is one agent's row of the graph; global assumptions cannot be checked on it.
+    external: tuple[int, ...] = ()
 
     @property
     def N(self) -> int:

@@ -80,9 +80,11 @@ class LinkImpairment:
     delay: float = 0.0  # s, constant, rounded to whole steps
     loss: float = 0.0  # Bernoulli drop probability per sample (sample-and-hold)
     seed: int = 0
+    # per-edge overrides (src, dst, delay s, loss): the digital twin replays each measured link
+    per_edge: tuple[tuple[int, int, float, float], ...] = ()
 
     def active(self) -> bool:
-        return self.delay > 0 or self.loss > 0
+        return self.delay > 0 or self.loss > 0 or any(d > 0 or p > 0 for _, _, d, p in self.per_edge)
 
 
 @dataclass
@@ -337,17 +339,29 @@ def _leader_observer_zoh(P: Params, dt: float) -> tuple[FloatArray, FloatArray, 
 
 
 def initial_state(scenario: Scenario) -> dict[str, FloatArray]:
-    """x_i(0), x_0(0), c_i(0), headings: seeded, in a documented order (followers, leader, c, theta)."""
-    ini = scenario.initial
-    rng = np.random.default_rng(ini.seed)
-    N, n = scenario.graph.N, scenario.dynamics.n
-    X = ini.x.sample(rng, (N, n))
-    x0 = ini.x.sample(rng, (n,))
-    if ini.leader_x is not None:
-        x0 = np.array(ini.leader_x, dtype=np.float64)
-    c0 = scenario.protocol.c0.sample(rng, (N,))
-    theta = ini.theta.sample(rng, (N + 1,))
-    return {"X": X, "x0": x0, "c0": c0, "theta": theta}
+    """x_i(0), x_0(0), c_i(0), headings (followers, then leader): each agent's own seeded draw
+    (:func:`tvf_mesh.local.agent_initial`), the same numbers its networked process starts from."""
+    from tvf_mesh.local import agent_initial
+
+    g = scenario.graph
+    own = [agent_initial(scenario, a) for a in g.followers]
+    # leaderless scenarios: x0 is unused; draw it under an id no follower has
+    lead = agent_initial(scenario, g.leader if g.leader is not None else max(g.followers) + 1)
+    X = np.array([a.x for a in own], dtype=np.float64).reshape(g.N, scenario.dynamics.n)
+    c0 = np.array([a.c for a in own], dtype=np.float64)
+    theta = np.array([a.theta for a in own] + [lead.theta], dtype=np.float64)
+    return {"X": X, "x0": lead.x.copy(), "c0": c0, "theta": theta}
+
+
+def edge_pairs(scenario: Scenario) -> list[tuple[int, int]]:
+    """(src id, dst id) of every edge in the kernel's (CSR) order."""
+    g = scenario.graph
+    idx = {a: k for k, a in enumerate(g.followers)}
+    rows: list[list[tuple[int, int]]] = [[] for _ in range(g.N)]
+    for e in g.edges:
+        if e.dst in idx:
+            rows[idx[e.dst]].append((e.src, e.dst))
+    return [p for r in rows for p in r]
 
 
 def _csr(scenario: Scenario) -> tuple[np.ndarray, np.ndarray, FloatArray, np.ndarray]:
@@ -434,6 +448,15 @@ def simulate(
     EC = np.full(E, float(scenario.protocol.c_edge0))
     dsteps = np.full(E, int(round(link.delay / h)), dtype=np.int64)
     ploss = np.full(E, float(link.loss))
+    if link.per_edge:
+        where = {pair: e for e, pair in enumerate(edge_pairs(scenario))}
+        for src, dst, d, pl in link.per_edge:
+            if (src, dst) not in where:
+                raise SimulationError(f"link impairment: expected an edge of the graph, got {src} -> {dst}")
+            if not (d >= 0 and 0 <= pl < 1):
+                raise SimulationError(f"link {src} -> {dst}: expected delay >= 0 and 0 <= loss < 1, got {d}, {pl}")
+            dsteps[where[(src, dst)]] = int(round(d / h))
+            ploss[where[(src, dst)]] = pl
     Hh = int(dsteps.max(initial=0)) + 1
     hold = np.zeros((E, 2 * n))
     hist = np.zeros((Hh, N + 1, 2 * n))
@@ -466,7 +489,7 @@ def simulate(
             hc, uc = pending.result()
             if k0 + K < steps:
                 pending = pool.submit(inputs, k0 + K)
-            lossr = rng.random((K, E)) if link.loss > 0 else np.zeros((1, 1))
+            lossr = rng.random((K, E)) if np.any(ploss > 0) else np.zeros((1, 1))
             nc = (K + rec_every - 1) // rec_every + 1
             nr = nc if record else 1
             bufs = {
@@ -511,7 +534,8 @@ def simulate(
             "duration": T,
             "dt": h,
             "steps": steps,
-            "link": {"delay": link.delay, "loss": link.loss, "seed": link.seed},
+            "link": {"delay": link.delay, "loss": link.loss, "seed": link.seed,
+                     "per_edge": [list(x) for x in link.per_edge]},
             "rk4_substeps_mean": float(sub[0]) / max(1, steps * N),
             "rk4_substeps_max": int(sub[1]),
             "exp_euler_fraction": float(sub[2]) / max(1, steps * N),

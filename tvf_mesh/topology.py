@@ -457,8 +457,8 @@ def _dynamics(file: str, raw: object) -> Dynamics:
     return Dynamics(A=A, B=B, C=C, plant=plant, unicycle=uni, preset=preset)  # type: ignore[arg-type]
 
 
-def _agents(file: str, raw: object) -> tuple[tuple[int, ...], int | None]:
-    tab = _Table(file, "agents", raw, ("leader", "followers"), ("followers",))
+def _agents(file: str, raw: object) -> tuple[tuple[int, ...], int | None, tuple[int, ...]]:
+    tab = _Table(file, "agents", raw, ("leader", "followers", "external"), ("followers",))
     leader = tab.integer("leader", lo=0) if tab.has("leader") else None
     fol = tab.array("followers")
     if not fol:
@@ -472,12 +472,20 @@ def _agents(file: str, raw: object) -> tuple[tuple[int, ...], int | None]:
         if a == leader:
             raise tab.err(f"followers[{k}]", f"follower ids other than the leader {leader}", got=f"id {a}")
         seen.add(a)
-    return tuple(fol), leader  # type: ignore[arg-type]
+    ext = tab.array("external") if tab.has("external") else []
+    for k, a in enumerate(ext):
+        if not isinstance(a, int) or isinstance(a, bool) or a < 0:
+            raise tab.err(f"external[{k}]", "a non-negative integer id", a)
+        if a in seen or a == leader:
+            raise tab.err(f"external[{k}]", "ids that are neither followers nor the leader", got=f"id {a}")
+    return tuple(fol), leader, tuple(ext)  # type: ignore[arg-type]
 
 
-def _graph(file: str, raw: object, followers: tuple[int, ...], leader: int | None) -> Graph:
+def _graph(
+    file: str, raw: object, followers: tuple[int, ...], leader: int | None, external: tuple[int, ...] = ()
+) -> Graph:
     tab = _Table(file, "graph", raw, ("edges", "undirected_edges"))
-    known = set(followers) | ({leader} if leader is not None else set())
+    known = set(followers) | set(external) | ({leader} if leader is not None else set())
     edges: list[Edge] = []
     seen: dict[tuple[int, int], str] = {}
 
@@ -513,7 +521,14 @@ def _graph(file: str, raw: object, followers: tuple[int, ...], leader: int | Non
 
     parse("edges", False)
     parse("undirected_edges", True)
-    return Graph(followers=followers, edges=tuple(edges), leader=leader)
+    if external:
+        for e in edges:
+            if e.dst in external:
+                raise TopologyError(
+                    f"{file}: [graph]: expected only edges into the file's own followers in a single-agent "
+                    f"view ([agents] external = {list(external)}), got edge {e.src} -> {e.dst}"
+                )
+    return Graph(followers=followers, edges=tuple(edges), leader=leader, external=external)
 
 
 def _simulation(file: str, raw: object) -> SimulationSpec:
@@ -816,8 +831,8 @@ def parse_scenario(text: str, path: str) -> Scenario:
     meta.string("description", "")
 
     dyn = _dynamics(file, doc["dynamics"])
-    followers, leader = _agents(file, doc["agents"])
-    graph = _graph(file, doc.get("graph", empty), followers, leader)
+    followers, leader, external = _agents(file, doc["agents"])
+    graph = _graph(file, doc.get("graph", empty), followers, leader, external)
     sim = _simulation(file, doc.get("simulation", empty))
     grid = _grid(sim.duration, sim.dt)
     shape = _shape(file, doc["shape"], dyn.n, len(followers), grid)

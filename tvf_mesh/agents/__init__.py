@@ -1,0 +1,1 @@
+"""Networked processes: leader, followers, recorder, router and the local launcher."""

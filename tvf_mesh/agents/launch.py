@@ -1,0 +1,255 @@
+"""Process entry points (`tvf agent|leader|record|router|swarm`) and the local multi-process launcher.
+
+The launcher designs the gains once and hands every process the same gains file (each agent could
+design its own from its dynamics alone: the design never uses the graph), warms the compiled
+protocol cache, then starts the recorder, the followers and the leader as separate OS processes,
+each with its own Zenoh session. The leader awaits every member's liveliness token before it fixes
+the epoch. When the agents have finished their duration the launcher stops the recorder with
+SIGINT; SIGINT/SIGTERM to the launcher are forwarded to every child, which all finish cleanly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from tvf_mesh.agents.runtime import RunSettings, check_settings, members_of
+from tvf_mesh.design import Gains, design, gains_from_json, gains_to_json
+from tvf_mesh.errors import AgentError
+from tvf_mesh.local import local_view
+from tvf_mesh.scenario import Scenario
+from tvf_mesh.topology import load_scenario
+
+log = logging.getLogger(__name__)
+
+
+def setup_logging(level: str = "INFO", name: str = "") -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format=f"%(asctime)s {name + ' ' if name else ''}%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def load_gains(scenario: Scenario, gains_path: str | None) -> Gains:
+    if gains_path is None:
+        return design(scenario)
+    p = Path(gains_path)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise AgentError(f"--gains {p}: expected a readable JSON gains file (tvf design --json), got: {e}") from e
+    return gains_from_json(data.get("gains", data) if isinstance(data, dict) else data, f"--gains {p}")
+
+
+def cmd_agent(path: str, agent_id: int, gains_path: str | None, settings: RunSettings) -> int:
+    """A follower (or the leader, when agent_id is the leader's id) as this process."""
+    from tvf_mesh.agents.runtime import run_agent
+
+    check_settings(settings)
+    sc = load_scenario(path)
+    view = local_view(sc, load_gains(sc, gains_path), agent_id)
+    setup_logging(name=f"{view.role}-{agent_id}")
+    return asyncio.run(run_agent(view, settings))
+
+
+def cmd_leader(path: str, gains_path: str | None, settings: RunSettings) -> int:
+    sc = load_scenario(path)
+    if sc.graph.leader is None:
+        raise AgentError(f"{path}: [agents] leader: expected a leader id for `tvf leader`, got none")
+    return cmd_agent(path, sc.graph.leader, gains_path, settings)
+
+
+def cmd_record(path: str, out: str, gains_path: str | None, settings: RunSettings) -> int:
+    from tvf_mesh.agents.recorder import run_recorder
+
+    sc = load_scenario(path)
+    gains = load_gains(sc, gains_path)
+    setup_logging(name="recorder")
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    return asyncio.run(run_recorder(sc, gains, out, settings))
+
+
+def cmd_router(settings: RunSettings) -> int:
+    """A Zenoh router from Python, for deployments without zenohd; runs until SIGINT/SIGTERM."""
+    from tvf_mesh.transport import close_session, open_session
+
+    setup_logging(name="router")
+    net = replace(settings.net, mode="router", listen=settings.net.listen or ("tcp/0.0.0.0:7447",))
+    sess = open_session(net)
+    log.info("router %s listening on %s", sess.zid(), list(net.listen))
+    stop = False
+
+    def on_signal(_sig: int, _frm: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    while not stop:
+        time.sleep(0.1)
+    close_session(sess)
+    return 0
+
+
+def warm_compiled(scenario: Scenario, gains: Gains, settings: RunSettings) -> None:
+    """Compile (or load from the on-disk cache) the protocol step once, before N processes race to."""
+    import numpy as np
+
+    from tvf_mesh.agents.step import FollowerStep
+
+    fid = scenario.graph.followers[0]
+    step = FollowerStep(local_view(scenario, gains, fid), settings.variant, 1.0 / settings.rate)
+    step.tick(np.zeros(step.n), np.zeros((step.E, 2 * step.n)), np.ones(step.E, dtype=np.bool_))
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen[bytes] | None = None
+    started: float = 0.0
+    code: int | None = None
+
+
+@dataclass
+class SwarmResult:
+    out: Path
+    run_dir: Path
+    codes: dict[str, int | None]
+    wall_s: float
+    logs: dict[str, str] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"out": str(self.out), "run_dir": str(self.run_dir), "exit_codes": self.codes,
+                "wall_s": self.wall_s, "logs": self.logs}
+
+
+def _tvf(*args: str) -> list[str]:
+    return [sys.executable, "-m", "tvf_mesh.cli", *args]
+
+
+def swarm_children(
+    path: str, out: Path, gains_path: Path, settings: RunSettings, scenario: Scenario, log_dir: Path,
+    rows: dict[int, str] | None = None,
+) -> list[Child]:
+    """The processes of a local swarm: recorder, followers, leader (in start order)."""
+    common = ["--gains", str(gains_path), "--rate", repr(settings.rate), "--wait", repr(settings.wait),
+              *settings.net.to_args()]
+    if settings.variant:
+        common += ["--variant", settings.variant]
+    timed = common + (["--duration", repr(settings.duration)] if settings.duration is not None else [])
+    timed += ["--telemetry-rate", repr(settings.telemetry_rate), "--realtime", settings.realtime]
+    if settings.phase is not None:
+        timed += ["--phase", repr(settings.phase)]
+    kids = [Child("recorder", _tvf("record", path, "--out", str(out), *common), log_dir / "recorder.log")]
+    for i in scenario.graph.followers:
+        file = (rows or {}).get(i, path)
+        kids.append(Child(f"follower-{i}", _tvf("agent", file, "--id", str(i), *timed), log_dir / f"follower-{i}.log"))
+    if scenario.graph.leader is not None:
+        members = ",".join(members_of(scenario.graph.followers, True))
+        kids.append(Child(
+            f"leader-{scenario.graph.leader}",
+            _tvf("leader", path, *timed, "--await", members, "--start-lead", repr(settings.start_lead)),
+            log_dir / f"leader-{scenario.graph.leader}.log",
+        ))
+    return kids
+
+
+def run_swarm(
+    path: str, out: str, settings: RunSettings, *, rows: dict[int, str] | None = None,
+    grace_s: float = 20.0,
+) -> SwarmResult:
+    """Run a local swarm to completion. Raises AgentError naming every process that failed."""
+    from tvf_mesh.checks import require_assumptions
+
+    check_settings(settings)
+    if settings.duration is None:
+        raise AgentError("--duration: expected the swarm's run time in seconds, got none")
+    t0 = time.monotonic()
+    sc = load_scenario(path)
+    gains = design(sc)
+    require_assumptions(sc, gains.K1)
+    local_view(sc, gains, sc.graph.followers[0])  # refuses protocols that cannot run networked
+    outp = Path(out)
+    run_dir = outp.parent
+    run_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = run_dir / f"{outp.stem}.logs"
+    log_dir.mkdir(exist_ok=True)
+    gains_path = run_dir / f"{outp.stem}.gains.json"
+    gains_path.write_text(json.dumps(gains_to_json(gains), indent=1, default=float))
+    warm_compiled(sc, gains, settings)
+    kids = swarm_children(path, outp, gains_path, settings, sc, log_dir, rows)
+    stopping = False
+
+    def forward(sig: int, _frm: object) -> None:
+        nonlocal stopping
+        stopping = True
+        for k in kids:
+            if k.proc is not None and k.proc.poll() is None:
+                k.proc.send_signal(signal.SIGINT)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    try:
+        for k in kids:
+            fh = open(k.log_path, "wb")  # noqa: SIM115 - child owns it
+            k.proc = subprocess.Popen(k.argv, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            fh.close()
+            k.started = time.monotonic()
+            if k.name == "recorder":
+                time.sleep(0.3)  # its subscriptions first; the leader awaits its token anyway
+        agents = [k for k in kids if k.name != "recorder"]
+        deadline = time.monotonic() + settings.wait + settings.start_lead + settings.duration + grace_s
+        while not stopping and time.monotonic() < deadline:
+            if all(k.proc is not None and k.proc.poll() is not None for k in agents):
+                break
+            if any(k.proc is not None and k.proc.poll() not in (None, 0) for k in agents):
+                break  # one failed: stop the rest
+            time.sleep(0.1)
+        time.sleep(0.5)  # last messages in flight reach the recorder
+        for k in kids:
+            if k.proc is not None and k.proc.poll() is None:
+                k.proc.send_signal(signal.SIGINT)
+        for k in kids:
+            if k.proc is None:
+                continue
+            try:
+                k.code = k.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                k.proc.kill()
+                k.code = k.proc.wait()
+                log.error("%s did not stop within 15 s of SIGINT; killed", k.name)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        for k in kids:
+            if k.proc is not None and k.proc.poll() is None:
+                k.proc.kill()
+    res = SwarmResult(outp, run_dir, {k.name: k.code for k in kids}, time.monotonic() - t0,
+                      {k.name: str(k.log_path) for k in kids})
+    failed = {n: c for n, c in res.codes.items() if c != 0}
+    if failed and not stopping:
+        tails = []
+        for k in kids:
+            if k.code != 0:
+                try:
+                    lines = k.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+                except OSError:
+                    lines = []
+                tails.append(f"{k.name} (exit {k.code}): " + " | ".join(lines))
+        raise AgentError("swarm: expected every process to exit 0, got " + "; ".join(tails))
+    return res
+
+
+__all__ = ["SwarmResult", "cmd_agent", "cmd_leader", "cmd_record", "cmd_router", "load_gains", "run_swarm", "swarm_children"]

@@ -1,0 +1,143 @@
+"""Recorder process: subscribes to everything of one swarm and writes it to an MCAP run file.
+
+log_time = receive time (the Zenoh callback's wall clock), publish_time = the sender's send stamp.
+Every message is decoded and validated like an agent would (garbage is counted, logged and not
+recorded). The writer flushes at least once a second; SIGINT/SIGTERM finish the file.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+from tvf_mesh.agents.runtime import RunSettings, install_signals
+from tvf_mesh.design import Gains
+from tvf_mesh.keys import SwarmKeys
+from tvf_mesh.recording import RunWriter
+from tvf_mesh.scenario import Scenario
+from tvf_mesh.sim import manifest
+from tvf_mesh.transport import Inbox, Liveliness, close_session, open_session, undeclare
+from tvf_mesh.wire import Decoder, ObserverMsg, Rejection
+
+log = logging.getLogger(__name__)
+
+DRAIN_INTERVAL_S = 0.02
+
+
+def _flat_link(dst: int, link: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {"dst": dst}
+    for k, v in link.items():
+        if isinstance(v, dict):
+            if k == "age_steps":
+                continue
+            for kk, vv in v.items():
+                out[f"{k}_{kk}"] = vv
+        else:
+            out[k] = v
+    return out
+
+
+class Recorder:
+    def __init__(
+        self, scenario: Scenario, gains: Gains, out: str | Path, settings: RunSettings,
+        flush_interval_s: float = 1.0,
+    ) -> None:
+        self.sc = scenario
+        self.keys = SwarmKeys(scenario.name)
+        self.swarm = scenario.name
+        self.settings = settings
+        man = manifest(scenario, gains, {**settings.to_json(), "dt": 1.0 / settings.rate}, "network")
+        man["recorder"] = {"pid": os.getpid(), "host": socket.gethostname()}
+        # open the file first: an unwritable path fails before anything joins the swarm
+        self.writer = RunWriter(out, man, flush_interval_s=flush_interval_s)
+        self.session = open_session(settings.net)
+        self.loop = asyncio.get_running_loop()
+        self.inbox = Inbox()
+        self.sub = self.session.declare_subscriber(self.keys.everything, self.inbox.callback)
+        self.events: list[dict[str, Any]] = []
+        self.alive = Liveliness(self.session, self.keys.alive_all, self.loop, self._member)
+        self.token = self.session.liveliness().declare_token(self.keys.alive("recorder"))
+        self.decoder = Decoder(self.keys, scenario.dynamics.n)
+        self.epoch: dict[str, Any] | None = None
+        self.final_seen: set[int] = set()
+        self.stop = asyncio.Event()
+        self.started_ns = time.time_ns()
+
+    def _member(self, key: str, up: bool) -> None:
+        self.events.append({"t_ns": time.time_ns(), "key": key, "alive": up})
+        log.info("recorder: %s %s", key, "joined" if up else "left")
+
+    def _write(self, key: str, payload: bytes, rx: int) -> None:
+        try:
+            m = self.decoder.decode(key, payload)
+        except Rejection:
+            return
+        w = self.writer
+        if isinstance(m, ObserverMsg):
+            w.write_observer(self.swarm, m.sender, {
+                "id": m.sender, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns, "w": m.w, "v": m.v,
+            }, rx, m.sent_ns)
+            return
+        head = {"id": m.sender, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns}
+        if m.kind == "tel":
+            w.write_telemetry(self.swarm, m.sender, {**head, **m.body}, rx, m.sent_ns)
+        elif m.kind == "stats":
+            w.write_stats(self.swarm, m.sender, {**head, **m.body}, rx, m.sent_ns)
+            links = m.body.get("links") or {}
+            for link in links.values() if isinstance(links, dict) else []:
+                if isinstance(link, dict) and isinstance(link.get("src"), int):
+                    w.write_link(self.swarm, m.sender, int(link["src"]), {**head, **_flat_link(m.sender, link)}, rx, m.sent_ns)
+            if m.body.get("final"):
+                self.final_seen.add(m.sender)
+        elif m.kind == "epoch" and self.epoch is None:
+            self.epoch = {**m.body, "from": m.sender, "received_ns": rx}
+            w.write_metadata("tvf.epoch", self.epoch)
+            log.info("recorder: epoch %s from %s", m.body.get("epoch_ns"), m.sender)
+
+    def drain(self) -> int:
+        items = self.inbox.drain()
+        for key, payload, rx in items:
+            self._write(key, payload, rx)
+        return len(items)
+
+    async def run(self) -> None:
+        while not self.stop.is_set():
+            self.drain()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop.wait(), timeout=DRAIN_INTERVAL_S)
+
+    def close(self) -> None:
+        self.alive.close()
+        undeclare(self.sub, self.token)
+        close_session(self.session)
+        self.drain()  # whatever arrived before the session closed
+        self.writer.write_metadata("tvf.recorder", {
+            "pid": os.getpid(), "host": socket.gethostname(), "started_ns": self.started_ns,
+            "stopped_ns": time.time_ns(), "accepted": self.decoder.accepted,
+            "rejected": dict(self.decoder.rejected), "messages": self.writer.message_count,
+            "members": self.events, "final_stats_from": sorted(self.final_seen),
+        })
+        self.writer.close()
+        log.info("recorder: %d messages in %s (%d rejected)", self.writer.message_count, self.writer.path,
+                 sum(self.decoder.rejected.values()))
+
+
+async def run_recorder(scenario: Scenario, gains: Gains, out: str | Path, settings: RunSettings) -> int:
+    stop = asyncio.Event()
+    install_signals(stop)
+    rec = Recorder(scenario, gains, out, settings)
+    rec.stop = stop
+    try:
+        await rec.run()
+    finally:
+        rec.close()
+    return 0
+
+
+__all__ = ["Recorder", "run_recorder"]

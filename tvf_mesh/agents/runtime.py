@@ -1,0 +1,465 @@
+"""Leader and follower processes: one Zenoh session, one asyncio loop, a fixed-rate tick.
+
+Lifecycle of an agent process:
+  1. open the session, declare the liveliness token ``alive/<id>``, subscribe (a follower: only its
+     in-neighbours' observer keys and the epoch);
+  2. wait (bounded by ``--wait``) for what it needs: a follower for its in-neighbours' tokens and the
+     epoch, the leader for the members it was told to await; then the leader fixes the epoch;
+  3. tick at ``epoch + k / rate`` until ``--duration`` (swarm time) or SIGINT/SIGTERM;
+  4. publish final statistics, undeclare, close the session.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import os
+import signal
+import socket
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from tvf_mesh.agents.step import FollowerStep, LeaderStep, LinkBuffer, Prefetch
+from tvf_mesh.errors import AgentError, TvfError
+from tvf_mesh.keys import SwarmKeys
+from tvf_mesh.local import LocalView
+from tvf_mesh.ticker import TickStats, run_periodic
+from tvf_mesh.transport import Inbox, Liveliness, NetConfig, close_session, open_session, undeclare
+from tvf_mesh.wire import Decoder, ObserverMsg, RecordMsg, Rejection, encode_observer, encode_record
+
+log = logging.getLogger(__name__)
+
+STATS_INTERVAL_S = 1.0
+EPOCH_INTERVAL_S = 0.5
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    rate: float = 200.0  # Hz
+    variant: str | None = "continuous"  # real-time default: the discontinuous z(.) chatters at 1/rate
+    duration: float | None = None  # swarm seconds; None = until a signal
+    wait: float = 30.0  # s to wait for in-neighbours / the epoch / awaited members
+    telemetry_rate: float = 50.0  # Hz of telemetry samples (every k-th tick, k = round(rate / this))
+    realtime: str = "auto"  # SCHED_FIFO for the tick thread: auto (when permitted), on, off
+    start_lead: float = 1.0  # s between fixing the epoch and t = 0 (leader)
+    await_members: tuple[str, ...] = ()  # leader: members ("3", "recorder") whose tokens it awaits
+    # Tick phase as a fraction of the period (None: spread by id). Agents computing at the same
+    # instant queue up on the CPUs; the phase only moves when the work is done, not the swarm time
+    # a sample belongs to, and a sample still has at least half a period to reach its receivers.
+    phase: float | None = None
+    net: NetConfig = field(default_factory=NetConfig)
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.rate))
+
+    @property
+    def telemetry_every(self) -> int:
+        return max(1, int(round(self.rate / self.telemetry_rate)))
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "rate": self.rate, "variant": self.variant, "duration": self.duration, "wait": self.wait,
+            "telemetry_rate": self.telemetry_rate, "realtime": self.realtime, "start_lead": self.start_lead,
+            "await_members": list(self.await_members), "phase": self.phase, "net": self.net.to_json(),
+        }
+
+
+def check_settings(s: RunSettings) -> None:
+    if not (math.isfinite(s.rate) and 1.0 <= s.rate <= 5000.0):
+        raise AgentError(f"--rate: expected a tick rate in [1, 5000] Hz, got {s.rate}")
+    if s.duration is not None and not (math.isfinite(s.duration) and s.duration > 0):
+        raise AgentError(f"--duration: expected a positive number of seconds, got {s.duration}")
+    if not (math.isfinite(s.wait) and s.wait > 0):
+        raise AgentError(f"--wait: expected a positive number of seconds, got {s.wait}")
+    if s.phase is not None and not (0.0 <= s.phase < 0.5):
+        raise AgentError(f"--phase: expected a fraction of the period in [0, 0.5), got {s.phase}")
+    if not (math.isfinite(s.telemetry_rate) and s.telemetry_rate > 0):
+        raise AgentError(f"--telemetry-rate: expected a positive rate in Hz, got {s.telemetry_rate}")
+    if s.realtime not in ("auto", "on", "off"):
+        raise AgentError(f"--realtime: expected auto, on or off, got {s.realtime!r}")
+
+
+def install_signals(stop: asyncio.Event) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+
+
+def phase_of(agent_id: int, phase: float | None) -> float:
+    """Golden-ratio spread of ids over [0, 0.5) periods: well spread for any number of agents,
+    and computable without knowing how many there are."""
+    if phase is not None:
+        return phase
+    return ((agent_id * 0.6180339887498949) % 1.0) * 0.5
+
+
+def make_realtime(mode: str) -> bool:
+    """SCHED_FIFO for the calling (tick) thread only: called after the Zenoh session has started its
+    own threads, so they keep the normal policy. The tick then preempts ordinary work at once
+    instead of waiting for a CFS time slice; it sleeps in epoll between ticks, so it cannot starve
+    the machine."""
+    if mode == "off" or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except OSError as e:
+        if mode == "on":
+            raise AgentError(f"--realtime on: expected permission for SCHED_FIFO (root or CAP_SYS_NICE), got: {e}") from e
+        log.info("SCHED_FIFO not permitted (%s); ticking with the normal scheduler", e)
+        return False
+    return True
+
+
+def _host() -> str:
+    return socket.gethostname()
+
+
+class _Agent:
+    """What leader and follower processes share: session, publishers, counters, stats."""
+
+    def __init__(self, view: LocalView, settings: RunSettings) -> None:
+        check_settings(settings)
+        self.view = view
+        self.s = settings
+        self.keys = SwarmKeys(view.swarm)
+        self.id = view.agent_id
+        self.dt = 1.0 / settings.rate
+        self.period_ns = settings.period_ns
+        self.tel_every = settings.telemetry_every
+        self.phase_ns = int(phase_of(view.agent_id, settings.phase) * self.period_ns)
+        self.stop = asyncio.Event()
+        self.session = open_session(settings.net)
+        self.loop = asyncio.get_running_loop()
+        self.token = self.session.liveliness().declare_token(self.keys.alive(self.id))
+        block = zenoh.CongestionControl.BLOCK  # reliable delivery: never drop on a full queue
+        self.pub_obs = self.session.declare_publisher(self.keys.obs(self.id), express=True, congestion_control=block)
+        self.pub_tel = self.session.declare_publisher(self.keys.telemetry(self.id), congestion_control=block)
+        self.pub_stats = self.session.declare_publisher(self.keys.stats(self.id), congestion_control=block)
+        self.seq = {"obs": 0, "tel": 0, "stats": 0}
+        self.realtime = False  # set by run_agent once every subscription exists
+        self.ticks = TickStats(self.period_ns)
+        self.epoch_ns: int | None = None
+        self.k_last = -1
+        self.guard_trips = 0
+        self.k0 = 1
+        self.failure: BaseException | None = None
+        self._last_stats = time.monotonic()
+
+    def on_tick(self, k: int, wake_ns: int) -> bool:
+        raise NotImplementedError
+
+    def safe_tick(self, k: int, wake_ns: int) -> bool:
+        """Timer callback: an exception ends the loop and is re-raised by :meth:`periodic`."""
+        try:
+            return self.on_tick(k, wake_ns)
+        except Exception as e:
+            self.failure = e
+            return False
+
+    async def periodic(self) -> None:
+        assert self.epoch_ns is not None
+        await run_periodic(self.epoch_ns + self.phase_ns, self.period_ns, self.k0 - 1, self.safe_tick, self.stop)
+        if self.failure is not None:
+            raise self.failure
+
+    # -- publishing ----------------------------------------------------------------------------
+    def put_obs(self, t: float, w: np.ndarray, v: np.ndarray) -> None:
+        self.pub_obs.put(encode_observer(self.id, self.seq["obs"], t, time.time_ns(), w, v))
+        self.seq["obs"] += 1
+
+    def put_record(self, kind: str, t: float, body: dict[str, Any]) -> None:
+        pub = {"tel": self.pub_tel, "stats": self.pub_stats}[kind]
+        pub.put(encode_record(kind, self.id, self.seq[kind], t, time.time_ns(), body))
+        self.seq[kind] += 1
+
+    def stats_body(self, final: bool) -> dict[str, Any]:
+        return {
+            "role": self.view.role, "final": final, "pid": os.getpid(), "host": _host(),
+            "zid": str(self.session.zid()), "epoch_ns": self.epoch_ns, "rate": self.s.rate,
+            "tick": self.ticks.summary(), "sent": dict(self.seq), "k_last": self.k_last,
+            "cpu_s": time.process_time(), "realtime": self.realtime,
+            "guard_trips": self.guard_trips,
+        }
+
+    def maybe_stats(self, t: float) -> None:
+        now = time.monotonic()
+        if now - self._last_stats >= STATS_INTERVAL_S:
+            self._last_stats = now
+            self.put_record("stats", t, self.stats_body(False))
+
+    def first_tick(self) -> int:
+        """First tick k0: 0 when ready before the epoch, else the first slot at least half a period
+        ahead. The pre-tick k0 - 1 sends the initial sample stamped t_{k0}."""
+        assert self.epoch_ns is not None
+        ahead = time.time_ns() + self.period_ns // 2 - self.epoch_ns
+        k_pre = max(-1, -(-ahead // self.period_ns))
+        return int(k_pre) + 1
+
+    def done(self, k: int) -> bool:
+        return self.s.duration is not None and k * self.dt > self.s.duration + 1e-9
+
+    def close(self, t: float) -> None:
+        try:
+            self.pub_stats.put(
+                encode_record("stats", self.id, self.seq["stats"], t, time.time_ns(), self.stats_body(True))
+            )
+            self.seq["stats"] += 1
+            time.sleep(0.05)  # let the last samples leave before the session closes
+        except Exception as e:
+            log.warning("agent %s: final statistics not sent: %s", self.id, e)
+        undeclare(self.token, self.pub_obs, self.pub_tel, self.pub_stats)
+        close_session(self.session)
+
+
+class Follower(_Agent):
+    def __init__(self, view: LocalView, settings: RunSettings) -> None:
+        # the compiled step is loaded before the token is declared: ready means ready to tick
+        self.core = FollowerStep(view, settings.variant, 1.0 / settings.rate)
+        self.core.warm()
+        super().__init__(view, settings)
+        self.h = Prefetch(view.signal, self.dt)
+        self.h.at(0)
+        ins = view.in_neighbours
+        self.decoder = Decoder(self.keys, self.core.n, senders=set(ins))
+        self.links = {j: LinkBuffer(j, self.dt) for j in ins}
+        self.order = list(ins)
+        self.inbox = Inbox()
+        self.subs = [self.session.declare_subscriber(self.keys.obs(j), self.inbox.callback) for j in ins]
+        self.epoch_inbox = Inbox()
+        self.epoch_sub = self.session.declare_subscriber(self.keys.epoch, self.epoch_inbox.callback)
+        self.epoch_decoder = Decoder(self.keys, self.core.n)
+        self.alive = Liveliness(self.session, self.keys.alive_all, self.loop)
+        self.msgs = np.zeros((len(ins), 2 * self.core.n))
+        self.have = np.zeros(len(ins), dtype=np.bool_)
+        self.epoch_body: dict[str, Any] = {}
+
+    def _poll_epoch(self) -> None:
+        for key, payload, _rx in self.epoch_inbox.drain():
+            try:
+                m = self.epoch_decoder.decode(key, payload)
+            except Rejection:
+                continue
+            if isinstance(m, RecordMsg) and m.kind == "epoch":
+                e = int(m.body["epoch_ns"])
+                if self.epoch_ns is not None and e != self.epoch_ns:
+                    log.warning("follower %s: epoch changed from %d to %d; keeping the first", self.id, self.epoch_ns, e)
+                    continue
+                self.epoch_ns = e
+                self.epoch_body = m.body
+
+    async def wait_ready(self) -> None:
+        need = [self.keys.alive(j) for j in self.order]
+        deadline = time.monotonic() + self.s.wait
+        last_note = 0.0
+        while True:
+            self._poll_epoch()
+            missing = [j for j, k in zip(self.order, need, strict=True) if k not in self.alive.alive]
+            if not missing and self.epoch_ns is not None:
+                return
+            now = time.monotonic()
+            if now >= deadline:
+                parts = []
+                if missing:
+                    parts.append(f"in-neighbours {missing} (no liveliness token on {', '.join(self.keys.alive(j) for j in missing)})")
+                if self.epoch_ns is None:
+                    parts.append(f"the epoch (no message on {self.keys.epoch})")
+                raise AgentError(f"follower {self.id}: waited {self.s.wait:g} s; still missing " + " and ".join(parts))
+            if now - last_note > 2.0:
+                last_note = now
+                log.info("follower %s: waiting for in-neighbours %s%s", self.id, missing, "" if self.epoch_ns else " and the epoch")
+            try:
+                await asyncio.wait_for(self.stop.wait(), timeout=0.02)
+                raise AgentError(f"follower {self.id}: stopped while waiting for in-neighbours {missing}")
+            except TimeoutError:
+                pass
+
+    def _drain(self) -> None:
+        for key, payload, rx in self.inbox.drain():
+            try:
+                m = self.decoder.decode(key, payload)
+            except Rejection as r:
+                if r.reason == "replayed":
+                    parsed = self.keys.parse(key)
+                    if parsed is not None and parsed[1] in self.links:
+                        self.links[int(parsed[1])].late()
+                continue
+            if isinstance(m, ObserverMsg):
+                self.links[m.sender].offer(m, rx)
+
+    def on_tick(self, k: int, wake_ns: int) -> bool:
+        assert self.epoch_ns is not None
+        start = time.time_ns()
+        sched = self.epoch_ns + self.phase_ns + k * self.period_ns
+        if k == self.k0 - 1:  # pre-tick: send the initial sample for t_{k0}
+            self.put_obs(self.k0 * self.dt, self.core.w, self.core.v)
+            return True
+        if self.done(k):
+            return False
+        t = k * self.dt
+        self._drain()
+        ages_tick: list[float | None] = []
+        ages_rx: list[float | None] = []
+        for e, j in enumerate(self.order):
+            held = self.links[j].select(t)
+            if held is None:
+                ages_tick.append(None)
+                ages_rx.append(None)
+                continue
+            self.have[e] = True
+            self.msgs[e, : self.core.n] = held.msg.w
+            self.msgs[e, self.core.n :] = held.msg.v
+            ages_tick.append((t - held.msg.t) * 1e3)
+            ages_rx.append((held.rx_ns - held.msg.sent_ns) / 1e6)
+        h = self.h.at(k)
+        x_k = self.core.x.copy()
+        w_k, v_k, c_k = self.core.w.copy(), self.core.v.copy(), self.core.c
+        self.core.tick(h, self.msgs, self.have)
+        if not self.core.finite():
+            # Divergence guard: never put non-finite numbers on the wire; stop this agent loudly.
+            self.guard_trips += 1
+            log.error("follower %s: non-finite observer/plant state at t = %.3f s; stopping, nothing published", self.id, t)
+            raise AgentError(f"follower {self.id}: state diverged (non-finite) at t = {t:.3f} s")
+        self.put_obs((k + 1) * self.dt, self.core.w, self.core.v)
+        if k % self.tel_every == 0:
+            self.put_record("tel", t, {
+                "role": "follower", "x": x_k, "y": self.core.y, "h": h, "u": self.core.u,
+                "w": w_k, "v": v_k, "c": c_k, "late_ms": (wake_ns - sched) / 1e6,
+                "src": self.order, "age_tick_ms": ages_tick, "age_rx_ms": ages_rx,
+            })
+        self.maybe_stats(t)
+        self.k_last = k
+        self.ticks.record(sched, start, time.time_ns())
+        return True
+
+    def stats_body(self, final: bool) -> dict[str, Any]:
+        body = super().stats_body(final)
+        body["links"] = {str(j): self.links[j].summary() for j in self.order}
+        body["rejected"] = dict(self.decoder.rejected)
+        return body
+
+    async def run(self) -> None:
+        await self.wait_ready()
+        self.k0 = self.first_tick()
+        log.info("follower %s: epoch %d, first tick %d, in-neighbours %s", self.id, self.epoch_ns, self.k0, self.order)
+        await self.periodic()
+
+    def shutdown(self) -> None:
+        t = max(0, self.k_last) * self.dt
+        self.alive.close()
+        undeclare(*self.subs, self.epoch_sub)
+        self.close(t)
+
+
+class Leader(_Agent):
+    def __init__(self, view: LocalView, settings: RunSettings) -> None:
+        self.core = LeaderStep(view, settings.variant, 1.0 / settings.rate)
+        super().__init__(view, settings)
+        self.u0 = Prefetch(view.signal, self.dt)
+        self.u0.at(0)
+        self.pub_epoch = self.session.declare_publisher(self.keys.epoch)
+        self.alive = Liveliness(self.session, self.keys.alive_all, self.loop)
+        self.epoch_seq = 0
+        self.k0 = 1
+
+    def put_epoch(self) -> None:
+        assert self.epoch_ns is not None
+        body = {"epoch_ns": self.epoch_ns, "rate": self.s.rate, "duration": self.s.duration, "leader": self.id}
+        self.pub_epoch.put(encode_record("epoch", self.id, self.epoch_seq, 0.0, time.time_ns(), body))
+        self.epoch_seq += 1
+
+    async def _epoch_beacon(self) -> None:
+        while not self.stop.is_set():
+            self.put_epoch()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop.wait(), timeout=EPOCH_INTERVAL_S)
+
+    def on_tick(self, k: int, wake_ns: int) -> bool:
+        assert self.epoch_ns is not None
+        start = time.time_ns()
+        sched = self.epoch_ns + self.phase_ns + k * self.period_ns
+        if k == self.k0 - 1:
+            self.put_obs(self.k0 * self.dt, self.core.w, np.zeros(self.core.n))
+            return True
+        if self.done(k):
+            return False
+        t = k * self.dt
+        u0 = self.u0.at(k)
+        x_k, w_k = self.core.x.copy(), self.core.w.copy()
+        self.core.tick(u0)
+        self.put_obs((k + 1) * self.dt, self.core.w, np.zeros(self.core.n))
+        if k % self.tel_every == 0:
+            self.put_record("tel", t, {
+                "role": "leader", "x": x_k, "y": self.core.y, "w": w_k, "u": self.core.u,
+                "late_ms": (wake_ns - sched) / 1e6,
+            })
+        self.maybe_stats(t)
+        self.k_last = k
+        self.ticks.record(sched, start, time.time_ns())
+        return True
+
+    async def run(self) -> None:
+        want = [self.keys.alive(int(m) if m.isdigit() else m) for m in self.s.await_members]
+        if want:
+            missing = await self.alive.wait_for(want, self.s.wait)
+            if missing:
+                log.warning("leader %s: after %g s still missing %s; starting without them", self.id, self.s.wait, sorted(missing))
+        # t = 0 a little ahead, on a whole millisecond, so every member has the epoch before it
+        now = time.time_ns()
+        self.epoch_ns = ((now + int(self.s.start_lead * 1e9)) // 1_000_000) * 1_000_000
+        beacon = asyncio.ensure_future(self._epoch_beacon())
+        try:
+            self.k0 = self.first_tick()
+            log.info("leader %s: epoch %d (t = 0 in %.2f s), first tick %d", self.id, self.epoch_ns, (self.epoch_ns - now) / 1e9, self.k0)
+            await self.periodic()
+        finally:
+            beacon.cancel()
+
+    def shutdown(self) -> None:
+        self.alive.close()
+        undeclare(self.pub_epoch)
+        self.close(max(0, self.k_last) * self.dt)
+
+
+async def run_agent(view: LocalView, settings: RunSettings, ready: Callable[[], None] | None = None) -> int:
+    """Run one agent process until its duration ends or a signal arrives. Returns an exit code."""
+    stop_ext = asyncio.Event()
+    install_signals(stop_ext)
+    agent: Leader | Follower = Leader(view, settings) if view.role == "leader" else Follower(view, settings)
+    # a signal sets stop_ext; forward it to the agent's own event (run_periodic watches that)
+    async def forward() -> None:
+        await stop_ext.wait()
+        agent.stop.set()
+
+    fwd = asyncio.ensure_future(forward())
+    agent.realtime = make_realtime(settings.realtime)
+    # a Zenoh callback holding the GIL delays a due tick by up to the switch interval (5 ms default)
+    sys.setswitchinterval(0.0005)
+    code = 0
+    try:
+        if ready is not None:
+            ready()
+        await agent.run()
+    except TvfError:
+        code = 3
+        raise
+    finally:
+        fwd.cancel()
+        agent.shutdown()
+        log.info("agent %s: stopped after %d ticks (%d deadline misses)", view.agent_id, agent.ticks.ticks, agent.ticks.misses)
+    return code
+
+
+def members_of(ids: Sequence[int], recorder: bool) -> tuple[str, ...]:
+    return tuple(str(i) for i in ids) + (("recorder",) if recorder else ())
+
+
+__all__ = ["Follower", "Leader", "RunSettings", "check_settings", "install_signals", "members_of", "run_agent"]

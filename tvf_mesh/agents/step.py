@@ -1,0 +1,291 @@
+"""Pure per-agent machinery of the networked processes: no clock, no I/O, no asyncio.
+
+* :class:`FollowerStep`: plant (exact ZOH, or the unicycle with its linearising inner loop), own
+  measurement, one protocol tick from :mod:`tvf_mesh.protocols.core` (a batch of one) per period.
+* :class:`LeaderStep`: x_0 under u_0(t) and the leader's observer w_0, exactly as the simulator.
+* :class:`LinkBuffer`: what one in-edge delivered; picks the sample used at a tick, keeps the
+  link's counters and ages.
+* :class:`Prefetch`: h_i(t) / u_0(t) evaluated in vectorised blocks of ticks.
+
+Publish-ahead: a tick integrates the observer from t_k to t_{k+1} with the neighbours' data held, so
+at the end of tick k the agent already knows its observer state at t_{k+1} and sends it stamped
+t_{k+1}. Receivers tick at t_{k+1} with data sampled at t_{k+1} when it arrived within a period;
+otherwise they use the latest older sample. That is the simulator's exchange with each late sample
+counted as a one-period hold, which is how the digital twin replays a run.
+"""
+
+from __future__ import annotations
+
+import math
+from array import array
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from tvf_mesh.local import LocalView
+from tvf_mesh.protocols import core
+from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray
+from tvf_mesh.sim import UNICYCLE_SUBSTEPS, _leader_observer_zoh, build_params
+from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
+from tvf_mesh.wire import ObserverMsg
+
+
+class Prefetch:
+    """Values of a vectorised signal at tick times k * dt, evaluated ``block`` ticks at a time."""
+
+    def __init__(self, fn: Callable[[FloatArray], FloatArray], dt: float, block: int = 256) -> None:
+        self.fn = fn
+        self.dt = float(dt)
+        self.block = int(block)
+        self._k0 = -1
+        self._vals: FloatArray = np.zeros((0, 0))
+
+    def at(self, k: int) -> FloatArray:
+        if not (self._k0 <= k < self._k0 + self._vals.shape[0]):
+            self._k0 = k
+            t = (k + np.arange(self.block)) * self.dt
+            self._vals = np.ascontiguousarray(self.fn(np.asarray(t, dtype=np.float64)))
+        out: FloatArray = self._vals[k - self._k0]
+        return out
+
+
+class _Plant:
+    def __init__(self, view: LocalView, dt: float) -> None:
+        dyn = view.scenario.dynamics
+        self.unicycle = dyn.plant == "unicycle"
+        self.n, self.p = dyn.n, dyn.p
+        self.x = np.array(view.initial.x, dtype=np.float64)  # the linear model's state (hand state)
+        self.q = np.zeros(5)
+        self.dt = float(dt)
+        self.Phi, self.Gam = zoh(dyn.A, dyn.B, dt)
+        self.um = self.uJ = self.uL = 1.0
+        if self.unicycle:
+            assert dyn.unicycle is not None
+            self.um, self.uJ, self.uL = dyn.unicycle.mass, dyn.unicycle.inertia, dyn.unicycle.hand
+            self.q = unicycle_from_hand(self.x, view.initial.theta, self.uL)
+
+    def measure(self) -> FloatArray:
+        if self.unicycle:
+            unicycle_hand(self.q, self.uL, self.x)
+        return self.x
+
+    def advance(self, u: FloatArray) -> None:
+        if self.unicycle:
+            unicycle_step(self.q, u, self.um, self.uJ, self.uL, self.dt, UNICYCLE_SUBSTEPS)
+        else:
+            self.x = self.Phi @ self.x + self.Gam @ u
+
+
+class FollowerStep:
+    """Follower i's plant and protocol state; :meth:`tick` is one period."""
+
+    def __init__(self, view: LocalView, variant: str | None, dt: float) -> None:
+        if view.role != "follower":
+            raise ValueError("FollowerStep needs a follower's view")
+        sc = view.scenario
+        self.P = build_params(sc, view.gains, variant, dt=dt)
+        self.dt = float(dt)
+        self.n, self.p, self.r = self.P.n, self.P.p, self.P.r
+        self.state_meas = sc.protocol.name in STATE_PROTOCOLS
+        self.plant = _Plant(view, dt)
+        n = self.n
+        E = len(view.in_edges)
+        self.E = E
+        self.S = np.zeros((1, 2 * n + 1))
+        self.S[0, 2 * n] = view.initial.c
+        self.indptr = np.array([0, E], dtype=np.int64)
+        self.weights = np.array([e.weight for e in view.in_edges], dtype=np.float64)
+        self.ea = self.weights.copy()
+        self.eleader = np.array([e.leader for e in view.in_edges], dtype=np.bool_)
+        self.emsg = np.zeros((E, 2 * n))
+        self.erel = np.zeros((E, n))
+        self.EC = np.full(E, float(sc.protocol.c_edge0))
+        self.MEAS = np.zeros((1, n))
+        self.H = np.zeros((1, n))
+        self.ORACLE = np.zeros((1, n))
+        self.U = np.zeros((1, self.p))
+        self.ws = np.zeros(core.workspace_size(n, self.p, max(E, 1)))
+        self.stats = np.zeros(3, dtype=np.int64)
+        self.y = np.zeros(self.r)
+
+    @property
+    def x(self) -> FloatArray:
+        return self.plant.x
+
+    @property
+    def w(self) -> FloatArray:
+        return self.S[0, : self.n]
+
+    @property
+    def v(self) -> FloatArray:
+        return self.S[0, self.n : 2 * self.n]
+
+    @property
+    def c(self) -> float:
+        return float(self.S[0, 2 * self.n])
+
+    @property
+    def u(self) -> FloatArray:
+        out: FloatArray = self.U[0]
+        return out
+
+    def measure(self) -> FloatArray:
+        x = self.plant.measure()
+        if self.state_meas:
+            self.MEAS[0, :] = x
+            self.y = x.copy()
+        else:
+            self.y = self.P.Cm @ x
+            self.MEAS[0, : self.r] = self.y
+        return self.y
+
+    def tick(self, h: FloatArray, msgs: FloatArray, have: np.ndarray) -> None:
+        """Measure at t_k, compute u_k, integrate the observer to t_{k+1}, advance the plant.
+
+        msgs (E, 2n): the latest [w_j, v_j] per in-edge; have (E,) bool: edges with any data yet
+        (an edge that never delivered is left out rather than read as zeros)."""
+        self.measure()
+        self.H[0] = h
+        np.multiply(self.weights, have, out=self.ea)
+        self.emsg[:] = msgs
+        core.tick_batch(
+            self.P, self.MEAS, self.H, self.S, self.indptr, self.ea, self.emsg, self.erel, self.eleader,
+            self.EC, self.ORACLE, self.dt, self.U, self.ws, self.stats,
+        )
+        self.plant.advance(self.U[0])
+
+    def warm(self) -> None:
+        """One throw-away tick: loads the compiled step (tens of ms) before the loop has deadlines."""
+        saved = (self.S.copy(), self.EC.copy(), self.plant.x.copy(), self.plant.q.copy(), self.U.copy())
+        self.tick(np.zeros(self.n), np.zeros((self.E, 2 * self.n)), np.ones(self.E, dtype=np.bool_))
+        self.S[:], self.EC[:], self.plant.x, self.plant.q, self.U[:] = saved
+        self.stats[:] = 0
+
+    def finite(self) -> bool:
+        return bool(np.all(np.isfinite(self.S)) and np.all(np.isfinite(self.plant.x)))
+
+
+class LeaderStep:
+    """x_0 under u_0 held over each period, and w_0' = (A + F C) w_0 + B u_0 − F y_0 (exact ZOH)."""
+
+    def __init__(self, view: LocalView, variant: str | None, dt: float) -> None:
+        sc = view.scenario
+        self.P = build_params(sc, view.gains, variant, dt=dt)
+        self.n = self.P.n
+        self.plant = _Plant(view, dt)
+        self.Pho, self.Gou, self.Goy = _leader_observer_zoh(self.P, dt)
+        self.w = np.zeros(self.n)
+        self.u = np.zeros(self.P.p)
+        self.y = np.zeros(self.P.r)
+
+    @property
+    def x(self) -> FloatArray:
+        return self.plant.x
+
+    def measure(self) -> FloatArray:
+        self.y = self.P.Cm @ self.plant.measure()
+        return self.y
+
+    def tick(self, u0: FloatArray) -> None:
+        self.measure()
+        self.u = np.array(u0, dtype=np.float64)
+        self.w = self.Pho @ self.w + self.Gou @ self.u + self.Goy @ self.y
+        self.plant.advance(self.u)
+
+
+def _pct(a: array[float], q: float) -> float | None:
+    if not len(a):
+        return None
+    return float(np.percentile(np.frombuffer(a, dtype=np.float64), q))
+
+
+@dataclass
+class _Held:
+    msg: ObserverMsg
+    rx_ns: int
+
+
+class LinkBuffer:
+    """In-edge src -> this agent: received samples, the one used at each tick, and statistics.
+
+    lost = sequence numbers skipped and never received; reordered = samples that arrived after a
+    later one (the decoder rejects them as replayed; they are counted here, not used).
+    """
+
+    def __init__(self, src: int, period_s: float) -> None:
+        self.src = src
+        self.period = float(period_s)
+        self.pending: list[_Held] = []
+        self.current: _Held | None = None
+        self.received = 0
+        self.reordered = 0
+        self.gaps = 0
+        self.first_seq: int | None = None
+        self.last_seq: int | None = None
+        self.missing_ticks = 0  # ticks with no sample at all yet
+        self.age_rx_ms = array("d")  # receive - send of each received sample
+        self.age_tick_ms = array("d")  # tick time - sample time of the data used, per tick
+        self.age_steps: dict[int, int] = {}
+
+    def offer(self, msg: ObserverMsg, rx_ns: int) -> None:
+        self.received += 1
+        if self.first_seq is None:
+            self.first_seq = msg.seq
+        elif self.last_seq is not None and msg.seq > self.last_seq + 1:
+            self.gaps += msg.seq - self.last_seq - 1
+        self.last_seq = msg.seq
+        self.age_rx_ms.append((rx_ns - msg.sent_ns) / 1e6)
+        self.pending.append(_Held(msg, rx_ns))
+
+    def late(self) -> None:
+        """A sample older than the last one arrived (rejected as replayed by the decoder)."""
+        self.reordered += 1
+
+    @property
+    def lost(self) -> int:
+        return max(0, self.gaps - self.reordered)
+
+    def select(self, t_tick: float) -> _Held | None:
+        """The newest sample with sample time <= t_tick (samples from later ticks stay pending)."""
+        tol = 0.25 * self.period
+        keep: list[_Held] = []
+        for h in self.pending:
+            if h.msg.t <= t_tick + tol:
+                if self.current is None or h.msg.t >= self.current.msg.t:
+                    self.current = h
+            else:
+                keep.append(h)
+        self.pending = keep
+        if self.current is None:
+            self.missing_ticks += 1
+            return None
+        age = t_tick - self.current.msg.t
+        self.age_tick_ms.append(age * 1e3)
+        steps = max(0, int(math.floor(age / self.period + 0.5)))
+        self.age_steps[steps] = self.age_steps.get(steps, 0) + 1
+        return self.current
+
+    def delivery(self) -> float | None:
+        if self.first_seq is None or self.last_seq is None:
+            return None
+        span = self.last_seq - self.first_seq + 1
+        return min(1.0, self.received / span) if span > 0 else None
+
+    def summary(self) -> dict[str, object]:
+        return {
+            "src": self.src,
+            "received": self.received,
+            "lost": self.lost,
+            "reordered": self.reordered,
+            "first_seq": self.first_seq,
+            "last_seq": self.last_seq,
+            "delivery": self.delivery(),
+            "missing_ticks": self.missing_ticks,
+            "age_rx_ms": {"p50": _pct(self.age_rx_ms, 50), "p99": _pct(self.age_rx_ms, 99), "max": _pct(self.age_rx_ms, 100)},
+            "age_tick_ms": {"p50": _pct(self.age_tick_ms, 50), "p99": _pct(self.age_tick_ms, 99), "max": _pct(self.age_tick_ms, 100)},
+            "age_steps": {str(k): v for k, v in sorted(self.age_steps.items())},
+        }
+
+
+__all__ = ["FollowerStep", "LeaderStep", "LinkBuffer", "Prefetch"]

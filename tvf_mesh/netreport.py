@@ -1,0 +1,179 @@
+"""Metrics of a networked run (message accounting, link ages, scheduling) and its digital twin.
+
+:func:`network_metrics` reads the agents' statistics and telemetry from a run file;
+:func:`compare_sim` re-runs the simulator with the run's topology, gains, initial conditions and tick
+rate, replaying each link as measured: the sample age a receiver used most often becomes the link's
+constant delay (whole ticks), and the fraction of ticks that used an older sample becomes its
+Bernoulli hold probability.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from tvf_mesh.errors import RecordingError
+from tvf_mesh.recording import RunData
+
+
+def _final_stats(run: RunData) -> dict[int, dict[str, Any]]:
+    out: dict[int, dict[str, Any]] = {}
+    for aid, msgs in run.stats.items():
+        finals = [m for m in msgs if m.get("final")]
+        if finals or msgs:
+            out[aid] = (finals or msgs)[-1]
+    return out
+
+
+def _pct(values: list[float] | np.ndarray, q: float) -> float | None:
+    a = np.asarray(values, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(np.percentile(a, q)) if a.size else None
+
+
+def _distinct(seq: np.ndarray) -> int:
+    return int(np.unique(seq[seq >= 0]).size)
+
+
+def network_metrics(run: RunData) -> dict[str, Any]:
+    """Accounting and timing figures of a networked run (see the issue's list of JSON fields)."""
+    finals = _final_stats(run)
+    members = sorted(set(run.agents) | set(run.stats) | set(run.observers))
+    if not members:
+        raise RecordingError(f"run file {run.path}: expected messages of at least one agent, found none")
+    procs = {(str(s.get("host")), int(s.get("pid", -1))) for s in finals.values() if s.get("pid") is not None}
+    rec = run.manifest.get("recorder") or {}
+    if rec.get("pid") is not None:
+        procs.add((str(rec.get("host")), int(rec["pid"])))
+    # delivery per link, from the receivers' final counters
+    links: list[dict[str, Any]] = []
+    for dst, st in finals.items():
+        for ln in (st.get("links") or {}).values():
+            links.append({"dst": dst, **{k: v for k, v in ln.items() if k != "age_steps"}})
+    deliveries = [float(ln["delivery"]) for ln in links if ln.get("delivery") is not None]
+    # recorded / sent, per agent and stream, by sequence numbers
+    sent_total = 0
+    recorded_total = 0
+    per_agent: dict[str, Any] = {}
+    for aid in members:
+        st = finals.get(aid, {})
+        sent = dict(st.get("sent") or {})
+        if st.get("final"):
+            sent["stats"] = int(sent.get("stats", 0)) + 1  # the final message counts itself
+        streams = {
+            "obs": run.observers[aid].fields.get("seq") if aid in run.observers else None,
+            "tel": run.agents[aid].seq.astype(np.float64) if aid in run.agents else None,
+            "stats": np.array([m.get("seq", -1) for m in run.stats.get(aid, [])], dtype=np.float64),
+        }
+        row: dict[str, Any] = {}
+        for kind, seqs in streams.items():
+            s_arr = np.zeros(0) if seqs is None else np.asarray(seqs, dtype=np.float64)
+            got = _distinct(s_arr.astype(np.int64)) if s_arr.size else 0
+            top = int(np.nanmax(s_arr)) + 1 if s_arr.size else 0
+            n_sent = max(int(sent.get(kind, 0)), top)
+            sent_total += n_sent
+            recorded_total += got
+            row[kind] = {"sent": n_sent, "recorded": got}
+        per_agent[str(aid)] = row
+    # ages of the data used at each tick (followers' telemetry), pooled over links
+    age_rx: list[np.ndarray] = []
+    age_tick: list[np.ndarray] = []
+    for series in run.agents.values():
+        if series.role != "follower":
+            continue
+        for name, acc in (("age_rx_ms", age_rx), ("age_tick_ms", age_tick)):
+            a = series.get(name)
+            if a is not None:
+                acc.append(a.ravel())
+    rx = np.concatenate(age_rx) if age_rx else np.zeros(0)
+    tk = np.concatenate(age_tick) if age_tick else np.zeros(0)
+    obs_age: list[np.ndarray] = [
+        (o.log_time_ns - o.publish_time_ns) / 1e6 for o in run.observers.values() if len(o)
+    ]
+    rec_age = np.concatenate(obs_age) if obs_age else np.zeros(0)
+    ticks = sum(int(s.get("tick", {}).get("ticks", 0)) for s in finals.values())
+    misses = sum(int(s.get("tick", {}).get("deadline_misses", 0)) for s in finals.values())
+    jit = [float(s["tick"]["jitter_p99_ms"]) for s in finals.values() if isinstance(s.get("tick"), dict)]
+    late = [float(s["tick"]["late_p99_ms"]) for s in finals.values() if isinstance(s.get("tick"), dict)]
+    rejected: dict[str, int] = {}
+    for s in finals.values():
+        for k, v in (s.get("rejected") or {}).items():
+            rejected[k] = rejected.get(k, 0) + int(v)
+    return {
+        "processes": len(procs),
+        "agents_with_final_stats": sorted(a for a, s in finals.items() if s.get("final")),
+        "observer_delivery_min": min(deliveries) if deliveries else None,
+        "recorded_fraction": recorded_total / sent_total if sent_total else None,
+        "messages_sent": sent_total,
+        "messages_recorded": recorded_total,
+        "link_age_ms": {"median": _pct(rx, 50), "p99": _pct(rx, 99), "max": _pct(rx, 100)},
+        "sample_age_at_tick_ms": {"median": _pct(tk, 50), "p99": _pct(tk, 99), "max": _pct(tk, 100)},
+        "recorder_age_ms": {"median": _pct(rec_age, 50), "p99": _pct(rec_age, 99)},
+        "tick_jitter_p99_ms": max(jit) if jit else None,
+        "tick_lateness_p99_ms": max(late) if late else None,
+        "deadline_miss_fraction": misses / ticks if ticks else None,
+        "ticks": ticks,
+        "deadline_misses": misses,
+        "rejected": rejected,
+        "links": links,
+        "accounting": per_agent,
+    }
+
+
+def measured_links(run: RunData, period: float) -> tuple[tuple[int, int, float, float], ...]:
+    """(src, dst, delay s, hold probability) per link from the receivers' age histograms."""
+    out: list[tuple[int, int, float, float]] = []
+    for dst, st in _final_stats(run).items():
+        for ln in (st.get("links") or {}).values():
+            hist = {int(k): int(v) for k, v in (ln.get("age_steps") or {}).items()}
+            total = sum(hist.values())
+            if total == 0:
+                continue
+            d = max(hist, key=lambda k: (hist[k], -k))
+            older = sum(v for k, v in hist.items() if k > d)
+            out.append((int(ln["src"]), int(dst), d * period, min(0.99, older / total)))
+    return tuple(sorted(out))
+
+
+def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Simulate the run's configuration with its measured links; both errors and their ratio."""
+    from tvf_mesh.design import gains_from_json
+    from tvf_mesh.report import run_metrics
+    from tvf_mesh.sim import LinkImpairment, simulate
+    from tvf_mesh.topology import parse_scenario
+
+    man = run.manifest
+    scen = man.get("scenario") or {}
+    if not isinstance(scen, dict) or "toml" not in scen:
+        raise RecordingError(f"run file {run.path}: manifest.scenario.toml: expected the topology text, found none")
+    sc = parse_scenario(str(scen["toml"]), str(scen.get("path", "manifest")))
+    gains = gains_from_json(man.get("gains"), f"run file {run.path}: manifest.gains")
+    settings = man.get("settings") or {}
+    rate = float(settings.get("rate", 200.0))
+    dt = 1.0 / rate
+    m = measured if measured is not None else run_metrics(run)
+    leader = run.agents.get(run.leader) if run.leader is not None else None
+    t_end = float(np.nanmax(leader.t)) if leader is not None and len(leader) else float(m.get("t_end", 0.0))
+    if not (math.isfinite(t_end) and t_end > dt):
+        raise RecordingError(f"run file {run.path}: expected telemetry spanning more than one tick, got t_end {t_end}")
+    links = measured_links(run, dt)
+    duration = round(t_end / dt) * dt + dt
+    res = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
+                   link=LinkImpairment(per_edge=links))
+    sim_last = res.summary.get("tracking_error_max_last_10s")
+    net_last = m.get("tracking_error_max_last_10s")
+    ratio = (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None
+    return {
+        "sim_tracking_error_max_last_10s": sim_last,
+        "sim_tracking_error_final": res.summary.get("tracking_error_final"),
+        "sim_segments": res.summary.get("segments"),
+        "sim_c_bounded": res.summary.get("c_bounded"),
+        "ratio_to_sim": ratio,
+        "sim_settings": {"dt": dt, "duration": duration, "variant": settings.get("variant"),
+                         "links": [list(x) for x in links]},
+    }
+
+
+__all__ = ["compare_sim", "measured_links", "network_metrics"]

@@ -1,0 +1,212 @@
+"""Fixed-rate scheduling: a wall-clock-aligned periodic timer for asyncio, and tick statistics.
+
+Ticks fall at ``epoch + k * period`` on CLOCK_REALTIME, so agents on one host (or on hosts whose
+clocks are synchronised) tick at the same instants. On Linux the timer is a ``timerfd`` registered
+with the event loop: the kernel's high-resolution timer wakes epoll when a tick is due, and a read
+returns how many periods have elapsed (more than one = ticks were missed). asyncio's own timers round
+their timeouts up to whole milliseconds, which alone would be a 0-1 ms jitter at 200 Hz.
+Elsewhere a ``loop.call_at`` fallback is used (less precise).
+
+:class:`TickStats` is pure bookkeeping: scheduled vs actual start times, durations, misses.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import ctypes.util
+import errno
+import logging
+import os
+import time
+from array import array
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from tvf_mesh.errors import TvfError
+
+log = logging.getLogger(__name__)
+
+_CLOCK_REALTIME = 0
+_TFD_NONBLOCK = os.O_NONBLOCK
+_TFD_CLOEXEC = 0o2000000
+_TFD_TIMER_ABSTIME = 1
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+def _libc() -> Any:
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        lib = ctypes.CDLL(name, use_errno=True)
+        lib.timerfd_create  # noqa: B018 - probe
+    except (OSError, AttributeError):
+        return None
+    return lib
+
+
+_LIBC = _libc()
+
+
+def timerfd_available() -> bool:
+    return _LIBC is not None
+
+
+class PeriodicTimer:
+    """timerfd firing at ``first_ns + k * period_ns`` (CLOCK_REALTIME, absolute)."""
+
+    def __init__(self, first_ns: int, period_ns: int) -> None:
+        if _LIBC is None:
+            raise TvfError("timerfd: expected Linux with timerfd_create in libc, found none")
+        if period_ns <= 0:
+            raise TvfError(f"tick period: expected > 0 ns, got {period_ns}")
+        fd = int(_LIBC.timerfd_create(_CLOCK_REALTIME, _TFD_NONBLOCK | _TFD_CLOEXEC))
+        if fd < 0:
+            e = ctypes.get_errno()
+            raise TvfError(f"timerfd_create failed: {os.strerror(e)}")
+        self.fd = fd
+        spec = _Itimerspec(
+            _Timespec(period_ns // 1_000_000_000, period_ns % 1_000_000_000),
+            _Timespec(first_ns // 1_000_000_000, first_ns % 1_000_000_000),
+        )
+        if _LIBC.timerfd_settime(fd, _TFD_TIMER_ABSTIME, ctypes.byref(spec), None) != 0:
+            e = ctypes.get_errno()
+            os.close(fd)
+            raise TvfError(f"timerfd_settime failed: {os.strerror(e)}")
+
+    def read(self) -> int:
+        """Expirations since the last read (0 if none yet)."""
+        try:
+            data = os.read(self.fd, 8)
+        except OSError as e:
+            if e.errno == errno.EAGAIN:
+                return 0
+            raise
+        return int.from_bytes(data, "little")
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+async def run_periodic(
+    epoch_ns: int,
+    period_ns: int,
+    first_k: int,
+    on_tick: Callable[[int, int], bool],
+    stop: asyncio.Event,
+) -> None:
+    """Call ``on_tick(k, wake_ns)`` for k = first_k, first_k + 1, ... at epoch + k period until it
+    returns False or ``stop`` is set. Missed periods are caught up in order (each tick is called;
+    the plant and observer stay on the tick grid)."""
+    loop = asyncio.get_running_loop()
+    k_next = first_k
+    done = asyncio.Event()
+
+    def fire(expired: int) -> None:
+        nonlocal k_next
+        wake = time.time_ns()
+        for _ in range(max(1, expired)):
+            if stop.is_set() or not on_tick(k_next, wake):
+                done.set()
+                return
+            k_next += 1
+
+    if timerfd_available():
+        timer = PeriodicTimer(epoch_ns + first_k * period_ns, period_ns)
+
+        def readable() -> None:
+            n = timer.read()
+            if n:
+                fire(n)
+
+        loop.add_reader(timer.fd, readable)
+        try:
+            waiter = asyncio.ensure_future(stop.wait())
+            finished = asyncio.ensure_future(done.wait())
+            await asyncio.wait({waiter, finished}, return_when=asyncio.FIRST_COMPLETED)
+            waiter.cancel()
+            finished.cancel()
+        finally:
+            loop.remove_reader(timer.fd)
+            timer.close()
+        return
+
+    while not stop.is_set() and not done.is_set():  # fallback: asyncio timers (ms resolution)
+        due = epoch_ns + k_next * period_ns
+        delay = (due - time.time_ns()) / 1e9
+        if delay > 0:
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=delay)
+                return
+            except TimeoutError:
+                pass
+        behind = (time.time_ns() - due) // period_ns
+        fire(int(behind) + 1)
+
+
+class TickStats:
+    """Scheduling statistics of one agent. ``record`` is called once per tick.
+
+    lateness = actual start - scheduled time; period = start - previous start; a deadline miss is a
+    tick that ended after the next tick's scheduled time (its work spilled into the next period).
+    """
+
+    def __init__(self, period_ns: int) -> None:
+        self.period_ns = int(period_ns)
+        self.late_us = array("d")
+        self.period_us = array("d")
+        self.busy_us = array("d")
+        self.misses = 0
+        self.ticks = 0
+        self._last_start: int | None = None
+
+    def record(self, scheduled_ns: int, start_ns: int, end_ns: int) -> bool:
+        """Add one tick; returns True when it missed its deadline."""
+        self.ticks += 1
+        self.late_us.append((start_ns - scheduled_ns) / 1e3)
+        self.busy_us.append((end_ns - start_ns) / 1e3)
+        if self._last_start is not None:
+            self.period_us.append((start_ns - self._last_start) / 1e3)
+        self._last_start = start_ns
+        miss = end_ns > scheduled_ns + self.period_ns
+        if miss:
+            self.misses += 1
+        return miss
+
+    def summary(self) -> dict[str, float | int]:
+        """Percentiles in ms: lateness, |period - nominal| (jitter), busy time; miss count/fraction."""
+        def pct(a: array[float], q: float, scale: float = 1e-3) -> float:
+            return float(np.percentile(np.frombuffer(a, dtype=np.float64), q)) * scale if len(a) else 0.0
+
+        jit = array("d")
+        if len(self.period_us):
+            jit.frombytes(np.abs(np.frombuffer(self.period_us, dtype=np.float64) - self.period_ns / 1e3).tobytes())
+        return {
+            "ticks": self.ticks,
+            "deadline_misses": self.misses,
+            "deadline_miss_fraction": self.misses / self.ticks if self.ticks else 0.0,
+            "late_p50_ms": pct(self.late_us, 50),
+            "late_p99_ms": pct(self.late_us, 99),
+            "late_max_ms": pct(self.late_us, 100),
+            "jitter_p50_ms": pct(jit, 50),
+            "jitter_p99_ms": pct(jit, 99),
+            "jitter_max_ms": pct(jit, 100),
+            "busy_p50_ms": pct(self.busy_us, 50),
+            "busy_p99_ms": pct(self.busy_us, 99),
+            "period_ms": self.period_ns / 1e6,
+        }
+
+
+__all__ = ["PeriodicTimer", "TickStats", "run_periodic", "timerfd_available"]

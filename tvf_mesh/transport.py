@@ -1,0 +1,181 @@
+"""Zenoh edge: session configuration, and thin callbacks that hand samples to the asyncio side.
+
+zenoh-python runs callbacks on its own threads and forbids blocking in them, so a callback only
+stamps the receive time and appends ``(key, payload, rx_ns)`` to a deque (an atomic operation under
+the GIL); the agent drains the deque at its tick, the recorder every few milliseconds. Nothing is
+decoded or written on a Zenoh thread. Liveliness changes, which are rare, are forwarded to the loop
+with ``call_soon_threadsafe``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, cast
+
+import zenoh
+
+from tvf_mesh.errors import TransportError
+
+log = logging.getLogger(__name__)
+
+MODES = ("peer", "client", "router")
+# Default peer mode listens on loopback only; multicast scouting finds the other processes.
+DEFAULT_PEER_LISTEN = ("tcp/127.0.0.1:0",)
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    mode: str = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    scouting: bool = True  # multicast scouting (peer discovery without a router)
+
+    def to_args(self) -> list[str]:
+        """CLI flags that reproduce this configuration (the launcher passes them to children)."""
+        out = ["--mode", self.mode]
+        for c in self.connect:
+            out += ["--connect", c]
+        for a in self.listen:
+            out += ["--listen", a]
+        if self.config_file:
+            out += ["--zenoh-config", self.config_file]
+        if not self.scouting:
+            out += ["--no-scouting"]
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "mode": self.mode, "connect": list(self.connect), "listen": list(self.listen),
+            "config_file": self.config_file, "scouting": self.scouting,
+        }
+
+
+def zenoh_config(net: NetConfig) -> zenoh.Config:
+    if net.mode not in MODES:
+        raise TransportError(f"--mode: expected one of {', '.join(MODES)}, got {net.mode!r}")
+    if net.config_file:
+        p = Path(net.config_file)
+        if not p.is_file():
+            raise TransportError(f"--zenoh-config: expected a readable Zenoh config file, got {p} (missing)")
+        try:
+            cfg = zenoh.Config.from_file(str(p))
+        except Exception as e:  # zenoh raises ZError with the parser's message
+            raise TransportError(f"--zenoh-config {p}: expected a valid Zenoh JSON5 config, got: {e}") from e
+    else:
+        cfg = zenoh.Config()
+    try:
+        cfg.insert_json5("mode", json.dumps(net.mode))
+        listen = list(net.listen) or (list(DEFAULT_PEER_LISTEN) if net.mode == "peer" and not net.config_file else [])
+        if listen:
+            cfg.insert_json5("listen/endpoints", json.dumps(listen))
+        if net.connect:
+            cfg.insert_json5("connect/endpoints", json.dumps(list(net.connect)))
+        if not net.scouting:
+            cfg.insert_json5("scouting/multicast/enabled", "false")
+    except Exception as e:
+        raise TransportError(f"zenoh config: expected valid endpoints, got {net.to_json()}: {e}") from e
+    return cfg
+
+
+def undeclare(*objs: object) -> None:
+    """Undeclare Zenoh entities, ignoring ones already gone with their session (shutdown path)."""
+    for o in objs:
+        with contextlib.suppress(Exception):
+            cast(Any, o).undeclare()
+
+
+def close_session(session: zenoh.Session) -> None:
+    with contextlib.suppress(Exception):
+        cast(Any, session).close()
+
+
+def open_session(net: NetConfig) -> zenoh.Session:
+    cfg = zenoh_config(net)
+    try:
+        return zenoh.open(cfg)
+    except Exception as e:
+        raise TransportError(f"cannot open a Zenoh session ({net.to_json()}): {e}") from e
+
+
+@dataclass
+class Inbox:
+    """Samples received on Zenoh threads, waiting for the loop: (key, payload, rx_ns)."""
+
+    items: deque[tuple[str, bytes, int]] = field(default_factory=deque)
+    received: int = 0
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        rx = time.time_ns()
+        self.items.append((str(sample.key_expr), sample.payload.to_bytes(), rx))
+
+    def drain(self) -> list[tuple[str, bytes, int]]:
+        out: list[tuple[str, bytes, int]] = []
+        items = self.items
+        while items:
+            out.append(items.popleft())
+        self.received += len(out)
+        return out
+
+
+class Liveliness:
+    """Members alive on a key pattern, kept up to date on the loop thread."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        pattern: str,
+        loop: asyncio.AbstractEventLoop,
+        on_change: Callable[[str, bool], None] | None = None,
+    ) -> None:
+        self.alive: set[str] = set()
+        self.changed = asyncio.Event()
+        self.events: list[tuple[int, str, bool]] = []
+        self._loop = loop
+        self._on_change = on_change
+
+        def cb(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            up = sample.kind == zenoh.SampleKind.PUT
+            try:
+                loop.call_soon_threadsafe(self._update, key, up)
+            except RuntimeError:  # loop closed during shutdown
+                pass
+
+        self._sub = session.liveliness().declare_subscriber(pattern, cb, history=True)
+
+    def _update(self, key: str, up: bool) -> None:
+        if up:
+            self.alive.add(key)
+        else:
+            self.alive.discard(key)
+        self.events.append((time.time_ns(), key, up))
+        self.changed.set()
+        if self._on_change is not None:
+            self._on_change(key, up)
+
+    async def wait_for(self, keys: Sequence[str], timeout: float) -> set[str]:
+        """Wait until every key is alive or timeout; returns the keys still missing."""
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = set(keys) - self.alive
+            left = deadline - time.monotonic()
+            if not missing or left <= 0:
+                return missing
+            self.changed.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.changed.wait(), timeout=min(left, 1.0))
+
+    def close(self) -> None:
+        undeclare(self._sub)
+
+
+__all__ = ["DEFAULT_PEER_LISTEN", "MODES", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "open_session", "undeclare", "zenoh_config"]
