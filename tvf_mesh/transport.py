@@ -145,10 +145,8 @@ class Liveliness:
         def cb(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             up = sample.kind == zenoh.SampleKind.PUT
-            try:
+            with contextlib.suppress(RuntimeError):  # loop closed during shutdown
                 loop.call_soon_threadsafe(self._update, key, up)
-            except RuntimeError:  # loop closed during shutdown
-                pass
 
         self._sub = session.liveliness().declare_subscriber(pattern, cb, history=True)
 

@@ -214,8 +214,8 @@ def run_swarm(
         while not stopping and time.monotonic() < deadline:
             if all(k.proc is not None and k.proc.poll() is not None for k in agents):
                 break
-            if any(k.proc is not None and k.proc.poll() not in (None, 0) for k in agents):
-                break  # one failed: stop the rest
+            if any(k.proc is not None and k.proc.poll() not in (None, 0) for k in kids):
+                break  # one failed (the recorder included): stop the rest
             time.sleep(0.1)
         time.sleep(0.5)  # last messages in flight reach the recorder
         for k in kids:

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import socket
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -68,6 +70,14 @@ class Recorder:
         self.final_seen: set[int] = set()
         self.stop = asyncio.Event()
         self.started_ns = time.time_ns()
+        self.drain_max_s = 0.0
+        # Zenoh's receive threads need the GIL for the callback; while they wait, TCP backpressure
+        # reaches the senders (whose reliable publishers then block). Keep every GIL hold short:
+        # a short switch interval, and no full garbage collections over the writer's many objects.
+        sys.setswitchinterval(0.0005)
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(50_000, 50, 1_000_000)
 
     def _member(self, key: str, up: bool) -> None:
         self.events.append({"t_ns": time.time_ns(), "key": key, "alive": up})
@@ -101,9 +111,13 @@ class Recorder:
             log.info("recorder: epoch %s from %s", m.body.get("epoch_ns"), m.sender)
 
     def drain(self) -> int:
+        t0 = time.perf_counter()
         items = self.inbox.drain()
         for key, payload, rx in items:
             self._write(key, payload, rx)
+        took = time.perf_counter() - t0
+        if took > self.drain_max_s:
+            self.drain_max_s = took
         return len(items)
 
     async def run(self) -> None:
@@ -121,6 +135,7 @@ class Recorder:
             "pid": os.getpid(), "host": socket.gethostname(), "started_ns": self.started_ns,
             "stopped_ns": time.time_ns(), "accepted": self.decoder.accepted,
             "rejected": dict(self.decoder.rejected), "messages": self.writer.message_count,
+            "drain_max_ms": self.drain_max_s * 1e3,
             "members": self.events, "final_stats_from": sorted(self.final_seen),
         })
         self.writer.close()
