@@ -269,6 +269,9 @@ def cmd_swarm(path: str, out: str, settings: Any, compare: bool, as_json: bool, 
         _print_metrics(m)
         _print_network(m)
     print(f"report: {report}")
+    if res.interrupted:
+        print("swarm: interrupted (SIGINT/SIGTERM); every process stopped cleanly", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -24,7 +24,7 @@ from typing import Any
 
 from tvf_mesh.agents.runtime import RunSettings, check_settings, members_of
 from tvf_mesh.design import Gains, design, gains_from_json, gains_to_json
-from tvf_mesh.errors import AgentError
+from tvf_mesh.errors import AgentError, RecordingError
 from tvf_mesh.local import local_view
 from tvf_mesh.scenario import Scenario
 from tvf_mesh.topology import load_scenario
@@ -75,7 +75,10 @@ def cmd_record(path: str, out: str, gains_path: str | None, settings: RunSetting
     sc = load_scenario(path)
     gains = load_gains(sc, gains_path)
     setup_logging(name="recorder")
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RecordingError(f"cannot write run file {out}: cannot create its folder: {e.strerror or e}") from e
     return asyncio.run(run_recorder(sc, gains, out, settings))
 
 
@@ -129,10 +132,11 @@ class SwarmResult:
     codes: dict[str, int | None]
     wall_s: float
     logs: dict[str, str] = field(default_factory=dict)
+    interrupted: bool = False
 
     def to_json(self) -> dict[str, Any]:
         return {"out": str(self.out), "run_dir": str(self.run_dir), "exit_codes": self.codes,
-                "wall_s": self.wall_s, "logs": self.logs}
+                "wall_s": self.wall_s, "logs": self.logs, "interrupted": self.interrupted}
 
 
 def _tvf(*args: str) -> list[str]:
@@ -237,7 +241,7 @@ def run_swarm(
             if k.proc is not None and k.proc.poll() is None:
                 k.proc.kill()
     res = SwarmResult(outp, run_dir, {k.name: k.code for k in kids}, time.monotonic() - t0,
-                      {k.name: str(k.log_path) for k in kids})
+                      {k.name: str(k.log_path) for k in kids}, stopping)
     failed = {n: c for n, c in res.codes.items() if c != 0}
     if failed and not stopping:
         tails = []

@@ -1,0 +1,196 @@
+"""Real processes, real Zenoh sessions on loopback, real MCAP files read back.
+
+Every run uses a copy of a shipped topology under a unique swarm name, so runs (and anything a
+previous run left behind) never hear each other.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from tests.conftest import ROOT, TOPOLOGIES
+from tvf_mesh.local import agent_initial
+from tvf_mesh.recording import read_run
+from tvf_mesh.report import tracking_errors
+from tvf_mesh.topology import load_scenario
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def unique_topology(tmp: Path, base: str, tag: str) -> Path:
+    src = (TOPOLOGIES / f"{base}.toml").read_text()
+    name = f"it_{tag}_{os.getpid()}_{time.monotonic_ns() % 10**8}"
+    text = src.replace(f'name = "{base}"', f'name = "{name}"', 1)
+    assert name in text
+    p = tmp / f"{name}.toml"
+    p.write_text(text)
+    return p
+
+
+def tvf(*args: str, timeout: float = 200.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "tvf_mesh.cli", *args], capture_output=True, text=True, timeout=timeout,
+        cwd=ROOT,
+    )
+
+
+def swarm(topo: Path, out: Path, duration: float, *extra: str) -> dict[str, object]:
+    r = tvf("swarm", str(topo), "--duration", str(duration), "--out", str(out), "--compare-sim", "--json", *extra)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    text = r.stdout
+    m = json.loads(text[text.index("{"): text.rindex("}") + 1])
+    assert isinstance(m, dict)
+    return m
+
+
+def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) -> None:
+    topo = unique_topology(tmp_path, "example1", "ex1")
+    out = tmp_path / "run.mcap"
+    m = swarm(topo, out, 16.0)
+    # 1 leader + 6 followers + 1 recorder, each its own process
+    assert m["processes"] == 8
+    assert m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
+    # loopback accounting
+    assert m["observer_delivery_min"] is not None and m["observer_delivery_min"] >= 0.999
+    assert m["recorded_fraction"] is not None and m["recorded_fraction"] >= 0.999
+    # convergence: the error over [6, 16] is the decay from ~20 at t = 0; the twin predicts it
+    e = float(m["tracking_error_max_last_10s"])  # type: ignore[arg-type]
+    sim = float(m["sim_tracking_error_max_last_10s"])  # type: ignore[arg-type]
+    assert e < 6.0
+    assert 0.67 <= e / sim <= 1.5
+    assert m["c_bounded"] is True
+    # the finished file reads back whole, with every channel
+    run = read_run(out)
+    assert not run.truncated
+    assert sorted(run.agents) == [0, 1, 2, 3, 4, 5, 6]
+    assert sorted(run.observers) == [0, 1, 2, 3, 4, 5, 6]
+    assert (6, 3) in run.links and (1, 0) in run.links
+    t, _, err = tracking_errors(run)
+    assert float(t[-1]) == pytest.approx(16.0, abs=0.05)
+    assert float(np.max(err[t >= 14.0])) < float(np.max(err[t <= 2.0])) / 4
+    # log_time = receive time >= publish_time = sender's stamp, within a second on loopback
+    for o in run.observers.values():
+        lag = (o.log_time_ns - o.publish_time_ns) / 1e9
+        assert float(np.min(lag)) > -0.01 and float(np.median(lag)) < 0.05
+    man = run.manifest
+    assert man["source"] == "network" and man["settings"]["rate"] == 200.0
+    assert man["settings"]["variant"] == "continuous"
+    assert "K2" in man["gains"] and "toml" in man["scenario"]
+
+
+def test_row_only_agent_behaves_like_the_full_file_agent(tmp_path: Path) -> None:
+    topo = unique_topology(tmp_path, "example1", "row")
+    out = tmp_path / "row.mcap"
+    m = swarm(topo, out, 12.0, "--row-only", "2,6")
+    row = tmp_path / "row.rows" / "follower-2.toml"
+    doc = tomllib.loads(row.read_text())
+    assert doc["agents"] == {"followers": [2], "leader": 0, "external": [1]}
+    assert doc["graph"] == {"edges": [[1, 2, 1.0]]}  # only its own row
+    run = read_run(out)
+    sc = load_scenario(topo)
+    for fid in (2, 6):
+        s = run.agents[fid]
+        # same initial condition as the full file's follower (and the simulator's)
+        assert np.array_equal(s["x"][0], agent_initial(sc, fid).x)
+    # and the same closed loop: the networked error matches the full-file digital twin
+    ratio = float(m["ratio_to_sim"])  # type: ignore[arg-type]
+    assert 0.67 <= ratio <= 1.5
+    assert m["observer_delivery_min"] is not None and m["observer_delivery_min"] >= 0.999
+
+
+def test_sigint_stops_every_process_with_a_finished_mcap(tmp_path: Path) -> None:
+    topo = unique_topology(tmp_path, "example1", "int")
+    out = tmp_path / "int.mcap"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "tvf_mesh.cli", "swarm", str(topo), "--duration", "120", "--out", str(out)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        # wait until the run is under way (telemetry in the file), then interrupt
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
+            time.sleep(0.5)
+        assert out.exists() and out.stat().st_size >= 200_000
+        p.send_signal(signal.SIGINT)
+        so, se = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, so[-1000:] + se[-2000:]
+    run = read_run(out)
+    assert not run.truncated  # footer written: the recorder finished the file
+    finals = {a for a, msgs in run.stats.items() if any(x.get("final") for x in msgs)}
+    assert finals == {0, 1, 2, 3, 4, 5, 6}  # every agent stopped through its shutdown path
+    logs = tmp_path / "int.logs"
+    for f in logs.glob("*.log"):
+        assert "Traceback" not in f.read_text(), f
+
+
+def test_follower_waits_bounded_and_names_who_is_missing(tmp_path: Path) -> None:
+    topo = unique_topology(tmp_path, "example1", "wait")
+    r = tvf("agent", str(topo), "--id", "2", "--wait", "2", timeout=60)
+    assert r.returncode == 2
+    assert "follower 2: waited 2 s; still missing in-neighbours [1]" in r.stderr
+    assert "alive/1" in r.stderr and "the epoch" in r.stderr
+
+
+def test_recorder_refuses_an_unwritable_path_at_start(tmp_path: Path) -> None:
+    topo = unique_topology(tmp_path, "example1", "unw")
+    r = tvf("record", str(topo), "--out", "/proc/tvf_cannot_write/run.mcap", timeout=60)
+    assert r.returncode == 2
+    assert "cannot write run file /proc/tvf_cannot_write/run.mcap" in r.stderr or "run.mcap" in r.stderr
+
+
+def test_garbage_and_impostors_are_counted_and_the_swarm_keeps_converging(tmp_path: Path) -> None:
+    """A rogue peer on the swarm's keys: garbage bytes, a wrong-sender message and a replay on
+    follower 1's observer key. Receivers reject them (counted by reason) and keep their state."""
+    from tvf_mesh.keys import SwarmKeys
+    from tvf_mesh.wire import encode_observer
+
+    topo = unique_topology(tmp_path, "example1", "rogue")
+    sc = load_scenario(topo)
+    keys = SwarmKeys(sc.name)
+    out = tmp_path / "rogue.mcap"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "tvf_mesh.cli", "swarm", str(topo), "--duration", "14", "--out", str(out),
+         "--compare-sim", "--json"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    cfg = zenoh.Config()
+    cfg.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    rogue = zenoh.open(cfg)
+    sent = 0
+    try:
+        time.sleep(10)  # the swarm is running by now
+        key = keys.obs(1)
+        for i in range(200):
+            rogue.put(key, b"\xc1garbage" + bytes([i % 256]))
+            rogue.put(key, encode_observer(3, 10**9 + i, 1.0, time.time_ns(), np.full(6, 1e3), np.zeros(6)))
+            rogue.put(key, encode_observer(1, 0, 0.0, time.time_ns(), np.full(6, 1e3), np.zeros(6)))
+            sent += 3
+            time.sleep(0.005)
+        so, se = p.communicate(timeout=120)
+    finally:
+        rogue.close()
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, se[-3000:]
+    m = json.loads(so[so.index("{"): so.rindex("}") + 1])
+    rej = m["rejected"]
+    assert rej.get("msgpack", 0) >= 150  # garbage bytes, at receivers 2 (and the recorder)
+    assert rej.get("wrong_key", 0) >= 150  # sender 3's message on 1's key
+    assert rej.get("replayed", 0) >= 150  # seq 0 of sender 1 again
+    assert m["c_bounded"] is True
+    assert 0.67 <= float(m["ratio_to_sim"]) <= 1.5  # the impostor changed nothing
+    assert sent == 600

@@ -1,0 +1,226 @@
+"""tvf_mesh.ticker: tick statistics (exact, synthetic times) and the periodic scheduler (real event
+loop; timing bounds are loose on purpose: this runs on loaded CI machines)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+
+from tvf_mesh import ticker
+from tvf_mesh.errors import TvfError
+from tvf_mesh.ticker import PeriodicTimer, TickStats, run_periodic, timerfd_available
+
+pytestmark = pytest.mark.timeout(60)
+
+MS = 1_000_000  # ns
+PERIOD_NS = 10 * MS
+
+
+# -- TickStats -----------------------------------------------------------------------------------
+
+
+def test_tick_stats_summary_of_synthetic_ticks() -> None:
+    st = TickStats(PERIOD_NS)
+    # (scheduled, start, end) in ns
+    ticks = [
+        (0, 100_000, 2_100_000),  # 0.1 ms late, 2 ms busy
+        (10 * MS, 10_300_000, 11_300_000),  # 0.3 ms late, 1 ms busy
+        (20 * MS, 21_000_000, 30_000_000),  # ends exactly at the next tick's time: not a miss
+        (30 * MS, 35_000_000, 40_000_001),  # 1 ns past the next tick's time: a miss
+        (40 * MS, 40_000_000, 40_500_000),  # on time
+    ]
+    misses = [st.record(*t) for t in ticks]
+    assert misses == [False, False, False, True, False]
+    assert st.ticks == 5 and st.misses == 1
+    assert list(st.late_us) == [100.0, 300.0, 1000.0, 5000.0, 0.0]
+    assert list(st.period_us) == [10200.0, 10700.0, 14000.0, 5000.0]
+    assert list(st.busy_us) == pytest.approx([2000.0, 1000.0, 9000.0, 5000.001, 500.0], abs=1e-9)
+    s = st.summary()
+    assert set(s) == {
+        "ticks", "deadline_misses", "deadline_miss_fraction", "late_p50_ms", "late_p99_ms", "late_max_ms",
+        "jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "busy_p50_ms", "busy_p99_ms", "period_ms",
+    }
+    assert s["ticks"] == 5
+    assert s["deadline_misses"] == 1
+    assert s["deadline_miss_fraction"] == 0.2
+    assert s["period_ms"] == 10.0
+    # lateness [0, 0.1, 0.3, 1, 5] ms (linear-interpolated percentiles)
+    assert s["late_p50_ms"] == pytest.approx(0.3, abs=1e-12)
+    assert s["late_p99_ms"] == pytest.approx(1.0 + 0.96 * 4.0, abs=1e-12)
+    assert s["late_max_ms"] == pytest.approx(5.0, abs=1e-12)
+    # jitter |period - 10 ms| = [0.2, 0.7, 4, 5] ms
+    assert s["jitter_p50_ms"] == pytest.approx(2.35, abs=1e-12)
+    assert s["jitter_p99_ms"] == pytest.approx(4.0 + 0.97 * 1.0, abs=1e-12)
+    assert s["jitter_max_ms"] == pytest.approx(5.0, abs=1e-12)
+    # busy [0.5, 1, 2, 5.000001, 9] ms
+    assert s["busy_p50_ms"] == pytest.approx(2.0, abs=1e-12)
+    assert s["busy_p99_ms"] == pytest.approx(5.000001 + 0.96 * (9.0 - 5.000001), abs=1e-12)
+
+
+def test_tick_stats_empty_and_single() -> None:
+    st = TickStats(5 * MS)
+    s = st.summary()
+    assert s == {
+        "ticks": 0, "deadline_misses": 0, "deadline_miss_fraction": 0.0, "late_p50_ms": 0.0,
+        "late_p99_ms": 0.0, "late_max_ms": 0.0, "jitter_p50_ms": 0.0, "jitter_p99_ms": 0.0,
+        "jitter_max_ms": 0.0, "busy_p50_ms": 0.0, "busy_p99_ms": 0.0, "period_ms": 5.0,
+    }
+    assert st.record(1_000 * MS, 1_000 * MS + 20 * MS, 1_000 * MS + 21 * MS) is True  # started after its deadline
+    s = st.summary()
+    assert s["ticks"] == 1 and s["deadline_misses"] == 1 and s["deadline_miss_fraction"] == 1.0
+    assert s["late_p50_ms"] == 20.0 and s["late_max_ms"] == 20.0
+    assert s["busy_p50_ms"] == 1.0
+    assert s["jitter_max_ms"] == 0.0  # no period yet
+    assert len(st.period_us) == 0
+
+
+def test_tick_stats_all_ticks_miss_fraction() -> None:
+    st = TickStats(PERIOD_NS)
+    for k in range(8):
+        sched = k * PERIOD_NS
+        end = sched + (PERIOD_NS + 1 if k % 4 == 0 else PERIOD_NS // 2)
+        st.record(sched, sched, end)
+    s = st.summary()
+    assert s["deadline_misses"] == 2
+    assert s["deadline_miss_fraction"] == 0.25
+    assert s["jitter_max_ms"] == 0.0  # perfectly periodic starts
+    assert s["late_max_ms"] == 0.0
+
+
+# -- PeriodicTimer -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("period", [0, -1, -10 * MS])
+def test_periodic_timer_rejects_non_positive_period(period: int) -> None:
+    assert timerfd_available()  # Linux CI: the timerfd path is the one in use
+    with pytest.raises(TvfError, match=rf"tick period: expected > 0 ns, got {period}"):
+        PeriodicTimer(time.time_ns(), period)
+
+
+def test_periodic_timer_counts_expirations() -> None:
+    first = time.time_ns() + 5 * MS
+    timer = PeriodicTimer(first, 2 * MS)
+    try:
+        assert timer.read() == 0  # not yet due (nonblocking read)
+        time.sleep(0.05)
+        n = timer.read()
+        assert 10 <= n <= 25  # (50 - 5) / 2 = 22 periods elapsed, loosely
+        assert timer.read() == 0
+    finally:
+        timer.close()
+    assert timer.fd == -1
+    timer.close()  # idempotent
+
+
+# -- run_periodic --------------------------------------------------------------------------------
+
+
+class Recorder:
+    def __init__(self, epoch_ns: int, period_ns: int, stop_after: int | None = None) -> None:
+        self.epoch_ns = epoch_ns
+        self.period_ns = period_ns
+        self.stop_after = stop_after
+        self.ks: list[int] = []
+        self.wakes: list[int] = []
+        self.calls_ns: list[int] = []
+
+    def __call__(self, k: int, wake_ns: int) -> bool:
+        self.ks.append(k)
+        self.wakes.append(wake_ns)
+        self.calls_ns.append(time.time_ns())
+        return self.stop_after is None or len(self.ks) < self.stop_after
+
+    def check_schedule(self, first_k: int) -> None:
+        assert self.ks == list(range(first_k, first_k + len(self.ks)))
+        for k, wake, call in zip(self.ks, self.wakes, self.calls_ns, strict=True):
+            scheduled = self.epoch_ns + k * self.period_ns
+            assert wake >= scheduled - 100_000, (k, wake - scheduled)
+            assert call >= scheduled - 100_000, (k, call - scheduled)
+
+
+def _grid() -> tuple[int, int]:
+    """An epoch in the past and the first k whose tick is one to two periods ahead."""
+    now = time.time_ns()
+    epoch = (now // PERIOD_NS) * PERIOD_NS - 1000 * PERIOD_NS
+    first_k = (now - epoch) // PERIOD_NS + 2
+    return epoch, first_k
+
+
+@pytest.fixture(params=["timerfd", "fallback"])
+def scheduler(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    if request.param == "fallback":
+        monkeypatch.setattr(ticker, "timerfd_available", lambda: False)
+    else:
+        assert timerfd_available()
+    return str(request.param)
+
+
+async def test_run_periodic_ticks_at_100hz_until_stop(scheduler: str) -> None:
+    epoch, first_k = _grid()
+    rec = Recorder(epoch, PERIOD_NS)
+    stop = asyncio.Event()
+    asyncio.get_running_loop().call_later(0.3, stop.set)
+    await asyncio.wait_for(run_periodic(epoch, PERIOD_NS, first_k, rec, stop), timeout=10)
+    assert stop.is_set()
+    assert 20 <= len(rec.ks) <= 31, len(rec.ks)
+    rec.check_schedule(first_k)
+    n = len(rec.ks)
+    await asyncio.sleep(0.05)
+    assert len(rec.ks) == n  # nothing fires after run_periodic returned
+
+
+async def test_run_periodic_stops_when_on_tick_returns_false(scheduler: str) -> None:
+    epoch, first_k = _grid()
+    rec = Recorder(epoch, PERIOD_NS, stop_after=5)
+    stop = asyncio.Event()
+    t0 = time.monotonic()
+    await asyncio.wait_for(run_periodic(epoch, PERIOD_NS, first_k, rec, stop), timeout=10)
+    assert not stop.is_set()
+    assert len(rec.ks) == 5
+    assert rec.ks == [first_k + j for j in range(5)]
+    rec.check_schedule(first_k)
+    assert time.monotonic() - t0 < 5.0
+    await asyncio.sleep(0.05)
+    assert len(rec.ks) == 5
+
+
+async def test_run_periodic_stop_set_inside_a_tick(scheduler: str) -> None:
+    epoch, first_k = _grid()
+    stop = asyncio.Event()
+    ks: list[int] = []
+
+    def on_tick(k: int, wake_ns: int) -> bool:
+        ks.append(k)
+        if len(ks) == 3:
+            stop.set()
+        return True
+
+    await asyncio.wait_for(run_periodic(epoch, PERIOD_NS, first_k, on_tick, stop), timeout=10)
+    assert ks == [first_k, first_k + 1, first_k + 2]
+    await asyncio.sleep(0.05)
+    assert len(ks) == 3
+
+
+async def test_run_periodic_with_stop_already_set_never_ticks(scheduler: str) -> None:
+    epoch, first_k = _grid()
+    rec = Recorder(epoch, PERIOD_NS)
+    stop = asyncio.Event()
+    stop.set()
+    await asyncio.wait_for(run_periodic(epoch, PERIOD_NS, first_k, rec, stop), timeout=10)
+    await asyncio.sleep(0.05)
+    assert rec.ks == []
+
+
+async def test_run_periodic_catches_up_missed_ticks_in_order() -> None:
+    # the first tick is 5 periods in the past: the timer reports them at once, each is called
+    now = time.time_ns()
+    epoch = now - 5 * PERIOD_NS - PERIOD_NS // 2
+    rec = Recorder(epoch, PERIOD_NS, stop_after=8)
+    stop = asyncio.Event()
+    await asyncio.wait_for(run_periodic(epoch, PERIOD_NS, 0, rec, stop), timeout=10)
+    assert rec.ks == list(range(8))
+    rec.check_schedule(0)
+    # ticks 0..5 were all due at the first wake-up and share its wake time
+    assert len(set(rec.wakes[:6])) == 1
