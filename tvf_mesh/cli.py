@@ -167,7 +167,10 @@ def _print_metrics(m: dict[str, Any]) -> None:
 
 
 def cmd_demo(out_dir: str, duration: float | None) -> int:
-    """The main job: design + simulate Example 1 and write its report and figures."""
+    """The main job: Example 1 as a networked swarm (leader, six followers, recorder as separate
+    processes over Zenoh) with its report against the digital twin; then the paper's 200 s figures
+    from the simulator."""
+    from tvf_mesh.agents.runtime import RunSettings
     from tvf_mesh.recording import read_run
     from tvf_mesh.report import make_plots, run_metrics
 
@@ -177,16 +180,22 @@ def cmd_demo(out_dir: str, duration: float | None) -> int:
     od.mkdir(parents=True, exist_ok=True)
     print(f"design: {topo}")
     cmd_design(topo, as_json=False)
+    swarm_s = duration if duration is not None else 40.0
+    print(f"\n== networked swarm: 8 processes over Zenoh, {swarm_s:g} s at 200 Hz (continuous z)")
+    code = cmd_swarm(topo, str(od / "swarm.mcap"), RunSettings(duration=swarm_s), True, False, [])
+    plots = make_plots(read_run(od / "swarm.mcap"), od / "swarm_plots")
+    print(f"swarm figures: {od / 'swarm_plots'} ({len(plots)} files)")
+    print("\n== simulator: the paper's Example 1, 200 s (figures of the paper)")
     mcap = od / "example1.mcap"
-    summary = simulate_cmd(topo, duration, None, None, str(mcap), 0.0, 0.0, 0, None)
+    summary = simulate_cmd(topo, None, None, None, str(mcap), 0.0, 0.0, 0, None)
     print(f"simulated {summary['duration']:g} s at dt {summary['dt']:g} in {summary['wall_s']:.2f} s wall -> {mcap}")
     run = read_run(mcap)
     m = run_metrics(run)
     m["plots"] = [str(p) for p in make_plots(run, od)]
     _print_metrics(m)
     (od / "report.json").write_text(_dump({"simulator": summary, "report": m}) + "\n")
-    print(f"report: {od / 'report.json'}")
-    return 0
+    print(f"report: {od / 'swarm.report.json'} (network), {od / 'report.json'} (simulator)")
+    return code
 
 
 def _net_args(p: argparse.ArgumentParser) -> None:
@@ -305,6 +314,14 @@ def _print_network(m: dict[str, Any]) -> None:
           f"   recorded fraction: {f(m.get('recorded_fraction'))}")
     print(f"link age (receive - send): median {f(age.get('median'), ' ms')}, p99 {f(age.get('p99'), ' ms')};"
           f" tick jitter p99 {f(m.get('tick_jitter_p99_ms'), ' ms')}; deadline misses {f(m.get('deadline_miss_fraction'))}")
+    for ln in m.get("links", []):
+        a = ln.get("age_rx_ms") or {}
+        t = ln.get("age_tick_ms") or {}
+        print(f"  link {ln.get('src')} -> {ln.get('dst')}: received {ln.get('received')}, lost {ln.get('lost')}, "
+              f"reordered {ln.get('reordered')}, delivery {f(ln.get('delivery'))}; age rx-send p50 "
+              f"{f(a.get('p50'), ' ms')} p99 {f(a.get('p99'), ' ms')}; tick-sample p99 {f(t.get('p99'), ' ms')}")
+    if m.get("rejected"):
+        print(f"rejected messages by reason: {m['rejected']}")
     if "sim_tracking_error_max_last_10s" in m:
         print(f"digital twin: network {f(m.get('tracking_error_max_last_10s'))} vs simulator "
               f"{f(m.get('sim_tracking_error_max_last_10s'))} over the last 10 s (ratio {f(m.get('ratio_to_sim'))})")
@@ -377,9 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=int, required=True, dest="agent_id")
     p.add_argument("--out", help="default: stdout")
 
-    p = sub.add_parser("demo", help="Example 1: design, simulate, report and figures")
+    p = sub.add_parser("demo", help="Example 1: networked swarm + report vs its twin, then the paper's figures")
     p.add_argument("--out-dir", default="runs/example1")
-    p.add_argument("--duration", type=_positive("--duration"))
+    p.add_argument("--duration", type=_positive("--duration"), help="swarm seconds (default 40)")
     return ap
 
 

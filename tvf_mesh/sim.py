@@ -546,6 +546,11 @@ def simulate(
         _write_mcap(Path(out), scenario, gains, P, rec, summary)
         summary["out"] = str(out)
     summary["wall_s"] = time.perf_counter() - wall0
+    if plant == 1:  # the kernel measures hand states at the start of a step: measure after the last
+        for i in range(N):
+            unicycle_hand(QV[i], uL, X[i])
+        if has_leader:
+            unicycle_hand(q0, uL, x0)
     final = {"X": X.copy(), "x0": x0.copy(), "S": S.copy(), "w0": w0.copy(), "EC": EC.copy()}
     return SimResult(summary=summary, t=t, err=err, leader_est=lest, c=c_rec, final_state=final)
 

@@ -86,8 +86,13 @@ def test_dt_larger_than_duration(tmp_path: Path):
 
 
 def test_demo_writes_report_and_figures(tmp_path: Path):
-    p = run("demo", "--out-dir", str(tmp_path / "demo"), "--duration", "20")
+    p = run("demo", "--out-dir", str(tmp_path / "demo"), "--duration", "12")
     assert p.returncode == 0, p.stderr
     rep = json.loads((tmp_path / "demo" / "report.json").read_text())
-    assert rep["simulator"]["tracking_error_final"] < 0.1
+    assert rep["simulator"]["tracking_error_final"] < 0.1  # the paper's 200 s run
     assert (tmp_path / "demo" / "snapshots.png").stat().st_size > 10_000
+    net = json.loads((tmp_path / "demo" / "swarm.report.json").read_text())
+    assert net["processes"] == 8 and net["recorded_fraction"] >= 0.999
+    assert 0.67 <= net["ratio_to_sim"] <= 1.5
+    assert (tmp_path / "demo" / "swarm_plots" / "tracking_error.png").stat().st_size > 10_000
+    assert "digital twin: network" in p.stdout

@@ -120,18 +120,11 @@ def test_lockstep_unicycles_match_simulator_until_the_last_tick() -> None:
     # The hand states at t_{K-1} agree; together with the error series (which is computed from the
     # hand states at every t_k) this covers the unicycle plants tick by tick.
     ls, res = lockstep("example2"), reference("example2")
-    # SimResult.final_state X / x0 of a unicycle run are the hand states measured at t_{K-1}
-    # (see the xfail test below); the step's at t_{K-1} must equal them.
-    assert _close(ls.pre_last_X, res.final_state["X"]) < TOL
-    assert _close(ls.pre_last_x0, res.final_state["x0"]) < TOL
+    sc, _ = scenario_and_gains("example2")
+    X = np.array([ls.followers[i].plant.measure() for i in sc.graph.followers])
+    assert _close(X, res.final_state["X"]) < TOL
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="tvf_mesh/sim.py simulate(): final_state X/x0 of unicycle plants are the hand states "
-    "measured at the start of the last step (t_{K-1}); the kernel never re-measures after the last "
-    "unicycle_step (difference ~0.04 after 400 ticks of 5 ms)",
-)
 def test_lockstep_unicycle_final_hand_states_match_simulator() -> None:
     sc, _ = scenario_and_gains("example2")
     ls, res = lockstep("example2"), reference("example2")
@@ -188,11 +181,6 @@ def test_warm_after_ticks_keeps_state(name: str) -> None:
         assert np.array_equal(a, b)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="tvf_mesh/agents/step.py FollowerStep.warm(): `self.stats[:] = 0` zeroes the counters "
-    "instead of restoring the saved ones (after 5 continuous ticks [10, 2, 0] -> [0, 0, 0])",
-)
 def test_warm_after_ticks_keeps_stats() -> None:
     sc, gains = scenario_and_gains("example1")
     view = local_view(sc, gains, 2)

@@ -100,14 +100,24 @@ def test_periodic_timer_rejects_non_positive_period(period: int) -> None:
 
 
 def test_periodic_timer_counts_expirations() -> None:
-    first = time.time_ns() + 5 * MS
-    timer = PeriodicTimer(first, 2 * MS)
+    period = 2 * MS
+    first = time.time_ns() + 20 * MS
+    timer = PeriodicTimer(first, period)
+
+    def due(t_ns: int) -> int:  # expirations by t_ns
+        return 0 if t_ns < first else (t_ns - first) // period + 1
+
     try:
-        assert timer.read() == 0  # not yet due (nonblocking read)
+        before = time.time_ns()
+        n0 = timer.read()  # nonblocking: 0 unless this process stalled for 20 ms
+        assert n0 <= due(time.time_ns())
+        assert n0 == 0 or due(before) >= n0 - 1
         time.sleep(0.05)
+        before = time.time_ns()
         n = timer.read()
-        assert 10 <= n <= 25  # (50 - 5) / 2 = 22 periods elapsed, loosely
-        assert timer.read() == 0
+        after = time.time_ns()
+        assert n0 + n >= 10  # >= (50 - 20) / 2 periods have passed, loosely
+        assert due(before) - 1 <= n0 + n <= due(after)
     finally:
         timer.close()
     assert timer.fd == -1
@@ -161,10 +171,28 @@ async def test_run_periodic_ticks_at_100hz_until_stop(scheduler: str) -> None:
     epoch, first_k = _grid()
     rec = Recorder(epoch, PERIOD_NS)
     stop = asyncio.Event()
-    asyncio.get_running_loop().call_later(0.3, stop.set)
+    set_ns: list[int] = []
+
+    def set_stop() -> None:
+        set_ns.append(time.time_ns())
+        stop.set()
+
+    asyncio.get_running_loop().call_later(0.3, set_stop)
     await asyncio.wait_for(run_periodic(epoch, PERIOD_NS, first_k, rec, stop), timeout=10)
+    returned_ns = time.time_ns()
     assert stop.is_set()
-    assert 20 <= len(rec.ks) <= 31, len(rec.ks)
+
+    def due(t_ns: int) -> int:  # ticks due by t_ns
+        return max(0, (t_ns - epoch) // PERIOD_NS - first_k + 1)
+
+    count = len(rec.ks)
+    # 0.3 s at 100 Hz, the first tick 1-2 periods in: 28-30 ticks on an idle machine. The upper end
+    # is bounded by the clock (a late stop on a loaded machine means more ticks, all of them due).
+    assert count >= 20, count
+    assert due(set_ns[0]) - 2 <= count <= due(set_ns[0] + 100_000) <= due(returned_ns), (count, set_ns, returned_ns)
+    assert all(c <= set_ns[0] for c in rec.calls_ns)  # no tick after the stop
+    if set_ns[0] - (epoch + first_k * PERIOD_NS) < 300 * MS:
+        assert count <= 31, count
     rec.check_schedule(first_k)
     n = len(rec.ks)
     await asyncio.sleep(0.05)
@@ -224,3 +252,30 @@ async def test_run_periodic_catches_up_missed_ticks_in_order() -> None:
     rec.check_schedule(0)
     # ticks 0..5 were all due at the first wake-up and share its wake time
     assert len(set(rec.wakes[:6])) == 1
+
+
+async def test_run_periodic_stop_set_during_a_catch_up_burst(scheduler: str) -> None:
+    # six ticks are due at the first wake-up; the third sets stop: the rest of the burst is dropped
+    epoch = time.time_ns() - 5 * PERIOD_NS - PERIOD_NS // 2
+    stop = asyncio.Event()
+    ks: list[int] = []
+
+    def on_tick(k: int, wake_ns: int) -> bool:
+        ks.append(k)
+        if k == 2:
+            stop.set()
+        return True
+
+    await asyncio.wait_for(run_periodic(epoch, PERIOD_NS, 0, on_tick, stop), timeout=10)
+    await asyncio.sleep(0.03)
+    assert ks == [0, 1, 2]
+
+
+async def test_run_periodic_false_during_a_catch_up_burst(scheduler: str) -> None:
+    epoch = time.time_ns() - 5 * PERIOD_NS - PERIOD_NS // 2
+    rec = Recorder(epoch, PERIOD_NS, stop_after=2)
+    stop = asyncio.Event()
+    await asyncio.wait_for(run_periodic(epoch, PERIOD_NS, 0, rec, stop), timeout=10)
+    await asyncio.sleep(0.03)
+    assert rec.ks == [0, 1]
+    assert rec.wakes[0] == rec.wakes[1]

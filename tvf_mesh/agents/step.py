@@ -157,10 +157,10 @@ class FollowerStep:
 
     def warm(self) -> None:
         """One throw-away tick: loads the compiled step (tens of ms) before the loop has deadlines."""
-        saved = (self.S.copy(), self.EC.copy(), self.plant.x.copy(), self.plant.q.copy(), self.U.copy())
+        saved = (self.S.copy(), self.EC.copy(), self.plant.x.copy(), self.plant.q.copy(), self.U.copy(),
+                 self.stats.copy())
         self.tick(np.zeros(self.n), np.zeros((self.E, 2 * self.n)), np.ones(self.E, dtype=np.bool_))
-        self.S[:], self.EC[:], self.plant.x, self.plant.q, self.U[:] = saved
-        self.stats[:] = 0
+        self.S[:], self.EC[:], self.plant.x, self.plant.q, self.U[:], self.stats[:] = saved
 
     def finite(self) -> bool:
         return bool(np.all(np.isfinite(self.S)) and np.all(np.isfinite(self.plant.x)))

@@ -1,0 +1,153 @@
+"""Networked benchmarks, each measured side by side in one invocation:
+
+1. one-way observer-message age on loopback (receive - send, median and p99) of an Example 1 swarm
+   at 200 Hz, next to a bare zenoh-python ping (bench/zping.py: same rate, payload size, session
+   settings) run twice: alone on the machine, and alongside the swarm (same load);
+2. tick jitter p99 and deadline misses of that swarm (200 Hz, 8 processes);
+3. the largest swarm this machine holds at 50 Hz with < 1 % deadline misses: directed rings of N
+   followers with Example 1's dynamics, one process per follower.
+
+    .venv/bin/python bench/net.py [--quick] [--sizes 10,20,30,40,50] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(ROOT))
+
+from tvf_mesh.agents.launch import run_swarm  # noqa: E402
+from tvf_mesh.agents.runtime import RunSettings  # noqa: E402
+from tvf_mesh.netreport import network_metrics  # noqa: E402
+from tvf_mesh.recording import read_run  # noqa: E402
+from tvf_mesh.report import run_metrics  # noqa: E402
+
+OBS_BYTES = 166  # an encoded observer message of Example 1 (n = 6)
+
+
+def ping(count: int, rate: float, tag: str) -> subprocess.Popen[bytes]:
+    out = Path(tempfile.gettempdir()) / f"tvf_zping_{os.getpid()}_{tag}.json"
+    key = f"bench/zping/{os.getpid()}/{tag}"
+    py = sys.executable
+    sub = subprocess.Popen([py, str(HERE / "zping.py"), "sub", key, str(count), str(out)])
+    time.sleep(0.5)
+    pub = subprocess.Popen([py, str(HERE / "zping.py"), "pub", key, str(count), str(rate), str(OBS_BYTES)])
+    pub.out = out  # type: ignore[attr-defined]
+    pub.sub = sub  # type: ignore[attr-defined]
+    return pub
+
+
+def ping_result(p: subprocess.Popen[bytes]) -> dict[str, Any]:
+    p.wait(timeout=600)
+    p.sub.wait(timeout=120)  # type: ignore[attr-defined]
+    lat = np.array(json.loads(Path(p.out).read_text()), dtype=np.float64) / 1e6  # type: ignore[attr-defined]
+    return {"messages": int(lat.size), "median_ms": float(np.median(lat)), "p99_ms": float(np.percentile(lat, 99))}
+
+
+def ring_topology(n: int, path: Path) -> Path:
+    """N followers with Example 1's dynamics on a directed ring fed by the leader at follower 1."""
+    src = (ROOT / "topologies" / "example1.toml").read_text()
+    head = src[: src.index("[agents]")]
+    tail = src[src.index("[leader_input]"):]
+    fol = ", ".join(str(i) for i in range(1, n + 1))
+    edges = ", ".join(["[0, 1, 1.0]"] + [f"[{i}, {i % n + 1}, 1.0]" for i in range(1, n + 1)])
+    comps = src[src.index("components = ["): src.index("# phase of base shape")]
+    shape = (
+        "[shape]\nconstants = { r = 2.0, w = 2.0 }\n" + comps
+        + "phases = [" + ", ".join([f'"(k-1)*2*pi/{n}"'] * n) + "]\n\n"
+    )
+    text = head.replace('name = "example1"', f'name = "bench_ring{n}"') + (
+        f"[agents]\nleader = 0\nfollowers = [{fol}]\n\n[graph]\nedges = [{edges}]\n\n" + shape + tail
+    )
+    path.write_text(text)
+    return path
+
+
+def swarm_case(topo: Path, out: Path, duration: float, rate: float, telemetry: float) -> dict[str, Any]:
+    t0 = time.monotonic()
+    res = run_swarm(str(topo), str(out), RunSettings(rate=rate, duration=duration, telemetry_rate=telemetry, wait=120.0),
+                    grace_s=120.0)
+    run = read_run(out)
+    m = {**run_metrics(run), **network_metrics(run)}
+    m["wall_s"] = time.monotonic() - t0
+    m["exit_codes"] = sorted({str(c) for c in res.codes.values()})
+    return m
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--sizes", default="10,20,30,40,50")
+    ap.add_argument("--json")
+    args = ap.parse_args()
+    dur = 15.0 if args.quick else 30.0
+    work = Path(tempfile.mkdtemp(prefix="tvf_bench_net_"))
+    out: dict[str, Any] = {"machine": f"{os.cpu_count()} cores", "duration_s": dur}
+
+    print("1. bare zenoh ping alone, 200 Hz ...", flush=True)
+    alone = ping_result(ping(int(dur * 200), 200.0, "alone"))
+    print(f"   median {alone['median_ms']:.3f} ms, p99 {alone['p99_ms']:.3f} ms")
+
+    print(f"2. Example 1 swarm, 200 Hz, {dur:g} s, with the bare ping alongside ...", flush=True)
+    side = ping(int((dur + 12) * 200), 200.0, "alongside")
+    ex1 = swarm_case(ROOT / "topologies" / "example1.toml", work / "ex1.mcap", dur, 200.0, 50.0)
+    along = ping_result(side)
+    age = ex1["link_age_ms"]
+    out["ping_alone"] = alone
+    out["ping_alongside"] = along
+    out["example1"] = {k: ex1[k] for k in ("processes", "link_age_ms", "tick_jitter_p99_ms", "tick_lateness_p99_ms",
+                                           "deadline_miss_fraction", "observer_delivery_min", "recorded_fraction",
+                                           "tracking_error_max_last_10s", "wall_s")}
+    out["ratio_median_vs_alongside"] = age["median"] / along["median_ms"]
+    out["ratio_p99_vs_alongside"] = age["p99"] / along["p99_ms"]
+    out["ratio_median_vs_alone"] = age["median"] / alone["median_ms"]
+    out["ratio_p99_vs_alone"] = age["p99"] / alone["p99_ms"]
+    print(f"   ours: median {age['median']:.3f} ms, p99 {age['p99']:.3f} ms; bare alongside: median "
+          f"{along['median_ms']:.3f}, p99 {along['p99_ms']:.3f} -> ratios {out['ratio_median_vs_alongside']:.2f}, "
+          f"{out['ratio_p99_vs_alongside']:.2f} (vs bare alone {out['ratio_median_vs_alone']:.2f}, "
+          f"{out['ratio_p99_vs_alone']:.2f})")
+    print(f"   tick jitter p99 {ex1['tick_jitter_p99_ms']:.3f} ms, lateness p99 {ex1['tick_lateness_p99_ms']:.3f} ms, "
+          f"deadline misses {100 * ex1['deadline_miss_fraction']:.3f} %")
+
+    sizes = [int(s) for s in args.sizes.split(",") if s] if not args.quick else [10]
+    scale: list[dict[str, Any]] = []
+    for n in sizes:
+        print(f"3. ring of {n} followers at 50 Hz, {dur:g} s, one process each ...", flush=True)
+        topo = ring_topology(n, work / f"ring{n}.toml")
+        try:
+            m = swarm_case(topo, work / f"ring{n}.mcap", dur, 50.0, 10.0)
+        except Exception as e:  # noqa: BLE001 - a size that fails is a result
+            scale.append({"followers": n, "error": str(e)[:300]})
+            print(f"   failed: {str(e)[:200]}")
+            break
+        row = {"followers": n, "processes": m["processes"], "deadline_miss_fraction": m["deadline_miss_fraction"],
+               "tick_jitter_p99_ms": m["tick_jitter_p99_ms"], "observer_delivery_min": m["observer_delivery_min"],
+               "recorded_fraction": m["recorded_fraction"], "link_age_ms": m["link_age_ms"], "wall_s": m["wall_s"]}
+        scale.append(row)
+        print(f"   processes {row['processes']}, deadline misses {100 * (row['deadline_miss_fraction'] or 0):.3f} %, "
+              f"jitter p99 {row['tick_jitter_p99_ms']:.3f} ms, delivery {row['observer_delivery_min']}, wall {row['wall_s']:.0f} s")
+        if (row["deadline_miss_fraction"] or 0) >= 0.01:
+            break
+    out["scale_50hz"] = scale
+    ok = [r["followers"] for r in scale if "error" not in r and (r["deadline_miss_fraction"] or 0) < 0.01]
+    out["largest_ok_50hz"] = max(ok) if ok else None
+    print(f"largest swarm at 50 Hz with < 1 % deadline misses: {out['largest_ok_50hz']} followers")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

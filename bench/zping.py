@@ -1,0 +1,72 @@
+"""Bare zenoh-python one-way latency at a fixed rate: the floor tvf_mesh's observer messages are
+held against (bench/net.py runs both in one invocation).
+
+    zping.py sub KEY COUNT OUT.json     # records receive - send (ns) of COUNT messages
+    zping.py pub KEY COUNT RATE SIZE    # COUNT puts of SIZE bytes at RATE Hz, send stamp inside
+Same session settings as the agents: peer mode, loopback listener, multicast scouting, BLOCK.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import sys
+import time
+
+import zenoh
+
+
+def session() -> zenoh.Session:
+    cfg = zenoh.Config()
+    cfg.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    return zenoh.open(cfg)
+
+
+def sub(key: str, count: int, out: str) -> None:
+    s = session()
+    lat: list[int] = []
+
+    def cb(sample: zenoh.Sample) -> None:
+        rx = time.time_ns()
+        sent = struct.unpack_from("<q", sample.payload.to_bytes())[0]
+        lat.append(rx - sent)
+
+    sb = s.declare_subscriber(key, cb)
+    tok = s.liveliness().declare_token(key + "/ready")
+    deadline = time.monotonic() + 60 + count / 50
+    while len(lat) < count and time.monotonic() < deadline:
+        time.sleep(0.05)
+    tok.undeclare()
+    sb.undeclare()
+    s.close()
+    with open(out, "w") as f:
+        json.dump(lat, f)
+
+
+def pub(key: str, count: int, rate: float, size: int) -> None:
+    s = session()
+    ready = [False]
+    ls = s.liveliness().declare_subscriber(key + "/ready", lambda _s: ready.__setitem__(0, True), history=True)
+    while not ready[0]:
+        time.sleep(0.01)
+    time.sleep(1.0)
+    p = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    period = 1.0 / rate
+    t0 = time.monotonic() + 0.1
+    pad = b"\0" * max(0, size - 8)
+    for k in range(count):
+        due = t0 + k * period
+        d = due - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+        p.put(struct.pack("<q", time.time_ns()) + pad)
+    time.sleep(0.5)
+    ls.undeclare()
+    s.close()
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "sub":
+        sub(sys.argv[2], int(sys.argv[3]), sys.argv[4])
+    else:
+        pub(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5]))
