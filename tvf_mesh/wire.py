@@ -457,8 +457,14 @@ def _pack(m: dict[str, Any]) -> bytes:
 def encode_observer(sender: int, seq: int, t: float, sent_ns: int, w: ArrayLike, v: ArrayLike) -> bytes:
     """One "obs" message; raises WireError for anything the decoder would reject."""
     try:
-        wl = _as_vector(w, "w")
-        vl = _as_vector(v, "v")
+        if (  # the agents' hot path: float64 vectors, plain python header values
+            type(w) is np.ndarray and type(v) is np.ndarray and w.dtype == np.float64
+            and v.dtype == np.float64 and w.ndim == 1
+        ):
+            wl, vl = w.tolist(), v.tolist()
+        else:
+            wl = _as_vector(w, "w")
+            vl = _as_vector(v, "v")
         if len(wl) != len(vl):
             raise Rejection("length", f"field 'v': expected {len(wl)} floats (as many as 'w'), got {len(vl)}")
         m: dict[str, Any] = {
