@@ -75,10 +75,12 @@ def ring_topology(n: int, path: Path) -> Path:
     return path
 
 
-def swarm_case(topo: Path, out: Path, duration: float, rate: float, telemetry: float) -> dict[str, Any]:
+def swarm_case(
+    topo: Path, out: Path, duration: float, rate: float, telemetry: float, per_process: int = 1,
+) -> dict[str, Any]:
     t0 = time.monotonic()
     res = run_swarm(str(topo), str(out), RunSettings(rate=rate, duration=duration, telemetry_rate=telemetry, wait=120.0),
-                    grace_s=120.0)
+                    grace_s=120.0, per_process=per_process)
     run = read_run(out)
     m = {**run_metrics(run), **network_metrics(run)}
     m["wall_s"] = time.monotonic() - t0
@@ -90,6 +92,8 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--sizes", default="10,20,30,40,50")
+    ap.add_argument("--packed-sizes", default="50,100", help="sizes run with --per-process PACK")
+    ap.add_argument("--pack", type=int, default=10)
     ap.add_argument("--json")
     args = ap.parse_args()
     dur = 15.0 if args.quick else 30.0
@@ -121,29 +125,42 @@ def main() -> int:
     print(f"   tick jitter p99 {ex1['tick_jitter_p99_ms']:.3f} ms, lateness p99 {ex1['tick_lateness_p99_ms']:.3f} ms, "
           f"deadline misses {100 * ex1['deadline_miss_fraction']:.3f} %")
 
+    def ladder(sizes: list[int], pack: int) -> list[dict[str, Any]]:
+        rows: list[dict[str, Any]] = []
+        for n in sizes:
+            how = "one process each" if pack == 1 else f"{pack} per process"
+            print(f"3. ring of {n} followers at 50 Hz, {dur:g} s, {how} ...", flush=True)
+            topo = ring_topology(n, work / f"ring{n}_{pack}.toml")
+            try:
+                m = swarm_case(topo, work / f"ring{n}_{pack}.mcap", dur, 50.0, 10.0, pack)
+            except Exception as e:  # a size that fails is a result
+                rows.append({"followers": n, "per_process": pack, "error": str(e)[:300]})
+                print(f"   failed: {str(e)[:200]}")
+                break
+            row = {"followers": n, "per_process": pack, "processes": m["processes"],
+                   "deadline_miss_fraction": m["deadline_miss_fraction"], "tick_jitter_p99_ms": m["tick_jitter_p99_ms"],
+                   "observer_delivery_min": m["observer_delivery_min"], "recorded_fraction": m["recorded_fraction"],
+                   "link_age_ms": m["link_age_ms"], "wall_s": m["wall_s"]}
+            rows.append(row)
+            print(f"   processes {row['processes']}, deadline misses {100 * (row['deadline_miss_fraction'] or 0):.3f} %, "
+                  f"jitter p99 {row['tick_jitter_p99_ms']:.3f} ms, delivery {row['observer_delivery_min']}, "
+                  f"wall {row['wall_s']:.0f} s", flush=True)
+            if (row["deadline_miss_fraction"] or 0) >= 0.01:
+                break
+        return rows
+
+    def largest(rows: list[dict[str, Any]]) -> int | None:
+        ok = [r["followers"] for r in rows if "error" not in r and (r["deadline_miss_fraction"] or 0) < 0.01]
+        return max(ok) if ok else None
+
     sizes = [int(s) for s in args.sizes.split(",") if s] if not args.quick else [10]
-    scale: list[dict[str, Any]] = []
-    for n in sizes:
-        print(f"3. ring of {n} followers at 50 Hz, {dur:g} s, one process each ...", flush=True)
-        topo = ring_topology(n, work / f"ring{n}.toml")
-        try:
-            m = swarm_case(topo, work / f"ring{n}.mcap", dur, 50.0, 10.0)
-        except Exception as e:  # noqa: BLE001 - a size that fails is a result
-            scale.append({"followers": n, "error": str(e)[:300]})
-            print(f"   failed: {str(e)[:200]}")
-            break
-        row = {"followers": n, "processes": m["processes"], "deadline_miss_fraction": m["deadline_miss_fraction"],
-               "tick_jitter_p99_ms": m["tick_jitter_p99_ms"], "observer_delivery_min": m["observer_delivery_min"],
-               "recorded_fraction": m["recorded_fraction"], "link_age_ms": m["link_age_ms"], "wall_s": m["wall_s"]}
-        scale.append(row)
-        print(f"   processes {row['processes']}, deadline misses {100 * (row['deadline_miss_fraction'] or 0):.3f} %, "
-              f"jitter p99 {row['tick_jitter_p99_ms']:.3f} ms, delivery {row['observer_delivery_min']}, wall {row['wall_s']:.0f} s")
-        if (row["deadline_miss_fraction"] or 0) >= 0.01:
-            break
-    out["scale_50hz"] = scale
-    ok = [r["followers"] for r in scale if "error" not in r and (r["deadline_miss_fraction"] or 0) < 0.01]
-    out["largest_ok_50hz"] = max(ok) if ok else None
-    print(f"largest swarm at 50 Hz with < 1 % deadline misses: {out['largest_ok_50hz']} followers")
+    packed = [int(s) for s in args.packed_sizes.split(",") if s] if not args.quick else []
+    out["scale_50hz"] = ladder(sizes, 1)
+    out["largest_ok_50hz"] = largest(out["scale_50hz"])
+    out["scale_50hz_packed"] = ladder(packed, args.pack) if packed else []
+    out["largest_ok_50hz_packed"] = largest(out["scale_50hz_packed"])
+    print(f"largest swarm at 50 Hz with < 1 % deadline misses: {out['largest_ok_50hz']} followers (one process "
+          f"each); {out['largest_ok_50hz_packed']} followers ({args.pack} per process)")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1, default=float))
     return 0

@@ -252,7 +252,9 @@ def _settings_router(args: argparse.Namespace) -> Any:
                                      config_file=args.zenoh_config, scouting=not args.no_scouting))
 
 
-def cmd_swarm(path: str, out: str, settings: Any, compare: bool, as_json: bool, row_ids: Sequence[int]) -> int:
+def cmd_swarm(
+    path: str, out: str, settings: Any, compare: bool, as_json: bool, row_ids: Sequence[int], per_process: int = 1,
+) -> int:
     from tvf_mesh.agents.launch import run_swarm
     from tvf_mesh.local import row_toml
     from tvf_mesh.topology import load_scenario
@@ -266,7 +268,7 @@ def cmd_swarm(path: str, out: str, settings: Any, compare: bool, as_json: bool, 
             f = d / f"follower-{i}.toml"
             f.write_text(row_toml(sc, i))
             rows[i] = str(f)
-    res = run_swarm(path, out, settings, rows=rows)
+    res = run_swarm(path, out, settings, rows=rows, per_process=per_process)
     print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s")
     print(f"run: {res.out}   logs: {res.run_dir / (res.out.stem + '.logs')}")
     report = res.run_dir / f"{res.out.stem}.report.json"
@@ -362,6 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=int, required=True, dest="agent_id")
     _run_args(p)
 
+    p = sub.add_parser("agents", help="run several followers in this process (one shared Zenoh session)")
+    p.add_argument("file")
+    p.add_argument("--ids", required=True, help="comma-separated follower ids")
+    _run_args(p)
+
     p = sub.add_parser("leader", help="run the leader: x0 under u0(t), observer w0; fixes the epoch")
     p.add_argument("file")
     p.add_argument("--await", dest="await_members", metavar="IDS",
@@ -387,6 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--row-only", default="", metavar="IDS",
                    help="comma-separated followers started from their single-agent file (tvf export-row)")
     p.add_argument("--start-lead", type=_positive("--start-lead"), default=1.0)
+    p.add_argument("--per-process", type=int, default=1, metavar="K",
+                   help="followers per OS process (default 1; K > 1 packs K followers into one process)")
     _run_args(p)
 
     p = sub.add_parser("export-row", help="write one follower's single-agent topology file")
@@ -418,6 +427,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.cmd == "report":
             return cmd_report(args.file, args.json, args.plots, args.compare_sim)
+        if args.cmd == "agents":
+            from tvf_mesh.agents import launch as _launch
+
+            try:
+                ids = [int(x) for x in args.ids.split(",") if x.strip()]
+            except ValueError:
+                raise TvfError(f"--ids: expected comma-separated integer ids, got {args.ids!r}") from None
+            if not ids:
+                raise TvfError(f"--ids: expected at least one follower id, got {args.ids!r}")
+            return _launch.cmd_agents(args.file, ids, args.gains, _settings(args))
         if args.cmd in ("agent", "leader", "record", "router"):
             from tvf_mesh.agents import launch
 
@@ -434,7 +453,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             out = args.out or str(Path("runs") / load_scenario(args.file).name / "run.mcap")
             ids = [int(x) for x in args.row_only.split(",") if x.strip()] if args.row_only else []
-            return cmd_swarm(args.file, out, _settings(args), args.compare_sim, args.json, ids)
+            if args.per_process < 1:
+                raise TvfError(f"--per-process: expected an integer >= 1, got {args.per_process}")
+            return cmd_swarm(args.file, out, _settings(args), args.compare_sim, args.json, ids, args.per_process)
         if args.cmd == "export-row":
             from tvf_mesh.local import row_toml
             from tvf_mesh.topology import load_scenario

@@ -185,26 +185,31 @@ class TickStats:
             self.misses += 1
         return miss
 
-    def summary(self) -> dict[str, float | int]:
-        """Percentiles in ms: lateness, |period - nominal| (jitter), busy time; miss count/fraction."""
-        def pct(a: array[float], q: float, scale: float = 1e-3) -> float:
-            return float(np.percentile(np.frombuffer(a, dtype=np.float64), q)) * scale if len(a) else 0.0
+    def summary(self, recent: int | None = None) -> dict[str, float | int]:
+        """Percentiles in ms: lateness, |period - nominal| (jitter), busy time; miss count/fraction.
+        ``recent``: percentiles over the last that many ticks only (cheap periodic reports); counts
+        always cover the whole run."""
+        def tail(a: array[float]) -> np.ndarray:
+            v = np.frombuffer(a, dtype=np.float64) if len(a) else np.zeros(0)
+            return v[-recent:] if recent else v
 
-        jit = array("d")
-        if len(self.period_us):
-            jit.frombytes(np.abs(np.frombuffer(self.period_us, dtype=np.float64) - self.period_ns / 1e3).tobytes())
+        def pct(v: np.ndarray, q: float, scale: float = 1e-3) -> float:
+            return float(np.percentile(v, q)) * scale if v.size else 0.0
+
+        late, busy = tail(self.late_us), tail(self.busy_us)
+        jit = np.abs(tail(self.period_us) - self.period_ns / 1e3)
         return {
             "ticks": self.ticks,
             "deadline_misses": self.misses,
             "deadline_miss_fraction": self.misses / self.ticks if self.ticks else 0.0,
-            "late_p50_ms": pct(self.late_us, 50),
-            "late_p99_ms": pct(self.late_us, 99),
-            "late_max_ms": pct(self.late_us, 100),
+            "late_p50_ms": pct(late, 50),
+            "late_p99_ms": pct(late, 99),
+            "late_max_ms": pct(late, 100),
             "jitter_p50_ms": pct(jit, 50),
             "jitter_p99_ms": pct(jit, 99),
             "jitter_max_ms": pct(jit, 100),
-            "busy_p50_ms": pct(self.busy_us, 50),
-            "busy_p99_ms": pct(self.busy_us, 99),
+            "busy_p50_ms": pct(busy, 50),
+            "busy_p99_ms": pct(busy, 99),
             "period_ms": self.period_ns / 1e6,
         }
 

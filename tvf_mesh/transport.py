@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -126,6 +127,41 @@ class Inbox:
         return out
 
 
+class PolledInbox(Inbox):
+    """A subscription whose samples Zenoh queues on the Rust side (FifoChannel), pulled by a polling
+    thread that stamps the receive time. Unlike a Python callback, Zenoh's receive thread never waits
+    for the GIL here, so a busy consumer (the recorder writing MCAP) cannot stop it from reading its
+    sockets, and with reliable (BLOCK) publishers that would stall every sender. The stamp is taken
+    within ~``poll_s`` of arrival."""
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int = 1_000_000, poll_s: float = 0.0005) -> None:
+        super().__init__()
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self._poll_s = poll_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._pump, name=f"zenoh-poll {key}", daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        sub: Any = self._sub
+        items = self.items
+        while not self._stop.is_set():
+            got = False
+            while True:
+                s = sub.try_recv()
+                if s is None:
+                    break
+                got = True
+                items.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
+            if not got:
+                time.sleep(self._poll_s)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        undeclare(self._sub)
+
+
 class Liveliness:
     """Members alive on a key pattern, kept up to date on the loop thread."""
 
@@ -176,4 +212,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["DEFAULT_PEER_LISTEN", "MODES", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "open_session", "undeclare", "zenoh_config"]
+__all__ = ["DEFAULT_PEER_LISTEN", "MODES", "Inbox", "Liveliness", "NetConfig", "PolledInbox", "TransportError", "close_session", "open_session", "undeclare", "zenoh_config"]

@@ -194,3 +194,13 @@ def test_garbage_and_impostors_are_counted_and_the_swarm_keeps_converging(tmp_pa
     assert m["c_bounded"] is True
     assert 0.67 <= float(m["ratio_to_sim"]) <= 1.5  # the impostor changed nothing
     assert sent == 600
+
+
+def test_several_followers_per_process(tmp_path: Path) -> None:
+    topo = unique_topology(tmp_path, "example1", "pack")
+    out = tmp_path / "pack.mcap"
+    m = swarm(topo, out, 10.0, "--per-process", "3")
+    assert m["processes"] == 4  # recorder, leader, two processes of three followers
+    assert m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
+    assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999  # type: ignore[operator]
+    assert 0.67 <= float(m["ratio_to_sim"]) <= 1.5  # type: ignore[arg-type]

@@ -96,3 +96,23 @@ def test_demo_writes_report_and_figures(tmp_path: Path):
     assert 0.67 <= net["ratio_to_sim"] <= 1.5
     assert (tmp_path / "demo" / "swarm_plots" / "tracking_error.png").stat().st_size > 10_000
     assert "digital twin: network" in p.stdout
+
+
+def test_network_flags_are_checked(tmp_path: Path):
+    p = run("swarm", str(TOPOLOGIES / "example1.toml"), "--duration", "5", "--per-process", "0",
+            "--out", str(tmp_path / "x.mcap"))
+    assert p.returncode == 2
+    assert "--per-process: expected an integer >= 1, got 0" in p.stderr
+    p = run("agents", str(TOPOLOGIES / "example1.toml"), "--ids", "1,x")
+    assert p.returncode == 2
+    assert "--ids: expected comma-separated integer ids, got '1,x'" in p.stderr
+    p = run("agent", str(TOPOLOGIES / "example1.toml"), "--id", "9")
+    assert p.returncode == 2
+    assert "--id: expected the leader 0 or a follower among [1, 2, 3, 4, 5, 6], got 9" in p.stderr
+    p = run("agent", str(TOPOLOGIES / "undirected_tracking.toml"), "--id", "1")
+    assert p.returncode == 2
+    assert "expected one of directed_tracking, directed_tracking_state, bounded_input_tracking" in p.stderr
+    p = run("agent", str(TOPOLOGIES / "example1.toml"), "--id", "1", "--mode", "client",
+            "--zenoh-config", str(tmp_path / "missing.json5"))
+    assert p.returncode == 2
+    assert "--zenoh-config: expected a readable Zenoh config file" in p.stderr

@@ -62,6 +62,18 @@ def cmd_agent(path: str, agent_id: int, gains_path: str | None, settings: RunSet
     return asyncio.run(run_agent(view, settings))
 
 
+def cmd_agents(path: str, ids: list[int], gains_path: str | None, settings: RunSettings) -> int:
+    """Several followers in this process (`tvf agents FILE --ids 1,2,3`), one shared session."""
+    from tvf_mesh.agents.runtime import run_agents
+
+    check_settings(settings)
+    sc = load_scenario(path)
+    gains = load_gains(sc, gains_path)
+    views = [local_view(sc, gains, i) for i in ids]
+    setup_logging(name=f"agents-{ids[0]}..{ids[-1]}")
+    return asyncio.run(run_agents(views, settings))
+
+
 def cmd_leader(path: str, gains_path: str | None, settings: RunSettings) -> int:
     sc = load_scenario(path)
     if sc.graph.leader is None:
@@ -145,7 +157,7 @@ def _tvf(*args: str) -> list[str]:
 
 def swarm_children(
     path: str, out: Path, gains_path: Path, settings: RunSettings, scenario: Scenario, log_dir: Path,
-    rows: dict[int, str] | None = None,
+    rows: dict[int, str] | None = None, per_process: int = 1,
 ) -> list[Child]:
     """The processes of a local swarm: recorder, followers, leader (in start order)."""
     common = ["--gains", str(gains_path), "--rate", repr(settings.rate), "--wait", repr(settings.wait),
@@ -157,9 +169,16 @@ def swarm_children(
     if settings.phase is not None:
         timed += ["--phase", repr(settings.phase)]
     kids = [Child("recorder", _tvf("record", path, "--out", str(out), *common), log_dir / "recorder.log")]
-    for i in scenario.graph.followers:
-        file = (rows or {}).get(i, path)
-        kids.append(Child(f"follower-{i}", _tvf("agent", file, "--id", str(i), *timed), log_dir / f"follower-{i}.log"))
+    fol = list(scenario.graph.followers)
+    if per_process <= 1:
+        for i in fol:
+            file = (rows or {}).get(i, path)
+            kids.append(Child(f"follower-{i}", _tvf("agent", file, "--id", str(i), *timed), log_dir / f"follower-{i}.log"))
+    else:
+        for c in range(0, len(fol), per_process):
+            grp = fol[c : c + per_process]
+            name = f"followers-{grp[0]}-{grp[-1]}"
+            kids.append(Child(name, _tvf("agents", path, "--ids", ",".join(map(str, grp)), *timed), log_dir / f"{name}.log"))
     if scenario.graph.leader is not None:
         members = ",".join(members_of(scenario.graph.followers, True))
         kids.append(Child(
@@ -172,7 +191,7 @@ def swarm_children(
 
 def run_swarm(
     path: str, out: str, settings: RunSettings, *, rows: dict[int, str] | None = None,
-    grace_s: float = 20.0,
+    grace_s: float = 20.0, per_process: int = 1,
 ) -> SwarmResult:
     """Run a local swarm to completion. Raises AgentError naming every process that failed."""
     from tvf_mesh.checks import require_assumptions
@@ -193,7 +212,9 @@ def run_swarm(
     gains_path = run_dir / f"{outp.stem}.gains.json"
     gains_path.write_text(json.dumps(gains_to_json(gains), indent=1, default=float))
     warm_compiled(sc, gains, settings)
-    kids = swarm_children(path, outp, gains_path, settings, sc, log_dir, rows)
+    if per_process > 1 and rows:
+        raise AgentError("--per-process and --row-only: expected one of them, got both")
+    kids = swarm_children(path, outp, gains_path, settings, sc, log_dir, rows, per_process)
     stopping = False
 
     def forward(sig: int, _frm: object) -> None:
@@ -256,4 +277,4 @@ def run_swarm(
     return res
 
 
-__all__ = ["SwarmResult", "cmd_agent", "cmd_leader", "cmd_record", "cmd_router", "load_gains", "run_swarm", "swarm_children"]
+__all__ = ["SwarmResult", "cmd_agent", "cmd_agents", "cmd_leader", "cmd_record", "cmd_router", "load_gains", "run_swarm", "swarm_children"]

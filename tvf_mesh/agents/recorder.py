@@ -24,7 +24,7 @@ from tvf_mesh.keys import SwarmKeys
 from tvf_mesh.recording import RunWriter
 from tvf_mesh.scenario import Scenario
 from tvf_mesh.sim import manifest
-from tvf_mesh.transport import Inbox, Liveliness, close_session, open_session, undeclare
+from tvf_mesh.transport import Liveliness, PolledInbox, close_session, open_session, undeclare
 from tvf_mesh.wire import Decoder, ObserverMsg, Rejection
 
 log = logging.getLogger(__name__)
@@ -60,8 +60,7 @@ class Recorder:
         self.writer = RunWriter(out, man, flush_interval_s=flush_interval_s)
         self.session = open_session(settings.net)
         self.loop = asyncio.get_running_loop()
-        self.inbox = Inbox()
-        self.sub = self.session.declare_subscriber(self.keys.everything, self.inbox.callback)
+        self.inbox = PolledInbox(self.session, self.keys.everything)
         self.events: list[dict[str, Any]] = []
         self.alive = Liveliness(self.session, self.keys.alive_all, self.loop, self._member)
         self.token = self.session.liveliness().declare_token(self.keys.alive("recorder"))
@@ -128,7 +127,8 @@ class Recorder:
 
     def close(self) -> None:
         self.alive.close()
-        undeclare(self.sub, self.token)
+        self.inbox.close()
+        undeclare(self.token)
         close_session(self.session)
         self.drain()  # whatever arrived before the session closed
         self.writer.write_metadata("tvf.recorder", {

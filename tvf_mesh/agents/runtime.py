@@ -126,7 +126,7 @@ def _host() -> str:
 class _Agent:
     """What leader and follower processes share: session, publishers, counters, stats."""
 
-    def __init__(self, view: LocalView, settings: RunSettings) -> None:
+    def __init__(self, view: LocalView, settings: RunSettings, session: zenoh.Session | None = None) -> None:
         check_settings(settings)
         self.view = view
         self.s = settings
@@ -137,7 +137,10 @@ class _Agent:
         self.tel_every = settings.telemetry_every
         self.phase_ns = int(phase_of(view.agent_id, settings.phase) * self.period_ns)
         self.stop = asyncio.Event()
-        self.session = open_session(settings.net)
+        # several agents in one process (--per-process) share one session; each keeps its own keys,
+        # publishers, subscriptions, timer and state
+        self.own_session = session is None
+        self.session = open_session(settings.net) if session is None else session
         self.loop = asyncio.get_running_loop()
         self.token = self.session.liveliness().declare_token(self.keys.alive(self.id))
         block = zenoh.CongestionControl.BLOCK  # reliable delivery: never drop on a full queue
@@ -181,11 +184,16 @@ class _Agent:
         pub.put(encode_record(kind, self.id, self.seq[kind], t, time.time_ns(), body))
         self.seq[kind] += 1
 
+    def recent(self, final: bool) -> int | None:
+        """Periodic reports summarise the last second (cheap); the final one the whole run."""
+        return None if final else max(1, int(self.s.rate))
+
     def stats_body(self, final: bool) -> dict[str, Any]:
         return {
             "role": self.view.role, "final": final, "pid": os.getpid(), "host": _host(),
             "zid": str(self.session.zid()), "epoch_ns": self.epoch_ns, "rate": self.s.rate,
-            "tick": self.ticks.summary(), "sent": dict(self.seq), "k_last": self.k_last,
+            "window": "run" if final else "last 1 s",
+            "tick": self.ticks.summary(self.recent(final)), "sent": dict(self.seq), "k_last": self.k_last,
             "cpu_s": time.process_time(), "realtime": self.realtime,
             "guard_trips": self.guard_trips,
         }
@@ -194,7 +202,8 @@ class _Agent:
         now = time.monotonic()
         if now - self._last_stats >= STATS_INTERVAL_S:
             self._last_stats = now
-            self.put_record("stats", t, self.stats_body(False))
+            # after the tick (outside its timing), on the loop
+            self.loop.call_soon(lambda: self.put_record("stats", t, self.stats_body(False)))
 
     def first_tick(self) -> int:
         """First tick k0: 0 when ready before the epoch, else the first slot at least half a period
@@ -217,15 +226,16 @@ class _Agent:
         except Exception as e:
             log.warning("agent %s: final statistics not sent: %s", self.id, e)
         undeclare(self.token, self.pub_obs, self.pub_tel, self.pub_stats)
-        close_session(self.session)
+        if self.own_session:
+            close_session(self.session)
 
 
 class Follower(_Agent):
-    def __init__(self, view: LocalView, settings: RunSettings) -> None:
+    def __init__(self, view: LocalView, settings: RunSettings, session: zenoh.Session | None = None) -> None:
         # the compiled step is loaded before the token is declared: ready means ready to tick
         self.core = FollowerStep(view, settings.variant, 1.0 / settings.rate)
         self.core.warm()
-        super().__init__(view, settings)
+        super().__init__(view, settings, session)
         self.h = Prefetch(view.signal, self.dt)
         self.h.at(0)
         ins = view.in_neighbours
@@ -342,7 +352,7 @@ class Follower(_Agent):
 
     def stats_body(self, final: bool) -> dict[str, Any]:
         body = super().stats_body(final)
-        body["links"] = {str(j): self.links[j].summary() for j in self.order}
+        body["links"] = {str(j): self.links[j].summary(self.recent(final)) for j in self.order}
         body["rejected"] = dict(self.decoder.rejected)
         return body
 
@@ -360,9 +370,9 @@ class Follower(_Agent):
 
 
 class Leader(_Agent):
-    def __init__(self, view: LocalView, settings: RunSettings) -> None:
+    def __init__(self, view: LocalView, settings: RunSettings, session: zenoh.Session | None = None) -> None:
         self.core = LeaderStep(view, settings.variant, 1.0 / settings.rate)
-        super().__init__(view, settings)
+        super().__init__(view, settings, session)
         self.u0 = Prefetch(view.signal, self.dt)
         self.u0.at(0)
         self.pub_epoch = self.session.declare_publisher(self.keys.epoch)
@@ -458,8 +468,43 @@ async def run_agent(view: LocalView, settings: RunSettings, ready: Callable[[], 
     return code
 
 
+async def run_agents(views: Sequence[LocalView], settings: RunSettings) -> int:
+    """Several followers in one process (one session, one loop): for swarms larger than the machine
+    holds as one process per agent. Each agent still uses only its own view."""
+    stop_ext = asyncio.Event()
+    install_signals(stop_ext)
+    session = open_session(settings.net)
+    agents: list[Leader | Follower] = []
+    try:
+        for v in views:
+            agents.append(Leader(v, settings, session) if v.role == "leader" else Follower(v, settings, session))
+
+        async def forward() -> None:
+            await stop_ext.wait()
+            for a in agents:
+                a.stop.set()
+
+        fwd = asyncio.ensure_future(forward())
+        rt = make_realtime(settings.realtime)
+        for a in agents:
+            a.realtime = rt
+        sys.setswitchinterval(0.0005)
+        try:
+            results = await asyncio.gather(*(a.run() for a in agents), return_exceptions=True)
+        finally:
+            fwd.cancel()
+        failed = [(a.id, r) for a, r in zip(agents, results, strict=True) if isinstance(r, BaseException)]
+        if failed:
+            raise AgentError("; ".join(f"agent {i}: {r}" for i, r in failed))
+    finally:
+        for a in agents:
+            a.shutdown()
+        close_session(session)
+    return 0
+
+
 def members_of(ids: Sequence[int], recorder: bool) -> tuple[str, ...]:
     return tuple(str(i) for i in ids) + (("recorder",) if recorder else ())
 
 
-__all__ = ["Follower", "Leader", "RunSettings", "check_settings", "install_signals", "members_of", "run_agent"]
+__all__ = ["Follower", "Leader", "RunSettings", "check_settings", "install_signals", "members_of", "run_agent", "run_agents"]

@@ -194,10 +194,14 @@ class LeaderStep:
         self.plant.advance(self.u)
 
 
-def _pct(a: array[float], q: float) -> float | None:
-    if not len(a):
-        return None
-    return float(np.percentile(np.frombuffer(a, dtype=np.float64), q))
+def _pcts(a: array[float], recent: int | None) -> dict[str, float | None]:
+    v = np.frombuffer(a, dtype=np.float64) if len(a) else np.zeros(0)
+    if recent:
+        v = v[-recent:]
+    if not v.size:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99, mx = np.percentile(v, (50, 99, 100))
+    return {"p50": float(p50), "p99": float(p99), "max": float(mx)}
 
 
 @dataclass
@@ -272,7 +276,8 @@ class LinkBuffer:
         span = self.last_seq - self.first_seq + 1
         return min(1.0, self.received / span) if span > 0 else None
 
-    def summary(self) -> dict[str, object]:
+    def summary(self, recent: int | None = None) -> dict[str, object]:
+        """Counters over the run; age percentiles over the last ``recent`` samples (None: all)."""
         return {
             "src": self.src,
             "received": self.received,
@@ -282,8 +287,8 @@ class LinkBuffer:
             "last_seq": self.last_seq,
             "delivery": self.delivery(),
             "missing_ticks": self.missing_ticks,
-            "age_rx_ms": {"p50": _pct(self.age_rx_ms, 50), "p99": _pct(self.age_rx_ms, 99), "max": _pct(self.age_rx_ms, 100)},
-            "age_tick_ms": {"p50": _pct(self.age_tick_ms, 50), "p99": _pct(self.age_tick_ms, 99), "max": _pct(self.age_tick_ms, 100)},
+            "age_rx_ms": _pcts(self.age_rx_ms, recent),
+            "age_tick_ms": _pcts(self.age_tick_ms, recent),
             "age_steps": {str(k): v for k, v in sorted(self.age_steps.items())},
         }
 
