@@ -75,15 +75,26 @@ def ring_topology(n: int, path: Path) -> Path:
     return path
 
 
+def steal_ms() -> float:
+    """Time the hypervisor took the CPUs away (all CPUs, /proc/stat 'steal', jiffies of 10 ms)."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return float(fields[8]) * 10.0
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def swarm_case(
     topo: Path, out: Path, duration: float, rate: float, telemetry: float, per_process: int = 1,
 ) -> dict[str, Any]:
     t0 = time.monotonic()
+    st0 = steal_ms()
     res = run_swarm(str(topo), str(out), RunSettings(rate=rate, duration=duration, telemetry_rate=telemetry, wait=120.0),
                     grace_s=120.0, per_process=per_process)
     run = read_run(out)
     m = {**run_metrics(run), **network_metrics(run)}
     m["wall_s"] = time.monotonic() - t0
+    m["steal_ms"] = steal_ms() - st0
     m["exit_codes"] = sorted({str(c) for c in res.codes.values()})
     return m
 
@@ -113,7 +124,7 @@ def main() -> int:
     out["ping_alongside"] = along
     out["example1"] = {k: ex1[k] for k in ("processes", "link_age_ms", "tick_jitter_p99_ms", "tick_lateness_p99_ms",
                                            "deadline_miss_fraction", "observer_delivery_min", "recorded_fraction",
-                                           "tracking_error_max_last_10s", "wall_s")}
+                                           "tracking_error_max_last_10s", "wall_s", "steal_ms")}
     out["ratio_median_vs_alongside"] = age["median"] / along["median_ms"]
     out["ratio_p99_vs_alongside"] = age["p99"] / along["p99_ms"]
     out["ratio_median_vs_alone"] = age["median"] / alone["median_ms"]
@@ -123,7 +134,8 @@ def main() -> int:
           f"{out['ratio_p99_vs_alongside']:.2f} (vs bare alone {out['ratio_median_vs_alone']:.2f}, "
           f"{out['ratio_p99_vs_alone']:.2f})")
     print(f"   tick jitter p99 {ex1['tick_jitter_p99_ms']:.3f} ms, lateness p99 {ex1['tick_lateness_p99_ms']:.3f} ms, "
-          f"deadline misses {100 * ex1['deadline_miss_fraction']:.3f} %")
+          f"deadline misses {100 * ex1['deadline_miss_fraction']:.3f} % (hypervisor steal during the run: "
+          f"{ex1['steal_ms']:.0f} ms)")
 
     def ladder(sizes: list[int], pack: int) -> list[dict[str, Any]]:
         rows: list[dict[str, Any]] = []
@@ -140,11 +152,11 @@ def main() -> int:
             row = {"followers": n, "per_process": pack, "processes": m["processes"],
                    "deadline_miss_fraction": m["deadline_miss_fraction"], "tick_jitter_p99_ms": m["tick_jitter_p99_ms"],
                    "observer_delivery_min": m["observer_delivery_min"], "recorded_fraction": m["recorded_fraction"],
-                   "link_age_ms": m["link_age_ms"], "wall_s": m["wall_s"]}
+                   "link_age_ms": m["link_age_ms"], "wall_s": m["wall_s"], "steal_ms": m["steal_ms"]}
             rows.append(row)
             print(f"   processes {row['processes']}, deadline misses {100 * (row['deadline_miss_fraction'] or 0):.3f} %, "
                   f"jitter p99 {row['tick_jitter_p99_ms']:.3f} ms, delivery {row['observer_delivery_min']}, "
-                  f"wall {row['wall_s']:.0f} s", flush=True)
+                  f"wall {row['wall_s']:.0f} s, steal {row['steal_ms']:.0f} ms", flush=True)
             if (row["deadline_miss_fraction"] or 0) >= 0.01:
                 break
         return rows

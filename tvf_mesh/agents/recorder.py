@@ -76,7 +76,7 @@ class Recorder:
         sys.setswitchinterval(0.0005)
         gc.collect()
         gc.freeze()
-        gc.set_threshold(50_000, 50, 1_000_000)
+        gc.set_threshold(700, 10, 1_000_000)
 
     def _member(self, key: str, up: bool) -> None:
         self.events.append({"t_ns": time.time_ns(), "key": key, "alive": up})

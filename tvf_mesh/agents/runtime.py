@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import os
@@ -117,6 +118,17 @@ def make_realtime(mode: str) -> bool:
         log.info("SCHED_FIFO not permitted (%s); ticking with the normal scheduler", e)
         return False
     return True
+
+
+def quiet_gc() -> None:
+    """No full collections while the loop runs. A gen-2 pass over a process's objects holds the GIL
+    for tens of ms; the agent's Zenoh callbacks wait, its sockets fill, and the reliable publishers
+    of every agent that sends to it block: one agent's collection stalled the whole swarm (measured:
+    40-100 ms stalls of all seven agents at t = 3 s). Setup objects are frozen; young generations
+    (the tick's short-lived garbage, mostly freed by reference counting anyway) are still collected."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(700, 10, 1_000_000)
 
 
 def _host() -> str:
@@ -338,13 +350,14 @@ class Follower(_Agent):
             self.guard_trips += 1
             log.error("follower %s: non-finite observer/plant state at t = %.3f s; stopping, nothing published", self.id, t)
             raise AgentError(f"follower {self.id}: state diverged (non-finite) at t = {t:.3f} s")
-        self.put_obs((k + 1) * self.dt, self.core.w, self.core.v)
         if k % self.tel_every == 0:
             self.put_record("tel", t, {
                 "role": "follower", "x": x_k, "y": self.core.y, "h": h, "u": self.core.u,
                 "w": w_k, "v": v_k, "c": c_k, "late_ms": (wake_ns - sched) / 1e6,
                 "src": self.order, "age_tick_ms": ages_tick, "age_rx_ms": ages_rx,
             })
+        # the observer sample last: the tick then ends at once and Zenoh's sending thread gets the CPU
+        self.put_obs((k + 1) * self.dt, self.core.w, self.core.v)
         self.maybe_stats(t)
         self.k_last = k
         self.ticks.record(sched, start, time.time_ns())
@@ -405,12 +418,12 @@ class Leader(_Agent):
         u0 = self.u0.at(k)
         x_k, w_k = self.core.x.copy(), self.core.w.copy()
         self.core.tick(u0)
-        self.put_obs((k + 1) * self.dt, self.core.w, np.zeros(self.core.n))
         if k % self.tel_every == 0:
             self.put_record("tel", t, {
                 "role": "leader", "x": x_k, "y": self.core.y, "w": w_k, "u": self.core.u,
                 "late_ms": (wake_ns - sched) / 1e6,
             })
+        self.put_obs((k + 1) * self.dt, self.core.w, np.zeros(self.core.n))
         self.maybe_stats(t)
         self.k_last = k
         self.ticks.record(sched, start, time.time_ns())
@@ -451,6 +464,7 @@ async def run_agent(view: LocalView, settings: RunSettings, ready: Callable[[], 
 
     fwd = asyncio.ensure_future(forward())
     agent.realtime = make_realtime(settings.realtime)
+    quiet_gc()
     # a Zenoh callback holding the GIL delays a due tick by up to the switch interval (5 ms default)
     sys.setswitchinterval(0.0005)
     code = 0
@@ -488,6 +502,7 @@ async def run_agents(views: Sequence[LocalView], settings: RunSettings) -> int:
         rt = make_realtime(settings.realtime)
         for a in agents:
             a.realtime = rt
+        quiet_gc()
         sys.setswitchinterval(0.0005)
         try:
             results = await asyncio.gather(*(a.run() for a in agents), return_exceptions=True)
