@@ -1,8 +1,9 @@
 """Bare zenoh-python one-way latency at a fixed rate: the floor tvf_mesh's observer messages are
 held against (bench/net.py runs both in one invocation).
 
-    zping.py sub KEY COUNT OUT.json     # records receive - send (ns) of COUNT messages
-    zping.py pub KEY COUNT RATE SIZE    # COUNT puts of SIZE bytes at RATE Hz, send stamp inside
+    zping.py sub KEY COUNT OUT.json [IDX]      # records receive - send (ns) of COUNT messages
+    zping.py pub KEY COUNT RATE SIZE [NSUBS]   # COUNT puts of SIZE bytes at RATE Hz, send stamp inside,
+                                               # once NSUBS subscribers are ready (fan-out)
 Same session settings as the agents: peer mode, loopback listener, multicast scouting, BLOCK.
 """
 
@@ -22,7 +23,7 @@ def session() -> zenoh.Session:
     return zenoh.open(cfg)
 
 
-def sub(key: str, count: int, out: str) -> None:
+def sub(key: str, count: int, out: str, idx: int = 0) -> None:
     s = session()
     lat: list[int] = []
 
@@ -32,7 +33,7 @@ def sub(key: str, count: int, out: str) -> None:
         lat.append(rx - sent)
 
     sb = s.declare_subscriber(key, cb)
-    tok = s.liveliness().declare_token(key + "/ready")
+    tok = s.liveliness().declare_token(f"{key}/ready/{idx}")
     deadline = time.monotonic() + 60 + count / 50
     while len(lat) < count and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -43,11 +44,11 @@ def sub(key: str, count: int, out: str) -> None:
         json.dump(lat, f)
 
 
-def pub(key: str, count: int, rate: float, size: int) -> None:
+def pub(key: str, count: int, rate: float, size: int, nsubs: int = 1) -> None:
     s = session()
-    ready = [False]
-    ls = s.liveliness().declare_subscriber(key + "/ready", lambda _s: ready.__setitem__(0, True), history=True)
-    while not ready[0]:
+    ready: set[str] = set()
+    ls = s.liveliness().declare_subscriber(f"{key}/ready/*", lambda smp: ready.add(str(smp.key_expr)), history=True)
+    while len(ready) < nsubs:
         time.sleep(0.01)
     time.sleep(1.0)
     p = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
@@ -67,6 +68,7 @@ def pub(key: str, count: int, rate: float, size: int) -> None:
 
 if __name__ == "__main__":
     if sys.argv[1] == "sub":
-        sub(sys.argv[2], int(sys.argv[3]), sys.argv[4])
+        sub(sys.argv[2], int(sys.argv[3]), sys.argv[4], int(sys.argv[5]) if len(sys.argv) > 5 else 0)
     else:
-        pub(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5]))
+        pub(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5]),
+            int(sys.argv[6]) if len(sys.argv) > 6 else 1)
