@@ -218,10 +218,11 @@ def run_swarm(
     stopping = False
 
     def forward(sig: int, _frm: object) -> None:
+        # agents first: their final statistics must still reach the recorder, stopped after them
         nonlocal stopping
         stopping = True
         for k in kids:
-            if k.proc is not None and k.proc.poll() is None:
+            if k.name != "recorder" and k.proc is not None and k.proc.poll() is None:
                 k.proc.send_signal(signal.SIGINT)
 
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -242,6 +243,12 @@ def run_swarm(
             if any(k.proc is not None and k.proc.poll() not in (None, 0) for k in kids):
                 break  # one failed (the recorder included): stop the rest
             time.sleep(0.1)
+        for k in agents:
+            if k.proc is not None and k.proc.poll() is None:
+                k.proc.send_signal(signal.SIGINT)
+        end = time.monotonic() + 15.0
+        while time.monotonic() < end and any(k.proc is not None and k.proc.poll() is None for k in agents):
+            time.sleep(0.05)
         time.sleep(0.5)  # last messages in flight reach the recorder
         for k in kids:
             if k.proc is not None and k.proc.poll() is None:

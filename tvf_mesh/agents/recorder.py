@@ -30,6 +30,7 @@ from tvf_mesh.wire import Decoder, ObserverMsg, Rejection
 log = logging.getLogger(__name__)
 
 DRAIN_INTERVAL_S = 0.02
+LINGER_S = 0.5
 
 
 def _flat_link(dst: int, link: dict[str, Any]) -> dict[str, Any]:
@@ -124,6 +125,12 @@ class Recorder:
             self.drain()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.stop.wait(), timeout=DRAIN_INTERVAL_S)
+        # a signal to the whole process group also stops the agents: their final statistics are
+        # still on the way
+        end = time.monotonic() + LINGER_S
+        while time.monotonic() < end:
+            self.drain()
+            await asyncio.sleep(DRAIN_INTERVAL_S)
 
     def close(self) -> None:
         self.alive.close()
