@@ -99,18 +99,20 @@ def test_stiff_start_takes_rk4_substeps():
 
 def test_rho_choice_for_theorem_2_is_selectable():
     """Thm 2's rho_i = e_i^T P^-1 e_i needs the unmeasured observer error e_i. Measured on the shipped
-    scenario at t = 90 s: output-only rho (the default) 0.026, the paper's literal rho with the true
-    e_i (simulator-only oracle) 2.4, rho = 0: 0.42. All converge; the default converges fastest."""
+    scenario (per-agent seeded initial state): at t = 90 s output-only rho (the default) 0.016, the
+    paper's literal rho with the true e_i (simulator-only oracle) 0.088, rho = 0: 0.21; at 150 s
+    0.0042, 0.0045, 0.030. All converge with bounded c_i; the default converges fastest."""
     sc, _ = scenario_and_gains("directed_full_access")
     errs = {}
     for rho in ("output", "oracle", "zero"):
         sc_r = replace(sc, protocol=replace(sc.protocol, rho=rho))
-        res = simulate(sc_r, design(sc_r), duration=90.0, progress=False)
-        errs[rho] = (res.err[0], res.err[-1])
+        res = simulate(sc_r, design(sc_r), duration=150.0, progress=False)
+        errs[rho] = (res.err[0], res.err[int(len(res.err) * 0.6)], res.err[-1])
         assert res.summary["c_bounded"]
-    assert errs["output"][1] < 0.05
-    assert errs["output"][1] < errs["zero"][1] < errs["oracle"][1]
-    assert all(last < 0.7 * first for first, last in errs.values())
+    assert errs["output"][2] < 0.01
+    # at t = 90 s (60 % of the run) the default is the fastest, rho = 0 the slowest
+    assert errs["output"][1] < errs["oracle"][1] < errs["zero"][1]
+    assert all(last < 0.01 * first for first, _, last in errs.values())
 
 
 # ---- property test: random graphs ------------------------------------------------------------
