@@ -437,7 +437,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not ids:
                 raise TvfError(f"--ids: expected at least one follower id, got {args.ids!r}")
             return _launch.cmd_agents(args.file, ids, args.gains, _settings(args))
-        if args.cmd in ("agent", "leader", "record", "router"):
+        if args.cmd == "router":
+            from tvf_mesh.agents import launch
+
+            return launch.cmd_router(_settings_router(args))
+        if args.cmd in ("agent", "leader", "record"):
             from tvf_mesh.agents import launch
 
             st = _settings(args)
@@ -445,9 +449,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return launch.cmd_agent(args.file, args.agent_id, args.gains, st)
             if args.cmd == "leader":
                 return launch.cmd_leader(args.file, args.gains, st)
-            if args.cmd == "record":
-                return launch.cmd_record(args.file, args.out, args.gains, st)
-            return launch.cmd_router(_settings_router(args))
+            return launch.cmd_record(args.file, args.out, args.gains, st)
         if args.cmd == "swarm":
             from tvf_mesh.topology import load_scenario
 

@@ -204,3 +204,28 @@ def test_several_followers_per_process(tmp_path: Path) -> None:
     assert m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999  # type: ignore[operator]
     assert 0.67 <= float(m["ratio_to_sim"]) <= 1.5  # type: ignore[arg-type]
+
+
+def test_routed_swarm_through_the_python_router(tmp_path: Path) -> None:
+    """`tvf router` + every process in client mode, multicast scouting off: the deployment shape."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "router", "--listen", ep],
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(2.0)
+        assert router.poll() is None
+        topo = unique_topology(tmp_path, "example1", "routed")
+        m = swarm(topo, tmp_path / "routed.mcap", 8.0, "--mode", "client", "--connect", ep, "--no-scouting")
+        assert m["processes"] == 8
+        assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999  # type: ignore[operator]
+        assert 0.67 <= float(m["ratio_to_sim"]) <= 1.5  # type: ignore[arg-type]
+    finally:
+        router.send_signal(signal.SIGINT)
+        _, err = router.communicate(timeout=20)
+    assert router.returncode == 0, err[-2000:]
+    assert f"listening on ['{ep}']" in err
