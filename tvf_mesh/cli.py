@@ -222,7 +222,7 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
         p.add_argument("--realtime", choices=["auto", "on", "off"], default="auto",
                        help="run the tick thread SCHED_FIFO (auto: when permitted)")
         p.add_argument("--phase", type=float, default=None, metavar="F",
-                       help="tick phase as a fraction of the period in [0, 0.5) (default: spread by id)")
+                       help="tick phase as a fraction of the period in [0, 0.9) (default: spread by id)")
     p.add_argument("--log-level", default="INFO")
     _net_args(p)
 
