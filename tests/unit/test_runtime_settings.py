@@ -1,0 +1,43 @@
+"""Run settings of the networked processes: validation messages and the tick-phase spread."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+
+from tvf_mesh.agents.runtime import PHASE_SPAN, RunSettings, check_settings, phase_of
+from tvf_mesh.errors import AgentError
+
+
+def test_phases_are_spread_without_knowing_the_swarm_size() -> None:
+    ph = sorted(phase_of(i, None) for i in range(7))
+    assert all(0.0 <= p < PHASE_SPAN for p in ph)
+    gaps = [b - a for a, b in itertools.pairwise(ph)]
+    assert min(gaps) > 0.05  # seven agents: no two within 5 % of a period
+    many = sorted(phase_of(i, None) for i in range(100))
+    assert len(set(many)) == 100 and min(b - a for a, b in itertools.pairwise(many)) > 1e-4
+    assert phase_of(3, 0.25) == 0.25  # an explicit phase wins
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        (RunSettings(rate=0.5), "--rate: expected a tick rate in [1, 5000] Hz, got 0.5"),
+        (RunSettings(duration=-1.0), "--duration: expected a positive number of seconds, got -1.0"),
+        (RunSettings(wait=0.0), "--wait: expected a positive number of seconds, got 0.0"),
+        (RunSettings(phase=0.95), "--phase: expected a fraction of the period in [0, 0.9), got 0.95"),
+        (RunSettings(telemetry_rate=0.0), "--telemetry-rate: expected a positive rate in Hz, got 0.0"),
+        (RunSettings(realtime="max"), "--realtime: expected auto, on or off, got 'max'"),
+    ],
+)
+def test_bad_settings_are_refused_with_what_was_expected(settings: RunSettings, message: str) -> None:
+    with pytest.raises(AgentError) as e:
+        check_settings(settings)
+    assert str(e.value) == message
+
+
+def test_telemetry_decimation_and_period() -> None:
+    s = RunSettings(rate=200.0, telemetry_rate=50.0)
+    assert s.period_ns == 5_000_000 and s.telemetry_every == 4
+    assert RunSettings(rate=50.0, telemetry_rate=200.0).telemetry_every == 1
