@@ -227,12 +227,17 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
     _net_args(p)
 
 
-def _settings(args: argparse.Namespace) -> Any:
-    from tvf_mesh.agents.runtime import RunSettings
+def _net(args: argparse.Namespace, mode: str | None = None) -> Any:
     from tvf_mesh.transport import NetConfig
 
-    net = NetConfig(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
-                    config_file=args.zenoh_config, scouting=not args.no_scouting)
+    return NetConfig(mode=mode or args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
+                     config_file=args.zenoh_config, scouting=not args.no_scouting)
+
+
+def _settings(args: argparse.Namespace) -> Any:
+    from tvf_mesh.agents.runtime import RunSettings
+
+    net = _net(args)
     members: tuple[str, ...] = ()
     if getattr(args, "await_members", None):
         members = tuple(m.strip() for m in args.await_members.split(",") if m.strip())
@@ -246,10 +251,8 @@ def _settings(args: argparse.Namespace) -> Any:
 
 def _settings_router(args: argparse.Namespace) -> Any:
     from tvf_mesh.agents.runtime import RunSettings
-    from tvf_mesh.transport import NetConfig
 
-    return RunSettings(net=NetConfig(mode="router", connect=tuple(args.connect), listen=tuple(args.listen),
-                                     config_file=args.zenoh_config, scouting=not args.no_scouting))
+    return RunSettings(net=_net(args, "router"))
 
 
 def cmd_swarm(

@@ -112,7 +112,6 @@ class Inbox:
     """Samples received on Zenoh threads, waiting for the loop: (key, payload, rx_ns)."""
 
     items: deque[tuple[str, bytes, int]] = field(default_factory=deque)
-    received: int = 0
 
     def callback(self, sample: zenoh.Sample) -> None:
         rx = time.time_ns()
@@ -123,7 +122,6 @@ class Inbox:
         items = self.items
         while items:
             out.append(items.popleft())
-        self.received += len(out)
         return out
 
 

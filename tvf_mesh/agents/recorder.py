@@ -62,7 +62,6 @@ class Recorder:
         self.session = open_session(settings.net)
         self.loop = asyncio.get_running_loop()
         self.inbox = PolledInbox(self.session, self.keys.everything)
-        self.events: list[dict[str, Any]] = []
         self.alive = Liveliness(self.session, self.keys.alive_all, self.loop, self._member)
         self.token = self.session.liveliness().declare_token(self.keys.alive("recorder"))
         self.decoder = Decoder(self.keys, scenario.dynamics.n)
@@ -80,7 +79,6 @@ class Recorder:
         gc.set_threshold(700, 10, 1_000_000)
 
     def _member(self, key: str, up: bool) -> None:
-        self.events.append({"t_ns": time.time_ns(), "key": key, "alive": up})
         log.info("recorder: %s %s", key, "joined" if up else "left")
 
     def _write(self, key: str, payload: bytes, rx: int) -> None:
@@ -143,7 +141,7 @@ class Recorder:
             "stopped_ns": time.time_ns(), "accepted": self.decoder.accepted,
             "rejected": dict(self.decoder.rejected), "messages": self.writer.message_count,
             "drain_max_ms": self.drain_max_s * 1e3,
-            "members": self.events, "final_stats_from": sorted(self.final_seen),
+            "members": [{"t_ns": t, "key": k, "alive": up} for t, k, up in self.alive.events], "final_stats_from": sorted(self.final_seen),
         })
         self.writer.close()
         log.info("recorder: %d messages in %s (%d rejected)", self.writer.message_count, self.writer.path,

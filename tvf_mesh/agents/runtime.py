@@ -174,8 +174,35 @@ class _Agent:
         self.failure: BaseException | None = None
         self._last_stats = time.monotonic()
 
-    def on_tick(self, k: int, wake_ns: int) -> bool:
+    def sample(self) -> tuple[np.ndarray, np.ndarray]:
+        """The (w, v) this agent sends, for the time its state is at."""
         raise NotImplementedError
+
+    def step(self, k: int, t: float) -> dict[str, Any]:
+        """One period from t_k: returns the telemetry of t_k (before the step)."""
+        raise NotImplementedError
+
+    def on_tick(self, k: int, wake_ns: int) -> bool:
+        """Pre-tick (initial sample), or one step; the observer sample goes out last, so the tick
+        ends at once and Zenoh's sending thread gets the CPU."""
+        assert self.epoch_ns is not None
+        start = time.time_ns()
+        sched = self.epoch_ns + self.phase_ns + k * self.period_ns
+        if k == self.k0 - 1:  # pre-tick: send the initial sample for t_{k0}
+            self.put_obs(self.k0 * self.dt, *self.sample())
+            return True
+        if self.done(k):
+            return False
+        t = k * self.dt
+        tel = self.step(k, t)
+        if k % self.tel_every == 0:
+            tel["late_ms"] = (wake_ns - sched) / 1e6
+            self.put_record("tel", t, tel)
+        self.put_obs((k + 1) * self.dt, *self.sample())
+        self.maybe_stats(t)
+        self.k_last = k
+        self.ticks.record(sched, start, time.time_ns())
+        return True
 
     def safe_tick(self, k: int, wake_ns: int) -> bool:
         """Timer callback: an exception ends the loop and is re-raised by :meth:`periodic`."""
@@ -322,16 +349,10 @@ class Follower(_Agent):
             if isinstance(m, ObserverMsg):
                 self.links[m.sender].offer(m, rx)
 
-    def on_tick(self, k: int, wake_ns: int) -> bool:
-        assert self.epoch_ns is not None
-        start = time.time_ns()
-        sched = self.epoch_ns + self.phase_ns + k * self.period_ns
-        if k == self.k0 - 1:  # pre-tick: send the initial sample for t_{k0}
-            self.put_obs(self.k0 * self.dt, self.core.w, self.core.v)
-            return True
-        if self.done(k):
-            return False
-        t = k * self.dt
+    def sample(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.core.w, self.core.v
+
+    def step(self, k: int, t: float) -> dict[str, Any]:
         self._drain()
         ages_tick: list[float | None] = []
         ages_rx: list[float | None] = []
@@ -347,26 +368,19 @@ class Follower(_Agent):
             ages_tick.append((t - held.msg.t) * 1e3)
             ages_rx.append((held.rx_ns - held.msg.sent_ns) / 1e6)
         h = self.h.at(k)
-        x_k = self.core.x.copy()
-        w_k, v_k, c_k = self.core.w.copy(), self.core.v.copy(), self.core.c
+        tel: dict[str, Any] = {
+            "role": "follower", "x": self.core.x.copy(), "h": h, "w": self.core.w.copy(),
+            "v": self.core.v.copy(), "c": self.core.c, "src": self.order, "age_tick_ms": ages_tick,
+            "age_rx_ms": ages_rx,
+        }
         self.core.tick(h, self.msgs, self.have)
         if not self.core.finite():
             # Divergence guard: never put non-finite numbers on the wire; stop this agent loudly.
             self.guard_trips += 1
             log.error("follower %s: non-finite observer/plant state at t = %.3f s; stopping, nothing published", self.id, t)
             raise AgentError(f"follower {self.id}: state diverged (non-finite) at t = {t:.3f} s")
-        if k % self.tel_every == 0:
-            self.put_record("tel", t, {
-                "role": "follower", "x": x_k, "y": self.core.y, "h": h, "u": self.core.u,
-                "w": w_k, "v": v_k, "c": c_k, "late_ms": (wake_ns - sched) / 1e6,
-                "src": self.order, "age_tick_ms": ages_tick, "age_rx_ms": ages_rx,
-            })
-        # the observer sample last: the tick then ends at once and Zenoh's sending thread gets the CPU
-        self.put_obs((k + 1) * self.dt, self.core.w, self.core.v)
-        self.maybe_stats(t)
-        self.k_last = k
-        self.ticks.record(sched, start, time.time_ns())
-        return True
+        tel["y"], tel["u"] = self.core.y, self.core.u
+        return tel
 
     def stats_body(self, final: bool) -> dict[str, Any]:
         body = super().stats_body(final)
@@ -393,6 +407,7 @@ class Leader(_Agent):
         super().__init__(view, settings, session)
         self.u0 = Prefetch(view.signal, self.dt)
         self.u0.at(0)
+        self.zero_v = np.zeros(self.core.n)  # the leader runs no v observer
         self.pub_epoch = self.session.declare_publisher(self.keys.epoch)
         self.alive = Liveliness(self.session, self.keys.alive_all, self.loop)
         self.epoch_seq = 0
@@ -410,29 +425,14 @@ class Leader(_Agent):
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.stop.wait(), timeout=EPOCH_INTERVAL_S)
 
-    def on_tick(self, k: int, wake_ns: int) -> bool:
-        assert self.epoch_ns is not None
-        start = time.time_ns()
-        sched = self.epoch_ns + self.phase_ns + k * self.period_ns
-        if k == self.k0 - 1:
-            self.put_obs(self.k0 * self.dt, self.core.w, np.zeros(self.core.n))
-            return True
-        if self.done(k):
-            return False
-        t = k * self.dt
-        u0 = self.u0.at(k)
-        x_k, w_k = self.core.x.copy(), self.core.w.copy()
-        self.core.tick(u0)
-        if k % self.tel_every == 0:
-            self.put_record("tel", t, {
-                "role": "leader", "x": x_k, "y": self.core.y, "w": w_k, "u": self.core.u,
-                "late_ms": (wake_ns - sched) / 1e6,
-            })
-        self.put_obs((k + 1) * self.dt, self.core.w, np.zeros(self.core.n))
-        self.maybe_stats(t)
-        self.k_last = k
-        self.ticks.record(sched, start, time.time_ns())
-        return True
+    def sample(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.core.w, self.zero_v
+
+    def step(self, k: int, t: float) -> dict[str, Any]:
+        tel: dict[str, Any] = {"role": "leader", "x": self.core.x.copy(), "w": self.core.w.copy()}
+        self.core.tick(self.u0.at(k))
+        tel["y"], tel["u"] = self.core.y, self.core.u
+        return tel
 
     async def run(self) -> None:
         want = [self.keys.alive(int(m) if m.isdigit() else m) for m in self.s.await_members]
