@@ -77,8 +77,10 @@ def simulate_numpy(
     v0 = np.zeros(n)  # the leader sends v_0 = 0
 
     Phi, Gm = zoh(A, B, dt)
-    Pho, Go = zoh(A + FC, np.hstack([B, -F]), dt)
-    Gou, Goy = Go[:, :p], Go[:, p:]
+    # leader observer integrated jointly with x0 (exact for u0 held), as the simulator
+    Aa = np.block([[A, np.zeros((n, n))], [-FC, A + FC]])
+    Pa, Ga = zoh(Aa, np.vstack([B, B]), dt)
+    Pho, Gox, Gou = Pa[n:, n:], Pa[n:, :n], Ga[n:]
 
     steps = round(duration / dt)
     t: FloatArray = np.arange(steps, dtype=np.float64) * dt
@@ -145,8 +147,7 @@ def simulate_numpy(
         w, v, c = new_w, new_v, new_c
         for i in range(N):
             x[i] = Phi @ x[i] + Gm @ u[i]
-        y0 = C @ x0
-        w0 = Pho @ w0 + Gou @ U0[k] + Goy @ y0
+        w0 = Pho @ w0 + Gou @ U0[k] + Gox @ x0
         x0 = Phi @ x0 + Gm @ U0[k]
     return BaselineResult(
         t=t, err=err, c=np.array(c), wall_s=time.perf_counter() - wall0, steps=steps, agents=N

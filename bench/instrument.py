@@ -138,7 +138,8 @@ def _tick_loop(
 ) -> None:
     for _ in range(reps):
         S[:, :] = S0
-        core.tick_batch(P, MEAS, H, S, indptr, ea, emsg, erel, eleader, EC, ORACLE, dt, U, ws, stats)
+        core.tick_batch(P, MEAS, H, S, indptr, ea, emsg, erel, eleader, EC, ORACLE, dt, U, ws, stats,
+                        np.zeros((emsg.shape[0], emsg.shape[1])), np.zeros(MEAS.shape))
 
 
 def kernel_tick_probe(

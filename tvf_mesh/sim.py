@@ -23,8 +23,10 @@ import numpy as np
 
 from tvf_mesh.design import Gains, gains_to_json
 from tvf_mesh.errors import SimulationError
+from tvf_mesh.impair import Impairment
 from tvf_mesh.protocols import core
 from tvf_mesh.protocols.core import Params, jit
+from tvf_mesh.protocols.predict import DEFAULT_STALE, mode_code, predict
 from tvf_mesh.scenario import PROTOCOLS, STATE_PROTOCOLS, FloatArray, Scenario
 from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
 
@@ -73,18 +75,8 @@ def build_params(scenario: Scenario, gains: Gains, variant: str | None = None, d
     )
 
 
-@dataclass(frozen=True)
-class LinkImpairment:
-    """Per-link receive-path impairment in the simulator (seeded)."""
-
-    delay: float = 0.0  # s, constant, rounded to whole steps
-    loss: float = 0.0  # Bernoulli drop probability per sample (sample-and-hold)
-    seed: int = 0
-    # per-edge overrides (src, dst, delay s, loss): the digital twin replays each measured link
-    per_edge: tuple[tuple[int, int, float, float], ...] = ()
-
-    def active(self) -> bool:
-        return self.delay > 0 or self.loss > 0 or any(d > 0 or p > 0 for _, _, d, p in self.per_edge)
+# The simulator's link model is the shared one (tvf_mesh.impair); the old name stays for callers.
+LinkImpairment = Impairment
 
 
 @dataclass
@@ -101,11 +93,12 @@ class SimResult:
 def _kernel(
     P: Params, plant: int, Phi: FloatArray, Gam: FloatArray, um: float, uJ: float, uL: float,
     has_leader: bool, x0: FloatArray, q0: FloatArray, w0: FloatArray,
-    Pho: FloatArray, Gou: FloatArray, Goy: FloatArray,
+    Pho: FloatArray, Gou: FloatArray, Gox: FloatArray,
     X: FloatArray, QV: FloatArray, S: FloatArray, EC: FloatArray,
     indptr: np.ndarray, esrc: np.ndarray, ea: FloatArray, eleader: np.ndarray,
-    dsteps: np.ndarray, ploss: FloatArray, hold: FloatArray, hist: FloatArray, hist_pos: int,
-    lossr: FloatArray,
+    lat: np.ndarray, latr: np.ndarray, hist: FloatArray, hist_pos: int, ideal: bool,
+    hkey: np.ndarray, hv: FloatArray, hown: FloatArray, hold: FloatArray, ea_eff: FloatArray,
+    comp: int, stale_steps: int, MEASP: FloatArray, MRATE: FloatArray, ERATE: FloatArray,
     h_chunk: FloatArray, u0_chunk: FloatArray, k0: int, dt: float, rec_every: int, record: bool,
     err_out: FloatArray, lest_out: FloatArray,
     rec_t: FloatArray, rec_x: FloatArray, rec_h: FloatArray, rec_u: FloatArray, rec_s: FloatArray,
@@ -123,16 +116,12 @@ def _kernel(
     twoobs = proto >= 5
     state_meas = proto == 4 or proto == 6
     msg_now = np.zeros((N + 1, 2 * n))
-    ideal = H == 1
-    for e in range(E):
-        if ploss[e] > 0.0:
-            ideal = False
+    mbuf = np.zeros(2 * n)
     erel = np.zeros((E, n))
     U = np.zeros((N, p))
     MEAS = np.zeros((N, n))
     ORACLE = np.zeros((N, n))
     xbar = np.zeros((N, n))
-    y0 = np.zeros(r)
     xn = np.zeros(n)
     emax_deg = 0
     for i in range(N):
@@ -157,7 +146,8 @@ def _kernel(
         if twoobs and has_leader:
             for kk in range(n):
                 msg_now[N, kk] = w0[kk]
-        # 3. link layer: history ring (delay) and sample-and-hold (loss)
+        # 3. link layer: each sample's fate on each edge (delay in steps, -1 lost) is drawn ahead;
+        # an edge holds the newest sample that has arrived, predicted to now by the compensation.
         if ideal:
             for e in range(E):
                 src = esrc[e]
@@ -169,21 +159,41 @@ def _kernel(
             for j in range(N + 1):
                 for kk in range(2 * n):
                     hist[hist_pos, j, kk] = msg_now[j, kk]
-        for e in range(E):
-            if ideal:
-                break
-            src = esrc[e]
-            j = N if src < 0 else src
-            if ploss[e] > 0.0 and lossr[k, e] < ploss[e]:
-                continue
-            d = dsteps[e]
-            if d > kg:
-                d = kg  # before the first delayed sample arrives: the earliest one
-            if d >= H:
-                d = H - 1
-            pos = (hist_pos - d) % H
-            for kk in range(2 * n):
-                hold[e, kk] = hist[pos, j, kk]
+            for e in range(E):
+                latr[hist_pos, e] = lat[k, e]
+            for i in range(N):
+                for e in range(indptr[i], indptr[i + 1]):
+                    src = esrc[e]
+                    j = N if src < 0 else src
+                    lim = H - 1 if kg >= H - 1 else kg
+                    for back in range(lim + 1):
+                        pos = (hist_pos - back) % H
+                        lb = latr[pos, e]
+                        if lb >= 0 and lb <= back:
+                            s_ = kg - back
+                            if s_ > hkey[e, 0]:
+                                hkey[e, 1] = hkey[e, 0]
+                                hkey[e, 0] = s_
+                                for kk in range(2 * n):
+                                    hv[e, 1, kk] = hv[e, 0, kk]
+                                    hv[e, 0, kk] = hist[pos, j, kk]
+                                    hown[e, 1, kk] = hown[e, 0, kk]
+                                    hown[e, 0, kk] = hist[pos, i, kk]
+                            break
+                    if hkey[e, 0] < 0:
+                        ea_eff[e] = 0.0  # nothing delivered yet: left out, as an agent does
+                        continue
+                    age_steps = kg - hkey[e, 0]
+                    if comp != 0 and age_steps > stale_steps:
+                        ea_eff[e] = 0.0  # stale beyond the limit: treated as lost
+                        continue
+                    ea_eff[e] = ea[e]
+                    span = (hkey[e, 0] - hkey[e, 1]) * dt if hkey[e, 1] >= 0 else 0.0
+                    # predicted to mid-tick: the value held over [t_k, t_k+1] is then right to O(dt^2)
+                    predict(comp, n, src < 0, age_steps * dt, span, hv[e, 0], hv[e, 1], msg_now[i],
+                            hown[e, 0], hown[e, 1], mbuf, ERATE[e])
+                    for kk in range(2 * n):
+                        hold[e, kk] = mbuf[kk]
         # 4. metrics at t_k
         emax = 0.0
         for i in range(N):
@@ -252,7 +262,14 @@ def _kernel(
                             ORACLE[i, kk] += ea[e] * (
                                 (S[i, n + kk] - S[src, n + kk]) - (xbar[i, kk] - xbar[src, kk])
                             )
-        core.tick_batch(P, MEAS, h_chunk[k], S, indptr, ea, hold, erel, eleader, EC, ORACLE, dt, U, ws, sub_out)
+        if comp != 0:
+            # the own measurement's rate (backward difference) for the tick's first-order hold
+            for i in range(N):
+                for kk in range(n):
+                    MRATE[i, kk] = 0.0 if kg == 0 else (MEAS[i, kk] - MEASP[i, kk]) / dt
+                    MEASP[i, kk] = MEAS[i, kk]
+        core.tick_batch(P, MEAS, h_chunk[k], S, indptr, ea_eff, hold, erel, eleader, EC, ORACLE, dt, U, ws, sub_out,
+                        ERATE, MRATE)
         if proto <= 1:
             for i in range(N):
                 lo = indptr[i]
@@ -298,20 +315,14 @@ def _kernel(
                 for kk in range(n):
                     X[i, kk] = xn[kk]
         if has_leader:
-            for kk in range(r):
-                acc = 0.0
-                for jj in range(n):
-                    acc += P.Cm[kk, jj] * x0[jj]
-                y0[kk] = acc
             if twoobs:
+                # exact for u0 held: x0 and w0 are integrated jointly (y0 = Cm x0 is not held)
                 for kk in range(n):
                     acc = 0.0
                     for jj in range(n):
-                        acc += Pho[kk, jj] * w0[jj]
+                        acc += Pho[kk, jj] * w0[jj] + Gox[kk, jj] * x0[jj]
                     for jj in range(p):
                         acc += Gou[kk, jj] * u0_chunk[k, jj]
-                    for jj in range(r):
-                        acc += Goy[kk, jj] * y0[jj]
                     xn[kk] = acc
                 for kk in range(n):
                     w0[kk] = xn[kk]
@@ -331,11 +342,18 @@ def _kernel(
 
 
 def _leader_observer_zoh(P: Params, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """w0' = (A + Fm Cm) w0 + B u0 - Fm y0, exact for u0, y0 held over dt."""
-    p, r = P.p, P.r
-    Bo = np.hstack([P.B, -P.Fm])
-    Pho, G = zoh(P.AFC, Bo, dt)
-    return Pho, np.ascontiguousarray(G[:, :p]), np.ascontiguousarray(G[:, p : p + r])
+    """w0+ = Pho w0 + Gou u0 + Gox x0: the observer w0' = (A + Fm Cm) w0 + B u0 - Fm Cm x0 integrated
+    jointly with x0' = A x0 + B u0, exact for u0 held over dt. Holding y0 instead would make w0 lag
+    x0 by half a tick times the leader's speed, which in Example 2 grows for ever."""
+    n, p = P.n, P.p
+    Aa = np.zeros((2 * n, 2 * n))
+    Aa[:n, :n] = P.A
+    Aa[n:, :n] = -P.Fm @ P.Cm
+    Aa[n:, n:] = P.AFC
+    Ba = np.vstack([P.B, P.B])
+    Pa, Ga = zoh(Aa, Ba, dt)
+    return (np.ascontiguousarray(Pa[n:, n:]), np.ascontiguousarray(Ga[n:, :p]),
+            np.ascontiguousarray(Pa[n:, :n]))
 
 
 def initial_state(scenario: Scenario) -> dict[str, FloatArray]:
@@ -395,7 +413,9 @@ def simulate(
     duration: float | None = None,
     dt: float | None = None,
     variant: str | None = None,
-    link: LinkImpairment | None = None,
+    link: Impairment | None = None,
+    compensation: str = "none",
+    stale: float = DEFAULT_STALE,
     out: str | Path | None = None,
     record_rate: float | None = None,
     progress: bool | None = None,
@@ -413,9 +433,10 @@ def simulate(
         raise SimulationError(f"--dt: expected 0 < dt <= duration ({T}), got {h}")
     if variant not in (None, "discontinuous", "continuous"):
         raise SimulationError(f"--variant: expected discontinuous or continuous, got {variant!r}")
-    link = link or LinkImpairment()
-    if not (0.0 <= link.loss < 1.0) or link.delay < 0:
-        raise SimulationError(f"link impairment: expected delay >= 0 and 0 <= loss < 1, got {link}")
+    link = link or Impairment()
+    comp = mode_code(compensation)
+    if not (math.isfinite(stale) and stale > 0):
+        raise SimulationError(f"--stale: expected a positive number of seconds, got {stale}")
     P = build_params(scenario, gains, variant, dt=h)
     dyn = scenario.dynamics
     N, n, p = scenario.graph.N, dyn.n, dyn.p
@@ -439,29 +460,47 @@ def simulate(
             QV[i] = unicycle_from_hand(X[i], float(ini["theta"][i]), uL)
         q0 = unicycle_from_hand(x0, float(ini["theta"][N]), uL)
     Phi, Gm = zoh(dyn.A, dyn.B, h)
-    Pho, Gou, Goy = _leader_observer_zoh(P, h)
+    Pho, Gou, Gox = _leader_observer_zoh(P, h)
     S = np.zeros((N, 2 * n + 1))
     S[:, 2 * n] = ini["c0"]
     w0 = np.zeros(n)
     indptr, esrc, ea, eleader = _csr(scenario)
     E = ea.shape[0]
     EC = np.full(E, float(scenario.protocol.c_edge0))
-    dsteps = np.full(E, int(round(link.delay / h)), dtype=np.int64)
-    ploss = np.full(E, float(link.loss))
-    if link.per_edge:
-        where = {pair: e for e, pair in enumerate(edge_pairs(scenario))}
-        for src, dst, d, pl in link.per_edge:
-            if (src, dst) not in where:
-                raise SimulationError(f"link impairment: expected an edge of the graph, got {src} -> {dst}")
-            if not (d >= 0 and 0 <= pl < 1):
-                raise SimulationError(f"link {src} -> {dst}: expected delay >= 0 and 0 <= loss < 1, got {d}, {pl}")
-            dsteps[where[(src, dst)]] = int(round(d / h))
-            ploss[where[(src, dst)]] = pl
-    Hh = int(dsteps.max(initial=0)) + 1
-    hold = np.zeros((E, 2 * n))
+    pairs = edge_pairs(scenario)
+    for src, dst, _, _ in link.per_edge:
+        if (src, dst) not in pairs:
+            raise SimulationError(f"link impairment: expected an edge of the graph, got {src} -> {dst}")
+    for src, dst in link.links:
+        if (src, dst) not in pairs:
+            raise SimulationError(f"link impairment: expected an edge of the graph, got {src} -> {dst}")
+    samplers = [link.sampler(src, dst) for src, dst in pairs]
+    if P.proto < core.DIRECTED_TRACKING:
+        comp = 0  # relative-measurement protocols exchange v_j + h_j: nothing to predict
+    ideal = not link.active() and comp == 0
+    Hh = int(math.ceil(link.max_delay() / h)) + 2 if not ideal else 1
     hist = np.zeros((Hh, N + 1, 2 * n))
+    latr = np.full((Hh, E), -1, dtype=np.int64)
+    hkey = np.full((E, 2), -1, dtype=np.int64)
+    hv = np.zeros((E, 2, 2 * n))
+    hown = np.zeros((E, 2, 2 * n))
+    hold = np.zeros((E, 2 * n))
+    ea_eff = ea.copy()
     hist_pos = 0
-    rng = np.random.default_rng(link.seed)
+    stale_steps = int(math.floor(stale / h + 1e-9))
+    MEASP = np.zeros((N, n))
+    MRATE = np.zeros((N, n))
+    ERATE = np.zeros((E, 2 * n))
+
+    def fates(start: int, K: int) -> np.ndarray:
+        lat = np.full((K, E), -1, dtype=np.int64)
+        m = max(1, int(round(link.exchange_period / h))) if link.exchange_period > 0 else 1
+        grid = (start + np.arange(K)) % m == 0  # the rule of on_exchange_grid, vectorised
+        for e, smp in enumerate(samplers):
+            d = smp.draw(K)
+            ok = np.isfinite(d) & grid
+            lat[ok, e] = np.rint(d[ok] / h).astype(np.int64)
+        return lat
 
     chunk = int(max(256, min(20000, 4_000_000 // max(1, N * n))))
     err = np.empty(steps)
@@ -489,7 +528,7 @@ def simulate(
             hc, uc = pending.result()
             if k0 + K < steps:
                 pending = pool.submit(inputs, k0 + K)
-            lossr = rng.random((K, E)) if np.any(ploss > 0) else np.zeros((1, 1))
+            lat = fates(k0, K) if not ideal else np.zeros((1, 1), dtype=np.int64)
             nc = (K + rec_every - 1) // rec_every + 1
             nr = nc if record else 1
             bufs = {
@@ -498,8 +537,9 @@ def simulate(
                 "err": np.zeros((nr, N)), "x0": np.zeros((nr, n)), "w0": np.zeros((nr, n)), "u0": np.zeros((nr, p)),
             }
             nrec, hist_pos = _kernel(
-                P, plant, Phi, Gm, um, uJ, uL, has_leader, x0, q0, w0, Pho, Gou, Goy,
-                X, QV, S, EC, indptr, esrc, ea, eleader, dsteps, ploss, hold, hist, hist_pos, lossr,
+                P, plant, Phi, Gm, um, uJ, uL, has_leader, x0, q0, w0, Pho, Gou, Gox,
+                X, QV, S, EC, indptr, esrc, ea, eleader, lat, latr, hist, hist_pos, ideal,
+                hkey, hv, hown, hold, ea_eff, comp, stale_steps, MEASP, MRATE, ERATE,
                 hc, uc, k0, h, rec_every, record, err[k0 : k0 + K], lest[k0 : k0 + K],
                 bufs["t"], bufs["x"], bufs["h"], bufs["u"], bufs["s"], bufs["c"], bufs["err"],
                 bufs["x0"], bufs["w0"], bufs["u0"], sub,
@@ -534,8 +574,9 @@ def simulate(
             "duration": T,
             "dt": h,
             "steps": steps,
-            "link": {"delay": link.delay, "loss": link.loss, "seed": link.seed,
-                     "per_edge": [list(x) for x in link.per_edge]},
+            "link": link.to_json(),
+            "compensation": compensation if comp else "none",
+            "stale": stale,
             "rk4_substeps_mean": float(sub[0]) / max(1, steps * N),
             "rk4_substeps_max": int(sub[1]),
             "exp_euler_fraction": float(sub[2]) / max(1, steps * N),

@@ -336,7 +336,7 @@ def test_link_summary_fields() -> None:
     empty = lb.summary()
     assert empty == {
         "src": 4, "received": 0, "lost": 0, "reordered": 0, "first_seq": None, "last_seq": None,
-        "delivery": None, "missing_ticks": 0,
+        "delivery": None, "missing_ticks": 0, "superseded": 0,
         "age_rx_ms": {"p50": None, "p99": None, "max": None},
         "age_tick_ms": {"p50": None, "p99": None, "max": None},
         "age_steps": {},

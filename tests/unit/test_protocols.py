@@ -52,9 +52,10 @@ def test_exponential_euler_matches_rk4_path():
     U1, U2 = np.zeros((1, p)), np.zeros((1, p))
     stats = np.zeros(3, dtype=np.int64)
     core.tick_batch(P, meas, H, S1, np.array([0, 2]), ea, emsg, erel, lead, np.ones(2), np.zeros((1, n)),
-                    1e-3, U1, ws, stats)
+                    1e-3, U1, ws, stats, np.zeros((2, 2 * n)), np.zeros((1, n)))
     assert stats[2] == 1  # took the fused path
-    core.tick(P, meas[0], H[0], S2[0], ea, emsg, erel, lead, np.ones(2), np.zeros(n), 1e-3, U2[0], ws)
+    core.tick(P, meas[0], H[0], S2[0], ea, emsg, erel, lead, np.ones(2), np.zeros(n), 1e-3, U2[0], ws,
+              np.zeros((2, 2 * n)), np.zeros(n))
     assert np.allclose(U1, U2, atol=1e-12)
     # one step: the held coupling costs O(dt^2) locally (dt = 1e-3): agree to 10 dt^2
     assert np.abs(S1 - S2).max() <= 10 * (1e-3) ** 2
@@ -78,12 +79,15 @@ def test_agent_is_a_batch_of_one():
     ws = np.zeros(core.workspace_size(n, p, 2))
     Sb, Ub = S.copy(), np.zeros((N, p))
     stats = np.zeros(3, dtype=np.int64)
-    core.tick_batch(P, meas, H, Sb, indptr, ea, emsg, erel, lead, np.ones(E), np.zeros((N, n)), 1e-3, Ub, ws, stats)
+    er, mr = np.zeros((E, 2 * n)), np.zeros((N, n))
+    core.tick_batch(P, meas, H, Sb, indptr, ea, emsg, erel, lead, np.ones(E), np.zeros((N, n)), 1e-3, Ub, ws, stats,
+                    er, mr)
     for i in range(N):
         lo, hi = indptr[i], indptr[i + 1]
         Si, Ui = S[i : i + 1].copy(), np.zeros((1, p))
         core.tick_batch(P, meas[i : i + 1], H[i : i + 1], Si, np.array([0, hi - lo]), ea[lo:hi], emsg[lo:hi],
-                        erel[lo:hi], lead[lo:hi], np.ones(hi - lo), np.zeros((1, n)), 1e-3, Ui, ws, stats)
+                        erel[lo:hi], lead[lo:hi], np.ones(hi - lo), np.zeros((1, n)), 1e-3, Ui, ws, stats,
+                        er[lo:hi], mr[i : i + 1])
         assert np.array_equal(Si[0], Sb[i]) and np.array_equal(Ui[0], Ub[i])
 
 

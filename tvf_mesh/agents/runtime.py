@@ -30,8 +30,10 @@ import zenoh
 
 from tvf_mesh.agents.step import FollowerStep, LeaderStep, LinkBuffer, Prefetch
 from tvf_mesh.errors import AgentError, TvfError
+from tvf_mesh.impair import Impairment, LinkSampler, on_exchange_grid
 from tvf_mesh.keys import SwarmKeys
 from tvf_mesh.local import LocalView
+from tvf_mesh.protocols.predict import DEFAULT_STALE, MODES
 from tvf_mesh.ticker import TickStats, run_periodic
 from tvf_mesh.transport import Inbox, Liveliness, NetConfig, close_session, open_session, undeclare
 from tvf_mesh.wire import Decoder, ObserverMsg, RecordMsg, Rejection, encode_observer, encode_record
@@ -39,6 +41,7 @@ from tvf_mesh.wire import Decoder, ObserverMsg, RecordMsg, Rejection, encode_obs
 log = logging.getLogger(__name__)
 
 STATS_INTERVAL_S = 1.0
+DEFAULT_COMPENSATION = "derivative"  # wins in every case measured (docs/delay.md); "none" is the paper's
 PHASE_SPAN = 0.9  # tick phases spread over [0, 0.9) periods (see phase_of)
 EPOCH_INTERVAL_S = 0.5
 
@@ -59,6 +62,12 @@ class RunSettings:
     # reach a receiver, and a late one is a one-tick hold that the digital twin replays.
     phase: float | None = None
     net: NetConfig = field(default_factory=NetConfig)
+    # delay compensation of received samples (tvf_mesh.protocols.predict) and its staleness limit
+    compensation: str = DEFAULT_COMPENSATION
+    stale: float = DEFAULT_STALE
+    # in-process, seeded impairment of every received sample (tvf_mesh.impair); exchange_period
+    # thins what senders publish
+    impairment: Impairment = field(default_factory=Impairment)
 
     @property
     def period_ns(self) -> int:
@@ -73,6 +82,7 @@ class RunSettings:
             "rate": self.rate, "variant": self.variant, "duration": self.duration, "wait": self.wait,
             "telemetry_rate": self.telemetry_rate, "realtime": self.realtime, "start_lead": self.start_lead,
             "await_members": list(self.await_members), "phase": self.phase, "net": self.net.to_json(),
+            "compensation": self.compensation, "stale": self.stale, "impairment": self.impairment.to_json(),
         }
 
 
@@ -89,6 +99,13 @@ def check_settings(s: RunSettings) -> None:
         raise AgentError(f"--telemetry-rate: expected a positive rate in Hz, got {s.telemetry_rate}")
     if s.realtime not in ("auto", "on", "off"):
         raise AgentError(f"--realtime: expected auto, on or off, got {s.realtime!r}")
+    if s.compensation not in MODES:
+        raise AgentError(f"--compensation: expected one of {', '.join(MODES)}, got {s.compensation!r}")
+    if not (math.isfinite(s.stale) and s.stale > 0):
+        raise AgentError(f"--stale: expected a positive number of seconds, got {s.stale}")
+    xp = s.impairment.exchange_period
+    if xp > 0 and abs(xp * s.rate - round(xp * s.rate)) > 1e-6:
+        raise AgentError(f"--exchange-period: expected a whole number of tick periods (1/{s.rate:g} s), got {xp:g} s")
 
 
 def install_signals(stop: asyncio.Event) -> None:
@@ -153,6 +170,7 @@ class _Agent:
         self.period_ns = settings.period_ns
         self.tel_every = settings.telemetry_every
         self.phase_ns = int(phase_of(view.agent_id, settings.phase) * self.period_ns)
+        self.xp = settings.impairment.exchange_period
         self.stop = asyncio.Event()
         # several agents in one process (--per-process) share one session; each keeps its own keys,
         # publishers, subscriptions, timer and state
@@ -198,7 +216,8 @@ class _Agent:
         if k % self.tel_every == 0:
             tel["late_ms"] = (wake_ns - sched) / 1e6
             self.put_record("tel", t, tel)
-        self.put_obs((k + 1) * self.dt, *self.sample())
+        if self.xp <= 0 or on_exchange_grid(k + 1, self.dt, self.xp):
+            self.put_obs((k + 1) * self.dt, *self.sample())
         self.maybe_stats(t)
         self.k_last = k
         self.ticks.record(sched, start, time.time_ns())
@@ -277,7 +296,7 @@ class _Agent:
 class Follower(_Agent):
     def __init__(self, view: LocalView, settings: RunSettings, session: zenoh.Session | None = None) -> None:
         # the compiled step is loaded before the token is declared: ready means ready to tick
-        self.core = FollowerStep(view, settings.variant, 1.0 / settings.rate)
+        self.core = FollowerStep(view, settings.variant, 1.0 / settings.rate, settings.compensation, settings.stale)
         self.core.warm()
         super().__init__(view, settings, session)
         self.h = Prefetch(view.signal, self.dt)
@@ -294,6 +313,13 @@ class Follower(_Agent):
         self.alive = Liveliness(self.session, self.keys.alive_all, self.loop)
         self.msgs = np.zeros((len(ins), 2 * self.core.n))
         self.have = np.zeros(len(ins), dtype=np.bool_)
+        self.t_samples = np.zeros(len(ins))
+        imp = settings.impairment
+        # receive-path impairment only where it does something beyond the sender's exchange grid
+        self.samplers: dict[int, LinkSampler] | None = None
+        if any(imp.for_link(j, self.id).receive_active() for j in ins):
+            self.samplers = {j: imp.sampler(j, self.id) for j in ins}
+        self.impaired_lost = {j: 0 for j in ins}
         self.epoch_body: dict[str, Any] = {}
 
     def _poll_epoch(self) -> None:
@@ -347,6 +373,12 @@ class Follower(_Agent):
                         self.links[int(parsed[1])].late()
                 continue
             if isinstance(m, ObserverMsg):
+                if self.samplers is not None:
+                    d = float(self.samplers[m.sender].draw(1)[0])
+                    if d != d:  # NaN: the impairment drops it (a sequence gap: counted as lost)
+                        self.impaired_lost[m.sender] += 1
+                        continue
+                    rx += int(d * 1e9)  # released to the tick only once its extra delay has passed
                 self.links[m.sender].offer(m, rx)
 
     def sample(self) -> tuple[np.ndarray, np.ndarray]:
@@ -356,8 +388,9 @@ class Follower(_Agent):
         self._drain()
         ages_tick: list[float | None] = []
         ages_rx: list[float | None] = []
+        now_ns = time.time_ns() if self.samplers is not None else None
         for e, j in enumerate(self.order):
-            held = self.links[j].select(t)
+            held = self.links[j].select(t, now_ns)
             if held is None:
                 ages_tick.append(None)
                 ages_rx.append(None)
@@ -365,6 +398,7 @@ class Follower(_Agent):
             self.have[e] = True
             self.msgs[e, : self.core.n] = held.msg.w
             self.msgs[e, self.core.n :] = held.msg.v
+            self.t_samples[e] = held.msg.t
             ages_tick.append((t - held.msg.t) * 1e3)
             ages_rx.append((held.rx_ns - held.msg.sent_ns) / 1e6)
         h = self.h.at(k)
@@ -373,7 +407,7 @@ class Follower(_Agent):
             "v": self.core.v.copy(), "c": self.core.c, "src": self.order, "age_tick_ms": ages_tick,
             "age_rx_ms": ages_rx,
         }
-        self.core.tick(h, self.msgs, self.have)
+        self.core.tick(h, self.msgs, self.have, k, self.t_samples)
         if not self.core.finite():
             # Divergence guard: never put non-finite numbers on the wire; stop this agent loudly.
             self.guard_trips += 1
@@ -384,7 +418,10 @@ class Follower(_Agent):
 
     def stats_body(self, final: bool) -> dict[str, Any]:
         body = super().stats_body(final)
-        body["links"] = {str(j): self.links[j].summary(self.recent(final)) for j in self.order}
+        body["links"] = {str(j): {**self.links[j].summary(self.recent(final)), "impaired_lost": self.impaired_lost[j]}
+                         for j in self.order}
+        body["compensation"] = self.core.compensation
+        body["stale_edge_ticks"] = self.core.stale_edges
         body["rejected"] = dict(self.decoder.rejected)
         return body
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols import core
+from tvf_mesh.protocols.predict import DEFAULT_STALE, NONE, mode_code, predict
 from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray
 from tvf_mesh.sim import UNICYCLE_SUBSTEPS, _leader_observer_zoh, build_params
 from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
@@ -80,7 +81,10 @@ class _Plant:
 class FollowerStep:
     """Follower i's plant and protocol state; :meth:`tick` is one period."""
 
-    def __init__(self, view: LocalView, variant: str | None, dt: float) -> None:
+    def __init__(
+        self, view: LocalView, variant: str | None, dt: float, compensation: str = "none",
+        stale: float = DEFAULT_STALE,
+    ) -> None:
         if view.role != "follower":
             raise ValueError("FollowerStep needs a follower's view")
         sc = view.scenario
@@ -108,6 +112,22 @@ class FollowerStep:
         self.ws = np.zeros(core.workspace_size(n, self.p, max(E, 1)))
         self.stats = np.zeros(3, dtype=np.int64)
         self.y = np.zeros(self.r)
+        # delay compensation (tvf_mesh.protocols.predict), the simulator's per-edge state
+        self.comp = mode_code(compensation) if self.P.proto >= core.DIRECTED_TRACKING else NONE
+        self.compensation = compensation if self.comp != NONE else "none"
+        self.stale = float(stale)
+        self.hk = np.full((E, 2), -np.inf)  # sample times of the last two samples per edge
+        self.hv = np.zeros((E, 2, 2 * n))
+        self.hown = np.zeros((E, 2, 2 * n))  # own message at those sample times
+        self.ERATE = np.zeros((E, 2 * n))
+        self.MRATE = np.zeros((1, n))
+        self.meas_prev = np.zeros(n)
+        self.k_prev: int | None = None
+        self.ring_len = int(math.ceil(self.stale / self.dt)) + 2
+        self.ring = np.zeros((self.ring_len, 2 * n))
+        self.ring_k = np.full(self.ring_len, -1, dtype=np.int64)
+        self.own = np.zeros(2 * n)
+        self.stale_edges = 0  # edge-ticks left out because their sample was older than the limit
 
     @property
     def x(self) -> FloatArray:
@@ -140,41 +160,95 @@ class FollowerStep:
             self.MEAS[0, : self.r] = self.y
         return self.y
 
-    def tick(self, h: FloatArray, msgs: FloatArray, have: np.ndarray) -> None:
+    def tick(
+        self, h: FloatArray, msgs: FloatArray, have: np.ndarray, k: int = 0, t_samples: FloatArray | None = None,
+    ) -> None:
         """Measure at t_k, compute u_k, integrate the observer to t_{k+1}, advance the plant.
 
         msgs (E, 2n): the latest [w_j, v_j] per in-edge; have (E,) bool: edges with any data yet
-        (an edge that never delivered is left out rather than read as zeros)."""
+        (an edge that never delivered is left out rather than read as zeros); t_samples (E,): their
+        sample times, which the compensation predicts from to t_k = k dt (none: used as they are)."""
         self.measure()
         self.H[0] = h
         np.multiply(self.weights, have, out=self.ea)
-        self.emsg[:] = msgs
+        if self.comp == NONE or t_samples is None:
+            self.emsg[:] = msgs
+        else:
+            self._compensate(msgs, have, k, t_samples)
         core.tick_batch(
             self.P, self.MEAS, self.H, self.S, self.indptr, self.ea, self.emsg, self.erel, self.eleader,
-            self.EC, self.ORACLE, self.dt, self.U, self.ws, self.stats,
+            self.EC, self.ORACLE, self.dt, self.U, self.ws, self.stats, self.ERATE, self.MRATE,
         )
         self.plant.advance(self.U[0])
+
+    def _compensate(self, msgs: FloatArray, have: np.ndarray, k: int, t_samples: FloatArray) -> None:
+        n2 = 2 * self.n
+        t = k * self.dt
+        self.own[:] = self.S[0, :n2]
+        slot = k % self.ring_len
+        self.ring[slot] = self.own
+        self.ring_k[slot] = k
+        # own measurement's rate for the tick's first-order hold (backward difference, as the simulator)
+        meas = self.MEAS[0]
+        if self.k_prev is not None and k == self.k_prev + 1:
+            np.subtract(meas, self.meas_prev, out=self.MRATE[0])
+            self.MRATE[0] /= self.dt
+        else:
+            self.MRATE[0] = 0.0
+        self.meas_prev[:] = meas
+        self.k_prev = k
+        for e in range(self.E):
+            if not have[e]:
+                continue
+            ts = float(t_samples[e])
+            if ts > self.hk[e, 0] + 1e-9:
+                self.hk[e, 1] = self.hk[e, 0]
+                self.hv[e, 1] = self.hv[e, 0]
+                self.hown[e, 1] = self.hown[e, 0]
+                self.hk[e, 0] = ts
+                self.hv[e, 0] = msgs[e]
+                ks = int(round(ts / self.dt))
+                rs = ks % self.ring_len
+                self.hown[e, 0] = self.ring[rs] if self.ring_k[rs] == ks else self.own
+            age = t - self.hk[e, 0]
+            if age > self.stale + 1e-9:
+                self.ea[e] = 0.0  # stale beyond the limit: treated as lost
+                self.stale_edges += 1
+                continue
+            span = self.hk[e, 0] - self.hk[e, 1] if np.isfinite(self.hk[e, 1]) else 0.0
+            predict(self.comp, self.n, bool(self.eleader[e]), max(0.0, age), span, self.hv[e, 0], self.hv[e, 1],
+                    self.own, self.hown[e, 0], self.hown[e, 1], self.emsg[e], self.ERATE[e])
 
     def warm(self) -> None:
         """One throw-away tick: loads the compiled step (tens of ms) before the loop has deadlines."""
         saved = (self.S.copy(), self.EC.copy(), self.plant.x.copy(), self.plant.q.copy(), self.U.copy(),
                  self.stats.copy())
         self.tick(np.zeros(self.n), np.zeros((self.E, 2 * self.n)), np.ones(self.E, dtype=np.bool_))
+        if self.comp != NONE:  # compiles the predictor too; its per-edge state is reset below
+            self.tick(np.zeros(self.n), np.zeros((self.E, 2 * self.n)), np.ones(self.E, dtype=np.bool_), 0,
+                      np.zeros(self.E))
         self.S[:], self.EC[:], self.plant.x, self.plant.q, self.U[:], self.stats[:] = saved
+        self.hk[:] = -np.inf
+        self.ring_k[:] = -1
+        self.k_prev = None
+        self.MRATE[:] = 0.0
+        self.ERATE[:] = 0.0
+        self.stale_edges = 0
 
     def finite(self) -> bool:
         return bool(np.all(np.isfinite(self.S)) and np.all(np.isfinite(self.plant.x)))
 
 
 class LeaderStep:
-    """x_0 under u_0 held over each period, and w_0' = (A + F C) w_0 + B u_0 − F y_0 (exact ZOH)."""
+    """x_0 under u_0 held over each period, and w_0' = (A + F C) w_0 + B u_0 − F y_0 (exact ZOH of
+    x_0 and w_0 together, as the simulator)."""
 
     def __init__(self, view: LocalView, variant: str | None, dt: float) -> None:
         sc = view.scenario
         self.P = build_params(sc, view.gains, variant, dt=dt)
         self.n = self.P.n
         self.plant = _Plant(view, dt)
-        self.Pho, self.Gou, self.Goy = _leader_observer_zoh(self.P, dt)
+        self.Pho, self.Gou, self.Gox = _leader_observer_zoh(self.P, dt)
         self.w = np.zeros(self.n)
         self.u = np.zeros(self.P.p)
         self.y = np.zeros(self.P.r)
@@ -188,9 +262,10 @@ class LeaderStep:
         return self.y
 
     def tick(self, u0: FloatArray) -> None:
-        self.measure()
+        x = self.plant.measure()
+        self.y = self.P.Cm @ x
         self.u = np.array(u0, dtype=np.float64)
-        self.w = self.Pho @ self.w + self.Gou @ self.u + self.Goy @ self.y
+        self.w = self.Pho @ self.w + self.Gou @ self.u + self.Gox @ x
         self.plant.advance(self.u)
 
 
@@ -228,6 +303,7 @@ class LinkBuffer:
         self.first_seq: int | None = None
         self.last_seq: int | None = None
         self.missing_ticks = 0  # ticks with no sample at all yet
+        self.superseded = 0
         self.age_rx_ms = array("d")  # receive - send of each received sample
         self.age_tick_ms = array("d")  # tick time - sample time of the data used, per tick
         self.age_steps: dict[int, int] = {}
@@ -250,14 +326,17 @@ class LinkBuffer:
     def lost(self) -> int:
         return max(0, self.gaps - self.reordered)
 
-    def select(self, t_tick: float) -> _Held | None:
-        """The newest sample with sample time <= t_tick (samples from later ticks stay pending)."""
+    def select(self, t_tick: float, now_ns: int | None = None) -> _Held | None:
+        """The newest sample with sample time <= t_tick (samples from later ticks stay pending);
+        with now_ns, only samples released by then (an in-process impairment delays the release)."""
         tol = 0.25 * self.period
         keep: list[_Held] = []
         for h in self.pending:
-            if h.msg.t <= t_tick + tol:
+            if h.msg.t <= t_tick + tol and (now_ns is None or h.rx_ns <= now_ns):
                 if self.current is None or h.msg.t >= self.current.msg.t:
                     self.current = h
+                else:
+                    self.superseded += 1  # released after a newer one (impairment reordering)
             else:
                 keep.append(h)
         self.pending = keep
@@ -287,6 +366,7 @@ class LinkBuffer:
             "last_seq": self.last_seq,
             "delivery": self.delivery(),
             "missing_ticks": self.missing_ticks,
+            "superseded": self.superseded,
             "age_rx_ms": _pcts(self.age_rx_ms, recent),
             "age_tick_ms": _pcts(self.age_tick_ms, recent),
             "age_steps": {str(k): v for k, v in sorted(self.age_steps.items())},

@@ -431,9 +431,22 @@ def substeps(P: Params, gain: float, deg: float, dt: float) -> int:
 def workspace_size(n: int, p: int, E: int) -> int:
     """Scratch floats one tick needs (agents allocate it once)."""
     S = 2 * n + 1
-    general = (3 * n + 2) + E * n + 2 * n + (4 * n + 2 * p + n) + 5 * S + 5 * E
+    general = 2 * (3 * n + 2) + E * n + 2 * n + (4 * n + 2 * p + n) + 5 * S + 5 * E + (3 * n + 2) + 3 * n
     fast = 8 * n + 3 * p + n + 8
     return general if general > fast else fast
+
+
+@jit_inline
+def _hold_at(
+    agg: FloatArray, dagg: FloatArray, base_w: FloatArray, base_v: FloatArray, dbase: FloatArray, tau: float,
+    agg_t: FloatArray, bw_t: FloatArray, bv_t: FloatArray,
+) -> None:
+    agg_t[0] = agg[0]
+    for k in range(1, agg.shape[0]):
+        agg_t[k] = agg[k] + tau * dagg[k]
+    for k in range(base_w.shape[0]):
+        bw_t[k] = base_w[k] + tau * dbase[k]
+        bv_t[k] = base_v[k] + tau * dbase[k]
 
 
 @jit
@@ -450,9 +463,14 @@ def integrate(
     oracle: FloatArray,
     dt: float,
     ws: FloatArray,
+    dagg: FloatArray,
+    mrate: FloatArray,
 ) -> int:
     """Advance (s, ec) over one tick with RK4 sub-steps; returns the number of sub-steps used.
 
+    First-order hold: the neighbour sums move as agg + tau dagg and the own measurement as
+    meas + tau mrate over the tick (tau from t_k), so a common motion of the swarm (the leader's,
+    at any speed) is integrated consistently; all-zero rates are the zero-order hold.
     ws: scratch laid out by `workspace_size` (after the agg / ek part used by `tick`).
     """
     n = P.n
@@ -485,33 +503,68 @@ def integrate(
     e4 = ws[o : o + E]
     o += E
     et = ws[o : o + E]
+    o += E
+    na = agg.shape[0]
+    agg_t = ws[o : o + na]
+    o += na
+    bw_t = ws[o : o + n]
+    o += n
+    bv_t = ws[o : o + n]
+    o += n
+    dbase = ws[o : o + n]
     for k in range(E):
         e1[k] = 0.0
         e2[k] = 0.0
         e3[k] = 0.0
         e4[k] = 0.0
     _base_terms(P, meas, h, u, base_w, base_v, work)
-    gain = rhs(P, s, ec, base_w, base_v, agg, ea, ek, h, oracle, k1, e1, work)
+    foh = False
+    for k in range(P.r):
+        if mrate[k] != 0.0:
+            foh = True
+    for k in range(1, na):
+        if dagg[k] != 0.0:
+            foh = True
+    # d/dtau of the base terms: only the measurement moves (-Fm meas' for the tracking protocols)
+    for k in range(n):
+        acc = 0.0
+        if P.proto >= DIRECTED_TRACKING:
+            for i in range(P.r):
+                acc -= P.Fm[k, i] * mrate[i]
+        dbase[k] = acc
+    for k in range(na):
+        agg_t[k] = agg[k]
+    for k in range(n):
+        bw_t[k] = base_w[k]
+        bv_t[k] = base_v[k]
+    gain = rhs(P, s, ec, bw_t, bv_t, agg_t, ea, ek, h, oracle, k1, e1, work)
     m = substeps(P, gain, agg[0], dt)
     hs = dt / m
     for it in range(m):
+        t0 = it * hs
         if it > 0:
-            rhs(P, s, ec, base_w, base_v, agg, ea, ek, h, oracle, k1, e1, work)
+            if foh:
+                _hold_at(agg, dagg, base_w, base_v, dbase, t0, agg_t, bw_t, bv_t)
+            rhs(P, s, ec, bw_t, bv_t, agg_t, ea, ek, h, oracle, k1, e1, work)
+        if foh:
+            _hold_at(agg, dagg, base_w, base_v, dbase, t0 + 0.5 * hs, agg_t, bw_t, bv_t)
         for k in range(S):
             st[k] = s[k] + 0.5 * hs * k1[k]
         for k in range(E):
             et[k] = ec[k] + 0.5 * hs * e1[k]
-        rhs(P, st, et, base_w, base_v, agg, ea, ek, h, oracle, k2, e2, work)
+        rhs(P, st, et, bw_t, bv_t, agg_t, ea, ek, h, oracle, k2, e2, work)
         for k in range(S):
             st[k] = s[k] + 0.5 * hs * k2[k]
         for k in range(E):
             et[k] = ec[k] + 0.5 * hs * e2[k]
-        rhs(P, st, et, base_w, base_v, agg, ea, ek, h, oracle, k3, e3, work)
+        rhs(P, st, et, bw_t, bv_t, agg_t, ea, ek, h, oracle, k3, e3, work)
+        if foh:
+            _hold_at(agg, dagg, base_w, base_v, dbase, t0 + hs, agg_t, bw_t, bv_t)
         for k in range(S):
             st[k] = s[k] + hs * k3[k]
         for k in range(E):
             et[k] = ec[k] + hs * e3[k]
-        rhs(P, st, et, base_w, base_v, agg, ea, ek, h, oracle, k4, e4, work)
+        rhs(P, st, et, bw_t, bv_t, agg_t, ea, ek, h, oracle, k4, e4, work)
         for k in range(S):
             s[k] += hs / 6.0 * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k])
         for k in range(E):
@@ -522,7 +575,7 @@ def integrate(
 @jit
 def _tick_tracking_fast(
     P: Params, MEAS: FloatArray, H: FloatArray, S: FloatArray, i: int, lo: int, hi: int,
-    ea: FloatArray, emsg: FloatArray, dt: float, U: FloatArray, ws: FloatArray,
+    ea: FloatArray, emsg: FloatArray, dt: float, U: FloatArray, ws: FloatArray, MRATE: FloatArray,
 ) -> bool:
     """Thm 4 / Thm 5 / Cor 3 tick of agent i of a batch, in one pass (exponential Euler).
 
@@ -607,7 +660,8 @@ def _tick_tracking_fast(
         acc = 0.0
         for j in range(n):
             acc += P.Cm[a_, j] * H[i, j]
-        ws[oIN + a_] = MEAS[i, a_] - acc
+        # the held innovation at mid-tick: the measurement's first-order hold, integrated (O(dt^2))
+        ws[oIN + a_] = MEAS[i, a_] + 0.5 * dt * MRATE[i, a_] - acc
     for k in range(n):
         acc = 0.0
         for a_ in range(p):
@@ -667,6 +721,8 @@ def tick_batch(
     U: FloatArray,
     ws: FloatArray,
     stats: np.ndarray,
+    ERATE: FloatArray,
+    MRATE: FloatArray,
 ) -> None:
     """Tick every agent of a batch: agent i's in-edges are indptr[i]:indptr[i+1] of the edge arrays.
 
@@ -677,11 +733,12 @@ def tick_batch(
     for i in range(N):
         lo = indptr[i]
         hi = indptr[i + 1]
-        if P.proto >= DIRECTED_TRACKING and _tick_tracking_fast(P, MEAS, H, S, i, lo, hi, ea, emsg, dt, U, ws):
+        if P.proto >= DIRECTED_TRACKING and _tick_tracking_fast(P, MEAS, H, S, i, lo, hi, ea, emsg, dt, U, ws,
+                                                                 MRATE):
             stats[2] += 1
             continue
         m = tick(P, MEAS[i], H[i], S[i], ea[lo:hi], emsg[lo:hi], erel[lo:hi], eleader[lo:hi],
-                 EC[lo:hi], ORACLE[i], dt, U[i], ws)
+                 EC[lo:hi], ORACLE[i], dt, U[i], ws, ERATE[lo:hi], MRATE[i])
         stats[0] += m
         if m > stats[1]:
             stats[1] = m
@@ -702,8 +759,13 @@ def tick(
     dt: float,
     u: FloatArray,
     ws: FloatArray,
+    erate: FloatArray,
+    mrate: FloatArray,
 ) -> int:
     """One follower tick: aggregate in-neighbour data, compute u (held), integrate the observer.
+
+    erate (E, 2n), mrate (r,): d/dt of the neighbour messages and of the own measurement at t_k
+    (zeros: zero-order hold); see `integrate`.
 
     Mutates s and ec in place, writes u; returns the RK4 sub-steps used. The general path:
     `tick_batch` takes the fused exponential-Euler path first where it applies.
@@ -716,5 +778,14 @@ def tick(
     ek = ws[o : o + E * n].reshape((E, n))
     o += E * n
     aggregate(P, ea, emsg, erel, eleader, agg, ek)
+    dagg = ws[o : o + 3 * n + 2]
+    o += 3 * n + 2
+    for k in range(3 * n + 2):
+        dagg[k] = 0.0
+    if P.proto >= DIRECTED_TRACKING:
+        for e in range(E):
+            a = ea[e]
+            for k in range(2 * n):
+                dagg[1 + k] += a * erate[e, k]
     control(P, h, s, agg, u, ws[o:])
-    return integrate(P, s, ec, meas, h, u, agg, ea, ek, oracle, dt, ws[o:])
+    return integrate(P, s, ec, meas, h, u, agg, ea, ek, oracle, dt, ws[o:], dagg, mrate)
