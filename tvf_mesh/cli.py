@@ -273,9 +273,20 @@ def cmd_swarm(
             rows[i] = str(f)
     res = run_swarm(path, out, settings, rows=rows, per_process=per_process)
     print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s")
-    print(f"run: {res.out}   logs: {res.run_dir / (res.out.stem + '.logs')}")
-    report = res.run_dir / f"{res.out.stem}.report.json"
-    m = report_metrics(str(res.out), compare, None)
+    return _report_run("swarm", res.out, compare, as_json, res.interrupted)
+
+
+def _report_run(what: str, out: Path, compare: bool, as_json: bool, interrupted: bool) -> int:
+    """Print and write `<out>.report.json` of a finished networked run (swarm or lab)."""
+    print(f"run: {out}   logs: {out.parent / (out.stem + '.logs')}")
+    report = out.parent / f"{out.stem}.report.json"
+    try:
+        m = report_metrics(str(out), compare, None)
+    except TvfError as e:
+        if not interrupted:
+            raise
+        print(f"{what}: interrupted before the run had anything to report ({e})", file=sys.stderr)
+        return 130
     report.write_text(_dump(m) + "\n")
     if as_json:
         print(_dump(m))
@@ -283,10 +294,61 @@ def cmd_swarm(
         _print_metrics(m)
         _print_network(m)
     print(f"report: {report}")
-    if res.interrupted:
-        print("swarm: interrupted (SIGINT/SIGTERM); every process stopped cleanly", file=sys.stderr)
+    if interrupted:
+        print(f"{what}: interrupted (SIGINT/SIGTERM); every process stopped cleanly", file=sys.stderr)
         return 130
     return 0
+
+
+def _accepts(ap: argparse.ArgumentParser, cmd: str, flag: str) -> bool:
+    """Whether subcommand `cmd` of this CLI has option `flag` (features added by other issues)."""
+    for a in ap._actions:
+        if isinstance(a, argparse._SubParsersAction) and cmd in a.choices:
+            return flag in a.choices[cmd]._option_string_actions
+    return False
+
+
+def _link(s: str) -> tuple[str, float, float, float]:
+    """`NAME=DELAY[/LOSS[/JITTER]]` -> (name, delay s, loss, jitter s)."""
+    name, sep, spec = s.partition("=")
+    parts = spec.split("/") if sep else []
+    if not name or not 1 <= len(parts) <= 3:
+        raise argparse.ArgumentTypeError(f"--link: expected NAME=DELAY[/LOSS[/JITTER]] like follower-3=20ms/5%, got {s!r}")
+    delay = _seconds("--link delay")(parts[0])
+    loss = _fraction("--link loss")(parts[1]) if len(parts) > 1 else 0.0
+    jitter = _seconds("--link jitter")(parts[2]) if len(parts) > 2 else 0.0
+    return name, delay, loss, jitter
+
+
+def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
+    from tvf_mesh.lab import Netem, cleanup_leftovers, run_lab
+    from tvf_mesh.topology import load_scenario
+
+    if args.cleanup:
+        deleted, kept = cleanup_leftovers()
+        print(f"lab cleanup: deleted {len(deleted)} namespaces {deleted}" + (
+            f"; kept {kept} (their lab is still running)" if kept else ""))
+        return 0
+    if args.file is None or args.duration is None:
+        raise TvfError(f"tvf lab: expected a topology FILE and --duration T (or --cleanup), got file "
+                       f"{args.file!r}, duration {args.duration!r}")
+    if args.compensation is not None and not _accepts(ap, "agent", "--compensation"):
+        raise TvfError(f"--compensation {args.compensation}: expected `tvf agent` to accept --compensation, got an "
+                       f"agent without it")
+    out = Path(args.out or str(Path("runs") / load_scenario(args.file).name / "lab.mcap"))
+    links = {n: Netem(d, j, loss) for n, d, loss, j in args.link}
+    res = run_lab(args.file, str(out), args.duration, default=Netem(args.delay, args.jitter, args.loss),
+                  links=links, compensation=args.compensation, backend=args.backend, seed=args.seed,
+                  record_impairment=_accepts(ap, "record", "--impairment-json"))
+    print(f"lab: {len(res.codes)} processes in namespaces {res.prefix}-* exited "
+          f"{sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s; impairment ({res.backend}): "
+          f"{json.dumps(res.impairment['hosts'])}")
+    if res.packets:
+        sent = sum(c["packets"] for c in res.packets.values())
+        lost = sum(c["dropped"] for c in res.packets.values())
+        print(f"lab: impaired links carried {sent} packets, dropped {lost} ({lost / max(sent, 1):.2%}); "
+              f"TCP resent them, so lost packets show as late messages")
+    return _report_run("lab", res.out, args.compare_sim, args.json, res.interrupted)
 
 
 def report_metrics(path: str, compare: bool, plots: str | None) -> dict[str, Any]:
@@ -401,6 +463,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="followers per OS process (default 1; K > 1 packs K followers into one process)")
     _run_args(p)
 
+    p = sub.add_parser("compose", help="docker-compose file of the deployment (router, recorder, leader, followers)")
+    p.add_argument("file")
+    p.add_argument("--out", default="docker-compose.yml", help="compose file (Zenoh configs go to deploy/ beside it)")
+    p.add_argument("--duration", type=_positive("--duration"), help="agents' run time in s (default: until stopped)")
+
+    p = sub.add_parser("lab", help="the deployment in network namespaces with delay/loss on the links (root only)")
+    p.add_argument("file", nargs="?")
+    p.add_argument("--duration", type=_positive("--duration"), help="swarm seconds to run")
+    p.add_argument("--out", default=None, help="run file (default runs/<scenario>/lab.mcap)")
+    p.add_argument("--delay", type=_seconds("--delay"), default=0.0, help="egress delay of every host but the router")
+    p.add_argument("--jitter", type=_seconds("--jitter"), default=0.0, help="uniform jitter around the delay")
+    p.add_argument("--loss", type=_fraction("--loss"), default=0.0, help="Bernoulli packet loss, e.g. 5%%")
+    p.add_argument("--link", type=_link, action="append", default=[], metavar="NAME=DELAY[/LOSS[/JITTER]]",
+                   help="one host's own impairment (overrides the default; the router's too)")
+    p.add_argument("--compensation", metavar="MODE", help="passed to every follower")
+    p.add_argument("--backend", choices=["auto", "netem", "queue"], default="auto",
+                   help="tc netem, or NFQUEUE + tvf_mesh.netqueue where the kernel lacks netem (auto)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the queue backend's jitter and loss")
+    p.add_argument("--compare-sim", action="store_true", help="report against the digital twin")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--cleanup", action="store_true",
+                   help="delete leftover tvflab-* namespaces of labs that no longer run, then exit")
+
     p = sub.add_parser("export-row", help="write one follower's single-agent topology file")
     p.add_argument("file")
     p.add_argument("--id", type=int, required=True, dest="agent_id")
@@ -413,7 +498,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
     try:
         if args.cmd == "check":
             return cmd_check(args.file)
@@ -473,6 +559,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.cmd == "demo":
             return cmd_demo(args.out_dir, args.duration)
+        if args.cmd == "compose":
+            from tvf_mesh.deploy import write_compose
+
+            for f in write_compose(args.file, args.out, args.duration):
+                print(f"wrote {f}")
+            return 0
+        if args.cmd == "lab":
+            return cmd_lab(args, ap)
     except TvfError as exc:
         print(f"tvf {args.cmd}: error: {exc}", file=sys.stderr)
         return 2

@@ -45,3 +45,11 @@ class TransportError(TvfError):
 
 class AgentError(TvfError):
     """An agent process cannot start or run (missing in-neighbours, no epoch, bad settings)."""
+
+
+class DeployError(TvfError):
+    """A deployment plan or compose file cannot be made (no leader, subnet too small, bad paths)."""
+
+
+class LabError(TvfError):
+    """The network-namespace lab cannot run (not root, iproute2 missing, a setup command failed)."""

@@ -1,0 +1,154 @@
+"""`tvf lab` end to end: Example 1 in 10 network namespaces (hub, router, recorder, leader, six
+followers) with 10 ms delay and 5 % loss on every host's egress, and the lab's cleanup on success,
+on a setup failure and on SIGTERM. Needs root (CI runs as root)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT, TOPOLOGIES
+from tvf_mesh.errors import LabError
+from tvf_mesh.recording import read_run
+from tvf_mesh.report import tracking_errors
+
+pytestmark = [
+    pytest.mark.skipif(os.geteuid() != 0, reason="tvf lab needs root (network namespaces, veth, traffic control): "
+                                                 "run the suite as root to include it"),
+    pytest.mark.timeout(240),
+]
+
+EX1 = TOPOLOGIES / "example1.toml"
+
+
+def namespaces(prefix: str) -> list[str]:
+    out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=True).stdout
+    return [ln.split()[0] for ln in out.splitlines() if ln.startswith(prefix)]
+
+
+def root_links() -> str:
+    return subprocess.run(["ip", "-o", "link"], capture_output=True, text=True, check=True).stdout
+
+
+def tvf(*args: str, timeout: float = 200.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "tvf_mesh.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def record_has_impairment_flag() -> bool:
+    return "--impairment-json" in tvf("record", "--help").stdout
+
+
+def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path) -> None:
+    out = tmp_path / "lab.mcap"
+    links_before = root_links()
+    t0 = time.monotonic()
+    r = tvf("lab", str(EX1), "--duration", "30", "--delay", "10ms", "--loss", "5%", "--out", str(out), "--json")
+    wall = time.monotonic() - t0
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert wall < 90.0
+    prefix = re.search(r"namespaces (tvflab-\d+)-\*", r.stdout)
+    assert prefix is not None, r.stdout[:500]
+    m: dict[str, Any] = json.loads(r.stdout[r.stdout.index("\n{") + 1 : r.stdout.rindex("}") + 1])
+    assert f"report: {tmp_path / 'lab.report.json'}" in r.stdout
+    # 8 tvf processes report (recorder, leader, six followers; the router sends no statistics)
+    assert m["processes"] == 8 and m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
+    # the injected delay is in the link ages (measured: median 10.96 ms, every link's p50 10.7-11.5 ms)
+    assert 10.0 <= m["link_age_ms"]["median"] <= 14.0
+    assert all(10.0 <= ln["age_rx_ms"]["p50"] <= 14.0 for ln in m["links"]), m["links"]
+    # the injected loss: the queue dropped 5 % of the packets (measured 4131 of 81920 = 5.04 %); Zenoh's
+    # TCP resends them, so no message is lost and the loss shows as late messages (p99 31-473 ms)
+    counts = json.loads((tmp_path / "lab.netqueue.json").read_text())
+    sent = sum(c["packets"] for c in counts.values())
+    dropped = sum(c["dropped"] for c in counts.values())
+    assert sent > 20000 and 0.04 <= dropped / sent <= 0.06
+    assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999
+    assert max(ln["age_rx_ms"]["p99"] for ln in m["links"]) >= 20.0
+    # converged and bounded (measured in two runs over [20, 30]: median 0.87 / 0.9, max 5.4 / 2.3, the
+    # peaks during 0.45-0.67 s TCP retransmission stalls)
+    run = read_run(out)
+    t, _, err = tracking_errors(run)
+    last = (t >= 20.0) & (t <= 30.0)
+    assert float(t[-1]) == pytest.approx(30.0, abs=0.1)
+    assert float(np.median(err[last])) <= 2.0
+    assert float(err[last].max()) <= 12.0
+    # each stall's error excursion raises the adaptive c_i (measured 2.6-4.2 at 30 s, from 1-3 at t = 0), so
+    # the report's long-run c_bounded test (< 10 % growth over the second half) is not a 30 s criterion
+    assert m["c_max"] is not None and m["c_max"] <= 10.0
+    # the profile is beside the run, and in its manifest once `tvf record` stores it
+    prof = json.loads((tmp_path / "lab.impairment.json").read_text())
+    assert prof["hosts"]["follower-1"] == {"delay_ms": 10.0, "jitter_ms": 0.0, "loss": 0.05}
+    assert "router" not in prof["hosts"] and prof["backend"] in ("netem", "queue")
+    if record_has_impairment_flag():
+        assert run.manifest["impairment"] == prof
+    # nothing left behind: no namespace of this lab, no new link in the root namespace
+    assert namespaces(prefix.group(1)) == []
+    assert root_links().count("\n") == links_before.count("\n") and "tvflab" not in root_links()
+
+
+def test_a_failure_mid_setup_deletes_what_the_lab_made_and_only_that(tmp_path: Path) -> None:
+    from tvf_mesh.lab import run_lab
+
+    prefix = f"tvflab-{os.getpid()}t"
+    squatter = f"{prefix}-follower-3"  # someone else's namespace, in the way of the lab's fifth host
+    subprocess.run(["ip", "netns", "add", squatter], check=True)
+    try:
+        with pytest.raises(LabError, match=rf"ip netns add {squatter}: expected exit 0, got 1"):
+            run_lab(str(EX1), str(tmp_path / "x.mcap"), 5.0, prefix=prefix)
+        assert namespaces(prefix) == [squatter]
+    finally:
+        subprocess.run(["ip", "netns", "del", squatter], check=True)
+    assert namespaces(prefix) == []
+
+
+def test_sigterm_stops_every_process_and_deletes_every_namespace(tmp_path: Path) -> None:
+    p = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "lab", str(EX1), "--duration", "60", "--delay", "5ms",
+                          "--out", str(tmp_path / "t.mcap")], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    prefix = f"tvflab-{p.pid}"
+    try:
+        end = time.monotonic() + 60
+        while len(namespaces(prefix)) < 10 and time.monotonic() < end and p.poll() is None:
+            time.sleep(0.2)
+        assert len(namespaces(prefix)) == 10  # hub + router, recorder, leader, six followers
+        leader_log = tmp_path / "t.logs" / "leader.log"
+        while time.monotonic() < end and "epoch" not in (leader_log.read_text() if leader_log.exists() else ""):
+            time.sleep(0.2)
+        time.sleep(3.0)  # mid-run: the swarm ticks
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, out[-1500:] + err[-2000:]
+    assert "lab: interrupted (SIGINT/SIGTERM); every process stopped cleanly" in err
+    assert namespaces(prefix) == []
+    # agents stopped first, then the recorder: a whole file with every agent's final statistics
+    run = read_run(tmp_path / "t.mcap")
+    assert not run.truncated and sorted(run.agents) == [0, 1, 2, 3, 4, 5, 6]
+    assert all(any(s.get("final") for s in run.stats[i]) for i in range(7))
+
+
+def test_cleanup_removes_leftovers_of_dead_labs_only() -> None:
+    dead = "tvflab-999999999-hub"  # no such pid
+    live = f"tvflab-{os.getppid()}-hub"  # a running process: its lab may still be running
+    for ns in (dead, live):
+        subprocess.run(["ip", "netns", "add", ns], check=True)
+    try:
+        r = tvf("lab", "--cleanup", timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert dead in r.stdout and namespaces(dead) == []
+        assert namespaces(live) == [live] and "still running" in r.stdout
+    finally:
+        for ns in (dead, live):
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)

@@ -1,0 +1,278 @@
+"""The deployment plan, its docker-compose rendering (read back with a real YAML parser) and the
+lab's rendering of the same plan: same services, commands, endpoints and configs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from tests.conftest import ROOT, TOPOLOGIES
+from tvf_mesh import cli
+from tvf_mesh.deploy import (
+    CLIENT_CONFIG,
+    IMPAIRMENT_CONFIG,
+    ROUTER_CONFIG,
+    WORKDIR,
+    compose_document,
+    compose_files,
+    make_plan,
+    to_yaml,
+)
+from tvf_mesh.errors import DeployError, LabError
+from tvf_mesh.lab import (
+    Netem,
+    impair_commands,
+    impairment_profile,
+    impairments,
+    layout,
+    queue_argv,
+    setup_commands,
+    spawn_argv,
+)
+from tvf_mesh.netqueue import QueueProfile
+from tvf_mesh.topology import load_scenario
+
+pytestmark = pytest.mark.timeout(60)
+
+EX1 = TOPOLOGIES / "example1.toml"
+
+
+def json5_body(text: str) -> Any:
+    """Our generated JSON5 is a comment line over plain JSON."""
+    return json.loads("\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("//")))
+
+
+@pytest.fixture(scope="module")
+def ex1_plan() -> Any:
+    return make_plan(load_scenario(EX1), "example1.toml", duration=60.0)
+
+
+def test_plan_of_example1_has_router_recorder_leader_and_one_service_per_follower(ex1_plan: Any) -> None:
+    p = ex1_plan
+    assert [s.name for s in p.services] == ["router", "recorder", *(f"follower-{i}" for i in range(1, 7)), "leader"]
+    assert [s.role for s in p.services] == ["router", "recorder", *["follower"] * 6, "leader"]
+    addrs = [s.address for s in p.services]
+    assert len(set(addrs)) == 9 and all(a.startswith("10.213.0.") for a in addrs)
+    assert p.router_endpoint == f"tcp/{p.service('router').address}:7447" == "tcp/10.213.0.2:7447"
+    assert p.service("router").args == ("router", "--zenoh-config", ROUTER_CONFIG)
+    for i in range(1, 7):
+        assert p.service(f"follower-{i}").args == (
+            "agent", "example1.toml", "--id", str(i), "--duration", "60.0", "--mode", "client",
+            "--zenoh-config", CLIENT_CONFIG)
+    assert p.service("leader").args == ("leader", "example1.toml", "--duration", "60.0", "--await",
+                                        "1,2,3,4,5,6,recorder", "--mode", "client", "--zenoh-config", CLIENT_CONFIG)
+    assert p.service("leader").agent_id == 0
+    assert p.service("recorder").args == ("record", "example1.toml", "--out", "data/run.mcap", "--mode", "client",
+                                          "--zenoh-config", CLIENT_CONFIG)
+    # every client's config connects to the router's address and nothing else; no scouting anywhere
+    gen = dict(p.generated)
+    client, router = json5_body(gen[CLIENT_CONFIG]), json5_body(gen[ROUTER_CONFIG])
+    assert client["mode"] == "client" and client["connect"]["endpoints"] == ["tcp/10.213.0.2:7447"]
+    assert router["mode"] == "router" and router["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"]
+    assert not client["scouting"]["multicast"]["enabled"] and not router["scouting"]["multicast"]["enabled"]
+    # start order: router healthy first, recorder before followers, leader last
+    assert p.service("recorder").depends_on == (("router", "service_healthy"),)
+    assert p.service("follower-3").depends_on == (("router", "service_healthy"), ("recorder", "service_started"))
+    assert {d for d, _ in p.service("leader").depends_on} == {"router", "recorder", *(f"follower-{i}" for i in range(1, 7))}
+    assert p.configs == ("zenoh-router.json5", "example1.toml", "zenoh-client.json5")
+
+
+def test_plan_options_reach_the_right_commands() -> None:
+    sc = load_scenario(EX1)
+    p = make_plan(sc, "example1.toml", compensation="exp", rate=100.0, impairment={"delay_ms": 10.0},
+                  recording="../lab.mcap", start_lead=2.0)
+    for s in p.services:
+        assert ("--compensation" in s.args) == (s.role == "follower")
+        assert ("--rate" in s.args) == (s.role != "router")
+    f2 = p.service("follower-2").args
+    assert f2[f2.index("--compensation") + 1] == "exp" and "--duration" not in f2  # until stopped
+    rec = p.service("recorder")
+    assert rec.args[rec.args.index("--impairment-json") + 1] == IMPAIRMENT_CONFIG
+    assert IMPAIRMENT_CONFIG in rec.configs and rec.args[rec.args.index("--out") + 1] == "../lab.mcap"
+    assert json.loads(dict(p.generated)[IMPAIRMENT_CONFIG]) == {"delay_ms": 10.0}
+    assert p.service("leader").args[p.service("leader").args.index("--start-lead") + 1] == "2.0"
+
+
+def test_plan_refusals_say_expected_and_got() -> None:
+    sc = load_scenario(EX1)
+    with pytest.raises(DeployError, match=r"expected room for 9 services, got 1 addresses"):
+        make_plan(sc, "example1.toml", subnet="10.213.0.0/30")
+    with pytest.raises(DeployError, match="expected an IPv4 network"):
+        make_plan(sc, "example1.toml", subnet="nonsense")
+    with pytest.raises(DeployError, match="expected a file name in the working directory"):
+        make_plan(sc, "topologies/example1.toml")
+    with pytest.raises(DeployError, match="expected a scenario with a leader"):
+        make_plan(load_scenario(TOPOLOGIES / "directed_stabilization.toml"), "x.toml")
+    ex2 = make_plan(load_scenario(TOPOLOGIES / "example2.toml"), "example2.toml")
+    assert len(ex2.services) == 13 and ex2.service("follower-10").address == "10.213.0.14"
+
+
+def _compose(plan: Any) -> dict[str, Any]:
+    sources = {c: f"./cfg/{c}" for c in plan.configs}
+    text = to_yaml(compose_document(plan, context=".", config_sources=sources), ["test"])
+    doc = yaml.safe_load(text)
+    assert isinstance(doc, dict)
+    return doc
+
+
+def test_compose_round_trip_against_the_topology(ex1_plan: Any) -> None:
+    sc = load_scenario(EX1)
+    doc = _compose(ex1_plan)
+    svcs = doc["services"]
+    assert set(svcs) == {"router", "recorder", "leader", *(f"follower-{i}" for i in sc.graph.followers)}
+    for s in ex1_plan.services:
+        c = svcs[s.name]
+        assert c["command"] == list(s.args)
+        assert c["networks"]["tvf"]["ipv4_address"] == s.address
+        assert c["working_dir"] == WORKDIR and c["stop_signal"] == "SIGINT"
+        assert c["build"] == {"context": ".", "dockerfile": "deploy/Dockerfile"}
+        assert [m["target"] for m in c["configs"]] == [f"{WORKDIR}/{n}" for n in s.configs]
+        assert c.get("depends_on", {}) == {d: {"condition": cond} for d, cond in s.depends_on}
+    # followers' ids and their in-neighbours all come from the topology
+    ids = {int(c["command"][c["command"].index("--id") + 1]) for n, c in svcs.items() if n.startswith("follower-")}
+    assert ids == set(sc.graph.followers)
+    assert svcs["router"]["healthcheck"]["test"][:3] == ["CMD", "python", "-c"]
+    assert svcs["recorder"]["volumes"] == [f"recording:{WORKDIR}/data"]
+    assert svcs["recorder"]["command"][svcs["recorder"]["command"].index("--out") + 1].startswith("data/")
+    assert doc["volumes"] == {"recording": {}}
+    assert doc["networks"]["tvf"]["ipam"]["config"] == [{"subnet": "10.213.0.0/24"}]
+    assert doc["configs"] == {"zenoh-router": {"file": "./cfg/zenoh-router.json5"},
+                              "example1": {"file": "./cfg/example1.toml"},
+                              "zenoh-client": {"file": "./cfg/zenoh-client.json5"}}
+
+
+def test_yaml_writer_round_trips_awkward_strings() -> None:
+    doc = {"a": {"b": ["x: y", "it's", 'say "hi"', "#no", "", "- dash", "ünï"], "c": 3, "d": True, "e": 0.5},
+           "list": [{"k": "v", "n": {"deep": ["1"]}}, {"k": "w"}], "empty": {}, "none": []}
+    assert yaml.safe_load(to_yaml(doc, ["header: with colon"])) == doc
+
+
+def test_committed_compose_and_configs_equal_the_generators_output() -> None:
+    files = compose_files(load_scenario(EX1), EX1, ROOT / "docker-compose.yml", 60.0)
+    assert set(files) == {ROOT / "docker-compose.yml", ROOT / "deploy" / ROUTER_CONFIG, ROOT / "deploy" / CLIENT_CONFIG}
+    for path, text in files.items():
+        assert path.read_text() == text, f"{path.relative_to(ROOT)} is stale: run `tvf compose topologies/example1.toml --duration 60`"
+    doc = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    assert doc["configs"]["example1"]["file"] == "./topologies/example1.toml"
+    for cfg in doc["configs"].values():
+        assert (ROOT / cfg["file"]).is_file()
+    assert (ROOT / "deploy" / "Dockerfile").read_text().startswith("#")
+    assert "FROM python:3.11-slim" in (ROOT / "deploy" / "Dockerfile").read_text()
+
+
+def test_tvf_compose_writes_a_loadable_file_elsewhere(tmp_path: Path) -> None:
+    out = tmp_path / "sub" / "compose.yml"
+    assert cli.main(["compose", str(EX1), "--out", str(out)]) == 0
+    doc = yaml.safe_load(out.read_text())
+    assert (out.parent / Path(doc["configs"]["example1"]["file"])).resolve() == EX1.resolve()
+    assert (out.parent / Path(doc["services"]["router"]["build"]["context"])).resolve() == ROOT.resolve()
+    assert json5_body((out.parent / "deploy" / CLIENT_CONFIG).read_text())["connect"]["endpoints"] == ["tcp/10.213.0.2:7447"]
+    assert "--duration" not in doc["services"]["leader"]["command"]
+
+
+def test_compose_and_lab_run_the_same_plan() -> None:
+    """Equivalence by construction, checked: the lab's processes, addresses and files are the
+    compose services' commands, ipv4 addresses and mounted configs."""
+    sc = load_scenario(EX1)
+    prof = {"kind": "lab", "default": Netem(0.01, 0, 0.05).to_json()}
+    plan = make_plan(sc, "example1.toml", duration=30.0, compensation="exp", impairment=prof, recording="../r.mcap")
+    doc = _compose(plan)
+    lay = layout(plan, "tvflab-1")
+    cmds = setup_commands(lay)
+    addr_of = {c[2]: c[5] for c in cmds if c[3:5] == ["addr", "add"]}  # netns -> address/len
+    for h in lay.hosts:
+        c = doc["services"][h.service.name]
+        argv = spawn_argv(lay, h.service.name, "/py")
+        assert argv[:6] == ["ip", "netns", "exec", h.netns, "/py", "-m"] and argv[6] == "tvf_mesh.cli"
+        assert argv[7:] == c["command"]
+        assert addr_of[h.netns] == f"{c['networks']['tvf']['ipv4_address']}/24"
+        # the lab writes the plan's files into its working dir under the names compose mounts
+        assert [Path(m["target"]).name for m in c["configs"]] == list(h.service.configs)
+    written = {n for n, _ in plan.generated} | {plan.topology}
+    assert written == {Path(m["target"]).name for s in doc["services"].values() for m in s["configs"]}
+    assert doc["networks"]["tvf"]["ipam"]["config"][0]["subnet"] == plan.subnet
+
+
+def test_lab_layout_names_and_setup_commands() -> None:
+    plan = make_plan(load_scenario(EX1), "example1.toml")
+    lay = layout(plan, "tvflab-42")
+    assert lay.hub == "tvflab-42-hub"
+    assert lay.namespaces == ("tvflab-42-hub", *(f"tvflab-42-{s.name}" for s in plan.services))
+    assert all(len(h.veth) <= 15 for h in lay.hosts)  # IFNAMSIZ
+    cmds = setup_commands(lay)
+    adds = [c[3] for c in cmds if c[:3] == ["ip", "netns", "add"]]
+    assert adds == list(lay.namespaces)
+    # every namespace is made before a link goes into it; veth ends are born inside namespaces
+    for k, c in enumerate(cmds):
+        for ns in lay.namespaces:
+            if ns in c and c[:3] != ["ip", "netns", "add"]:
+                assert ["ip", "netns", "add", ns] in cmds[:k]
+        if "veth" in c:
+            assert c[:3] == ["ip", "-n", lay.hub] and c[-2:][0] == "netns"
+    with pytest.raises(LabError, match="expected a name starting with 'tvflab-'"):
+        layout(plan, "other")
+
+
+def test_impairments_default_spares_the_router_and_links_override() -> None:
+    plan = make_plan(load_scenario(EX1), "example1.toml")
+    d = Netem(0.01, 0.0, 0.05)
+    imp = impairments(plan, d, {"follower-3": Netem(0.02, 0.0, 0.1), "router": Netem(0.001)})
+    assert set(imp) == {s.name for s in plan.services}
+    assert imp["leader"] == d and imp["follower-3"] == Netem(0.02, 0.0, 0.1) and imp["router"] == Netem(0.001)
+    assert set(impairments(plan, d, {})) == {s.name for s in plan.services} - {"router"}
+    assert impairments(plan, Netem(), {}) == {}
+    assert set(impairments(plan, Netem(), {"follower-1": Netem(0.005)})) == {"follower-1"}
+    with pytest.raises(LabError, match=r"expected a host of the plan \(router, recorder, .*\), got 'follower-9'"):
+        impairments(plan, d, {"follower-9": d})
+    with pytest.raises(LabError, match="expected delay >= 0"):
+        Netem(-1.0)
+    prof = impairment_profile(plan, imp, d, "queue", 3)
+    assert prof["hosts"]["follower-3"] == {"delay_ms": 20.0, "jitter_ms": 0.0, "loss": 0.1}
+    assert prof["default"] == {"delay_ms": 10.0, "jitter_ms": 0.0, "loss": 0.05} and prof["seed"] == 3
+    json.dumps(prof)
+
+
+def test_netem_and_queue_commands() -> None:
+    assert Netem(0.01, 0.002, 0.05).tc_args() == ["netem", "delay", "10000us", "2000us", "loss", "5%"]
+    assert Netem(0.0, 0.0, 0.005).tc_args() == ["netem", "loss", "0.5%"]
+    plan = make_plan(load_scenario(EX1), "example1.toml")
+    lay = layout(plan, "tvflab-7")
+    imp = {"follower-2": Netem(0.01, 0.0, 0.05), "leader": Netem(0.02)}
+    tc = impair_commands(lay, imp, "netem")
+    assert tc[0] == ["tc", "-n", "tvflab-7-follower-2", "qdisc", "add", "dev", "eth0", "root", "netem", "delay",
+                     "10000us", "loss", "5%"]
+    q = impair_commands(lay, imp, "queue")
+    rules = [c for c in q if "iptables" in c]
+    assert [(c[c.index("--physdev-in") + 1], c[c.index("--queue-num") + 1]) for c in rules] == [
+        (lay.host("follower-2").veth, str(lay.host("follower-2").queue)), (lay.host("leader").veth, str(lay.host("leader").queue))]
+    argv = queue_argv(lay, imp, "/py", 5, "/s.json")
+    assert argv[:7] == ["ip", "netns", "exec", "tvflab-7-hub", "/py", "-m", "tvf_mesh.netqueue"]
+    profs = [QueueProfile.parse(a) for a in argv[-2:]]
+    assert profs == [QueueProfile(lay.host("follower-2").queue, 10000, 0, 0.05), QueueProfile(lay.host("leader").queue, 20000, 0, 0.0)]
+    assert QueueProfile.parse(profs[0].arg()) == profs[0]
+    with pytest.raises(ValueError, match="expected K=DELAY_US/JITTER_US/LOSS"):
+        QueueProfile.parse("3=10ms")
+    with pytest.raises(LabError, match="expected netem or queue"):
+        impair_commands(lay, imp, "tbf")
+
+
+def test_tvf_lab_refuses_without_root(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr("os.geteuid", lambda: 1000)
+    assert cli.main(["lab", str(EX1), "--duration", "5", "--delay", "10ms"]) == 2
+    err = capsys.readouterr().err
+    assert "expected to run as root" in err and "got uid 1000" in err
+    assert cli.main(["lab", "--cleanup"]) == 2
+    assert cli.main(["lab", str(EX1)]) == 2  # no --duration
+    assert "expected a topology FILE and --duration T" in capsys.readouterr().err
+
+
+def test_link_flag_parsing() -> None:
+    ap = cli.build_parser()
+    a = ap.parse_args(["lab", "x.toml", "--duration", "5", "--link", "follower-3=20ms/10%/2ms", "--link", "leader=5ms"])
+    assert a.link == [("follower-3", 0.02, 0.1, 0.002), ("leader", 0.005, 0.0, 0.0)]
+    with pytest.raises(SystemExit):
+        ap.parse_args(["lab", "x.toml", "--link", "follower-3"])

@@ -1,0 +1,457 @@
+"""`tvf lab`: the deployment plan (tvf_mesh.deploy) run on one machine, each service in its own
+Linux network namespace, with real delay and loss on the links.
+
+Layout (every name starts with the run's prefix ``tvflab-<pid>``): a hub namespace ``<prefix>-hub``
+holds a bridge ``br0``; each service gets a namespace ``<prefix>-<service>`` whose ``eth0`` is one end
+of a veth pair, the other end (``v<k>``) on the bridge, and the plan's address on the plan's subnet.
+Both veth ends are created directly inside namespaces, so nothing of the lab ever appears in the
+root namespace (no routes, no firewall rules, no address collisions with the host), and deleting the
+namespaces deletes every link and the bridge with them.
+
+Impairments act on a host's egress (packets it sends). By default they apply to every host but the
+router, so each message between two members crosses exactly one impaired link (its sender's) and the
+profile is each message's end-to-end profile; ``--link NAME=...`` sets one host's own (the router's
+too). Two backends with the same semantics: ``tc netem`` on the host's eth0 where the kernel has
+sch_netem, otherwise ``queue``: iptables in the hub sends the host's packets to an NFQUEUE and
+tvf_mesh.netqueue holds their verdicts (this project's VMs have no sch_netem).
+
+Zenoh runs over TCP (the deployment's transport): a lost packet is retransmitted, so injected loss
+shows up as late messages (the retransmission timeout), not as missing sequence numbers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tvf_mesh.agents.launch import Child
+from tvf_mesh.deploy import Plan, Service, make_plan
+from tvf_mesh.errors import LabError
+
+log = logging.getLogger(__name__)
+
+PREFIX = "tvflab-"
+BRIDGE = "br0"
+HOST_IF = "eth0"
+
+
+@dataclass(frozen=True)
+class Netem:
+    """One link's impairment: constant delay, uniform jitter (± around it) and Bernoulli loss."""
+
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    loss: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.delay_s >= 0 and self.jitter_s >= 0 and 0 <= self.loss < 1):
+            raise LabError(f"impairment: expected delay >= 0, jitter >= 0, loss in [0, 1), got {self}")
+
+    @property
+    def active(self) -> bool:
+        return self.delay_s > 0 or self.jitter_s > 0 or self.loss > 0
+
+    def tc_args(self) -> list[str]:
+        """`tc qdisc ... netem` arguments (microseconds: exact for any input)."""
+        args = ["netem"]
+        if self.delay_s > 0 or self.jitter_s > 0:
+            args += ["delay", f"{round(self.delay_s * 1e6)}us"]
+            if self.jitter_s > 0:
+                args.append(f"{round(self.jitter_s * 1e6)}us")
+        if self.loss > 0:
+            args += ["loss", f"{self.loss * 100:.6g}%"]
+        return args
+
+    def to_json(self) -> dict[str, float]:
+        return {"delay_ms": self.delay_s * 1e3, "jitter_ms": self.jitter_s * 1e3, "loss": self.loss}
+
+
+@dataclass(frozen=True)
+class LabHost:
+    service: Service
+    netns: str
+    veth: str  # the bridge-side end, in the hub namespace
+    queue: int  # NFQUEUE number of this host's egress (queue backend)
+
+
+@dataclass(frozen=True)
+class Layout:
+    prefix: str
+    hub: str
+    hosts: tuple[LabHost, ...]
+    prefix_len: int
+
+    @property
+    def namespaces(self) -> tuple[str, ...]:
+        return (self.hub, *(h.netns for h in self.hosts))
+
+    def host(self, name: str) -> LabHost:
+        for h in self.hosts:
+            if h.service.name == name:
+                return h
+        raise LabError(f"lab host: expected one of {', '.join(h.service.name for h in self.hosts)}, got {name!r}")
+
+
+def layout(plan: Plan, prefix: str) -> Layout:
+    if not prefix.startswith(PREFIX):
+        raise LabError(f"lab prefix: expected a name starting with {PREFIX!r}, got {prefix!r}")
+    hosts = tuple(LabHost(s, f"{prefix}-{s.name}", f"v{k}", k + 1) for k, s in enumerate(plan.services))
+    return Layout(prefix, f"{prefix}-hub", hosts, int(plan.subnet.rsplit("/", 1)[1]))
+
+
+def impairments(plan: Plan, default: Netem, links: Mapping[str, Netem]) -> dict[str, Netem]:
+    """Each host's egress impairment: `default` on every host but the router, `links` override."""
+    names = [s.name for s in plan.services]
+    for n in links:
+        if n not in names:
+            raise LabError(f"--link {n}=...: expected a host of the plan ({', '.join(names)}), got {n!r}")
+    out = {s.name: (default if s.role != "router" else Netem()) for s in plan.services}
+    out.update(links)
+    return {n: v for n, v in out.items() if v.active}
+
+
+def setup_commands(lay: Layout) -> list[list[str]]:
+    """Every command that builds the lab's network, in order (each namespace before its links)."""
+    cmds = [["ip", "netns", "add", lay.hub], ["ip", "-n", lay.hub, "link", "set", "lo", "up"],
+            ["ip", "-n", lay.hub, "link", "add", BRIDGE, "type", "bridge"],
+            ["ip", "-n", lay.hub, "link", "set", BRIDGE, "up"]]
+    for h in lay.hosts:
+        cmds += [
+            ["ip", "netns", "add", h.netns],
+            ["ip", "-n", h.netns, "link", "set", "lo", "up"],
+            ["ip", "-n", lay.hub, "link", "add", h.veth, "type", "veth", "peer", "name", HOST_IF, "netns", h.netns],
+            ["ip", "-n", lay.hub, "link", "set", h.veth, "master", BRIDGE],
+            ["ip", "-n", lay.hub, "link", "set", h.veth, "up"],
+            ["ip", "-n", h.netns, "addr", "add", f"{h.service.address}/{lay.prefix_len}", "dev", HOST_IF],
+            ["ip", "-n", h.netns, "link", "set", HOST_IF, "up"],
+        ]
+    return cmds
+
+
+def impair_commands(lay: Layout, imp: Mapping[str, Netem], backend: str) -> list[list[str]]:
+    """The commands that impair the hosts in `imp` with `backend` ('netem' or 'queue')."""
+    if backend == "netem":
+        return [["tc", "-n", lay.host(n).netns, "qdisc", "add", "dev", HOST_IF, "root", *v.tc_args()]
+                for n, v in imp.items()]
+    if backend != "queue":
+        raise LabError(f"impairment backend: expected netem or queue, got {backend!r}")
+    if not imp:
+        return []
+    cmds = [["ip", "netns", "exec", lay.hub, "sysctl", "-qw", "net.bridge.bridge-nf-call-iptables=1"]]
+    for n in imp:
+        h = lay.host(n)
+        # --queue-bypass: should the daemon be gone, packets pass instead of piling up
+        cmds.append(["ip", "netns", "exec", lay.hub, "iptables", "-A", "FORWARD", "-m", "physdev", "--physdev-in",
+                     h.veth, "-j", "NFQUEUE", "--queue-num", str(h.queue), "--queue-bypass"])
+    return cmds
+
+
+def queue_argv(lay: Layout, imp: Mapping[str, Netem], python: str, seed: int, stats: str) -> list[str]:
+    from tvf_mesh.netqueue import QueueProfile
+
+    profs = [QueueProfile(lay.host(n).queue, round(v.delay_s * 1e6), round(v.jitter_s * 1e6), v.loss)
+             for n, v in imp.items()]
+    return ["ip", "netns", "exec", lay.hub, python, "-m", "tvf_mesh.netqueue", "--seed", str(seed),
+            "--stats", stats, *(p.arg() for p in profs)]
+
+
+def spawn_argv(lay: Layout, name: str, python: str) -> list[str]:
+    """How the lab starts a plan service: its plan command in its namespace."""
+    h = lay.host(name)
+    return ["ip", "netns", "exec", h.netns, python, "-m", "tvf_mesh.cli", *h.service.args]
+
+
+def health_argv(lay: Layout, name: str, python: str) -> list[str] | None:
+    h = lay.host(name)
+    if h.service.healthcheck is None:
+        return None
+    return ["ip", "netns", "exec", h.netns, python, "-c", h.service.healthcheck]
+
+
+def impairment_profile(plan: Plan, imp: Mapping[str, Netem], default: Netem, backend: str,
+                       seed: int) -> dict[str, Any]:
+    """What the run's manifest records about the network (the recorder's --impairment-json)."""
+    return {
+        "kind": "lab", "backend": backend, "seed": seed, "transport": "tcp", "subnet": plan.subnet,
+        "router": plan.router_endpoint,
+        "applies_to": "egress of each host's link; default on every host but the router",
+        "default": default.to_json(),
+        "hosts": {n: v.to_json() for n, v in imp.items()},
+        "addresses": {s.name: s.address for s in plan.services},
+    }
+
+
+# --- I/O edge ---------------------------------------------------------------------------------
+
+def require_root() -> None:
+    if os.geteuid() != 0:
+        raise LabError(f"tvf lab: expected to run as root (network namespaces, veth pairs and traffic "
+                       f"control need CAP_NET_ADMIN), got uid {os.geteuid()}; run it with sudo")
+
+
+def require_tools(backend_tools: Sequence[str] = ()) -> None:
+    missing = [t for t in ("ip", *backend_tools) if shutil.which(t) is None]
+    if missing:
+        raise LabError(f"tvf lab: expected {', '.join(missing)} on PATH (apt-get install iproute2 iptables), "
+                       f"got none")
+
+
+def _run(argv: Sequence[str], check: bool = True) -> subprocess.CompletedProcess[str]:
+    r = subprocess.run(list(argv), capture_output=True, text=True, timeout=30)
+    if check and r.returncode != 0:
+        raise LabError(f"{' '.join(argv)}: expected exit 0, got {r.returncode}: {r.stderr.strip()[-300:]}")
+    return r
+
+
+def list_namespaces() -> list[str]:
+    r = _run(["ip", "netns", "list"], check=False)
+    return [ln.split()[0] for ln in r.stdout.splitlines() if ln.strip()]
+
+
+def delete_namespace(ns: str) -> None:
+    """Kill whatever still runs in `ns`, then delete it (its links go with it)."""
+    for pid in _run(["ip", "netns", "pids", ns], check=False).stdout.split():
+        with contextlib.suppress(ProcessLookupError, ValueError):
+            os.kill(int(pid), signal.SIGKILL)
+    _run(["ip", "netns", "del", ns], check=False)
+
+
+def netem_supported(probe_ns: str, made: list[str]) -> bool:
+    """Whether this kernel has sch_netem (tried on a scratch namespace's loopback)."""
+    _run(["ip", "netns", "add", probe_ns])
+    made.append(probe_ns)
+    try:
+        return _run(["tc", "-n", probe_ns, "qdisc", "add", "dev", "lo", "root", "netem", "delay", "1ms"],
+                    check=False).returncode == 0
+    finally:
+        delete_namespace(probe_ns)
+        made.remove(probe_ns)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def cleanup_leftovers(prefix: str = PREFIX) -> tuple[list[str], list[str]]:
+    """Delete namespaces named `prefix`... whose lab process is gone. Returns (deleted, kept live)."""
+    require_root()
+    deleted: list[str] = []
+    kept: list[str] = []
+    for ns in list_namespaces():
+        if not ns.startswith(prefix):
+            continue
+        pid_txt = ns[len(PREFIX):].split("-", 1)[0] if ns.startswith(PREFIX) else ""
+        if pid_txt.isdigit() and int(pid_txt) != os.getpid() and _alive(int(pid_txt)):
+            kept.append(ns)
+            continue
+        delete_namespace(ns)
+        deleted.append(ns)
+    return deleted, kept
+
+
+@dataclass
+class LabResult:
+    out: Path
+    run_dir: Path
+    codes: dict[str, int | None]
+    wall_s: float
+    prefix: str
+    backend: str
+    impairment: dict[str, Any]
+    logs: dict[str, str] = field(default_factory=dict)
+    interrupted: bool = False
+    packets: dict[str, dict[str, int]] = field(default_factory=dict)  # queue backend: host -> packets, dropped
+
+
+def _queue_counts(path: Path, lay: Layout) -> dict[str, dict[str, int]]:
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    names = {str(h.queue): h.service.name for h in lay.hosts}
+    return {names.get(q, q): {"packets": int(c["packets"]), "dropped": int(c["dropped"])} for q, c in raw.items()}
+
+
+class _Stop(Exception):
+    pass
+
+
+def run_lab(
+    path: str, out: str, duration: float, *, default: Netem = Netem(), links: Mapping[str, Netem] | None = None,
+    compensation: str | None = None, record_impairment: bool = True, backend: str = "auto", seed: int = 0,
+    prefix: str | None = None, grace_s: float = 20.0, wait: float = 30.0, start_lead: float = 1.0,
+) -> LabResult:
+    """Run the plan of topology `path` for `duration` s in namespaces; every namespace it made is
+    deleted before this returns or raises (SIGINT/SIGTERM stop the run early, also during setup)."""
+    from tvf_mesh.agents.launch import warm_compiled
+    from tvf_mesh.agents.runtime import RunSettings
+    from tvf_mesh.checks import require_assumptions
+    from tvf_mesh.design import design
+    from tvf_mesh.topology import load_scenario
+
+    require_root()
+    t0 = time.monotonic()
+    sc = load_scenario(path)
+    gains = design(sc)
+    require_assumptions(sc, gains.K1)
+    prefix = prefix or f"{PREFIX}{os.getpid()}"
+    outp = Path(out).resolve()
+    run_dir = outp.parent
+    topo = Path(path)
+    # the plan without impairment names the hosts; the impairment is then recorded in the real plan
+    probe = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}")
+    imp = impairments(probe, default, links or {})
+    stopping = False
+    kids: list[Child] = []
+
+    def on_signal(_sig: int, _frm: object) -> None:
+        nonlocal stopping
+        stopping = True
+        for k in kids:  # agents first: their final statistics still reach the recorder
+            if k.name not in ("recorder", "router", "netqueue") and k.proc is not None and k.proc.poll() is None:
+                k.proc.send_signal(signal.SIGINT)
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    made: list[str] = []
+    profile: dict[str, Any] = {}
+    try:
+        if imp and backend == "auto":
+            require_tools(("tc",))
+            backend = "netem" if netem_supported(f"{prefix}-probe", made) else "queue"
+        elif not imp:
+            backend = "none"
+        require_tools(("tc",) if backend == "netem" else ("iptables",) if backend == "queue" else ())
+        profile = impairment_profile(probe, imp, default, backend, seed)
+        plan = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", compensation=compensation,
+                         impairment=profile if record_impairment else None, wait=wait, start_lead=start_lead)
+        lay = layout(plan, prefix)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        work = run_dir / f"{outp.stem}.lab"
+        log_dir = run_dir / f"{outp.stem}.logs"
+        work.mkdir(exist_ok=True)
+        log_dir.mkdir(exist_ok=True)
+        shutil.copyfile(topo, work / topo.name)
+        for name, text in plan.generated:
+            (work / name).write_text(text)
+        (run_dir / f"{outp.stem}.impairment.json").write_text(json.dumps(profile, indent=1) + "\n")
+        stats_path = run_dir / f"{outp.stem}.netqueue.json"
+        stats_path.unlink(missing_ok=True)
+        warm_compiled(sc, gains, RunSettings())  # compile once, before the processes race to
+        cmds = setup_commands(lay) + (impair_commands(lay, imp, backend) if backend != "none" else [])
+        for argv in cmds:
+            if stopping:
+                raise _Stop
+            _run(argv)
+            if argv[:3] == ["ip", "netns", "add"]:
+                made.append(argv[3])  # only what this run made: a name taken by someone else stays theirs
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+        def start(name: str, argv: list[str]) -> Child:
+            k = Child(name, argv, log_dir / f"{name}.log")
+            with open(k.log_path, "wb") as fh:
+                k.proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=work,
+                                          start_new_session=True)
+            kids.append(k)
+            return k
+
+        py = sys.executable
+        if backend == "queue":
+            start("netqueue", queue_argv(lay, imp, py, seed, str(stats_path)))
+        for s in plan.services:
+            if stopping:
+                raise _Stop
+            start(s.name, spawn_argv(lay, s.name, py))
+            hc = health_argv(lay, s.name, py)
+            if hc is not None:
+                _await_healthy(s.name, hc, kids[-1], 20.0, lambda: stopping)
+            if s.role == "recorder":
+                time.sleep(0.3)  # its subscriptions first; the leader awaits its token anyway
+        agents = [k for k in kids if k.name not in ("recorder", "router", "netqueue")]
+        deadline = time.monotonic() + wait + start_lead + duration + grace_s
+        while not stopping and time.monotonic() < deadline:
+            if all(k.proc is not None and k.proc.poll() is not None for k in agents):
+                break
+            if any(k.proc is not None and k.proc.poll() not in (None, 0) for k in kids):
+                break  # one failed: stop the rest
+            time.sleep(0.1)
+    except _Stop:
+        pass
+    finally:
+        try:
+            _stop_all(kids)
+        finally:
+            for ns in reversed(made):
+                delete_namespace(ns)
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
+    res = LabResult(outp, run_dir, {k.name: k.code for k in kids}, time.monotonic() - t0, prefix, backend,
+                    profile, {k.name: str(k.log_path) for k in kids}, stopping)
+    if backend == "queue":
+        res.packets = _queue_counts(run_dir / f"{outp.stem}.netqueue.json", lay)
+    failed = {n: c for n, c in res.codes.items() if c != 0}
+    if failed and not stopping:
+        tails = []
+        for k in kids:
+            if k.code != 0:
+                try:
+                    lines = k.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+                except OSError:
+                    lines = []
+                tails.append(f"{k.name} (exit {k.code}): " + " | ".join(lines))
+        raise LabError("lab: expected every process to exit 0, got " + "; ".join(tails))
+    return res
+
+
+def _await_healthy(name: str, argv: list[str], k: Child, timeout: float, stopping: Any) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not stopping():
+        if k.proc is not None and k.proc.poll() is not None:
+            raise LabError(f"lab: expected {name} to stay up, got exit {k.proc.returncode} (log {k.log_path})")
+        if _run(argv, check=False).returncode == 0:
+            return
+        time.sleep(0.2)
+    if not stopping():
+        raise LabError(f"lab: expected {name} healthy within {timeout:g} s, got no answer (log {k.log_path})")
+
+
+def _stop_all(kids: list[Child]) -> None:
+    """SIGINT the agents, then (after their last messages) the recorder, the router, the queue."""
+    order = [[k for k in kids if k.name not in ("recorder", "router", "netqueue")],
+             [k for k in kids if k.name == "recorder"], [k for k in kids if k.name == "router"],
+             [k for k in kids if k.name == "netqueue"]]
+    for n, group in enumerate(order):
+        for k in group:
+            if k.proc is not None and k.proc.poll() is None:
+                k.proc.send_signal(signal.SIGINT)
+        for k in group:
+            if k.proc is None:
+                continue
+            try:
+                k.code = k.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                k.proc.kill()
+                k.code = k.proc.wait()
+                log.error("%s did not stop within 15 s of SIGINT; killed", k.name)
+        if n == 0:
+            time.sleep(0.5)  # last messages in flight reach the recorder
+
+
+__all__ = ["PREFIX", "LabResult", "Layout", "Netem", "cleanup_leftovers", "impair_commands", "impairment_profile",
+           "impairments", "layout", "run_lab", "setup_commands", "spawn_argv"]
