@@ -127,18 +127,18 @@ def cmd_design(path: str, as_json: bool) -> int:
 
 def simulate_cmd(
     path: str, duration: float | None, dt: float | None, variant: str | None, out: str | None,
-    delay: float, loss: float, seed: int, record_rate: float | None,
+    link: Any = None, record_rate: float | None = None, compensation: str = "none", stale: float = 0.5,
 ) -> dict[str, Any]:
     from tvf_mesh.checks import require_assumptions
     from tvf_mesh.design import design
-    from tvf_mesh.sim import LinkImpairment, simulate
+    from tvf_mesh.sim import simulate
     from tvf_mesh.topology import load_scenario
 
     sc = load_scenario(path)
     g = design(sc)
     require_assumptions(sc, g.K1)
     res = simulate(sc, g, duration=duration, dt=dt, variant=variant, out=out, record_rate=record_rate,
-                   link=LinkImpairment(delay=delay, loss=loss, seed=seed))
+                   link=link, compensation=compensation, stale=stale)
     return res.summary
 
 
@@ -187,7 +187,7 @@ def cmd_demo(out_dir: str, duration: float | None) -> int:
     print(f"swarm figures: {od / 'swarm_plots'} ({len(plots)} files)")
     print("\n== simulator: the paper's Example 1, 200 s (figures of the paper)")
     mcap = od / "example1.mcap"
-    summary = simulate_cmd(topo, None, None, None, str(mcap), 0.0, 0.0, 0, None)
+    summary = simulate_cmd(topo, None, None, None, str(mcap))
     print(f"simulated {summary['duration']:g} s at dt {summary['dt']:g} in {summary['wall_s']:.2f} s wall -> {mcap}")
     run = read_run(mcap)
     m = run_metrics(run)
@@ -208,6 +208,60 @@ def _net_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-scouting", action="store_true", help="disable multicast scouting")
 
 
+def _impair_args(p: argparse.ArgumentParser, compensation_default: str) -> None:
+    g = p.add_argument_group("delay compensation and in-process link impairment (seeded, receive path)")
+    g.add_argument("--compensation", choices=["none", "derivative", "align"], default=compensation_default,
+                   help=f"predict late neighbour samples to the tick (default {compensation_default}; docs/delay.md)")
+    g.add_argument("--stale", type=_positive("--stale"), default=0.5, metavar="S",
+                   help="samples older than this are left out, as lost (default 0.5 s)")
+    g.add_argument("--delay", type=_seconds("--delay"), default=0.0, help="constant delay on every link, e.g. 20ms")
+    g.add_argument("--jitter", type=_seconds("--jitter"), default=0.0, help="uniform +-jitter around the delay")
+    g.add_argument("--loss", type=_fraction("--loss"), default=0.0, help="loss probability, e.g. 10%%")
+    g.add_argument("--burst", type=_at_least_one("--burst"), default=1.0, metavar="SAMPLES",
+                   help="mean loss burst length (1: Bernoulli; > 1: Gilbert-Elliott)")
+    g.add_argument("--reorder", type=_fraction("--reorder"), default=0.0,
+                   help="fraction of samples held back by --reorder-delay (later ones overtake them)")
+    g.add_argument("--reorder-delay", type=_seconds("--reorder-delay"), default=0.01)
+    g.add_argument("--exchange-period", type=_seconds("--exchange-period"), default=0.0, metavar="S",
+                   help="neighbour data refreshed every period and held between (0: every tick)")
+    g.add_argument("--impair-link", action="append", default=[], metavar="SRC:DST", type=_edge,
+                   help="apply the impairment only on these links (repeatable; default: every link)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the impairments")
+
+
+def _at_least_one(name: str) -> Any:
+    def parse(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a number >= 1, got {s!r}") from None
+        if not (math.isfinite(v) and v >= 1):
+            raise argparse.ArgumentTypeError(f"{name}: expected a number >= 1, got {s!r}")
+        return v
+
+    return parse
+
+
+def _edge(s: str) -> tuple[int, int]:
+    a, sep, b = s.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        return int(a), int(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--impair-link: expected SRC:DST agent ids like 0:1, got {s!r}") from None
+
+
+def _impairment(args: argparse.Namespace) -> Any:
+    from tvf_mesh.impair import Impairment
+
+    return Impairment(
+        delay=args.delay, jitter=args.jitter, loss=args.loss, burst=args.burst, reorder=args.reorder,
+        reorder_delay=args.reorder_delay, exchange_period=args.exchange_period, seed=args.seed,
+        links=tuple(args.impair_link),
+    )
+
+
 def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
     p.add_argument("--gains", metavar="JSON", help="gains file (tvf design --json); default: design locally")
     p.add_argument("--rate", type=_positive("--rate"), default=200.0, help="tick rate in Hz (default 200)")
@@ -225,6 +279,7 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
                        help="tick phase as a fraction of the period in [0, 0.9) (default: spread by id)")
     p.add_argument("--log-level", default="INFO")
     _net_args(p)
+    _impair_args(p, "derivative")
 
 
 def _net(args: argparse.Namespace, mode: str | None = None) -> Any:
@@ -246,6 +301,7 @@ def _settings(args: argparse.Namespace) -> Any:
         telemetry_rate=getattr(args, "telemetry_rate", 50.0), realtime=getattr(args, "realtime", "auto"),
         start_lead=getattr(args, "start_lead", 1.0),
         await_members=members, net=net, phase=getattr(args, "phase", None),
+        compensation=args.compensation, stale=args.stale, impairment=_impairment(args),
     )
 
 
@@ -394,6 +450,65 @@ def _print_network(m: dict[str, Any]) -> None:
               f"{f(m.get('sim_tracking_error_max_last_10s'))} over the last 10 s (ratio {f(m.get('ratio_to_sim'))})")
 
 
+def _list(name: str, unit: Any) -> Any:
+    """`0,5,20,50ms` -> values; a unit written once at the end applies to every entry."""
+    def parse(s: str) -> list[float]:
+        parts = [x.strip() for x in s.split(",") if x.strip()]
+        if not parts:
+            raise argparse.ArgumentTypeError(f"{name}: expected a comma-separated list like 0,5,20ms, got {s!r}")
+        tail = "".join(ch for ch in reversed(parts[-1]) if not (ch.isdigit() or ch == ".")) [::-1]
+        return [unit(name)(x if not x[-1].isdigit() or not tail else x + tail) for x in parts]
+
+    return parse
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    import os
+
+    from tvf_mesh import experiment as ex
+    from tvf_mesh.agents.launch import load_gains
+    from tvf_mesh.progress import Progress
+    from tvf_mesh.topology import load_scenario
+
+    sc = load_scenario(args.file)
+    comps = [c.strip() for c in args.compensation.split(",") if c.strip()]
+    for c in comps:
+        if c not in ("none", "derivative", "align"):
+            raise TvfError(f"--compensation: expected a list of none, derivative, align; got {c!r}")
+    if args.lab and os.geteuid() != 0:
+        raise TvfError(f"--lab: expected to run as root (network namespaces), got uid {os.geteuid()}")
+    cells = ex.grid(args.delay, args.loss, args.jitter, comps, args.repeat)
+    out_dir = Path(args.out or str(Path("runs") / sc.name / "experiment"))
+    gains = load_gains(sc, None)
+    runners: dict[str, ex.Runner] = {"sim": ex.sim_runner(sc, gains, args.duration, args.rate, "continuous",
+                                                          args.seed, args.burst, args.tolerance)}
+    if not args.sim_only:
+        if args.lab:
+            runners["net"] = ex.lab_runner(args.file, args.duration, args.seed, args.tolerance)
+        else:
+            from tvf_mesh.agents.runtime import RunSettings
+
+            st = RunSettings(rate=args.rate, variant="continuous", duration=args.duration, wait=args.wait,
+                             net=_net(args))
+            runners["net"] = ex.swarm_runner(args.file, st, args.seed, args.burst, args.tolerance)
+    print(f"experiment: {len(cells)} cells x {sorted(runners)} -> {out_dir / 'results.csv'}")
+    bar = Progress(len(cells) * len(runners), "experiment")
+
+    def progress(done: int, total: int, note: str) -> None:
+        bar.set(done)
+        if note:
+            print(f"[{done}/{total}] {note}", flush=True)
+
+    try:
+        rows = ex.run_grid(cells, out_dir, runners, args.seed, progress)
+    finally:
+        bar.close()
+    outs = ex.write_outputs(rows, out_dir)
+    print(Path(outs["table"]).read_text(), end="")
+    print(f"results: {outs['csv']}\ntable: {outs['table']}\nplot: {outs['plot']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tvf", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -412,10 +527,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", choices=["discontinuous", "continuous"])
     p.add_argument("--out", help="write the run as MCAP")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--delay", type=_seconds("--delay"), default=0.0, help="constant delay on every link")
-    p.add_argument("--loss", type=_fraction("--loss"), default=0.0, help="Bernoulli loss on every link")
-    p.add_argument("--seed", type=int, default=0, help="seed of the link impairments")
     p.add_argument("--record-rate", type=_positive("--record-rate"), help="Hz of MCAP samples")
+    _impair_args(p, "none")
 
     p = sub.add_parser("report", help="metrics and the paper's figures from a run MCAP")
     p.add_argument("file")
@@ -445,6 +558,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="record every message of the swarm to MCAP")
     p.add_argument("file")
     p.add_argument("--out", required=True)
+    p.add_argument("--impairment-json", metavar="PATH",
+                   help="a JSON object stored as the manifest's 'impairment' (e.g. the lab's netem profile)")
     _run_args(p, timed=False)
 
     p = sub.add_parser("router", help="run a Zenoh router (for deployments without zenohd)")
@@ -467,6 +582,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.add_argument("--out", default="docker-compose.yml", help="compose file (Zenoh configs go to deploy/ beside it)")
     p.add_argument("--duration", type=_positive("--duration"), help="agents' run time in s (default: until stopped)")
+
+    p = sub.add_parser("experiment", help="grid of runs over delay x loss (x jitter x compensation), networked "
+                                          "and simulated; CSV, plot, table; resumable")
+    p.add_argument("file")
+    p.add_argument("--delay", type=_list("--delay", _seconds), default=[0.0, 0.005, 0.02, 0.05],
+                   help="delays, e.g. 0,5,20,50ms (default)")
+    p.add_argument("--loss", type=_list("--loss", _fraction), default=[0.0, 0.1, 0.3], help="e.g. 0,10,30%% (default)")
+    p.add_argument("--jitter", type=_list("--jitter", _seconds), default=[0.0], help="e.g. 0,2ms (default 0)")
+    p.add_argument("--compensation", default="none,derivative", help="list (default none,derivative)")
+    p.add_argument("--repeat", type=int, default=1, metavar="K", help="runs per cell, seeds seed..seed+K-1")
+    p.add_argument("--burst", type=_at_least_one("--burst"), default=1.0, help="mean loss burst (1: Bernoulli)")
+    p.add_argument("--duration", type=_positive("--duration"), default=40.0, help="seconds per run (default 40)")
+    p.add_argument("--tolerance", type=_positive("--tolerance"), default=1.0,
+                   help="convergence time: when the error stays below this (default 1.0)")
+    p.add_argument("--out", help="experiment folder (default runs/<scenario>/experiment); reused to resume")
+    p.add_argument("--sim-only", action="store_true", help="only the simulator predictions")
+    p.add_argument("--lab", action="store_true", help="networked runs in the netns lab (root) instead of locally")
+    p.add_argument("--gains", help=argparse.SUPPRESS)
+    p.add_argument("--rate", type=_positive("--rate"), default=200.0)
+    p.add_argument("--variant", default="continuous", help=argparse.SUPPRESS)
+    p.add_argument("--wait", type=_positive("--wait"), default=30.0, help=argparse.SUPPRESS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-level", default="WARNING", help=argparse.SUPPRESS)
+    _net_args(p)
 
     p = sub.add_parser("lab", help="the deployment in network namespaces with delay/loss on the links (root only)")
     p.add_argument("file", nargs="?")
@@ -506,12 +645,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "design":
             return cmd_design(args.file, args.json)
         if args.cmd == "simulate":
-            s = simulate_cmd(args.file, args.duration, args.dt, args.variant, args.out, args.delay, args.loss,
-                             args.seed, args.record_rate)
+            s = simulate_cmd(args.file, args.duration, args.dt, args.variant, args.out, _impairment(args),
+                             args.record_rate, args.compensation, args.stale)
             if args.json:
                 print(_dump(s))
             else:
                 _print_metrics(s)
+                imp = {k: v for k, v in s["link"].items() if v and k not in ("seed", "reorder_delay", "burst")}
+                print(f"links: {imp or 'ideal exchange'}; compensation: {s['compensation']}")
                 print(f"wall: {s['wall_s']:.2f} s" + (f"; run: {s['out']}" if "out" in s else ""))
             return 0
         if args.cmd == "report":
@@ -538,7 +679,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return launch.cmd_agent(args.file, args.agent_id, args.gains, st)
             if args.cmd == "leader":
                 return launch.cmd_leader(args.file, args.gains, st)
-            return launch.cmd_record(args.file, args.out, args.gains, st)
+            return launch.cmd_record(args.file, args.out, args.gains, st, args.impairment_json)
         if args.cmd == "swarm":
             from tvf_mesh.topology import load_scenario
 
@@ -565,6 +706,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             for f in write_compose(args.file, args.out, args.duration):
                 print(f"wrote {f}")
             return 0
+        if args.cmd == "experiment":
+            return cmd_experiment(args)
         if args.cmd == "lab":
             return cmd_lab(args, ap)
     except TvfError as exc:

@@ -122,8 +122,15 @@ def network_metrics(run: RunData) -> dict[str, Any]:
     }
 
 
-def measured_links(run: RunData, period: float) -> tuple[tuple[int, int, float, float], ...]:
-    """(src, dst, delay s, hold probability) per link from the receivers' age histograms."""
+def measured_links(
+    run: RunData, period: float, exchange_period: float = 0.0,
+) -> tuple[tuple[int, int, float, float], ...]:
+    """(src, dst, delay s, hold probability) per link from the receivers' age histograms.
+
+    Every tick: the most frequent age is the delay, older ones are holds. With an exchange period
+    of m ticks the ages cycle through d .. d + m - 1 by design: the delay is then the youngest age
+    seen at a grid share of the ticks, and the grid itself is replayed by the simulator."""
+    m = max(1, int(round(exchange_period / period))) if exchange_period > 0 else 1
     out: list[tuple[int, int, float, float]] = []
     for dst, st in _final_stats(run).items():
         for ln in (st.get("links") or {}).values():
@@ -131,17 +138,24 @@ def measured_links(run: RunData, period: float) -> tuple[tuple[int, int, float, 
             total = sum(hist.values())
             if total == 0:
                 continue
-            d = max(hist, key=lambda k: (hist[k], -k))
-            older = sum(v for k, v in hist.items() if k > d)
-            out.append((int(ln["src"]), int(dst), d * period, min(0.99, older / total)))
+            if m == 1:
+                d = max(hist, key=lambda k: (hist[k], -k))
+                older = sum(v for k, v in hist.items() if k > d)
+                hold = min(0.99, older / total)
+            else:
+                d = min(k for k, v in hist.items() if v >= 0.5 * total / m)
+                hold = 0.0
+            out.append((int(ln["src"]), int(dst), d * period, hold))
     return tuple(sorted(out))
 
 
 def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[str, Any]:
     """Simulate the run's configuration with its measured links; both errors and their ratio."""
     from tvf_mesh.design import gains_from_json
+    from tvf_mesh.impair import Impairment
+    from tvf_mesh.protocols.predict import DEFAULT_STALE
     from tvf_mesh.report import run_metrics
-    from tvf_mesh.sim import LinkImpairment, simulate
+    from tvf_mesh.sim import simulate
     from tvf_mesh.topology import parse_scenario
 
     man = run.manifest
@@ -158,10 +172,14 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     t_end = float(np.nanmax(leader.t)) if leader is not None and len(leader) else float(m.get("t_end", 0.0))
     if not (math.isfinite(t_end) and t_end > dt):
         raise RecordingError(f"run file {run.path}: expected telemetry spanning more than one tick, got t_end {t_end}")
-    links = measured_links(run, dt)
+    imp = settings.get("impairment") or {}
+    xp = float(imp.get("exchange_period", 0.0)) if isinstance(imp, dict) else 0.0
+    comp = str(settings.get("compensation", "none"))
+    stale = float(settings.get("stale", DEFAULT_STALE))
+    links = measured_links(run, dt, xp)
     duration = round(t_end / dt) * dt + dt
     res = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
-                   link=LinkImpairment(per_edge=links))
+                   link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale)
     sim_last = res.summary.get("tracking_error_max_last_10s")
     net_last = m.get("tracking_error_max_last_10s")
     ratio = (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None
@@ -172,7 +190,7 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
         "sim_c_bounded": res.summary.get("c_bounded"),
         "ratio_to_sim": ratio,
         "sim_settings": {"dt": dt, "duration": duration, "variant": settings.get("variant"),
-                         "links": [list(x) for x in links]},
+                         "compensation": comp, "exchange_period": xp, "links": [list(x) for x in links]},
     }
 
 

@@ -81,17 +81,28 @@ def cmd_leader(path: str, gains_path: str | None, settings: RunSettings) -> int:
     return cmd_agent(path, sc.graph.leader, gains_path, settings)
 
 
-def cmd_record(path: str, out: str, gains_path: str | None, settings: RunSettings) -> int:
+def cmd_record(
+    path: str, out: str, gains_path: str | None, settings: RunSettings, impairment_json: str | None = None,
+) -> int:
     from tvf_mesh.agents.recorder import run_recorder
 
     sc = load_scenario(path)
     gains = load_gains(sc, gains_path)
+    impairment: dict[str, Any] | None = None
+    if impairment_json:
+        try:
+            impairment = json.loads(Path(impairment_json).read_text())
+        except (OSError, ValueError) as e:
+            raise RecordingError(f"--impairment-json {impairment_json}: expected a readable JSON object, got: {e}") from e
+        if not isinstance(impairment, dict):
+            raise RecordingError(f"--impairment-json {impairment_json}: expected a JSON object, got "
+                                 f"{type(impairment).__name__}")
     setup_logging(name="recorder")
     try:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise RecordingError(f"cannot write run file {out}: cannot create its folder: {e.strerror or e}") from e
-    return asyncio.run(run_recorder(sc, gains, out, settings))
+    return asyncio.run(run_recorder(sc, gains, out, settings, impairment))
 
 
 def cmd_router(settings: RunSettings) -> int:
@@ -118,13 +129,13 @@ def cmd_router(settings: RunSettings) -> int:
 
 def warm_compiled(scenario: Scenario, gains: Gains, settings: RunSettings) -> None:
     """Compile (or load from the on-disk cache) the protocol step once, before N processes race to."""
-    import numpy as np
 
     from tvf_mesh.agents.step import FollowerStep
 
     fid = scenario.graph.followers[0]
-    step = FollowerStep(local_view(scenario, gains, fid), settings.variant, 1.0 / settings.rate)
-    step.tick(np.zeros(step.n), np.zeros((step.E, 2 * step.n)), np.ones(step.E, dtype=np.bool_))
+    step = FollowerStep(local_view(scenario, gains, fid), settings.variant, 1.0 / settings.rate,
+                        settings.compensation, settings.stale)
+    step.warm()
 
 
 @dataclass
@@ -151,6 +162,23 @@ class SwarmResult:
                 "wall_s": self.wall_s, "logs": self.logs, "interrupted": self.interrupted}
 
 
+def impair_args(settings: RunSettings) -> list[str]:
+    """CLI flags reproducing the settings' compensation and impairment (children, compose, lab)."""
+    imp = settings.impairment
+    out = ["--compensation", settings.compensation, "--stale", repr(settings.stale)]
+    for flag, val, dflt in (("--delay", imp.delay, 0.0), ("--jitter", imp.jitter, 0.0), ("--loss", imp.loss, 0.0),
+                            ("--burst", imp.burst, 1.0), ("--reorder", imp.reorder, 0.0),
+                            ("--reorder-delay", imp.reorder_delay, 0.01),
+                            ("--exchange-period", imp.exchange_period, 0.0)):
+        if val != dflt:
+            out += [flag, repr(val)]
+    for a, b in imp.links:
+        out += ["--impair-link", f"{a}:{b}"]
+    if imp.seed:
+        out += ["--seed", str(imp.seed)]
+    return out
+
+
 def _tvf(*args: str) -> list[str]:
     return [sys.executable, "-m", "tvf_mesh.cli", *args]
 
@@ -161,7 +189,7 @@ def swarm_children(
 ) -> list[Child]:
     """The processes of a local swarm: recorder, followers, leader (in start order)."""
     common = ["--gains", str(gains_path), "--rate", repr(settings.rate), "--wait", repr(settings.wait),
-              *settings.net.to_args()]
+              *settings.net.to_args(), *impair_args(settings)]
     if settings.variant:
         common += ["--variant", settings.variant]
     timed = common + (["--duration", repr(settings.duration)] if settings.duration is not None else [])

@@ -49,7 +49,7 @@ def _flat_link(dst: int, link: dict[str, Any]) -> dict[str, Any]:
 class Recorder:
     def __init__(
         self, scenario: Scenario, gains: Gains, out: str | Path, settings: RunSettings,
-        flush_interval_s: float = 1.0,
+        flush_interval_s: float = 1.0, impairment: dict[str, Any] | None = None,
     ) -> None:
         self.sc = scenario
         self.keys = SwarmKeys(scenario.name)
@@ -57,6 +57,10 @@ class Recorder:
         self.settings = settings
         man = manifest(scenario, gains, {**settings.to_json(), "dt": 1.0 / settings.rate}, "network")
         man["recorder"] = {"pid": os.getpid(), "host": socket.gethostname()}
+        # the impairment profile of the run: given (the lab's netem), else the in-process one
+        imp = settings.impairment
+        man["impairment"] = impairment if impairment is not None else (
+            {"backend": "in-process", **imp.to_json()} if imp.active() else {"backend": "none"})
         # open the file first: an unwritable path fails before anything joins the swarm
         self.writer = RunWriter(out, man, flush_interval_s=flush_interval_s)
         self.session = open_session(settings.net)
@@ -148,10 +152,12 @@ class Recorder:
                  sum(self.decoder.rejected.values()))
 
 
-async def run_recorder(scenario: Scenario, gains: Gains, out: str | Path, settings: RunSettings) -> int:
+async def run_recorder(
+    scenario: Scenario, gains: Gains, out: str | Path, settings: RunSettings, impairment: dict[str, Any] | None = None,
+) -> int:
     stop = asyncio.Event()
     install_signals(stop)
-    rec = Recorder(scenario, gains, out, settings)
+    rec = Recorder(scenario, gains, out, settings, impairment=impairment)
     rec.stop = stop
     try:
         await rec.run()
