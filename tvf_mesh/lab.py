@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tvf_mesh.agents.launch import Child
+from tvf_mesh.agents.launch import Child, failure_tails
 from tvf_mesh.deploy import Plan, Service, make_plan
 from tvf_mesh.errors import LabError
 
@@ -405,17 +405,8 @@ def run_lab(
                     profile, {k.name: str(k.log_path) for k in kids}, stopping)
     if backend == "queue":
         res.packets = _queue_counts(run_dir / f"{outp.stem}.netqueue.json", lay)
-    failed = {n: c for n, c in res.codes.items() if c != 0}
-    if failed and not stopping:
-        tails = []
-        for k in kids:
-            if k.code != 0:
-                try:
-                    lines = k.log_path.read_text(errors="replace").strip().splitlines()[-3:]
-                except OSError:
-                    lines = []
-                tails.append(f"{k.name} (exit {k.code}): " + " | ".join(lines))
-        raise LabError("lab: expected every process to exit 0, got " + "; ".join(tails))
+    if not stopping and any(c != 0 for c in res.codes.values()):
+        raise LabError("lab: expected every process to exit 0, got " + failure_tails(kids))
     return res
 
 

@@ -435,6 +435,9 @@ def simulate(
         raise SimulationError(f"--variant: expected discontinuous or continuous, got {variant!r}")
     link = link or Impairment()
     comp = mode_code(compensation)
+    xp = link.exchange_period
+    if xp > 0 and (xp < h or abs(xp / h - round(xp / h)) > 1e-6):
+        raise SimulationError(f"--exchange-period: expected a whole number of steps (dt = {h:g} s), got {xp:g} s")
     if not (math.isfinite(stale) and stale > 0):
         raise SimulationError(f"--stale: expected a positive number of seconds, got {stale}")
     P = build_params(scenario, gains, variant, dt=h)

@@ -116,3 +116,56 @@ def test_network_flags_are_checked(tmp_path: Path):
             "--zenoh-config", str(tmp_path / "missing.json5"))
     assert p.returncode == 2
     assert "--zenoh-config: expected a readable Zenoh config file" in p.stderr
+
+
+@pytest.mark.parametrize(
+    ("cmd", "args", "message"),
+    [
+        ("simulate", ["--compensation", "kalman"], "invalid choice: 'kalman'"),
+        ("simulate", ["--burst", "0.5"], "--burst: expected a number >= 1, got '0.5'"),
+        ("simulate", ["--impair-link", "1-2"], "--impair-link: expected SRC:DST agent ids like 0:1, got '1-2'"),
+        ("simulate", ["--impair-link", "4:1"], "link impairment: expected an edge of the graph, got 4 -> 1"),
+        ("agent", ["--id", "1", "--exchange-period", "7ms"],
+         "--exchange-period: expected a whole number of tick periods (1/200 s), got 0.007 s"),
+        ("agent", ["--id", "1", "--loss", "120%"], "--loss: expected a probability in [0, 1) or a percentage"),
+        ("experiment", ["--delay", "0,fast"], "--delay: expected a duration like 20ms or 0.02, got 'fast'"),
+        ("experiment", ["--compensation", "none,kalman"],
+         "--compensation: expected a list of none, derivative, align; got 'kalman'"),
+    ],
+)
+def test_impairment_flags_are_checked(cmd: str, args: list[str], message: str) -> None:
+    p = run(cmd, str(TOPOLOGIES / "example1.toml"), *args)
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert message in p.stderr
+
+
+def test_simulate_reports_impairment_and_compensation() -> None:
+    p = run("simulate", str(TOPOLOGIES / "example1.toml"), "--duration", "12", "--dt", "0.005", "--delay", "20ms",
+            "--jitter", "2ms", "--loss", "10%", "--burst", "3", "--compensation", "derivative", "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["compensation"] == "derivative"
+    assert s["link"]["delay"] == 0.02 and s["link"]["jitter"] == 0.002 and s["link"]["loss"] == 0.1
+    assert s["link"]["burst"] == 3.0
+    held = run("simulate", str(TOPOLOGIES / "example1.toml"), "--duration", "12", "--dt", "0.005", "--delay",
+               "20ms", "--jitter", "2ms", "--loss", "10%", "--burst", "3", "--json")
+    h = json.loads(held.stdout)
+    assert h["compensation"] == "none"
+    # compensated: well below the held error over [2, 12] at 20 ms
+    assert s["tracking_error_max_last_10s"] < 0.8 * h["tracking_error_max_last_10s"]
+
+
+def test_experiment_sim_only_runs_resumes_and_tabulates(tmp_path: Path) -> None:
+    out = tmp_path / "exp"
+    args = ("experiment", str(TOPOLOGIES / "example1.toml"), "--sim-only", "--delay", "0,20ms", "--loss", "0,30%",
+            "--duration", "6", "--out", str(out))
+    p = run(*args)
+    assert p.returncode == 0, p.stderr
+    rows = (out / "results.csv").read_text().splitlines()
+    assert len(rows) == 1 + 8  # 2 delays x 2 losses x 2 compensations, one simulator run each
+    assert "| 20 | 30 | 0 | derivative |" in (out / "table.md").read_text()
+    assert (out / "experiment.png").stat().st_size > 20_000
+    again = run(*args)
+    assert again.returncode == 0
+    assert "8 of 8 runs already in" in again.stdout
+    assert (out / "results.csv").read_text().splitlines() == rows

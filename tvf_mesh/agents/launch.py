@@ -298,18 +298,22 @@ def run_swarm(
                 k.proc.kill()
     res = SwarmResult(outp, run_dir, {k.name: k.code for k in kids}, time.monotonic() - t0,
                       {k.name: str(k.log_path) for k in kids}, stopping)
-    failed = {n: c for n, c in res.codes.items() if c != 0}
-    if failed and not stopping:
-        tails = []
-        for k in kids:
-            if k.code != 0:
-                try:
-                    lines = k.log_path.read_text(errors="replace").strip().splitlines()[-3:]
-                except OSError:
-                    lines = []
-                tails.append(f"{k.name} (exit {k.code}): " + " | ".join(lines))
-        raise AgentError("swarm: expected every process to exit 0, got " + "; ".join(tails))
+    if not stopping and any(c != 0 for c in res.codes.values()):
+        raise AgentError("swarm: expected every process to exit 0, got " + failure_tails(kids))
     return res
+
+
+def failure_tails(kids: list[Child]) -> str:
+    """`name (exit c): last log lines` of every child that did not exit 0 (swarm and lab errors)."""
+    tails = []
+    for k in kids:
+        if k.code != 0:
+            try:
+                lines = k.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+            except OSError:
+                lines = []
+            tails.append(f"{k.name} (exit {k.code}): " + " | ".join(lines))
+    return "; ".join(tails)
 
 
 __all__ = ["SwarmResult", "cmd_agent", "cmd_agents", "cmd_leader", "cmd_record", "cmd_router", "load_gains", "run_swarm", "swarm_children"]

@@ -1,0 +1,55 @@
+"""In-process impairment on the agents' receive path and delay compensation, over real Zenoh."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.integration.test_swarm import swarm, unique_topology
+from tvf_mesh.recording import read_run
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def test_delay_and_loss_show_in_the_link_ages_and_the_twin_follows(tmp_path: Path) -> None:
+    topo = unique_topology(tmp_path, "example1", "imp")
+    out = tmp_path / "run.mcap"
+    m = swarm(topo, out, 14.0, "--delay", "20ms", "--loss", "20%", "--seed", "5")
+    # each received sample is held 20 ms before the tick may use it: receive - send ages are the
+    # delay plus loopback (~0.3 ms)
+    age = m["link_age_ms"]
+    assert isinstance(age, dict)
+    assert 19.9 <= float(age["median"]) <= 22.0
+    # 20 % of the samples dropped on every link: the sequence gaps count them as lost
+    links = m["links"]
+    assert isinstance(links, list) and len(links) == 9
+    for ln in links:
+        assert 0.76 <= float(ln["delivery"]) <= 0.84, ln
+        assert ln["impaired_lost"] == ln["lost"]
+    assert m["recorded_fraction"] is not None and float(m["recorded_fraction"]) >= 0.999  # type: ignore[arg-type]
+    run = read_run(out)
+    imp = run.manifest["impairment"]
+    assert imp["backend"] == "in-process" and imp["delay"] == 0.02 and imp["loss"] == 0.2 and imp["seed"] == 5
+    assert run.manifest["settings"]["compensation"] == "derivative"
+    # the twin replays the measured links (3-4 ticks of age, holds) with the same compensation
+    assert m["sim_settings"]["compensation"] == "derivative"  # type: ignore[index]
+    ratio = float(m["ratio_to_sim"])  # type: ignore[arg-type]
+    assert 0.67 <= ratio <= 1.5
+    assert float(m["tracking_error_max_last_10s"]) < 8.0  # type: ignore[arg-type]
+
+
+def test_exchange_period_thins_what_senders_publish(tmp_path: Path) -> None:
+    topo = unique_topology(tmp_path, "example1", "xp")
+    out = tmp_path / "run.mcap"
+    m = swarm(topo, out, 8.0, "--exchange-period", "10ms")
+    run = read_run(out)
+    # 200 Hz ticks, one observer sample every other tick: about 100 per second per agent
+    for aid in (1, 4):
+        t = np.asarray(run.observers[aid].fields["t"])
+        rate = (t.size - 1) / (t[-1] - t[0])
+        assert 98.0 <= rate <= 102.0, (aid, rate)
+        assert np.allclose(np.diff(t), 0.01, atol=1e-9)
+    assert m["observer_delivery_min"] is not None and float(m["observer_delivery_min"]) >= 0.999  # type: ignore[arg-type]
+    assert m["sim_settings"]["exchange_period"] == pytest.approx(0.01)  # type: ignore[index]
