@@ -26,7 +26,7 @@ from tvf_mesh.errors import SimulationError
 from tvf_mesh.impair import Impairment
 from tvf_mesh.protocols import core
 from tvf_mesh.protocols.core import Params, jit
-from tvf_mesh.protocols.predict import DEFAULT_STALE, mode_code, predict
+from tvf_mesh.protocols.predict import DEFAULT_STALE, compensate_edge, mode_code, ring_push, ring_slots
 from tvf_mesh.scenario import PROTOCOLS, STATE_PROTOCOLS, FloatArray, Scenario
 from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
 
@@ -97,7 +97,7 @@ def _kernel(
     X: FloatArray, QV: FloatArray, S: FloatArray, EC: FloatArray,
     indptr: np.ndarray, esrc: np.ndarray, ea: FloatArray, eleader: np.ndarray,
     lat: np.ndarray, latr: np.ndarray, hist: FloatArray, hist_pos: int, ideal: bool,
-    hkey: np.ndarray, hv: FloatArray, hown: FloatArray, hold: FloatArray, ea_eff: FloatArray,
+    RT: FloatArray, RV: FloatArray, RO: FloatArray, RP: np.ndarray, hold: FloatArray, ea_eff: FloatArray,
     comp: int, stale_steps: int, MEASP: FloatArray, MRATE: FloatArray, ERATE: FloatArray,
     h_chunk: FloatArray, u0_chunk: FloatArray, k0: int, dt: float, rec_every: int, record: bool,
     err_out: FloatArray, lest_out: FloatArray,
@@ -171,27 +171,20 @@ def _kernel(
                         lb = latr[pos, e]
                         if lb >= 0 and lb <= back:
                             s_ = kg - back
-                            if s_ > hkey[e, 0]:
-                                hkey[e, 1] = hkey[e, 0]
-                                hkey[e, 0] = s_
-                                for kk in range(2 * n):
-                                    hv[e, 1, kk] = hv[e, 0, kk]
-                                    hv[e, 0, kk] = hist[pos, j, kk]
-                                    hown[e, 1, kk] = hown[e, 0, kk]
-                                    hown[e, 0, kk] = hist[pos, i, kk]
+                            last = RT[e, RP[e]]
+                            if last != last or s_ * dt > last + 0.5 * dt:
+                                ring_push(RT[e], RV[e], RO[e], RP[e : e + 1], s_ * dt, hist[pos, j], hist[pos, i])
                             break
-                    if hkey[e, 0] < 0:
+                    if RT[e, RP[e]] != RT[e, RP[e]]:
                         ea_eff[e] = 0.0  # nothing delivered yet: left out, as an agent does
                         continue
-                    age_steps = kg - hkey[e, 0]
+                    age_steps = kg - int(round(RT[e, RP[e]] / dt))
                     if comp != 0 and age_steps > stale_steps:
                         ea_eff[e] = 0.0  # stale beyond the limit: treated as lost
                         continue
                     ea_eff[e] = ea[e]
-                    span = (hkey[e, 0] - hkey[e, 1]) * dt if hkey[e, 1] >= 0 else 0.0
-                    # predicted to mid-tick: the value held over [t_k, t_k+1] is then right to O(dt^2)
-                    predict(comp, n, src < 0, age_steps * dt, span, hv[e, 0], hv[e, 1], msg_now[i],
-                            hown[e, 0], hown[e, 1], mbuf, ERATE[e])
+                    compensate_edge(comp, n, src < 0, kg * dt, RT[e], RV[e], RO[e], RP[e : e + 1], msg_now[i],
+                                    mbuf, ERATE[e])
                     for kk in range(2 * n):
                         hold[e, kk] = mbuf[kk]
         # 4. metrics at t_k
@@ -212,7 +205,7 @@ def _kernel(
                 dlt = xbar[i, kk] - ref
                 acc += dlt * dlt
             ei = math.sqrt(acc)
-            if ei > emax:
+            if ei > emax or ei != ei:  # a NaN state must not hide behind max (divergence check)
                 emax = ei
             if record and kg % rec_every == 0:
                 rec_err[nrec, i] = ei
@@ -484,9 +477,11 @@ def simulate(
     Hh = int(math.ceil(link.max_delay() / h)) + 2 if not ideal else 1
     hist = np.zeros((Hh, N + 1, 2 * n))
     latr = np.full((Hh, E), -1, dtype=np.int64)
-    hkey = np.full((E, 2), -1, dtype=np.int64)
-    hv = np.zeros((E, 2, 2 * n))
-    hown = np.zeros((E, 2, 2 * n))
+    R = ring_slots(stale, h) if comp != 0 else 2
+    RT = np.full((E, R), np.nan)  # per edge: the received samples (times, messages, own messages)
+    RV = np.zeros((E, R, 2 * n))
+    RO = np.zeros((E, R, 2 * n))
+    RP = np.zeros(E, dtype=np.int64)
     hold = np.zeros((E, 2 * n))
     ea_eff = ea.copy()
     hist_pos = 0
@@ -542,7 +537,7 @@ def simulate(
             nrec, hist_pos = _kernel(
                 P, plant, Phi, Gm, um, uJ, uL, has_leader, x0, q0, w0, Pho, Gou, Gox,
                 X, QV, S, EC, indptr, esrc, ea, eleader, lat, latr, hist, hist_pos, ideal,
-                hkey, hv, hown, hold, ea_eff, comp, stale_steps, MEASP, MRATE, ERATE,
+                RT, RV, RO, RP, hold, ea_eff, comp, stale_steps, MEASP, MRATE, ERATE,
                 hc, uc, k0, h, rec_every, record, err[k0 : k0 + K], lest[k0 : k0 + K],
                 bufs["t"], bufs["x"], bufs["h"], bufs["u"], bufs["s"], bufs["c"], bufs["err"],
                 bufs["x0"], bufs["w0"], bufs["u0"], sub,

@@ -25,7 +25,7 @@ import numpy as np
 
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols import core
-from tvf_mesh.protocols.predict import DEFAULT_STALE, NONE, mode_code, predict
+from tvf_mesh.protocols.predict import DEFAULT_STALE, NONE, compensate_edge, mode_code, ring_push, ring_slots
 from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray
 from tvf_mesh.sim import UNICYCLE_SUBSTEPS, _leader_observer_zoh, build_params
 from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
@@ -116,9 +116,11 @@ class FollowerStep:
         self.comp = mode_code(compensation) if self.P.proto >= core.DIRECTED_TRACKING else NONE
         self.compensation = compensation if self.comp != NONE else "none"
         self.stale = float(stale)
-        self.hk = np.full((E, 2), -np.inf)  # sample times of the last two samples per edge
-        self.hv = np.zeros((E, 2, 2 * n))
-        self.hown = np.zeros((E, 2, 2 * n))  # own message at those sample times
+        R = ring_slots(self.stale, self.dt) if self.comp != NONE else 2
+        self.RT = np.full((E, R), np.nan)  # per edge: received samples' times, messages, own messages
+        self.RV = np.zeros((E, R, 2 * n))
+        self.RO = np.zeros((E, R, 2 * n))
+        self.RP = np.zeros(E, dtype=np.int64)
         self.ERATE = np.zeros((E, 2 * n))
         self.MRATE = np.zeros((1, n))
         self.meas_prev = np.zeros(n)
@@ -201,23 +203,18 @@ class FollowerStep:
             if not have[e]:
                 continue
             ts = float(t_samples[e])
-            if ts > self.hk[e, 0] + 1e-9:
-                self.hk[e, 1] = self.hk[e, 0]
-                self.hv[e, 1] = self.hv[e, 0]
-                self.hown[e, 1] = self.hown[e, 0]
-                self.hk[e, 0] = ts
-                self.hv[e, 0] = msgs[e]
+            last = self.RT[e, self.RP[e]]
+            if last != last or ts > last + 0.5 * self.dt:
                 ks = int(round(ts / self.dt))
                 rs = ks % self.ring_len
-                self.hown[e, 0] = self.ring[rs] if self.ring_k[rs] == ks else self.own
-            age = t - self.hk[e, 0]
-            if age > self.stale + 1e-9:
+                own_s = self.ring[rs] if self.ring_k[rs] == ks else self.own
+                ring_push(self.RT[e], self.RV[e], self.RO[e], self.RP[e : e + 1], ts, msgs[e], own_s)
+            if t - self.RT[e, self.RP[e]] > self.stale + 1e-9:
                 self.ea[e] = 0.0  # stale beyond the limit: treated as lost
                 self.stale_edges += 1
                 continue
-            span = self.hk[e, 0] - self.hk[e, 1] if np.isfinite(self.hk[e, 1]) else 0.0
-            predict(self.comp, self.n, bool(self.eleader[e]), max(0.0, age), span, self.hv[e, 0], self.hv[e, 1],
-                    self.own, self.hown[e, 0], self.hown[e, 1], self.emsg[e], self.ERATE[e])
+            compensate_edge(self.comp, self.n, bool(self.eleader[e]), t, self.RT[e], self.RV[e], self.RO[e],
+                            self.RP[e : e + 1], self.own, self.emsg[e], self.ERATE[e])
 
     def warm(self) -> None:
         """One throw-away tick: loads the compiled step (tens of ms) before the loop has deadlines."""
@@ -228,7 +225,8 @@ class FollowerStep:
             self.tick(np.zeros(self.n), np.zeros((self.E, 2 * self.n)), np.ones(self.E, dtype=np.bool_), 0,
                       np.zeros(self.E))
         self.S[:], self.EC[:], self.plant.x, self.plant.q, self.U[:], self.stats[:] = saved
-        self.hk[:] = -np.inf
+        self.RT[:] = np.nan
+        self.RP[:] = 0
         self.ring_k[:] = -1
         self.k_prev = None
         self.MRATE[:] = 0.0

@@ -2,21 +2,25 @@
 
 Every observer sample carries its sample time, so its age at the receiver's tick is known. Modes:
 
-* ``none``: use the sample as it is (sample-and-hold).
-* ``derivative``: first-order extrapolation by the age, with the sender's derivative estimated from
-  its last two received samples: m_j(t) ≈ m_j(t_s) + age · (m_j(t_s) − m_j(t_p)) / (t_s − t_p).
-* ``align`` (default): align the sample with the receiver's own observer at the same sample time.
-  Every observer of the swarm estimates the same leader (w_i − h-free terms → x_0 for all i), so the
-  receiver's own motion since t_s is the best model it has of how the neighbour's estimate moved:
-  m_j(t) ≈ m_i(t) − [(m_i − m_j)(t_s) + age · d/dt (m_i − m_j)(t_s)].
-  The common motion (the leader's, however it accelerates) cancels exactly; only the relative
-  motion over the age is extrapolated, first order, from the last two samples. It assumes the
-  relative signal is smooth over one age (true once the formation has formed; after a shape switch
-  the relative jumps and the extrapolation is wrong for one age) and needs the receiver's own
-  messages over the last ``stale`` seconds, which it keeps in a ring.
+* ``none``: use the sample as it is (sample-and-hold): the paper's protocol, literally.
+* ``derivative`` (the agents' default): first-order extrapolation by the age, with the sender's
+  derivative estimated from two received samples at least one age apart (t_p <= t_s - age):
+  m_j(t) ≈ m_j(t_s) + age · (m_j(t_s) − m_j(t_p)) / (t_s − t_p). Both w_j and v_j are predicted.
+  It assumes m_j is smooth over two ages (true between shape switches; right after one the slope
+  is wrong for one age). Exact for a ramp, so the common motion of an accelerating leader leaves
+  only a bounded error (a · age² / 2) instead of a lag that grows with its speed.
+* ``align``: the sample aligned with the receiver's own observer at the same sample time,
+  m_j(t) ≈ m_i(t) − [(m_i − m_j)(t_s) + age · d/dt (m_i − m_j)(t_s)]: every observer estimates the
+  same leader, so the common motion cancels exactly and only the relative motion is extrapolated.
+  Kept for comparison: it measured worse (Example 1 at 20 ms: 0.71 vs 0.51 over [40, 50]) because
+  the receiver's own current state then cancels out of η_i, which leaves the coupling purely delayed.
 
-Beyond the staleness limit a sample is no longer extrapolated: the edge is left out of the sums, as
-an edge that never delivered. The leader's v_0 is 0 by the protocol and is never predicted.
+The slope also feeds the tick's first-order hold (rate_out), so the neighbour sums move over the
+tick instead of being held (tvf_mesh.protocols.core.integrate).
+
+Extrapolation stops at MAX_HORIZON (25 ms): an older sample is predicted by 25 ms only. Beyond the
+staleness limit a sample is no longer used: the edge is left out of the sums, as an edge that never
+delivered. The leader's v_0 is 0 by the protocol and is never predicted.
 
 Pure and compiled: the simulator's kernel and an agent's tick call the same function.
 """
@@ -34,6 +38,10 @@ ALIGN = 2
 MODES = {"none": NONE, "derivative": DERIVATIVE, "align": ALIGN}
 DEFAULT_MODE = "align"
 DEFAULT_STALE = 0.5  # s: longer than any delay or loss burst of the experiments, short vs. the shapes
+# Longest extrapolation. Predicting by the full age at 50 ms made both examples diverge (the adaptive
+# gains grow on the prediction's residual until the delayed loop's fast poles go unstable, t ~ 40-60 s);
+# capped at 25 ms they stay stable (Example 1: 1.85 over [190, 200] instead of 3.06 held).
+MAX_HORIZON = 0.025
 
 
 @jit
@@ -71,6 +79,70 @@ def predict(
         out[k] = mj[k]
 
 
+@jit
+def ring_push(rt: FloatArray, rv: FloatArray, ro: FloatArray, pos: np.ndarray, t: float, v: FloatArray,
+              own: FloatArray) -> None:
+    """Append a received sample (time t, message v, the receiver's own message at t) to an edge's
+    ring: rt (R,) times (NaN: empty), rv / ro (R, 2n), pos (1,) the newest slot."""
+    R = rt.shape[0]
+    q = (pos[0] + 1) % R
+    rt[q] = t
+    for k in range(rv.shape[1]):
+        rv[q, k] = v[k]
+        ro[q, k] = own[k]
+    pos[0] = q
+
+
+@jit
+def ring_prev(rt: FloatArray, pos: np.ndarray, t_max: float) -> int:
+    """Slot of the newest sample with time <= t_max, else of the oldest one kept; -1: none older."""
+    R = rt.shape[0]
+    p = int(pos[0])
+    cur = float(rt[p])
+    best = -1
+    for j in range(1, R):
+        q = int((p - j) % R)
+        tq = float(rt[q])
+        if tq != tq or tq >= cur:  # empty, or wrapped around to newer samples
+            break
+        best = q
+        if tq <= t_max:
+            return q
+        cur = tq
+    return best
+
+
+@jit
+def compensate_edge(
+    mode: int, n: int, leader: bool, now: float, rt: FloatArray, rv: FloatArray, ro: FloatArray,
+    pos: np.ndarray, own_now: FloatArray, out: FloatArray, rate_out: FloatArray,
+) -> float:
+    """Predict an edge's newest sample to ``now``; returns its age (NaN: nothing received yet).
+
+    The slope comes from the newest sample and the newest one at least one age older (span >= age):
+    extrapolating by the age over a shorter span would amplify the samples' high-frequency content
+    by up to 1 + 2 age / span (101 at a 50 ms age from 1 ms samples), and that destabilised the loop's
+    fast poles (Example 1 diverged after a shape switch)."""
+    p = int(pos[0])
+    ts = float(rt[p])
+    if ts != ts:
+        return ts
+    age = now - ts
+    if age > MAX_HORIZON:
+        age = MAX_HORIZON
+    q = ring_prev(rt, pos, ts - (age if age > 0.0 else 0.0) - 1e-12)
+    if q < 0:
+        predict(mode, n, leader, age, 0.0, rv[p], rv[p], own_now, ro[p], ro[p], out, rate_out)
+    else:
+        predict(mode, n, leader, age, ts - rt[q], rv[p], rv[q], own_now, ro[p], ro[q], out, rate_out)
+    return age
+
+
+def ring_slots(stale: float, dt: float) -> int:
+    """Ring length: a span of up to one staleness limit behind a sample that is itself that old."""
+    return int(np.ceil(2.0 * stale / dt)) + 3
+
+
 def mode_code(name: str) -> int:
     from tvf_mesh.errors import SimulationError
 
@@ -87,5 +159,5 @@ def predict_np(mode: int, n: int, leader: bool, age: float, span: float, mj: Flo
     return out
 
 
-__all__ = ["ALIGN", "DEFAULT_MODE", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "mode_code", "predict",
-           "predict_np"]
+__all__ = ["ALIGN", "DEFAULT_MODE", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "mode_code",
+           "predict", "predict_np", "ring_prev", "ring_push", "ring_slots"]
