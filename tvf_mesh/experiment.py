@@ -237,6 +237,7 @@ def plot(rows: Sequence[dict[str, str]], path: Path) -> Path:
                 ax.set_yscale("log")
             ax.grid(True, alpha=0.3)
     axes[0][0].legend(fontsize=7, ncols=2)
+    axes[0][1].legend(fontsize=7, ncols=2)
     fig.suptitle("impairment experiment: networked (solid) vs simulator prediction (dashed)")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
