@@ -77,10 +77,9 @@ def simulate_numpy(
     v0 = np.zeros(n)  # the leader sends v_0 = 0
 
     Phi, Gm = zoh(A, B, dt)
-    # leader observer integrated jointly with x0 (exact for u0 held), as the simulator
-    Aa = np.block([[A, np.zeros((n, n))], [-FC, A + FC]])
-    Pa, Ga = zoh(Aa, np.vstack([B, B]), dt)
-    Pho, Gox, Gou = Pa[n:, n:], Pa[n:, :n], Ga[n:]
+    # leader observer with y0 held over the step, as the simulator without compensation
+    Pho, Go = zoh(A + FC, np.hstack([B, -F]), dt)
+    Gou, Gox = Go[:, :p], Go[:, p:] @ C
 
     steps = round(duration / dt)
     t: FloatArray = np.arange(steps, dtype=np.float64) * dt

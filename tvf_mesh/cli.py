@@ -456,8 +456,9 @@ def _list(name: str, unit: Any) -> Any:
         parts = [x.strip() for x in s.split(",") if x.strip()]
         if not parts:
             raise argparse.ArgumentTypeError(f"{name}: expected a comma-separated list like 0,5,20ms, got {s!r}")
-        tail = "".join(ch for ch in reversed(parts[-1]) if not (ch.isdigit() or ch == ".")) [::-1]
-        return [unit(name)(x if not x[-1].isdigit() or not tail else x + tail) for x in parts]
+        tail = next((u for u in ("ms", "us", "s", "%") if parts[-1].endswith(u)
+                     and parts[-1][: -len(u)].replace(".", "", 1).isdigit()), "")
+        return [unit(name)(x + tail if x.replace(".", "", 1).isdigit() else x) for x in parts]
 
     return parse
 

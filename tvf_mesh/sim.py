@@ -334,11 +334,19 @@ def _kernel(
     return nrec, hist_pos
 
 
-def _leader_observer_zoh(P: Params, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """w0+ = Pho w0 + Gou u0 + Gox x0: the observer w0' = (A + Fm Cm) w0 + B u0 - Fm Cm x0 integrated
-    jointly with x0' = A x0 + B u0, exact for u0 held over dt. Holding y0 instead would make w0 lag
-    x0 by half a tick times the leader's speed, which in Example 2 grows for ever."""
+def _leader_observer_zoh(P: Params, dt: float, joint: bool = False) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """w0+ = Pho w0 + Gou u0 + Gox x0 for w0' = (A + Fm Cm) w0 + B u0 - Fm Cm x0.
+
+    joint (with compensation): integrated jointly with x0' = A x0 + B u0, exact for u0 held. Else
+    y0 = Cm x0 is held over the step like every other sampled quantity of the paper's protocol; the
+    followers then hold theirs too, and the two lags match (an exact leader observer beside held
+    followers left Example 2 an error that grows with the leader's speed: 0.026 -> 0.062 at t = 200)."""
     n, p = P.n, P.p
+    if not joint:
+        Bo = np.hstack([P.B, -P.Fm])
+        Pho, G = zoh(P.AFC, Bo, dt)
+        return (np.ascontiguousarray(Pho), np.ascontiguousarray(G[:, :p]),
+                np.ascontiguousarray(G[:, p:] @ P.Cm))
     Aa = np.zeros((2 * n, 2 * n))
     Aa[:n, :n] = P.A
     Aa[n:, :n] = -P.Fm @ P.Cm
@@ -456,7 +464,7 @@ def simulate(
             QV[i] = unicycle_from_hand(X[i], float(ini["theta"][i]), uL)
         q0 = unicycle_from_hand(x0, float(ini["theta"][N]), uL)
     Phi, Gm = zoh(dyn.A, dyn.B, h)
-    Pho, Gou, Gox = _leader_observer_zoh(P, h)
+    Pho, Gou, Gox = _leader_observer_zoh(P, h, joint=comp != 0)
     S = np.zeros((N, 2 * n + 1))
     S[:, 2 * n] = ini["c0"]
     w0 = np.zeros(n)

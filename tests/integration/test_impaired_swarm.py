@@ -27,7 +27,8 @@ def test_delay_and_loss_show_in_the_link_ages_and_the_twin_follows(tmp_path: Pat
     assert isinstance(links, list) and len(links) == 9
     for ln in links:
         assert 0.76 <= float(ln["delivery"]) <= 0.84, ln
-        assert ln["impaired_lost"] == ln["lost"]
+        # every gap is an injected drop (a drop among the last samples is not a gap yet)
+        assert 0 <= ln["impaired_lost"] - ln["lost"] <= 2, ln
     assert m["recorded_fraction"] is not None and float(m["recorded_fraction"]) >= 0.999  # type: ignore[arg-type]
     run = read_run(out)
     imp = run.manifest["impairment"]

@@ -140,19 +140,19 @@ def test_impairment_flags_are_checked(cmd: str, args: list[str], message: str) -
 
 
 def test_simulate_reports_impairment_and_compensation() -> None:
-    p = run("simulate", str(TOPOLOGIES / "example1.toml"), "--duration", "12", "--dt", "0.005", "--delay", "20ms",
+    p = run("simulate", str(TOPOLOGIES / "example1.toml"), "--duration", "30", "--dt", "0.005", "--delay", "20ms",
             "--jitter", "2ms", "--loss", "10%", "--burst", "3", "--compensation", "derivative", "--json")
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     assert s["compensation"] == "derivative"
     assert s["link"]["delay"] == 0.02 and s["link"]["jitter"] == 0.002 and s["link"]["loss"] == 0.1
     assert s["link"]["burst"] == 3.0
-    held = run("simulate", str(TOPOLOGIES / "example1.toml"), "--duration", "12", "--dt", "0.005", "--delay",
+    held = run("simulate", str(TOPOLOGIES / "example1.toml"), "--duration", "30", "--dt", "0.005", "--delay",
                "20ms", "--jitter", "2ms", "--loss", "10%", "--burst", "3", "--json")
     h = json.loads(held.stdout)
     assert h["compensation"] == "none"
-    # compensated: well below the held error over [2, 12] at 20 ms
-    assert s["tracking_error_max_last_10s"] < 0.8 * h["tracking_error_max_last_10s"]
+    # compensated: about half the held error over [20, 30] at 20 ms (measured 0.6 vs 1.5)
+    assert s["tracking_error_max_last_10s"] < 0.55 * h["tracking_error_max_last_10s"]
 
 
 def test_experiment_sim_only_runs_resumes_and_tabulates(tmp_path: Path) -> None:

@@ -95,7 +95,7 @@ def _lockstep(name: str, mode: str) -> tuple[FloatArray, FloatArray, dict[int, F
     assert g.leader is not None
     n = sc.dynamics.n
     lview = local_view(sc, gains, g.leader)
-    leader = LeaderStep(lview, "continuous", DT)
+    leader = LeaderStep(lview, "continuous", DT, mode)
     u0 = Prefetch(lview.signal, DT)
     views = {i: local_view(sc, gains, i) for i in g.followers}
     steps = {i: FollowerStep(views[i], "continuous", DT, mode) for i in g.followers}

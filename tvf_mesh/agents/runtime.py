@@ -440,7 +440,7 @@ class Follower(_Agent):
 
 class Leader(_Agent):
     def __init__(self, view: LocalView, settings: RunSettings, session: zenoh.Session | None = None) -> None:
-        self.core = LeaderStep(view, settings.variant, 1.0 / settings.rate)
+        self.core = LeaderStep(view, settings.variant, 1.0 / settings.rate, settings.compensation)
         super().__init__(view, settings, session)
         self.u0 = Prefetch(view.signal, self.dt)
         self.u0.at(0)

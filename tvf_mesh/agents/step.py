@@ -238,15 +238,16 @@ class FollowerStep:
 
 
 class LeaderStep:
-    """x_0 under u_0 held over each period, and w_0' = (A + F C) w_0 + B u_0 − F y_0 (exact ZOH of
-    x_0 and w_0 together, as the simulator)."""
+    """x_0 under u_0 held over each period, and w_0' = (A + F C) w_0 + B u_0 − F y_0, discretised as
+    the simulator does for the same compensation (y_0 held, or x_0 and w_0 integrated together)."""
 
-    def __init__(self, view: LocalView, variant: str | None, dt: float) -> None:
+    def __init__(self, view: LocalView, variant: str | None, dt: float, compensation: str = "none") -> None:
         sc = view.scenario
         self.P = build_params(sc, view.gains, variant, dt=dt)
         self.n = self.P.n
+        joint = compensation != "none" and self.P.proto >= core.DIRECTED_TRACKING
         self.plant = _Plant(view, dt)
-        self.Pho, self.Gou, self.Gox = _leader_observer_zoh(self.P, dt)
+        self.Pho, self.Gou, self.Gox = _leader_observer_zoh(self.P, dt, joint)
         self.w = np.zeros(self.n)
         self.u = np.zeros(self.P.p)
         self.y = np.zeros(self.P.r)
