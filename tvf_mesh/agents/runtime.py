@@ -407,7 +407,11 @@ class Follower(_Agent):
             "v": self.core.v.copy(), "c": self.core.c, "src": self.order, "age_tick_ms": ages_tick,
             "age_rx_ms": ages_rx,
         }
+        refused = self.core.guard_rejects
         self.core.tick(h, self.msgs, self.have, k, self.t_samples)
+        if self.core.guard_rejects != refused:
+            log.warning("follower %s: observer step at t = %.3f s came out non-finite; refused, state kept "
+                        "(%d so far)", self.id, t, self.core.guard_rejects)
         if not self.core.finite():
             # Divergence guard: never put non-finite numbers on the wire; stop this agent loudly.
             self.guard_trips += 1
@@ -422,6 +426,7 @@ class Follower(_Agent):
                          for j in self.order}
         body["compensation"] = self.core.compensation
         body["stale_edge_ticks"] = self.core.stale_edges
+        body["guard_refused_ticks"] = self.core.guard_rejects
         body["rejected"] = dict(self.decoder.rejected)
         return body
 

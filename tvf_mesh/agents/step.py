@@ -130,6 +130,10 @@ class FollowerStep:
         self.ring_k = np.full(self.ring_len, -1, dtype=np.int64)
         self.own = np.zeros(2 * n)
         self.stale_edges = 0  # edge-ticks left out because their sample was older than the limit
+        self.guard_rejects = 0  # ticks whose observer step came out non-finite and was refused
+        self._saved_S = self.S.copy()
+        self._saved_EC = self.EC.copy()
+        self._last_u = np.zeros(self.p)
 
     @property
     def x(self) -> FloatArray:
@@ -177,10 +181,21 @@ class FollowerStep:
             self.emsg[:] = msgs
         else:
             self._compensate(msgs, have, k, t_samples)
+        self._saved_S[:] = self.S
+        self._saved_EC[:] = self.EC
         core.tick_batch(
             self.P, self.MEAS, self.H, self.S, self.indptr, self.ea, self.emsg, self.erel, self.eleader,
             self.EC, self.ORACLE, self.dt, self.U, self.ws, self.stats, self.ERATE, self.MRATE,
         )
+        if not (np.isfinite(self.S).all() and np.isfinite(self.U).all() and np.isfinite(self.EC).all()):
+            # Numerical guard: finite but absurd neighbour data (or a diverging loop) made this tick's
+            # observer step non-finite. Refuse the step: keep the observer as it was, hold the last
+            # input, count it; the caller publishes nothing non-finite and says so.
+            self.S[:] = self._saved_S
+            self.EC[:] = self._saved_EC
+            self.U[0] = self._last_u
+            self.guard_rejects += 1
+        self._last_u[:] = self.U[0]
         self.plant.advance(self.U[0])
 
     def _compensate(self, msgs: FloatArray, have: np.ndarray, k: int, t_samples: FloatArray) -> None:

@@ -1,0 +1,140 @@
+"""Fuzzing the receive path with 100 000 generated inputs: the decoder never raises anything but a
+counted Rejection, and an Example 1 follower fed every accepted message keeps a finite state.
+
+A seeded generator (not hypothesis: 100 000 hypothesis examples take minutes) draws from the
+families the issue names: random bytes, truncated and oversized msgpack, wrong types and lengths,
+NaN/Inf and huge values, unknown versions, kinds, fields and senders, wrong keys, and replayed or
+out-of-order sequence numbers (one stateful Decoder sees them all, as an agent would).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from tests.conftest import scenario_and_gains
+from tvf_mesh.agents.step import FollowerStep, LinkBuffer
+from tvf_mesh.keys import SwarmKeys
+from tvf_mesh.local import local_view
+from tvf_mesh.wire import MAX_MESSAGE_BYTES, REASONS, Decoder, ObserverMsg, Rejection
+
+pytestmark = pytest.mark.timeout(300)
+
+INPUTS = 100_000
+DT = 0.005
+
+
+def _values(rng: np.random.Generator) -> Any:
+    pick = int(rng.integers(0, 12))
+    return [
+        None, True, int(rng.integers(-(2**62), 2**62)), float("nan"), float("inf"), -float("inf"), 1e308,
+        "x" * int(rng.integers(0, 9)), b"\x00\xff", [1.0] * int(rng.integers(0, 9)), {"a": 1}, 2**64 - 1,
+    ][pick]
+
+
+def _numbers(rng: np.random.Generator, n: int) -> list[Any]:
+    k = int(rng.choice([n, n, n, n - 1, n + 1, 0]))
+    out: list[Any] = list(rng.normal(scale=10.0 ** float(rng.integers(-3, 15)), size=k))
+    if out and rng.random() < 0.5:
+        out[int(rng.integers(0, len(out)))] = _values(rng)
+    return out
+
+
+def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureFixture[str]) -> None:
+    sc, gains = scenario_and_gains("example1")
+    n = sc.dynamics.n
+    me = 1
+    view = local_view(sc, gains, me)
+    ins = view.in_neighbours
+    keys = SwarmKeys(sc.name)
+    dec = Decoder(keys, n, senders=set(ins))
+    step = FollowerStep(view, "continuous", DT, "derivative")
+    links = {j: LinkBuffer(j, DT) for j in ins}
+    rng = np.random.default_rng(20261214)
+    seq = {j: 0 for j in ins}
+    families: Counter[str] = Counter()
+    crashes: list[str] = []
+    accepted = 0
+    k = 0
+    for i in range(INPUTS):
+        fam = str(rng.choice(["bytes", "valid", "truncated", "flipped", "mutated", "replay", "key", "oversize"],
+                             p=[0.15, 0.15, 0.15, 0.15, 0.25, 0.08, 0.05, 0.02]))
+        families[fam] += 1
+        j = int(rng.choice(ins)) if rng.random() < 0.9 else int(rng.integers(0, 9))
+        key = keys.obs(j)
+        m: dict[str, Any] = {"ver": 1, "kind": "obs", "id": j, "seq": seq.get(j, 0) + 1, "t": k * DT,
+                             "sent_ns": 10**18 + i, "w": list(rng.normal(size=n)), "v": list(rng.normal(size=n))}
+        if fam == "bytes":
+            payload = rng.bytes(int(rng.integers(0, 300)))
+        elif fam == "oversize":
+            payload = msgpack.packb({**m, "w": [0.0] * (MAX_MESSAGE_BYTES // 8)}, use_bin_type=True)
+        else:
+            if fam == "mutated":
+                for _ in range(int(rng.integers(1, 4))):
+                    f = str(rng.choice(["ver", "kind", "id", "seq", "t", "sent_ns", "w", "v", "extra", "drop"]))
+                    if f in ("w", "v"):
+                        m[f] = _numbers(rng, n)
+                    elif f == "drop":
+                        m.pop(str(rng.choice(list(m))), None)
+                    elif f == "extra":
+                        m[str(rng.integers(0, 99))] = _values(rng)
+                    elif f == "ver":
+                        m[f] = int(rng.choice([0, 2, 255]))
+                    else:
+                        m[f] = _values(rng)
+            elif fam == "replay":
+                m["seq"] = max(0, seq.get(j, 0) - int(rng.integers(0, 3)))  # duplicate or older
+            elif fam == "key":
+                key = str(rng.choice([keys.obs(j + 1), keys.telemetry(j), "tvf/other/obs/1", keys.epoch, ""]))
+            payload = msgpack.packb(m, use_bin_type=True)
+            if fam == "truncated":
+                payload = payload[: int(rng.integers(0, len(payload)))]
+            elif fam == "flipped":
+                b = bytearray(payload)
+                for _ in range(int(rng.integers(1, 4))):
+                    b[int(rng.integers(0, len(b)))] ^= 1 << int(rng.integers(0, 8))
+                payload = bytes(b)
+        try:
+            msg = dec.decode(key, payload)
+        except Rejection as r:
+            if r.reason not in REASONS:
+                crashes.append(f"input {i} ({fam}): unknown reason {r.reason}")
+            continue
+        except Exception as e:  # anything but a Rejection is a crash
+            crashes.append(f"input {i} ({fam}): {type(e).__name__}: {e}")
+            continue
+        accepted += 1
+        if isinstance(msg, ObserverMsg):
+            seq[msg.sender] = max(seq[msg.sender], msg.seq)
+            links[msg.sender].offer(msg, 10**18 + i)
+        if i % 50 == 0:  # the agent ticks on whatever it kept
+            msgs = np.zeros((len(ins), 2 * n))
+            have = np.zeros(len(ins), dtype=np.bool_)
+            ts = np.zeros(len(ins))
+            for e, jj in enumerate(ins):
+                held = links[jj].select(k * DT)
+                if held is not None:
+                    msgs[e] = np.concatenate([held.msg.w, held.msg.v])
+                    have[e] = True
+                    ts[e] = held.msg.t
+            step.tick(np.zeros(n), msgs, have, k, ts)
+            k += 1
+            assert step.finite(), f"agent state non-finite after input {i}"
+    rejected = sum(dec.rejected.values())
+    with capsys.disabled():
+        print(f"\nfuzz: {INPUTS} inputs tried ({dict(families)}); accepted {accepted}, rejected {rejected} "
+              f"by reason {dict(dec.rejected)}; crashes {len(crashes)}; agent ticks {k}, state finite, "
+              f"non-finite steps refused by the guard {step.guard_rejects}")
+    assert crashes == []
+    assert accepted + rejected == INPUTS
+    assert dec.accepted == accepted
+    # every family was generated and several reasons fired
+    assert set(families) == {"bytes", "valid", "truncated", "flipped", "mutated", "replay", "key", "oversize"}
+    assert {"msgpack", "oversize", "replayed", "wrong_key", "non_finite", "length", "version"} <= set(dec.rejected)
+    assert accepted > 10_000
+    assert step.finite()
+    assert step.guard_rejects > 0  # the huge-but-finite inputs did reach the guard (seeded: 14)
