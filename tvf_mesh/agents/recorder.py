@@ -31,6 +31,9 @@ log = logging.getLogger(__name__)
 
 DRAIN_INTERVAL_S = 0.02
 LINGER_S = 0.5
+# ... and up to this long while an agent it heard from has not sent its final statistics yet: over a
+# lossy link (the lab) a retransmitted last segment can take 0.3-0.7 s.
+LINGER_MAX_S = 3.0
 
 
 def _flat_link(dst: int, link: dict[str, Any]) -> dict[str, Any]:
@@ -71,6 +74,7 @@ class Recorder:
         self.decoder = Decoder(self.keys, scenario.dynamics.n)
         self.epoch: dict[str, Any] | None = None
         self.final_seen: set[int] = set()
+        self.heard: set[int] = set()  # agents that sent telemetry or statistics
         self.stop = asyncio.Event()
         self.started_ns = time.time_ns()
         self.drain_max_s = 0.0
@@ -97,6 +101,8 @@ class Recorder:
             }, rx, m.sent_ns)
             return
         head = {"id": m.sender, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns}
+        if m.kind in ("tel", "stats"):
+            self.heard.add(m.sender)
         if m.kind == "tel":
             w.write_telemetry(self.swarm, m.sender, {**head, **m.body}, rx, m.sent_ns)
         elif m.kind == "stats":
@@ -129,10 +135,16 @@ class Recorder:
                 await asyncio.wait_for(self.stop.wait(), timeout=DRAIN_INTERVAL_S)
         # a signal to the whole process group also stops the agents: their final statistics are
         # still on the way
-        end = time.monotonic() + LINGER_S
-        while time.monotonic() < end:
+        t0 = time.monotonic()
+        while True:
             self.drain()
+            now = time.monotonic() - t0
+            if now >= LINGER_MAX_S or (now >= LINGER_S and self.heard <= self.final_seen):
+                break
             await asyncio.sleep(DRAIN_INTERVAL_S)
+        if not self.heard <= self.final_seen:
+            log.warning("recorder: no final statistics from %s within %.1f s of the stop",
+                        sorted(self.heard - self.final_seen), LINGER_MAX_S)
 
     def close(self) -> None:
         self.alive.close()

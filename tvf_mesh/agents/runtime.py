@@ -285,7 +285,9 @@ class _Agent:
                 encode_record("stats", self.id, self.seq["stats"], t, time.time_ns(), self.stats_body(True))
             )
             self.seq["stats"] += 1
-            time.sleep(0.05)  # let the last samples leave before the session closes
+            # let the last samples leave before the session closes: a lossy link (the lab) can hold a
+            # retransmitted segment for 0.3-0.7 s, and closing drops what is still queued
+            time.sleep(0.5)
         except Exception as e:
             log.warning("agent %s: final statistics not sent: %s", self.id, e)
         undeclare(self.token, self.pub_obs, self.pub_tel, self.pub_stats)
