@@ -31,17 +31,22 @@ def _dump(obj: Any) -> str:
     return json.dumps(_jsonable(obj), indent=2, sort_keys=False)
 
 
-def _positive(name: str) -> Any:
+def _number(name: str, ok: Any, want: str) -> Any:
+    """An argparse type: a finite float for which ok(v) holds, else "<name>: expected <want>"."""
     def parse(s: str) -> float:
         try:
             v = float(s)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected a positive number, got {s!r}") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"{name}: expected a positive number, got {s!r}")
+            raise argparse.ArgumentTypeError(f"{name}: expected {want}, got {s!r}") from None
+        if not (math.isfinite(v) and ok(v)):
+            raise argparse.ArgumentTypeError(f"{name}: expected {want}, got {s!r}")
         return v
 
     return parse
+
+
+def _positive(name: str) -> Any:
+    return _number(name, lambda v: v > 0, "a positive number")
 
 
 def _fraction(name: str) -> Any:
@@ -230,16 +235,7 @@ def _impair_args(p: argparse.ArgumentParser, compensation_default: str) -> None:
 
 
 def _at_least_one(name: str) -> Any:
-    def parse(s: str) -> float:
-        try:
-            v = float(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected a number >= 1, got {s!r}") from None
-        if not (math.isfinite(v) and v >= 1):
-            raise argparse.ArgumentTypeError(f"{name}: expected a number >= 1, got {s!r}")
-        return v
-
-    return parse
+    return _number(name, lambda v: v >= 1, "a number >= 1")
 
 
 def _edge(s: str) -> tuple[int, int]:

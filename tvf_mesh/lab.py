@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tvf_mesh.agents.launch import Child, failure_tails
+from tvf_mesh.agents.launch import Child, failure_tails, stop_children
 from tvf_mesh.deploy import Plan, Service, make_plan
 from tvf_mesh.errors import LabError
 
@@ -428,18 +428,7 @@ def _stop_all(kids: list[Child]) -> None:
              [k for k in kids if k.name == "recorder"], [k for k in kids if k.name == "router"],
              [k for k in kids if k.name == "netqueue"]]
     for n, group in enumerate(order):
-        for k in group:
-            if k.proc is not None and k.proc.poll() is None:
-                k.proc.send_signal(signal.SIGINT)
-        for k in group:
-            if k.proc is None:
-                continue
-            try:
-                k.code = k.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                k.proc.kill()
-                k.code = k.proc.wait()
-                log.error("%s did not stop within 15 s of SIGINT; killed", k.name)
+        stop_children(group)
         if n == 0:
             time.sleep(0.5)  # last messages in flight reach the recorder
 

@@ -278,18 +278,7 @@ def run_swarm(
         while time.monotonic() < end and any(k.proc is not None and k.proc.poll() is None for k in agents):
             time.sleep(0.05)
         time.sleep(0.5)  # last messages in flight reach the recorder
-        for k in kids:
-            if k.proc is not None and k.proc.poll() is None:
-                k.proc.send_signal(signal.SIGINT)
-        for k in kids:
-            if k.proc is None:
-                continue
-            try:
-                k.code = k.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                k.proc.kill()
-                k.code = k.proc.wait()
-                log.error("%s did not stop within 15 s of SIGINT; killed", k.name)
+        stop_children(kids)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -301,6 +290,22 @@ def run_swarm(
     if not stopping and any(c != 0 for c in res.codes.values()):
         raise AgentError("swarm: expected every process to exit 0, got " + failure_tails(kids))
     return res
+
+
+def stop_children(kids: list[Child], timeout_s: float = 15.0) -> None:
+    """SIGINT every child still running, then wait for each (killed after timeout_s); sets .code."""
+    for k in kids:
+        if k.proc is not None and k.proc.poll() is None:
+            k.proc.send_signal(signal.SIGINT)
+    for k in kids:
+        if k.proc is None:
+            continue
+        try:
+            k.code = k.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            k.proc.kill()
+            k.code = k.proc.wait()
+            log.error("%s did not stop within %g s of SIGINT; killed", k.name, timeout_s)
 
 
 def failure_tails(kids: list[Child]) -> str:

@@ -25,7 +25,15 @@ import numpy as np
 
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols import core
-from tvf_mesh.protocols.predict import DEFAULT_STALE, NONE, compensate_edge, mode_code, ring_push, ring_slots
+from tvf_mesh.protocols.predict import (
+    ALIGN,
+    DEFAULT_STALE,
+    NONE,
+    compensate_edge,
+    mode_code,
+    ring_push,
+    ring_slots,
+)
 from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray
 from tvf_mesh.sim import UNICYCLE_SUBSTEPS, _leader_observer_zoh, build_params
 from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
@@ -202,9 +210,10 @@ class FollowerStep:
         n2 = 2 * self.n
         t = k * self.dt
         self.own[:] = self.S[0, :n2]
-        slot = k % self.ring_len
-        self.ring[slot] = self.own
-        self.ring_k[slot] = k
+        if self.comp == ALIGN:  # only align needs the own message at each sample time
+            slot = k % self.ring_len
+            self.ring[slot] = self.own
+            self.ring_k[slot] = k
         # own measurement's rate for the tick's first-order hold (backward difference, as the simulator)
         meas = self.MEAS[0]
         if self.k_prev is not None and k == self.k_prev + 1:
