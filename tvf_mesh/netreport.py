@@ -37,6 +37,28 @@ def _distinct(seq: np.ndarray) -> int:
     return int(np.unique(seq[seq >= 0]).size)
 
 
+def _accounted(
+    seqs: np.ndarray | None, incs: np.ndarray | None, sent_final: int, inc_final: object,
+) -> tuple[int, int, int]:
+    """(sent, recorded, incarnations) of one stream. Each incarnation of the sender counts its own
+    sequence from 0: sent is its highest recorded seq + 1, or the count in the sender's final stats
+    for the incarnation that sent them (a killed incarnation never reports its count)."""
+    if seqs is None or np.asarray(seqs).size == 0:
+        return sent_final, 0, 0
+    s_arr = np.asarray(seqs, dtype=np.float64)
+    i_arr = np.zeros_like(s_arr) if incs is None else np.nan_to_num(np.asarray(incs, dtype=np.float64))
+    sent = got = 0
+    groups = np.unique(i_arr)
+    for inc in groups:
+        sel = s_arr[i_arr == inc]
+        n = int(np.nanmax(sel)) + 1
+        if groups.size == 1 or (isinstance(inc_final, int | float) and float(inc_final) == float(inc)):
+            n = max(n, sent_final)
+        sent += n
+        got += _distinct(sel.astype(np.int64))
+    return sent, got, int(groups.size)
+
+
 def network_metrics(run: RunData) -> dict[str, Any]:
     """Accounting and timing figures of a networked run (see the issue's list of JSON fields)."""
     finals = _final_stats(run)
@@ -62,20 +84,21 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         sent = dict(st.get("sent") or {})
         if st.get("final"):
             sent["stats"] = int(sent.get("stats", 0)) + 1  # the final message counts itself
-        streams = {
-            "obs": run.observers[aid].fields.get("seq") if aid in run.observers else None,
-            "tel": run.agents[aid].seq.astype(np.float64) if aid in run.agents else None,
-            "stats": np.array([m.get("seq", -1) for m in run.stats.get(aid, [])], dtype=np.float64),
+        obs = run.observers.get(aid)
+        tel = run.agents.get(aid)
+        stl = run.stats.get(aid, [])
+        streams = {  # (seq, incarnation) per recorded message
+            "obs": (obs.fields.get("seq"), obs.fields.get("inc")) if obs is not None else (None, None),
+            "tel": (tel.seq, tel.get("inc")) if tel is not None else (None, None),
+            "stats": (np.array([m.get("seq", -1) for m in stl], dtype=np.float64),
+                      np.array([m.get("inc", 0) for m in stl], dtype=np.float64)),
         }
         row: dict[str, Any] = {}
-        for kind, seqs in streams.items():
-            s_arr = np.zeros(0) if seqs is None else np.asarray(seqs, dtype=np.float64)
-            got = _distinct(s_arr.astype(np.int64)) if s_arr.size else 0
-            top = int(np.nanmax(s_arr)) + 1 if s_arr.size else 0
-            n_sent = max(int(sent.get(kind, 0)), top)
+        for kind, (seqs, incs) in streams.items():
+            n_sent, got, n_inc = _accounted(seqs, incs, int(sent.get(kind, 0)), st.get("inc"))
             sent_total += n_sent
             recorded_total += got
-            row[kind] = {"sent": n_sent, "recorded": got}
+            row[kind] = {"sent": n_sent, "recorded": got, "incarnations": n_inc}
         per_agent[str(aid)] = row
     # ages of the data used at each tick (followers' telemetry), pooled over links
     age_rx: list[np.ndarray] = []

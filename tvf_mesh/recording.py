@@ -64,6 +64,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "properties": {
             "id": {"type": "integer"},
             "role": {"type": "string", "enum": ["leader", "follower"]},
+            "inc": {"type": "integer", "description": "sender incarnation (its start time, us)"},
             "seq": {"type": "integer"},
             "t": {**_NUM, "description": "swarm time (s)"},
             "x": _VEC,
@@ -84,6 +85,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "type": "object",
         "properties": {
             "id": {"type": "integer"},
+            "inc": {"type": "integer", "description": "sender incarnation (its start time, us)"},
             "seq": {"type": "integer"},
             "t": {**_NUM, "description": "swarm time of the sample (s)"},
             "sent_ns": {"type": "integer", "description": "sender wall clock at send (ns)"},
@@ -99,6 +101,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "type": "object",
         "properties": {
             "id": {"type": "integer"},
+            "inc": {"type": "integer", "description": "sender incarnation (its start time, us)"},
             "seq": {"type": "integer"},
             "t": _NUM,
             "role": {"type": "string"},
@@ -747,7 +750,8 @@ def read_run(path: str | Path, *, progress: bool | None = None) -> RunData:
         elif info.kind == "obs":
             observers[info.agent_id] = _series(topic, r)
         elif info.kind == "stats":
-            stats[info.agent_id] = sorted(r.msgs, key=lambda m: int(m.get("seq", -1)))
+            # (incarnation, seq): a restarted agent counts seq from 0 again
+            stats[info.agent_id] = sorted(r.msgs, key=lambda m: (int(m.get("inc", 0)), int(m.get("seq", -1))))
         elif info.src is not None:
             links[(info.agent_id, info.src)] = _series(topic, r)
     return RunData(

@@ -5,7 +5,10 @@ Every message is a msgpack map with str keys and exactly these fields (no more, 
     ver      int    WIRE_VERSION
     kind     str    "obs" | "tel" | "stats" | "epoch"
     id       int    sender id >= 0
-    seq      int    0 <= seq < 2**53, strictly increasing per (kind, sender)
+    inc      int    the sender's incarnation, 0 <= inc < 2**63: its wall clock [ns] when the process
+                    started, so a restarted sender comes back with a larger one
+    seq      int    0 <= seq < 2**53, strictly increasing per (kind, sender, inc); (inc, seq) strictly
+                    increasing per (kind, sender)
     t        float  swarm time of the sample [s], finite, |t| <= 1e9
     sent_ns  int    sender's wall clock at send [ns], 0 <= sent_ns < 2**63
     w, v     list   ("obs" only) n finite floats each, |x| <= 1e12
@@ -19,7 +22,8 @@ ints are accepted (and converted) where floats are expected.
 
 Decoding never raises anything but :class:`Rejection` for a bytes payload; its ``reason`` is one of
 :data:`REASONS`. :func:`decode` checks structure only; :class:`Decoder` (one per receiving agent) also
-checks the key the message arrived on, the sender and the sequence order. Encoders run the same checks,
+checks the key the message arrived on, the sender and the sequence order: a larger incarnation starts a
+new sequence (the sender restarted), a smaller one is a replay. Encoders run the same checks,
 so nothing the decoder would reject is ever put on the wire.
 """
 
@@ -45,7 +49,7 @@ logger = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-WIRE_VERSION: Final = 1
+WIRE_VERSION: Final = 2  # 2: the "inc" (incarnation) header field
 MAX_MESSAGE_BYTES: Final = 1 << 20
 KINDS: Final = ("obs", "tel", "stats", "epoch")
 REASONS: Final = (
@@ -80,7 +84,7 @@ LOG_INTERVAL_S: Final = 5.0
 _INT_MIN: Final = -(1 << 63)
 _INT_MAX: Final = (1 << 64) - 1
 
-_HEADER: Final = ("ver", "kind", "id", "seq", "t", "sent_ns")
+_HEADER: Final = ("ver", "kind", "id", "inc", "seq", "t", "sent_ns")
 _FIELDS: Final[dict[str, frozenset[str]]] = {
     "obs": frozenset((*_HEADER, "w", "v")),
     "tel": frozenset((*_HEADER, "body")),
@@ -89,6 +93,7 @@ _FIELDS: Final[dict[str, frozenset[str]]] = {
 }
 _EXPECTED: Final = {  # what each field holds, for missing_field messages
     "id": "a non-negative int",
+    "inc": "an int in [0, 2**63)",
     "seq": "an int in [0, 2**53)",
     "t": "a finite float",
     "sent_ns": "an int in [0, 2**63)",
@@ -132,13 +137,15 @@ class ObserverMsg:
     sent_ns: int
     w: FloatArray  # float64 (n,), read-only
     v: FloatArray  # float64 (n,), read-only
+    inc: int = 0
 
     # The generated __eq__ would compare arrays with == and raise on their truth value. (Defining
     # __eq__ makes the class unhashable, like its arrays.)
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ObserverMsg):
             return NotImplemented
-        return (self.sender, self.seq, self.t, self.sent_ns) == (other.sender, other.seq, other.t, other.sent_ns) and (
+        head = (self.sender, self.inc, self.seq, self.t, self.sent_ns)
+        return head == (other.sender, other.inc, other.seq, other.t, other.sent_ns) and (
             np.array_equal(self.w, other.w) and np.array_equal(self.v, other.v)
         )
 
@@ -151,6 +158,7 @@ class RecordMsg:
     t: float
     sent_ns: int
     body: dict[str, Any]
+    inc: int = 0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -181,12 +189,13 @@ def _int_field(m: dict[str, Any], name: str, limit: int) -> int:
     return x
 
 
-def _check_header(m: dict[str, Any]) -> tuple[int, int, float, int]:
+def _check_header(m: dict[str, Any]) -> tuple[int, int, int, float, int]:
     sender = m["id"]
     if type(sender) is not int:
         raise Rejection("type", f"field 'id': expected a non-negative int, got {_got(sender)}")
     if not 0 <= sender <= _INT_MAX:  # the upper bound only matters on encode: msgpack cannot carry more
         raise Rejection("out_of_range", f"field 'id': expected a non-negative int, got {sender}")
+    inc = _int_field(m, "inc", SENT_NS_LIMIT)
     seq = _int_field(m, "seq", SEQ_LIMIT)
     t = m["t"]
     tt = type(t)
@@ -199,7 +208,7 @@ def _check_header(m: dict[str, Any]) -> tuple[int, int, float, int]:
     if not abs(t) <= MAX_ABS_T:
         raise Rejection("out_of_range", f"field 't': expected |t| <= {MAX_ABS_T:g}, got {t!r}")
     sent_ns = _int_field(m, "sent_ns", SENT_NS_LIMIT)
-    return sender, seq, t, sent_ns
+    return sender, inc, seq, t, sent_ns
 
 
 def _check_vectors(m: dict[str, Any], n: int) -> tuple[FloatArray, FloatArray]:
@@ -362,13 +371,13 @@ def _structural(payload: bytes, n: int | None) -> ObserverMsg | RecordMsg:
         except Rejection as r:
             raise Rejection(r.reason, r.detail, kind=kind if type(kind) is str and kind in _FIELDS else None) from None
     try:
-        sender, seq, t, sent_ns = _check_header(m)
+        sender, inc, seq, t, sent_ns = _check_header(m)
         if kind == "obs":
             if n is None:
                 raise ValueError("decode: n (the observer dimension) is required to decode 'obs' messages")
             w, v = _check_vectors(m, n)
-            return ObserverMsg(sender, seq, t, sent_ns, w, v)
-        return RecordMsg(kind, sender, seq, t, sent_ns, _check_body(m, kind))
+            return ObserverMsg(sender, seq, t, sent_ns, w, v, inc)
+        return RecordMsg(kind, sender, seq, t, sent_ns, _check_body(m, kind), inc)
     except Rejection as r:
         raise Rejection(r.reason, r.detail, kind=kind) from None
 
@@ -454,7 +463,9 @@ def _pack(m: dict[str, Any]) -> bytes:
     return payload
 
 
-def encode_observer(sender: int, seq: int, t: float, sent_ns: int, w: ArrayLike, v: ArrayLike) -> bytes:
+def encode_observer(
+    sender: int, seq: int, t: float, sent_ns: int, w: ArrayLike, v: ArrayLike, *, inc: int = 0,
+) -> bytes:
     """One "obs" message; raises WireError for anything the decoder would reject."""
     try:
         if (  # the agents' hot path: float64 vectors, plain python header values
@@ -471,6 +482,7 @@ def encode_observer(sender: int, seq: int, t: float, sent_ns: int, w: ArrayLike,
             "ver": WIRE_VERSION,
             "kind": "obs",
             "id": _as_int(sender, "id"),
+            "inc": _as_int(inc, "inc"),
             "seq": _as_int(seq, "seq"),
             "t": _as_float(t, "t"),
             "sent_ns": _as_int(sent_ns, "sent_ns"),
@@ -484,7 +496,9 @@ def encode_observer(sender: int, seq: int, t: float, sent_ns: int, w: ArrayLike,
         raise WireError(f"cannot encode obs message: {r.detail}") from None
 
 
-def encode_record(kind: str, sender: int, seq: int, t: float, sent_ns: int, body: Mapping[str, Any]) -> bytes:
+def encode_record(
+    kind: str, sender: int, seq: int, t: float, sent_ns: int, body: Mapping[str, Any], *, inc: int = 0,
+) -> bytes:
     """One "tel", "stats" or "epoch" message; numpy values in body become python numbers and lists."""
     if kind not in ("tel", "stats", "epoch"):
         raise WireError(f"cannot encode record: kind: expected one of tel, stats, epoch, got {kind!r}")
@@ -495,6 +509,7 @@ def encode_record(kind: str, sender: int, seq: int, t: float, sent_ns: int, body
             "ver": WIRE_VERSION,
             "kind": kind,
             "id": _as_int(sender, "id"),
+            "inc": _as_int(inc, "inc"),
             "seq": _as_int(seq, "seq"),
             "t": _as_float(t, "t"),
             "sent_ns": _as_int(sent_ns, "sent_ns"),
@@ -516,8 +531,10 @@ class Decoder:
     """Stateful, per receiving agent: validates structure, sender and key, and sequence order.
 
     ``senders`` are the ids this receiver accepts (its in-neighbours, or every swarm member for the
-    recorder); None accepts any id. Sequence numbers must increase strictly per (kind, sender), so
-    duplicates and reordered messages are both "replayed".
+    recorder); None accepts any id. (inc, seq) must increase strictly per (kind, sender), so
+    duplicates, reordered messages and messages of an earlier incarnation are all "replayed"; a
+    larger incarnation (the sender restarted) starts its sequence afresh and is counted in
+    ``restarts``.
     """
 
     def __init__(self, keys: SwarmKeys, n: int, senders: Iterable[int] | None = None) -> None:
@@ -534,13 +551,20 @@ class Decoder:
             self.senders = frozenset(ids)
         self.rejected: Counter[str] = Counter()
         self.accepted = 0
-        self._last: dict[tuple[str, int], int] = {}
+        self._last: dict[tuple[str, int], tuple[int, int]] = {}  # (kind, sender) -> (inc, seq)
+        self.restarts: Counter[int] = Counter()  # sender -> incarnations seen after its first
         self._logged_at: dict[str, float] = {}
         self._key_of: dict[str, Callable[[int], str]] = {"obs": keys.obs, "tel": keys.telemetry, "stats": keys.stats}
 
     def last_seq(self, kind: str, sender: int) -> int | None:
-        """The last accepted seq of (kind, sender), None before the first."""
-        return self._last.get((kind, sender))
+        """The last accepted seq of (kind, sender) in its current incarnation, None before the first."""
+        last = self._last.get((kind, sender))
+        return None if last is None else last[1]
+
+    def incarnation(self, kind: str, sender: int) -> int | None:
+        """The incarnation of (kind, sender) last accepted, None before the first."""
+        last = self._last.get((kind, sender))
+        return None if last is None else last[0]
 
     def decode(self, key: str, payload: bytes) -> ObserverMsg | RecordMsg:
         try:
@@ -560,15 +584,18 @@ class Decoder:
                 )
             slot = (kind, sender)
             last = self._last.get(slot)
-            if last is not None and msg.seq <= last:
-                raise Rejection(
-                    "replayed",
-                    f"field 'seq' of sender {sender}: expected > {last} (last accepted), got {msg.seq}",
-                    kind=kind,
-                )
+            if last is not None and (msg.inc, msg.seq) <= last:
+                if msg.inc < last[0]:
+                    detail = f"field 'inc' of sender {sender}: expected >= {last[0]} (current incarnation), got {msg.inc}"
+                else:
+                    detail = f"field 'seq' of sender {sender}: expected > {last[1]} (last accepted), got {msg.seq}"
+                raise Rejection("replayed", detail, kind=kind)
         except Rejection as r:
             self._reject(Rejection(r.reason, r.detail, kind=r.kind, key=key if type(key) is str else repr(key)))
-        self._last[slot] = msg.seq
+        if last is not None and msg.inc > last[0]:
+            self.restarts[sender] += 1
+            logger.info("%s sender %d restarted: incarnation %d after %d", kind, sender, msg.inc, last[0])
+        self._last[slot] = (msg.inc, msg.seq)
         self.accepted += 1
         return msg
 

@@ -237,10 +237,25 @@ def test_prefetch_of_a_shape_is_its_value_at_tick_times() -> None:
 PERIOD = 0.01
 
 
-def msg(seq: int, t: float, sent_ns: int = 0, sender: int = 3) -> ObserverMsg:
+def msg(seq: int, t: float, sent_ns: int = 0, sender: int = 3, inc: int = 0) -> ObserverMsg:
     w = np.array([float(seq), t, 1.0])
     v = np.array([-float(seq), 2.0, 0.5])
-    return ObserverMsg(sender=sender, seq=seq, t=t, sent_ns=sent_ns, w=w, v=v)
+    return ObserverMsg(sender=sender, seq=seq, t=t, sent_ns=sent_ns, w=w, v=v, inc=inc)
+
+
+def test_link_restarted_sender_is_downtime_not_loss() -> None:
+    """Sender 3 sends seq 0..99, is killed, and comes back 2 s later counting from 0 under a new
+    incarnation: no sample is lost, delivery stays 1, the restart is counted."""
+    lb = LinkBuffer(3, PERIOD)
+    for seq in range(100):
+        lb.offer(msg(seq, seq * PERIOD, inc=10), 0)
+    for seq in range(50):
+        lb.offer(msg(seq, 3.0 + seq * PERIOD, inc=20), 0)
+    assert (lb.restarts, lb.lost, lb.received, lb.delivery()) == (1, 0, 150, 1.0)
+    lb.offer(msg(52, 3.52, inc=20), 0)  # a real gap within the new incarnation is loss
+    assert (lb.lost, lb.delivery()) == (2, 151 / 153)
+    held = lb.select(3.52)
+    assert held is not None and held.msg.inc == 20 and held.msg.seq == 52
 
 
 def test_link_gap_counts_lost_and_late_arrivals_count_down() -> None:
@@ -336,7 +351,7 @@ def test_link_summary_fields() -> None:
     empty = lb.summary()
     assert empty == {
         "src": 4, "received": 0, "lost": 0, "reordered": 0, "first_seq": None, "last_seq": None,
-        "delivery": None, "missing_ticks": 0, "superseded": 0,
+        "restarts": 0, "delivery": None, "missing_ticks": 0, "superseded": 0,
         "age_rx_ms": {"p50": None, "p99": None, "max": None},
         "age_tick_ms": {"p50": None, "p99": None, "max": None},
         "age_steps": {},

@@ -56,17 +56,20 @@ def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureF
     links = {j: LinkBuffer(j, DT) for j in ins}
     rng = np.random.default_rng(20261214)
     seq = {j: 0 for j in ins}
+    inc = {j: 1_765_000_000_000_000 for j in ins}  # per-sender incarnation (start time, us)
+    restarts = 0
+    heard: set[int] = set()
     families: Counter[str] = Counter()
     crashes: list[str] = []
     accepted = 0
     k = 0
     for i in range(INPUTS):
-        fam = str(rng.choice(["bytes", "valid", "truncated", "flipped", "mutated", "replay", "key", "oversize"],
-                             p=[0.15, 0.15, 0.15, 0.15, 0.25, 0.08, 0.05, 0.02]))
+        fam = str(rng.choice(["bytes", "valid", "truncated", "flipped", "mutated", "replay", "restart", "key",
+                              "oversize"], p=[0.15, 0.15, 0.15, 0.15, 0.24, 0.08, 0.01, 0.05, 0.02]))
         families[fam] += 1
         j = int(rng.choice(ins)) if rng.random() < 0.9 else int(rng.integers(0, 9))
         key = keys.obs(j)
-        m: dict[str, Any] = {"ver": 1, "kind": "obs", "id": j, "seq": seq.get(j, 0) + 1, "t": k * DT,
+        m: dict[str, Any] = {"ver": 2, "kind": "obs", "id": j, "inc": inc.get(j, 1), "seq": seq.get(j, 0) + 1, "t": k * DT,
                              "sent_ns": 10**18 + i, "w": list(rng.normal(size=n)), "v": list(rng.normal(size=n))}
         if fam == "bytes":
             payload = rng.bytes(int(rng.integers(0, 300)))
@@ -75,7 +78,7 @@ def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureF
         else:
             if fam == "mutated":
                 for _ in range(int(rng.integers(1, 4))):
-                    f = str(rng.choice(["ver", "kind", "id", "seq", "t", "sent_ns", "w", "v", "extra", "drop"]))
+                    f = str(rng.choice(["ver", "kind", "id", "inc", "seq", "t", "sent_ns", "w", "v", "extra", "drop"]))
                     if f in ("w", "v"):
                         m[f] = _numbers(rng, n)
                     elif f == "drop":
@@ -83,11 +86,16 @@ def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureF
                     elif f == "extra":
                         m[str(rng.integers(0, 99))] = _values(rng)
                     elif f == "ver":
-                        m[f] = int(rng.choice([0, 2, 255]))
+                        m[f] = int(rng.choice([0, 1, 3, 255]))
                     else:
                         m[f] = _values(rng)
             elif fam == "replay":
-                m["seq"] = max(0, seq.get(j, 0) - int(rng.integers(0, 3)))  # duplicate or older
+                if rng.random() < 0.5:
+                    m["seq"] = max(0, seq.get(j, 0) - int(rng.integers(0, 3)))  # duplicate or older
+                else:
+                    m["inc"] = max(0, inc.get(j, 1) - int(rng.integers(1, 10**6)))  # an earlier incarnation
+            elif fam == "restart":  # the sender came back: a larger incarnation counting from 0
+                m["inc"], m["seq"] = inc.get(j, 1) + int(rng.integers(1, 10**7)), 0
             elif fam == "key":
                 key = str(rng.choice([keys.obs(j + 1), keys.telemetry(j), "tvf/other/obs/1", keys.epoch, ""]))
             payload = msgpack.packb(m, use_bin_type=True)
@@ -109,6 +117,10 @@ def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureF
             continue
         accepted += 1
         if isinstance(msg, ObserverMsg):
+            if msg.inc != inc[msg.sender]:  # the first message of a sender sets its incarnation
+                restarts += msg.sender in heard
+                inc[msg.sender], seq[msg.sender] = msg.inc, msg.seq
+            heard.add(msg.sender)
             seq[msg.sender] = max(seq[msg.sender], msg.seq)
             links[msg.sender].offer(msg, 10**18 + i)
         if i % 50 == 0:  # the agent ticks on whatever it kept
@@ -133,7 +145,9 @@ def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureF
     assert accepted + rejected == INPUTS
     assert dec.accepted == accepted
     # every family was generated and several reasons fired
-    assert set(families) == {"bytes", "valid", "truncated", "flipped", "mutated", "replay", "key", "oversize"}
+    assert set(families) == {"bytes", "valid", "truncated", "flipped", "mutated", "replay", "restart", "key",
+                             "oversize"}
+    assert restarts > 100 and sum(dec.restarts.values()) == restarts
     assert {"msgpack", "oversize", "replayed", "wrong_key", "non_finite", "length", "version"} <= set(dec.rejected)
     assert accepted > 10_000
     assert step.finite()

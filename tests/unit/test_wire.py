@@ -39,14 +39,14 @@ V = [1.0, 2.0, -3.5, 1e12, -1e12, 5e-324]
 
 
 def obs_map(**changes: Any) -> dict[str, Any]:
-    m: dict[str, Any] = {"ver": 1, "kind": "obs", "id": 3, "seq": 7, "t": 1.5, "sent_ns": 10**18, "w": list(W), "v": list(V)}
+    m: dict[str, Any] = {"ver": 2, "kind": "obs", "id": 3, "inc": 5, "seq": 7, "t": 1.5, "sent_ns": 10**18, "w": list(W), "v": list(V)}
     m.update(changes)
     return m
 
 
 def record_map(kind: str = "tel", **changes: Any) -> dict[str, Any]:
     body: dict[str, Any] = {"epoch_ns": 5} if kind == "epoch" else {"x": 1.0}
-    m: dict[str, Any] = {"ver": 1, "kind": kind, "id": 3, "seq": 7, "t": 1.5, "sent_ns": 10**18, "body": body}
+    m: dict[str, Any] = {"ver": 2, "kind": kind, "id": 3, "inc": 5, "seq": 7, "t": 1.5, "sent_ns": 10**18, "body": body}
     m.update(changes)
     return m
 
@@ -98,7 +98,7 @@ def test_observer_equality_compares_arrays() -> None:
 
 def test_observer_wire_layout() -> None:
     m = msgpack.unpackb(encode_observer(3, 7, 1.5, 9, np.array(W), np.array(V)))
-    assert m == {"ver": WIRE_VERSION, "kind": "obs", "id": 3, "seq": 7, "t": 1.5, "sent_ns": 9, "w": W, "v": V}
+    assert m == {"ver": WIRE_VERSION, "kind": "obs", "id": 3, "inc": 0, "seq": 7, "t": 1.5, "sent_ns": 9, "w": W, "v": V}
     assert all(type(x) is float for x in m["w"] + m["v"])
 
 
@@ -194,12 +194,12 @@ def test_not_a_map() -> None:
     assert rejected(pack(None)).detail == "payload: expected a map, got NoneType None"
 
 
-@pytest.mark.parametrize(("ver", "got"), [(2, "int 2"), (0, "int 0"), (True, "bool True"), (1.0, "float 1.0"), ("1", "str '1'")])
+@pytest.mark.parametrize(("ver", "got"), [(1, "int 1"), (3, "int 3"), (0, "int 0"), (True, "bool True"), (2.0, "float 2.0"), ("2", "str '2'")])
 def test_version(ver: object, got: str) -> None:
     # A newer version may carry other fields: "version" wins over field complaints.
     r = rejected(pack(obs_map(ver=ver, extra=1)))
     assert r.reason == "version"
-    assert r.detail == f"field 'ver': expected 1, got {got}"
+    assert r.detail == f"field 'ver': expected 2, got {got}"
 
 
 def test_kind() -> None:
@@ -211,7 +211,7 @@ def test_kind() -> None:
 @pytest.mark.parametrize(
     ("make", "detail"),
     [
-        (lambda: {k: x for k, x in obs_map().items() if k != "ver"}, "field 'ver': expected 1, got nothing"),
+        (lambda: {k: x for k, x in obs_map().items() if k != "ver"}, "field 'ver': expected 2, got nothing"),
         (lambda: {k: x for k, x in obs_map().items() if k != "kind"}, "field 'kind': expected one of obs, tel, stats, epoch, got nothing"),
         (lambda: {k: x for k, x in obs_map().items() if k != "seq"}, "field 'seq': expected an int in [0, 2**53), got nothing"),
         (lambda: {k: x for k, x in obs_map().items() if k not in ("w", "t")}, "field 't': expected a finite float, got nothing"),
@@ -228,7 +228,7 @@ def test_missing_field(make: Callable[[], dict[str, Any]], detail: str) -> None:
 def test_unknown_field() -> None:
     r = rejected(pack(obs_map(zeta=1, alpha=2)))
     assert r.reason == "unknown_field"
-    assert str(r) == "obs message: expected fields id, kind, sent_ns, seq, t, v, ver, w, got unknown field(s) 'alpha', 'zeta'"
+    assert str(r) == "obs message: expected fields id, inc, kind, sent_ns, seq, t, v, ver, w, got unknown field(s) 'alpha', 'zeta'"
     r = rejected(pack(record_map("stats", w=[1.0])))  # an obs field on a record
     assert (r.reason, r.kind) == ("unknown_field", "stats")
     assert "got unknown field(s) 'w'" in r.detail
@@ -516,6 +516,32 @@ def test_decoder_replay_and_out_of_order() -> None:
     assert d.rejected == {"replayed": 2} and d.accepted == 2 and d.last_seq("obs", 3) == 8
 
 
+def test_decoder_restarted_sender_starts_a_new_incarnation() -> None:
+    """A restarted sender counts seq from 0 again under a larger incarnation: accepted and counted;
+    anything of the old incarnation afterwards is a replay."""
+    d = Decoder(KEYS, N)
+    old, new = 1_700_000_000_000_000_000, 1_700_000_005_000_000_000
+    d.decode("tvf/ex/obs/3", encode_observer(3, 900, 4.5, 1, np.array(W), np.array(V), inc=old))
+    assert d.decode("tvf/ex/obs/3", encode_observer(3, 0, 6.0, 2, np.array(W), np.array(V), inc=new)).inc == new
+    assert d.restarts == {3: 1} and d.incarnation("obs", 3) == new and d.last_seq("obs", 3) == 0
+    with pytest.raises(Rejection) as exc:
+        d.decode("tvf/ex/obs/3", encode_observer(3, 901, 4.505, 3, np.array(W), np.array(V), inc=old))
+    assert exc.value.reason == "replayed"
+    assert str(exc.value) == (f"obs from key tvf/ex/obs/3: field 'inc' of sender 3: expected >= {new} "
+                              f"(current incarnation), got {old}")
+    assert d.decode("tvf/ex/obs/3", encode_observer(3, 1, 6.005, 4, np.array(W), np.array(V), inc=new)).seq == 1
+    assert d.rejected == {"replayed": 1} and d.accepted == 3 and d.restarts == {3: 1}
+
+
+def test_incarnation_field_is_checked() -> None:
+    r = rejected(pack(obs_map(inc=-1)))
+    assert (r.reason, r.detail) == ("out_of_range", "field 'inc': expected an int in [0, 2**63), got -1")
+    r = rejected(pack(obs_map(inc=1.5)))
+    assert (r.reason, r.detail) == ("type", "field 'inc': expected an int in [0, 2**63), got float 1.5")
+    r = rejected(pack({k: x for k, x in obs_map().items() if k != "inc"}))
+    assert (r.reason, r.detail) == ("missing_field", "field 'inc': expected an int in [0, 2**63), got nothing")
+
+
 def test_decoder_structural_rejection_names_key() -> None:
     d = Decoder(KEYS, N)
     with pytest.raises(Rejection) as exc:
@@ -580,7 +606,7 @@ values = st.recursive(
     lambda inner: st.lists(inner, max_size=6) | st.dictionaries(map_keys, inner, max_size=6),
     max_leaves=8,
 )
-FIELDS = ["ver", "kind", "id", "seq", "t", "sent_ns", "w", "v", "body"]
+FIELDS = ["ver", "kind", "id", "inc", "seq", "t", "sent_ns", "w", "v", "body"]
 
 
 numbers = st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=5, max_size=7) | st.lists(

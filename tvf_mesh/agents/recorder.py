@@ -97,10 +97,10 @@ class Recorder:
         w = self.writer
         if isinstance(m, ObserverMsg):
             w.write_observer(self.swarm, m.sender, {
-                "id": m.sender, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns, "w": m.w, "v": m.v,
+                "id": m.sender, "inc": m.inc, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns, "w": m.w, "v": m.v,
             }, rx, m.sent_ns)
             return
-        head = {"id": m.sender, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns}
+        head = {"id": m.sender, "inc": m.inc, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns}
         if m.kind in ("tel", "stats"):
             self.heard.add(m.sender)
         if m.kind == "tel":

@@ -183,6 +183,9 @@ class _Agent:
         self.pub_tel = self.session.declare_publisher(self.keys.telemetry(self.id), congestion_control=block)
         self.pub_stats = self.session.declare_publisher(self.keys.stats(self.id), congestion_control=block)
         self.seq = {"obs": 0, "tel": 0, "stats": 0}
+        # incarnation: this process's start (us; exact in JSON and float64). A restarted agent sends
+        # a larger one, so receivers take its seq restarting at 0 as a new sequence, not a replay.
+        self.inc = time.time_ns() // 1000
         self.realtime = False  # set by run_agent once every subscription exists
         self.ticks = TickStats(self.period_ns)
         self.epoch_ns: int | None = None
@@ -239,12 +242,12 @@ class _Agent:
 
     # -- publishing ----------------------------------------------------------------------------
     def put_obs(self, t: float, w: np.ndarray, v: np.ndarray) -> None:
-        self.pub_obs.put(encode_observer(self.id, self.seq["obs"], t, time.time_ns(), w, v))
+        self.pub_obs.put(encode_observer(self.id, self.seq["obs"], t, time.time_ns(), w, v, inc=self.inc))
         self.seq["obs"] += 1
 
     def put_record(self, kind: str, t: float, body: dict[str, Any]) -> None:
         pub = {"tel": self.pub_tel, "stats": self.pub_stats}[kind]
-        pub.put(encode_record(kind, self.id, self.seq[kind], t, time.time_ns(), body))
+        pub.put(encode_record(kind, self.id, self.seq[kind], t, time.time_ns(), body, inc=self.inc))
         self.seq[kind] += 1
 
     def recent(self, final: bool) -> int | None:
@@ -282,7 +285,7 @@ class _Agent:
     def close(self, t: float) -> None:
         try:
             self.pub_stats.put(
-                encode_record("stats", self.id, self.seq["stats"], t, time.time_ns(), self.stats_body(True))
+                encode_record("stats", self.id, self.seq["stats"], t, time.time_ns(), self.stats_body(True), inc=self.inc)
             )
             self.seq["stats"] += 1
             # let the last samples leave before the session closes: a lossy link (the lab) can hold a
@@ -460,7 +463,7 @@ class Leader(_Agent):
     def put_epoch(self) -> None:
         assert self.epoch_ns is not None
         body = {"epoch_ns": self.epoch_ns, "rate": self.s.rate, "duration": self.s.duration, "leader": self.id}
-        self.pub_epoch.put(encode_record("epoch", self.id, self.epoch_seq, 0.0, time.time_ns(), body))
+        self.pub_epoch.put(encode_record("epoch", self.id, self.epoch_seq, 0.0, time.time_ns(), body, inc=self.inc))
         self.epoch_seq += 1
 
     async def _epoch_beacon(self) -> None:

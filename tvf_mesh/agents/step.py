@@ -312,7 +312,9 @@ class LinkBuffer:
     """In-edge src -> this agent: received samples, the one used at each tick, and statistics.
 
     lost = sequence numbers skipped and never received; reordered = samples that arrived after a
-    later one (the decoder rejects them as replayed; they are counted here, not used).
+    later one (the decoder rejects them as replayed; they are counted here, not used). A sender that
+    restarts (a larger incarnation) starts a new sequence: the old one's span is kept for delivery,
+    and the gap between the two is the sender's downtime, not loss.
     """
 
     def __init__(self, src: int, period_s: float) -> None:
@@ -325,6 +327,9 @@ class LinkBuffer:
         self.gaps = 0
         self.first_seq: int | None = None
         self.last_seq: int | None = None
+        self.inc: int | None = None
+        self.restarts = 0
+        self.span_before = 0  # sequence span of the sender's earlier incarnations
         self.missing_ticks = 0  # ticks with no sample at all yet
         self.superseded = 0
         self.age_rx_ms = array("d")  # receive - send of each received sample
@@ -333,6 +338,11 @@ class LinkBuffer:
 
     def offer(self, msg: ObserverMsg, rx_ns: int) -> None:
         self.received += 1
+        if self.inc is not None and msg.inc > self.inc and self.first_seq is not None and self.last_seq is not None:
+            self.restarts += 1
+            self.span_before += self.last_seq - self.first_seq + 1
+            self.first_seq = None
+        self.inc = msg.inc
         if self.first_seq is None:
             self.first_seq = msg.seq
         elif self.last_seq is not None and msg.seq > self.last_seq + 1:
@@ -375,7 +385,7 @@ class LinkBuffer:
     def delivery(self) -> float | None:
         if self.first_seq is None or self.last_seq is None:
             return None
-        span = self.last_seq - self.first_seq + 1
+        span = self.span_before + self.last_seq - self.first_seq + 1
         return min(1.0, self.received / span) if span > 0 else None
 
     def summary(self, recent: int | None = None) -> dict[str, object]:
@@ -387,6 +397,7 @@ class LinkBuffer:
             "reordered": self.reordered,
             "first_seq": self.first_seq,
             "last_seq": self.last_seq,
+            "restarts": self.restarts,
             "delivery": self.delivery(),
             "missing_ticks": self.missing_ticks,
             "superseded": self.superseded,
