@@ -273,6 +273,9 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
                        help="run the tick thread SCHED_FIFO (auto: when permitted)")
         p.add_argument("--phase", type=float, default=None, metavar="F",
                        help="tick phase as a fraction of the period in [0, 0.9) (default: spread by id)")
+        p.add_argument("--state-dir", metavar="DIR", default=None,
+                       help="keep each follower's plant state in DIR, so a restarted follower takes its plant "
+                            "over (tvf swarm sets one per run)")
     p.add_argument("--log-level", default="INFO")
     _net_args(p)
     _impair_args(p, "derivative")
@@ -298,6 +301,7 @@ def _settings(args: argparse.Namespace) -> Any:
         start_lead=getattr(args, "start_lead", 1.0),
         await_members=members, net=net, phase=getattr(args, "phase", None),
         compensation=args.compensation, stale=args.stale, impairment=_impairment(args),
+        state_dir=getattr(args, "state_dir", None),
     )
 
 
@@ -309,6 +313,7 @@ def _settings_router(args: argparse.Namespace) -> Any:
 
 def cmd_swarm(
     path: str, out: str, settings: Any, compare: bool, as_json: bool, row_ids: Sequence[int], per_process: int = 1,
+    restarts: int = 0,
 ) -> int:
     from tvf_mesh.agents.launch import run_swarm
     from tvf_mesh.local import row_toml
@@ -323,8 +328,10 @@ def cmd_swarm(
             f = d / f"follower-{i}.toml"
             f.write_text(row_toml(sc, i))
             rows[i] = str(f)
-    res = run_swarm(path, out, settings, rows=rows, per_process=per_process)
+    res = run_swarm(path, out, settings, rows=rows, per_process=per_process, restarts=restarts)
     print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s")
+    for name, codes in res.restarted.items():
+        print(f"swarm: {name} died {len(codes)} time(s) (exit {', '.join(map(str, codes))}) and was restarted")
     return _report_run("swarm", res.out, compare, as_json, res.interrupted)
 
 
@@ -534,6 +541,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare-sim", action="store_true",
                    help="re-run the simulator with the run's settings and measured link ages/losses")
 
+    p = sub.add_parser("recover", help="rewrite a run (truncated by a crash, or in parts written by restarted "
+                                       "recorders) as one finished MCAP file")
+    p.add_argument("file")
+    p.add_argument("--out", default=None, help="the finished file (default <stem>.recovered.mcap beside it)")
+    p.add_argument("--json", action="store_true")
+
     p = sub.add_parser("agent", help="run one follower (or the leader) as this process")
     p.add_argument("file")
     p.add_argument("--id", type=int, required=True, dest="agent_id")
@@ -573,6 +586,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-lead", type=_positive("--start-lead"), default=1.0)
     p.add_argument("--per-process", type=int, default=1, metavar="K",
                    help="followers per OS process (default 1; K > 1 packs K followers into one process)")
+    p.add_argument("--restart", type=int, default=0, metavar="N",
+                   help="restart a follower process or the recorder that dies, up to N times each (a follower "
+                        "takes its plant over, a recorder writes the run's next part); default 0: a death stops "
+                        "the swarm")
     _run_args(p)
 
     p = sub.add_parser("compose", help="docker-compose file of the deployment (router, recorder, leader, followers)")
@@ -654,6 +671,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.cmd == "report":
             return cmd_report(args.file, args.json, args.plots, args.compare_sim)
+        if args.cmd == "recover":
+            from tvf_mesh.recording import recover
+
+            src = Path(args.file)
+            res = recover(src, args.out or src.with_name(f"{src.stem}.recovered{src.suffix}"))
+            if args.json:
+                print(_dump(res))
+            else:
+                for f in res["files"]:
+                    state = "complete" if f["complete"] else "truncated: " + "; ".join(f["problems"])
+                    print(f"{f['file']}: {f['messages']} messages ({state})")
+                print(f"recovered {res['messages']} messages into {res['out']}")
+            return 0
         if args.cmd == "agents":
             from tvf_mesh.agents import launch as _launch
 
@@ -684,7 +714,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             ids = [int(x) for x in args.row_only.split(",") if x.strip()] if args.row_only else []
             if args.per_process < 1:
                 raise TvfError(f"--per-process: expected an integer >= 1, got {args.per_process}")
-            return cmd_swarm(args.file, out, _settings(args), args.compare_sim, args.json, ids, args.per_process)
+            if args.restart < 0:
+                raise TvfError(f"--restart: expected an integer >= 0, got {args.restart}")
+            return cmd_swarm(args.file, out, _settings(args), args.compare_sim, args.json, ids, args.per_process,
+                             args.restart)
         if args.cmd == "export-row":
             from tvf_mesh.local import row_toml
             from tvf_mesh.topology import load_scenario

@@ -524,6 +524,7 @@ class RunData:
     stats: dict[int, list[dict[str, Any]]] = field(default_factory=dict)  # raw tvf.Stats messages per agent
     truncated: bool = False
     problems: tuple[str, ...] = ()
+    parts: tuple[Path, ...] = ()  # further files of the run merged in (restarted recorders)
 
     @property
     def followers(self) -> list[int]:
@@ -635,15 +636,40 @@ def _file_size(f: IO[bytes]) -> int:
         return 0
 
 
-def read_run(path: str | Path, *, progress: bool | None = None) -> RunData:
-    """Read a run file. Recovers every complete chunk of a truncated file (``truncated=True``).
+@dataclass
+class _FileRead:
+    raw: dict[str, _Raw]
+    metadata: dict[str, dict[str, str]]
+    attachments: dict[str, bytes]
+    problems: list[str]
+    complete: bool
 
-    ``progress``: show a stderr progress bar over the file's bytes (None: see :mod:`tvf_mesh.progress`).
 
-    Raises RecordingError naming the file when it cannot be opened, is not MCAP, has no manifest,
-    or holds messages that are not valid tvf JSON.
-    """
+def part_paths(path: str | Path) -> list[Path]:
+    """The further files of a run recorded by restarted recorders: ``<stem>.part<k><suffix>`` beside
+    it, in order of k."""
     p = Path(path)
+    found: list[tuple[int, Path]] = []
+    for q in p.parent.glob(f"{p.stem}.part*{p.suffix}"):
+        k = q.name[len(p.stem) + 5 : len(q.name) - len(p.suffix)]
+        if k.isdigit():
+            found.append((int(k), q))
+    return [q for _, q in sorted(found)]
+
+
+def next_part_path(path: str | Path) -> tuple[Path, int]:
+    """Where a recorder started on ``path`` writes: path itself when it holds nothing yet, else the
+    next free part (a restarted recorder never overwrites what an earlier one kept)."""
+    p = Path(path)
+    if not p.exists() or (p.is_file() and p.stat().st_size == 0):
+        return p, 0
+    parts = part_paths(p)
+    k = 1 + max((int(q.name[len(p.stem) + 5 : len(q.name) - len(p.suffix)]) for q in parts), default=0)
+    return p.with_name(f"{p.stem}.part{k}{p.suffix}"), k
+
+
+def _read_file(p: Path, progress: bool | None) -> _FileRead:
+    """Every record of one MCAP file; every complete chunk of a truncated one."""
     try:
         f = open(p, "rb")  # noqa: SIM115 - closed below
     except OSError as e:
@@ -719,15 +745,19 @@ def read_run(path: str | Path, *, progress: bool | None = None) -> RunData:
             )
             complete = False
 
+    return _FileRead(raw, metadata, attachments, problems, complete)
+
+
+def _manifest_of(p: Path, fr: _FileRead) -> dict[str, Any]:
     manifest_json: str | None = None
-    if MANIFEST_METADATA in metadata and "json" in metadata[MANIFEST_METADATA]:
-        manifest_json = metadata[MANIFEST_METADATA]["json"]
-    elif MANIFEST_ATTACHMENT in attachments:
-        manifest_json = attachments[MANIFEST_ATTACHMENT].decode("utf-8", errors="replace")
+    if MANIFEST_METADATA in fr.metadata and "json" in fr.metadata[MANIFEST_METADATA]:
+        manifest_json = fr.metadata[MANIFEST_METADATA]["json"]
+    elif MANIFEST_ATTACHMENT in fr.attachments:
+        manifest_json = fr.attachments[MANIFEST_ATTACHMENT].decode("utf-8", errors="replace")
     if manifest_json is None:
         raise RecordingError(
             f"run file {p}: expected metadata {MANIFEST_METADATA!r} or attachment {MANIFEST_ATTACHMENT!r}, "
-            f"found neither" + (f" ({problems[0]})" if problems else "")
+            f"found neither" + (f" ({fr.problems[0]})" if fr.problems else "")
         )
     try:
         manifest = json.loads(manifest_json)
@@ -735,6 +765,38 @@ def read_run(path: str | Path, *, progress: bool | None = None) -> RunData:
         raise RecordingError(f"run file {p}: manifest: expected JSON, got: {e}") from e
     if not isinstance(manifest, dict):
         raise RecordingError(f"run file {p}: manifest: expected a JSON object, got {type(manifest).__name__}")
+
+    return manifest
+
+
+def read_run(path: str | Path, *, progress: bool | None = None, parts: bool = True) -> RunData:
+    """Read a run file. Recovers every complete chunk of a truncated file (``truncated=True``).
+
+    ``parts``: also read the files restarted recorders wrote for the same run (:func:`part_paths`)
+    and merge their messages in. ``progress``: show a stderr progress bar over the file's bytes
+    (None: see :mod:`tvf_mesh.progress`).
+
+    Raises RecordingError naming the file when it cannot be opened, is not MCAP, has no manifest,
+    or holds messages that are not valid tvf JSON.
+    """
+    p = Path(path)
+    fr = _read_file(p, progress)
+    raw, metadata, problems, complete = fr.raw, fr.metadata, fr.problems, fr.complete
+    extra = part_paths(p) if parts else []
+    for q in extra:
+        more = _read_file(q, progress)
+        for topic, r in more.raw.items():
+            into = raw.setdefault(topic, _Raw())
+            into.msgs.extend(r.msgs)
+            into.log.extend(r.log)
+            into.pub.extend(r.pub)
+        problems.extend(f"{q.name}: {x}" for x in more.problems)
+        complete = complete and more.complete
+        for name, md in more.metadata.items():
+            if name != MANIFEST_METADATA:
+                metadata.setdefault(f"{name}@{q.name}", md)
+
+    manifest = _manifest_of(p, fr)
 
     swarm = manifest.get("swarm")
     agents: dict[int, AgentSeries] = {}
@@ -765,7 +827,43 @@ def read_run(path: str | Path, *, progress: bool | None = None) -> RunData:
         stats=dict(sorted(stats.items())),
         truncated=not complete,
         problems=tuple(problems),
+        parts=tuple(extra),
     )
+
+
+_SCHEMA_OF_KIND = {"telemetry": "tvf.Telemetry", "obs": "tvf.Observer", "stats": "tvf.Stats", "link": "tvf.Link"}
+
+
+def recover(path: str | Path, out: str | Path) -> dict[str, Any]:
+    """Rewrite a run (its file, truncated or not, and every part restarted recorders wrote) as one
+    finished file at ``out``: every recovered message in log-time order, the first file's manifest,
+    every metadata record. Returns what was recovered, per file."""
+    p, o = Path(path), Path(out)
+    if o.resolve() == p.resolve() or any(o.resolve() == q.resolve() for q in part_paths(p)):
+        raise RecordingError(f"tvf recover --out {o}: expected a new file, got one of the run's own files")
+    files = [p, *part_paths(p)]
+    reads = [_read_file(q, None) for q in files]
+    man = _manifest_of(p, reads[0])
+    rows: list[tuple[int, int, str, dict[str, Any]]] = []
+    for fr in reads:
+        for topic, r in fr.raw.items():
+            rows.extend(zip(r.log, r.pub, [topic] * len(r.msgs), r.msgs, strict=True))
+    rows.sort(key=lambda x: x[0])
+    written = 0
+    with RunWriter(o, {**man, "recovered_from": [q.name for q in files]}) as w:
+        for log_ns, pub_ns, topic, msg in rows:
+            info = parse_topic(topic)
+            if info is None:
+                continue
+            w.write(topic, _SCHEMA_OF_KIND[info.kind], msg, log_ns, pub_ns)
+            written += 1
+        for q, fr in zip(files, reads, strict=True):
+            for name, md in fr.metadata.items():
+                if name != MANIFEST_METADATA and "json" in md:
+                    w.write_metadata(name if q == p else f"{name}@{q.name}", json.loads(md["json"]))
+    return {"out": str(o), "messages": written, "files": [
+        {"file": str(q), "messages": sum(len(r.msgs) for r in fr.raw.values()), "complete": fr.complete,
+         "problems": fr.problems} for q, fr in zip(files, reads, strict=True)]}
 
 
 __all__ = [
@@ -780,9 +878,12 @@ __all__ = [
     "TopicSeries",
     "encode_message",
     "link_topic",
+    "next_part_path",
     "observer_topic",
     "parse_topic",
+    "part_paths",
     "read_run",
+    "recover",
     "stats_topic",
     "telemetry_topic",
 ]

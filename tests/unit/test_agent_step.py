@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -190,6 +191,46 @@ def test_warm_after_ticks_keeps_stats() -> None:
     assert before.tolist() == [10, 2, 0]
     step.warm()
     assert step.stats.tolist() == before.tolist()
+
+
+@pytest.mark.parametrize("name", ["example1", "example2"])
+def test_rejoin_takes_the_plant_over_and_starts_the_observer_from_the_measurement(name: str) -> None:
+    sc, gains = scenario_and_gains(name)
+    view = local_view(sc, gains, 3)
+    old = FollowerStep(view, "continuous", DT)
+    h = Prefetch(view.signal, DT)
+    _drive(old, h, 0, 40)
+    saved = old.plant_state()
+    new = FollowerStep(view, "continuous", DT)
+    new.rejoin(saved, 25, h.at(65))
+    # the plant ran 25 ticks uncontrolled from where the old process left it
+    ref = FollowerStep(view, "continuous", DT)
+    ref.plant.x, ref.plant.q = saved[: ref.n].copy(), saved[ref.n :].copy()
+    for _ in range(25):
+        ref.plant.advance(np.zeros(ref.p))
+    ref.plant.measure()  # the unicycle's hand state follows from q
+    assert np.array_equal(new.plant_state(), ref.plant_state())
+    # w = v = C+ (y - C h): consistent with the own measurement, c as at the start
+    C = new.P.Cm
+    y = C @ new.plant.measure()
+    assert np.allclose(C @ new.w, y - C @ h.at(65), atol=1e-12)
+    assert np.array_equal(new.w, new.v) and new.c == view.initial.c
+    with pytest.raises(ValueError, match="finite plant state"):
+        new.rejoin(np.full(saved.size, np.nan), 1, h.at(0))
+
+
+def test_plant_state_file_survives_its_process(tmp_path: Path) -> None:
+    from tvf_mesh.agents.runtime import PlantStateFile
+
+    f = PlantStateFile(tmp_path / "s" / "follower-3.state", 11)
+    assert f.saved is None
+    f.save(1234, 77, np.arange(11.0))
+    del f  # the memory map goes away with the process; the page cache keeps the stores
+    g = PlantStateFile(tmp_path / "s" / "follower-3.state", 11)
+    assert g.saved is not None and g.saved[:2] == (1234, 77) and np.array_equal(g.saved[2], np.arange(11.0))
+    # a file of another size, or one never saved into, is not taken over
+    assert PlantStateFile(tmp_path / "s" / "follower-3.state", 12).saved is None
+    assert PlantStateFile(tmp_path / "s" / "follower-3.state", 12).saved is None
 
 
 def test_follower_step_refuses_the_leader_view() -> None:

@@ -21,9 +21,12 @@ from tvf_mesh.recording import (
     RunWriter,
     encode_message,
     link_topic,
+    next_part_path,
     observer_topic,
     parse_topic,
+    part_paths,
     read_run,
+    recover,
     telemetry_topic,
 )
 
@@ -306,3 +309,31 @@ def test_topics() -> None:
         telemetry_topic("a/b", 1)
     with pytest.raises(RecordingError, match="integer agent id"):
         telemetry_topic("ex1", 1.5)  # type: ignore[arg-type]
+
+
+def test_parts_of_a_run_are_found_merged_and_recovered(tmp_path: Path) -> None:
+    """A second recorder on the same --out writes part 1 instead of overwriting; read_run merges
+    the parts; recover writes one finished file with every message."""
+    out = tmp_path / "run.mcap"
+    assert next_part_path(out) == (out, 0)
+    with RunWriter(out, manifest()) as w:
+        for k in range(3):
+            w.write_observer(SWARM, 1, {"id": 1, "inc": 5, "seq": k, "t": k * 0.01, "w": [0.0], "v": [0.0]}, k, k)
+    assert next_part_path(out) == (tmp_path / "run.part1.mcap", 1)
+    with RunWriter(tmp_path / "run.part1.mcap", manifest()) as w:
+        for k in range(4):
+            w.write_observer(SWARM, 1, {"id": 1, "inc": 5, "seq": 10 + k, "t": 1 + k * 0.01, "w": [1.0], "v": [0.0]},
+                             100 + k, 100 + k)
+    (tmp_path / "run.partx.mcap").write_bytes(b"not a part")  # not <stem>.part<k>: ignored
+    assert next_part_path(out) == (tmp_path / "run.part2.mcap", 2)
+    assert part_paths(out) == [tmp_path / "run.part1.mcap"]
+    run = read_run(out)
+    assert run.parts == (tmp_path / "run.part1.mcap",)
+    assert run.observers[1].fields["seq"].tolist() == [0, 1, 2, 10, 11, 12, 13]
+    assert read_run(out, parts=False).observers[1].fields["seq"].tolist() == [0, 1, 2]
+    res = recover(out, tmp_path / "fixed.mcap")
+    assert res["messages"] == 7 and [f["messages"] for f in res["files"]] == [3, 4]
+    fixed = read_run(tmp_path / "fixed.mcap", parts=False)
+    assert fixed.observers[1].fields["seq"].tolist() == [0, 1, 2, 10, 11, 12, 13] and not fixed.truncated
+    with pytest.raises(RecordingError, match="expected a new file, got one of the run's own files"):
+        recover(out, tmp_path / "run.part1.mcap")

@@ -14,6 +14,7 @@ import asyncio
 import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -146,6 +147,13 @@ class Child:
     proc: subprocess.Popen[bytes] | None = None
     started: float = 0.0
     code: int | None = None
+    exits: list[int] = field(default_factory=list)  # exit codes of earlier processes (restarted)
+
+    def start(self, env: dict[str, str]) -> None:
+        fh = open(self.log_path, "ab" if self.exits else "wb")  # noqa: SIM115 - the child owns it
+        self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        fh.close()
+        self.started = time.monotonic()
 
 
 @dataclass
@@ -156,10 +164,12 @@ class SwarmResult:
     wall_s: float
     logs: dict[str, str] = field(default_factory=dict)
     interrupted: bool = False
+    restarted: dict[str, list[int]] = field(default_factory=dict)  # name -> exit codes of the restarted
 
     def to_json(self) -> dict[str, Any]:
         return {"out": str(self.out), "run_dir": str(self.run_dir), "exit_codes": self.codes,
-                "wall_s": self.wall_s, "logs": self.logs, "interrupted": self.interrupted}
+                "wall_s": self.wall_s, "logs": self.logs, "interrupted": self.interrupted,
+                "restarted": self.restarted}
 
 
 def impair_args(settings: RunSettings) -> list[str]:
@@ -196,6 +206,8 @@ def swarm_children(
     timed += ["--telemetry-rate", repr(settings.telemetry_rate), "--realtime", settings.realtime]
     if settings.phase is not None:
         timed += ["--phase", repr(settings.phase)]
+    if settings.state_dir:
+        timed += ["--state-dir", settings.state_dir]
     kids = [Child("recorder", _tvf("record", path, "--out", str(out), *common), log_dir / "recorder.log")]
     fol = list(scenario.graph.followers)
     if per_process <= 1:
@@ -219,14 +231,19 @@ def swarm_children(
 
 def run_swarm(
     path: str, out: str, settings: RunSettings, *, rows: dict[int, str] | None = None,
-    grace_s: float = 20.0, per_process: int = 1,
+    grace_s: float = 20.0, per_process: int = 1, restarts: int = 0,
 ) -> SwarmResult:
-    """Run a local swarm to completion. Raises AgentError naming every process that failed."""
+    """Run a local swarm to completion. Raises AgentError naming every process that failed.
+
+    restarts: a follower process or the recorder that dies is started again (same arguments) up
+    to this many times each; a restarted follower takes its plant over from the run's state
+    directory, a restarted recorder writes the next file of the run. 0: a failure stops the swarm."""
     from tvf_mesh.checks import require_assumptions
 
     check_settings(settings)
     if settings.duration is None:
         raise AgentError("--duration: expected the swarm's run time in seconds, got none")
+    duration = settings.duration
     t0 = time.monotonic()
     sc = load_scenario(path)
     gains = design(sc)
@@ -239,6 +256,10 @@ def run_swarm(
     log_dir.mkdir(exist_ok=True)
     gains_path = run_dir / f"{outp.stem}.gains.json"
     gains_path.write_text(json.dumps(gains_to_json(gains), indent=1, default=float))
+    if settings.state_dir is None:
+        state_dir = run_dir / f"{outp.stem}.state"
+        shutil.rmtree(state_dir, ignore_errors=True)  # a new run: no plant to take over
+        settings = replace(settings, state_dir=str(state_dir))
     warm_compiled(sc, gains, settings)
     if per_process > 1 and rows:
         raise AgentError("--per-process and --row-only: expected one of them, got both")
@@ -257,19 +278,23 @@ def run_swarm(
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     try:
         for k in kids:
-            fh = open(k.log_path, "wb")  # noqa: SIM115 - child owns it
-            k.proc = subprocess.Popen(k.argv, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-            fh.close()
-            k.started = time.monotonic()
+            k.start(env)
             if k.name == "recorder":
                 time.sleep(0.3)  # its subscriptions first; the leader awaits its token anyway
         agents = [k for k in kids if k.name != "recorder"]
-        deadline = time.monotonic() + settings.wait + settings.start_lead + settings.duration + grace_s
+        deadline = time.monotonic() + settings.wait + settings.start_lead + duration + grace_s
         while not stopping and time.monotonic() < deadline:
             if all(k.proc is not None and k.proc.poll() is not None for k in agents):
                 break
-            if any(k.proc is not None and k.proc.poll() not in (None, 0) for k in kids):
-                break  # one failed (the recorder included): stop the rest
+            failed = [k for k in kids if k.proc is not None and k.proc.poll() not in (None, 0)]
+            if any(len(k.exits) >= restarts or k.name.startswith("leader") for k in failed):
+                break  # one failed for good (the recorder included): stop the rest
+            for k in failed:
+                assert k.proc is not None
+                code = k.proc.returncode
+                k.exits.append(code)
+                log.warning("%s exited %s; restarting it (%d of %d)", k.name, code, len(k.exits), restarts)
+                k.start(env)
             time.sleep(0.1)
         for k in agents:
             if k.proc is not None and k.proc.poll() is None:
@@ -286,7 +311,7 @@ def run_swarm(
             if k.proc is not None and k.proc.poll() is None:
                 k.proc.kill()
     res = SwarmResult(outp, run_dir, {k.name: k.code for k in kids}, time.monotonic() - t0,
-                      {k.name: str(k.log_path) for k in kids}, stopping)
+                      {k.name: str(k.log_path) for k in kids}, stopping, {k.name: k.exits for k in kids if k.exits})
     if not stopping and any(c != 0 for c in res.codes.values()):
         raise AgentError("swarm: expected every process to exit 0, got " + failure_tails(kids))
     return res

@@ -21,7 +21,7 @@ from typing import Any
 from tvf_mesh.agents.runtime import RunSettings, install_signals
 from tvf_mesh.design import Gains
 from tvf_mesh.keys import SwarmKeys
-from tvf_mesh.recording import RunWriter
+from tvf_mesh.recording import RunWriter, next_part_path
 from tvf_mesh.scenario import Scenario
 from tvf_mesh.sim import manifest
 from tvf_mesh.transport import Liveliness, PolledInbox, close_session, open_session, undeclare
@@ -64,8 +64,14 @@ class Recorder:
         imp = settings.impairment
         man["impairment"] = impairment if impairment is not None else (
             {"backend": "in-process", **imp.to_json()} if imp.active() else {"backend": "none"})
+        # a restarted recorder (or a second one on the same --out) writes the run's next part and
+        # never overwrites what an earlier one kept; read_run merges the parts
+        path, part = next_part_path(out)
+        if part:
+            log.warning("recorder: %s already holds a recording; writing part %d of the run to %s", out, part, path)
+        man["part"] = {"index": part, "run_file": Path(out).name}
         # open the file first: an unwritable path fails before anything joins the swarm
-        self.writer = RunWriter(out, man, flush_interval_s=flush_interval_s)
+        self.writer = RunWriter(path, man, flush_interval_s=flush_interval_s)
         self.session = open_session(settings.net)
         self.loop = asyncio.get_running_loop()
         self.inbox = PolledInbox(self.session, self.keys.everything)

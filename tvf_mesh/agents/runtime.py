@@ -23,6 +23,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -68,6 +69,9 @@ class RunSettings:
     # in-process, seeded impairment of every received sample (tvf_mesh.impair); exchange_period
     # thins what senders publish
     impairment: Impairment = field(default_factory=Impairment)
+    # where each follower keeps its plant's state (a memory-mapped file per agent) so that a restarted
+    # process takes the plant over where the dead one left it (None: no persistence)
+    state_dir: str | None = None
 
     @property
     def period_ns(self) -> int:
@@ -83,6 +87,7 @@ class RunSettings:
             "telemetry_rate": self.telemetry_rate, "realtime": self.realtime, "start_lead": self.start_lead,
             "await_members": list(self.await_members), "phase": self.phase, "net": self.net.to_json(),
             "compensation": self.compensation, "stale": self.stale, "impairment": self.impairment.to_json(),
+            "state_dir": self.state_dir,
         }
 
 
@@ -106,6 +111,42 @@ def check_settings(s: RunSettings) -> None:
     xp = s.impairment.exchange_period
     if xp > 0 and abs(xp * s.rate - round(xp * s.rate)) > 1e-6:
         raise AgentError(f"--exchange-period: expected a whole number of tick periods (1/{s.rate:g} s), got {xp:g} s")
+
+
+class PlantStateFile:
+    """A follower's plant state in a memory-mapped file: int64 header [magic, epoch_ns, k, size],
+    then the float64 state at swarm tick k. Stores go to the page cache, so they survive a SIGKILL
+    of the process; the values are written before k, so a reader never pairs a new k with old
+    values."""
+
+    MAGIC = 0x7476665F706C6E74  # "tvf_plnt"
+
+    def __init__(self, path: Path, size: int) -> None:
+        self.path = path
+        self.size = int(size)
+        self.saved: tuple[int, int, np.ndarray] | None = None  # (epoch_ns, k, values) found at start
+        nbytes = 32 + 8 * self.size
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if path.is_file() and path.stat().st_size == nbytes:
+                head = np.fromfile(path, dtype=np.int64, count=4)
+                vals = np.fromfile(path, dtype=np.float64, count=self.size, offset=32)
+                if int(head[0]) == self.MAGIC and int(head[3]) == self.size and int(head[2]) >= 0 and np.all(np.isfinite(vals)):
+                    self.saved = (int(head[1]), int(head[2]), vals)
+            with open(path, "wb") as f:
+                f.truncate(nbytes)
+            self.head = np.memmap(path, dtype=np.int64, mode="r+", shape=(4,))
+            self.vals = np.memmap(path, dtype=np.float64, mode="r+", shape=(self.size,), offset=32)
+        except OSError as e:
+            raise AgentError(f"--state-dir: expected a writable directory for {path.name}, got: {e}") from e
+        self.head[0] = -1  # invalid until the first save
+
+    def save(self, epoch_ns: int, k: int, values: np.ndarray) -> None:
+        self.vals[:] = values
+        self.head[1] = epoch_ns
+        self.head[3] = self.size
+        self.head[2] = k
+        self.head[0] = self.MAGIC
 
 
 def install_signals(stop: asyncio.Event) -> None:
@@ -326,6 +367,11 @@ class Follower(_Agent):
             self.samplers = {j: imp.sampler(j, self.id) for j in ins}
         self.impaired_lost = {j: 0 for j in ins}
         self.epoch_body: dict[str, Any] = {}
+        self.state_file: PlantStateFile | None = None
+        if settings.state_dir:
+            self.state_file = PlantStateFile(Path(settings.state_dir) / f"follower-{self.id}.state",
+                                             self.core.plant_state().size)
+        self.rejoined: dict[str, Any] | None = None
 
     def _poll_epoch(self) -> None:
         for key, payload, _rx in self.epoch_inbox.drain():
@@ -423,6 +469,9 @@ class Follower(_Agent):
             log.error("follower %s: non-finite observer/plant state at t = %.3f s; stopping, nothing published", self.id, t)
             raise AgentError(f"follower {self.id}: state diverged (non-finite) at t = {t:.3f} s")
         tel["y"], tel["u"] = self.core.y, self.core.u
+        if self.state_file is not None:
+            assert self.epoch_ns is not None
+            self.state_file.save(self.epoch_ns, k + 1, self.core.plant_state())
         return tel
 
     def stats_body(self, final: bool) -> dict[str, Any]:
@@ -433,13 +482,33 @@ class Follower(_Agent):
         body["stale_edge_ticks"] = self.core.stale_edges
         body["guard_refused_ticks"] = self.core.guard_rejects
         body["rejected"] = dict(self.decoder.rejected)
+        body["restarts_seen"] = {str(j): n for j, n in self.decoder.restarts.items()}
+        if self.rejoined is not None:
+            body["rejoined"] = self.rejoined
         return body
 
     async def run(self) -> None:
         await self.wait_ready()
         self.k0 = self.first_tick()
         log.info("follower %s: epoch %d, first tick %d, in-neighbours %s", self.id, self.epoch_ns, self.k0, self.order)
+        self._maybe_rejoin()
         await self.periodic()
+
+    def _maybe_rejoin(self) -> None:
+        """A plant state left by an earlier process of this run: take the plant over from it."""
+        sf = self.state_file
+        if sf is None or sf.saved is None:
+            return
+        epoch, k_saved, vals = sf.saved
+        if epoch != self.epoch_ns:
+            log.info("follower %s: state file %s is from another run (epoch %d); starting afresh", self.id, sf.path, epoch)
+            return
+        steps = max(0, self.k0 - k_saved)
+        self.core.rejoin(vals, steps, self.h.at(self.k0))
+        self.rejoined = {"from_t": k_saved * self.dt, "at_t": self.k0 * self.dt, "uncontrolled_s": steps * self.dt}
+        log.warning("follower %s: rejoining at t = %.3f s; plant taken over from %s (t = %.3f s, %.3f s without "
+                    "control), observer re-initialised from the own measurement", self.id, self.k0 * self.dt,
+                    sf.path, k_saved * self.dt, steps * self.dt)
 
     def shutdown(self) -> None:
         t = max(0, self.k_last) * self.dt

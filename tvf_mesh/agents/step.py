@@ -240,6 +240,31 @@ class FollowerStep:
             compensate_edge(self.comp, self.n, bool(self.eleader[e]), t, self.RT[e], self.RV[e], self.RO[e],
                             self.RP[e : e + 1], self.own, self.emsg[e], self.ERATE[e])
 
+    def plant_state(self) -> FloatArray:
+        """The plant's state as one vector (linear state, then the unicycle's q): what a controller
+        crash does not lose (a stand-in for the physical robot)."""
+        return np.concatenate((self.plant.x, self.plant.q))
+
+    def rejoin(self, saved: FloatArray, steps: int, h: FloatArray) -> None:
+        """Re-initialise after a controller restart: the plant resumes from ``saved`` (its state when
+        the old process died), runs ``steps`` ticks with zero input (nobody controlled it meanwhile),
+        and the observer starts from the agent's own measurement: w_i = v_i = C⁺ (y_i − C h_i), the
+        least-squares state consistent with what it measures now (unmeasured components 0), c_i as
+        at the start."""
+        n = self.n
+        if saved.shape != (n + 5,) or not np.all(np.isfinite(saved)):
+            raise ValueError(f"rejoin: expected a finite plant state of {n + 5} numbers, got shape {saved.shape}")
+        self.plant.x = saved[:n].copy()
+        self.plant.q = saved[n:].copy()
+        zero = np.zeros(self.p)
+        for _ in range(max(0, int(steps))):
+            self.plant.advance(zero)
+        y = self.measure()
+        est = np.linalg.pinv(self.P.Cm) @ (y - self.P.Cm @ h)
+        self.S[0, :n] = est
+        self.S[0, n : 2 * n] = est
+        self._last_u[:] = 0.0
+
     def warm(self) -> None:
         """One throw-away tick: loads the compiled step (tens of ms) before the loop has deadlines."""
         saved = (self.S.copy(), self.EC.copy(), self.plant.x.copy(), self.plant.q.copy(), self.U.copy(),
