@@ -51,5 +51,10 @@ class DeployError(TvfError):
     """A deployment plan or compose file cannot be made (no leader, subnet too small, bad paths)."""
 
 
+class SecurityError(TvfError):
+    """Certificates or the access-control configuration cannot be made (openssl missing or failing,
+    a principal unknown to the topology, a certificate that does not match its principal)."""
+
+
 class LabError(TvfError):
     """The network-namespace lab cannot run (not root, iproute2 missing, a setup command failed)."""

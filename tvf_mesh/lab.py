@@ -17,6 +17,10 @@ tvf_mesh.netqueue holds their verdicts (this project's VMs have no sch_netem).
 
 Zenoh runs over TCP (the deployment's transport): a lost packet is retransmitted, so injected loss
 shows up as late messages (the retransmission timeout), not as missing sequence numbers.
+
+Secure by default, like `tvf compose`: the plan's mutual TLS and access control (tvf_mesh.deploy,
+tvf_mesh.security), with a CA made for the run in ``<run>.lab/certs/`` whose key is deleted once the
+run's certificates are signed (``secure=False`` runs the plain-TCP plan).
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tvf_mesh import security
 from tvf_mesh.agents.launch import Child, failure_tails, stop_children
 from tvf_mesh.deploy import Plan, Service, make_plan
 from tvf_mesh.errors import LabError
@@ -44,6 +49,7 @@ log = logging.getLogger(__name__)
 PREFIX = "tvflab-"
 BRIDGE = "br0"
 HOST_IF = "eth0"
+CERT_DAYS = 7  # the lab's CA and certificates live for one run; a week covers a long experiment
 
 
 @dataclass(frozen=True)
@@ -183,7 +189,8 @@ def impairment_profile(plan: Plan, imp: Mapping[str, Netem], default: Netem, bac
                        seed: int) -> dict[str, Any]:
     """What the run's manifest records about the network (the recorder's --impairment-json)."""
     return {
-        "kind": "lab", "backend": backend, "seed": seed, "transport": "tcp", "subnet": plan.subnet,
+        "kind": "lab", "backend": backend, "seed": seed, "transport": "tls" if plan.secure else "tcp",
+        "security": "mtls+acl" if plan.secure else "none", "subnet": plan.subnet,
         "router": plan.router_endpoint,
         "applies_to": "egress of each host's link; default on every host but the router",
         "default": default.to_json(),
@@ -297,9 +304,11 @@ def run_lab(
     path: str, out: str, duration: float, *, default: Netem = Netem(), links: Mapping[str, Netem] | None = None,
     compensation: str | None = None, record_impairment: bool = True, backend: str = "auto", seed: int = 0,
     prefix: str | None = None, grace_s: float = 20.0, wait: float = 30.0, start_lead: float = 1.0,
+    secure: bool = True,
 ) -> LabResult:
     """Run the plan of topology `path` for `duration` s in namespaces; every namespace it made is
-    deleted before this returns or raises (SIGINT/SIGTERM stop the run early, also during setup)."""
+    deleted before this returns or raises (SIGINT/SIGTERM stop the run early, also during setup).
+    `secure`: mutual TLS and the topology's access control (the default)."""
     from tvf_mesh.agents.launch import warm_compiled
     from tvf_mesh.agents.runtime import RunSettings
     from tvf_mesh.checks import require_assumptions
@@ -316,7 +325,7 @@ def run_lab(
     run_dir = outp.parent
     topo = Path(path)
     # the plan without impairment names the hosts; the impairment is then recorded in the real plan
-    probe = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}")
+    probe = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", secure=secure)
     imp = impairments(probe, default, links or {})
     stopping = False
     kids: list[Child] = []
@@ -340,7 +349,8 @@ def run_lab(
         require_tools(("tc",) if backend == "netem" else ("iptables",) if backend == "queue" else ())
         profile = impairment_profile(probe, imp, default, backend, seed)
         plan = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", compensation=compensation,
-                         impairment=profile if record_impairment else None, wait=wait, start_lead=start_lead)
+                         impairment=profile if record_impairment else None, wait=wait, start_lead=start_lead,
+                         secure=secure)
         lay = layout(plan, prefix)
         run_dir.mkdir(parents=True, exist_ok=True)
         work = run_dir / f"{outp.stem}.lab"
@@ -350,6 +360,10 @@ def run_lab(
         shutil.copyfile(topo, work / topo.name)
         for name, text in plan.generated:
             (work / name).write_text(text)
+        if plan.secure:
+            certs = work / security.CERTS_DIR
+            shutil.rmtree(certs, ignore_errors=True)  # a new CA for every run
+            security.make_certs(certs, plan.principals, plan.addresses, sc.name, days=CERT_DAYS, keep_ca_key=False)
         (run_dir / f"{outp.stem}.impairment.json").write_text(json.dumps(profile, indent=1) + "\n")
         stats_path = run_dir / f"{outp.stem}.netqueue.json"
         stats_path.unlink(missing_ok=True)

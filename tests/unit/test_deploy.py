@@ -17,6 +17,7 @@ from tvf_mesh.deploy import (
     IMPAIRMENT_CONFIG,
     ROUTER_CONFIG,
     WORKDIR,
+    client_config_name,
     compose_document,
     compose_files,
     make_plan,
@@ -113,7 +114,8 @@ def test_plan_refusals_say_expected_and_got() -> None:
 
 def _compose(plan: Any) -> dict[str, Any]:
     sources = {c: f"./cfg/{c}" for c in plan.configs}
-    text = to_yaml(compose_document(plan, context=".", config_sources=sources), ["test"])
+    secrets = {c: f"./cfg/{c}" for c in plan.secrets}
+    text = to_yaml(compose_document(plan, context=".", config_sources=sources, secret_sources=secrets), ["test"])
     doc = yaml.safe_load(text)
     assert isinstance(doc, dict)
     return doc
@@ -153,7 +155,10 @@ def test_yaml_writer_round_trips_awkward_strings() -> None:
 
 def test_committed_compose_and_configs_equal_the_generators_output() -> None:
     files = compose_files(load_scenario(EX1), EX1, ROOT / "docker-compose.yml", 60.0)
-    assert set(files) == {ROOT / "docker-compose.yml", ROOT / "deploy" / ROUTER_CONFIG, ROOT / "deploy" / CLIENT_CONFIG}
+    # secure by default: the router's config (TLS + ACL) and one client config per other service
+    clients = ["recorder", *(f"follower-{i}" for i in range(1, 7)), "leader"]
+    assert set(files) == {ROOT / "docker-compose.yml", ROOT / "deploy" / ROUTER_CONFIG,
+                          *(ROOT / "deploy" / client_config_name(c) for c in clients)}
     for path, text in files.items():
         assert path.read_text() == text, f"{path.relative_to(ROOT)} is stale: run `tvf compose topologies/example1.toml --duration 60`"
     doc = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
@@ -170,8 +175,15 @@ def test_tvf_compose_writes_a_loadable_file_elsewhere(tmp_path: Path) -> None:
     doc = yaml.safe_load(out.read_text())
     assert (out.parent / Path(doc["configs"]["example1"]["file"])).resolve() == EX1.resolve()
     assert (out.parent / Path(doc["services"]["router"]["build"]["context"])).resolve() == ROOT.resolve()
-    assert json5_body((out.parent / "deploy" / CLIENT_CONFIG).read_text())["connect"]["endpoints"] == ["tcp/10.213.0.2:7447"]
+    f1 = json5_body((out.parent / "deploy" / "zenoh-follower-1.json5").read_text())
+    assert f1["connect"]["endpoints"] == ["tls/10.213.0.2:7447"]
     assert "--duration" not in doc["services"]["leader"]["command"]
+    # the certificates the compose file names were made beside it, a private key per service
+    for secret in doc["secrets"].values():
+        assert (out.parent / secret["file"]).is_file(), secret
+    assert (out.parent / "deploy" / "certs" / "ca.key").is_file()  # kept: later certificates reuse the CA
+    assert [m["target"] for m in doc["services"]["follower-1"]["secrets"]] == [
+        f"{WORKDIR}/certs/ca.pem", f"{WORKDIR}/certs/follower-1.pem", f"{WORKDIR}/certs/follower-1.key"]
 
 
 def test_compose_and_lab_run_the_same_plan() -> None:
@@ -276,3 +288,60 @@ def test_link_flag_parsing() -> None:
     assert a.link == [("follower-3", 0.02, 0.1, 0.002), ("leader", 0.005, 0.0, 0.0)]
     with pytest.raises(SystemExit):
         ap.parse_args(["lab", "x.toml", "--link", "follower-3"])
+
+
+def test_secure_plan_tls_only_router_with_acl_and_one_identity_per_service() -> None:
+    sc = load_scenario(EX1)
+    p = make_plan(sc, "example1.toml", duration=60.0, secure=True)
+    assert p.secure and p.router_endpoint == "tls/10.213.0.2:7447"
+    assert [pr.service for pr in p.principals] == [s.name for s in p.services]
+    router = p.service("router")
+    # the command line's --listen replaces the default listener: TLS on the router's address only
+    assert router.args == ("router", "--zenoh-config", ROUTER_CONFIG, "--listen", "tls/10.213.0.2:7447")
+    assert router.healthcheck is not None and "('10.213.0.2', 7447)" in router.healthcheck
+    gen = dict(p.generated)
+    rcfg = json5_body(gen[ROUTER_CONFIG])
+    assert rcfg["listen"]["endpoints"] == ["tls/10.213.0.2:7447"]
+    assert rcfg["transport"]["link"]["tls"] == {
+        "root_ca_certificate": "certs/ca.pem", "listen_private_key": "certs/router.key",
+        "listen_certificate": "certs/router.pem", "enable_mtls": True, "close_link_on_expiration": True}
+    assert rcfg["access_control"]["default_permission"] == "deny"
+    for s in p.services:
+        if s.role == "router":
+            continue
+        cfg = client_config_name(s.name)
+        assert s.args[-4:] == ("--mode", "client", "--zenoh-config", cfg) and cfg in s.configs
+        assert s.secrets == ("certs/ca.pem", f"certs/{s.name}.pem", f"certs/{s.name}.key")
+        body = json5_body(gen[cfg])
+        assert body["connect"]["endpoints"] == ["tls/10.213.0.2:7447"]
+        assert body["transport"]["link"]["tls"] == {
+            "root_ca_certificate": "certs/ca.pem", "connect_private_key": f"certs/{s.name}.key",
+            "connect_certificate": f"certs/{s.name}.pem", "enable_mtls": True, "verify_name_on_connect": True,
+            "close_link_on_expiration": True}
+    assert CLIENT_CONFIG not in gen  # no shared identity
+    assert p.secrets[0] == "certs/ca.pem" and len(p.secrets) == 1 + 2 * 9
+    # the same plan on loopback (the integration test): the port follows everywhere
+    lo = make_plan(sc, "example1.toml", secure=True, subnet="127.213.0.0/24", port=17447)
+    assert lo.router_endpoint == "tls/127.213.0.2:17447" and "17447" in (lo.service("router").healthcheck or "")
+    with pytest.raises(DeployError, match="router port: expected 1-65535, got 0"):
+        make_plan(sc, "example1.toml", secure=True, port=0)
+
+
+def test_secure_compose_and_lab_run_the_same_plan() -> None:
+    """The secure plan's compose rendering mounts each service's certificates (secrets) at the
+    paths its Zenoh config names, relative to the working directory the lab uses."""
+    plan = make_plan(load_scenario(EX1), "example1.toml", duration=30.0, secure=True, recording="../r.mcap")
+    doc = _compose(plan)
+    lay = layout(plan, "tvflab-1")
+    gen = dict(plan.generated)
+    for h in lay.hosts:
+        c = doc["services"][h.service.name]
+        assert spawn_argv(lay, h.service.name, "/py")[7:] == c["command"]
+        assert [Path(m["target"]).relative_to(WORKDIR).as_posix() for m in c["secrets"]] == list(h.service.secrets)
+        cfg = json5_body(gen[client_config_name(h.service.name) if h.service.role != "router" else ROUTER_CONFIG])
+        tls = cfg["transport"]["link"]["tls"]
+        named = {v for k, v in tls.items() if k.endswith(("_certificate", "_private_key"))}
+        assert named == set(h.service.secrets)  # the config names exactly the files mounted
+    assert set(doc["secrets"]) == {Path(n).name.replace(".", "-") for n in plan.secrets}
+    with pytest.raises(DeployError, match=r"compose secrets: expected a source file for certs/ca.pem"):
+        compose_document(plan, context=".", config_sources={c: c for c in plan.configs})
