@@ -18,12 +18,13 @@ clients verify the router's certificate, whose subject alternative name is its a
 * the recorder puts nothing: it subscribes to everything of the swarm and declares its own token
   (the leader awaits it before fixing the epoch).
 
-Zenoh's ACL facts this relies on, checked against eclipse-zenoh 1.10.2 by tests/integration/
-test_security.py: a declaration (subscriber, liveliness subscriber) is allowed when a rule's key
-expression *includes* the declared one, so the recorder's ``tvf/<swarm>/**`` needs a rule on that very
-expression; a publisher only sends when the router has told it of a matching subscriber (egress
-``declare_subscriber``), so each agent must be told of the recorder's ``tvf/<swarm>/**`` (declarations
-carry no data); liveliness needs ``liveliness_token`` (ingress: declare, egress: be told of one) and
+Zenoh's ACL facts this relies on, found by experiment with eclipse-zenoh 1.10.2 and pinned by
+tests/integration/test_security.py::test_the_zenoh_acl_facts_the_grants_rely_on: a declaration
+(subscriber, liveliness subscriber) is allowed when a rule's key expression *includes* the declared
+one, so the recorder's ``tvf/<swarm>/**`` needs a rule on that very expression; a publisher only
+sends when the router has told it of a matching subscriber (egress ``declare_subscriber``), so each
+agent must be told of the recorder's ``tvf/<swarm>/**`` (declarations carry no data); liveliness
+needs ``liveliness_token`` (ingress: declare, egress: be told of one) and
 ``declare_liveliness_subscriber``, and ``history=True`` needs no ``liveliness_query``.
 
 Everything here is pure except the file and subprocess edge at the bottom (:func:`make_certs`) and
@@ -162,12 +163,17 @@ def grants(scenario: Scenario) -> tuple[Grant, ...]:
 
 
 def access_control(scenario: Scenario) -> dict[str, Any]:
-    """Zenoh's ``access_control`` object of the router: default deny, one subject per principal
+    """Zenoh's ``access_control`` object of the router of `scenario`'s deployment."""
+    return acl(grants(scenario))
+
+
+def acl(gs: Sequence[Grant]) -> dict[str, Any]:
+    """Zenoh's ``access_control`` object for grants `gs`: default deny, one subject per principal
     (its certificate's common name, over TLS links only), one allow rule per permission."""
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    for gr in grants(scenario):
+    for gr in gs:
         p = gr.principal
         ids = []
         for name, flow, message, keys in gr.rules():
@@ -328,7 +334,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
-__all__ = ["CA_CERT", "CERTS_DIR", "MESSAGES", "Grant", "Principal", "access_control", "common_name", "grants",
+__all__ = ["CA_CERT", "CERTS_DIR", "MESSAGES", "Grant", "Principal", "access_control", "acl", "common_name", "grants",
            "make_certs", "openssl_config", "principals", "tls_connect", "tls_listen"]
 
 if __name__ == "__main__":

@@ -22,14 +22,25 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES
 from tests.integration.test_swarm import unique_topology
 from tests.security_probe import check_rogue_outcome
-from tvf_mesh.deploy import Plan, make_plan
+from tvf_mesh.deploy import Plan, make_plan, zenoh_client_config, zenoh_router_config
 from tvf_mesh.errors import SecurityError
 from tvf_mesh.recording import read_run
-from tvf_mesh.security import CA_KEY, Principal, certificate_cn, make_certs, principals
+from tvf_mesh.security import (
+    CA_KEY,
+    Grant,
+    Principal,
+    acl,
+    certificate_cn,
+    make_certs,
+    principals,
+    tls_connect,
+    tls_listen,
+)
 from tvf_mesh.topology import load_scenario
 
 pytestmark = pytest.mark.timeout(120)
@@ -81,6 +92,66 @@ def test_make_certs_script(tmp_path: Path) -> None:
     assert r.stdout.count("wrote ") == 20 and (tmp_path / "c" / "follower-6.key").is_file()
     r = subprocess.run([str(ROOT / "deploy" / "make_certs.sh")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "usage:" in r.stderr
+
+
+ROUTER = Principal("router", "router", None, "tvf-s-router")
+A1 = Principal("follower-1", "follower", 1, "tvf-s-agent-1")
+A2 = Principal("follower-2", "follower", 2, "tvf-s-agent-2")
+
+
+def _deliveries(certs: Path, g1: Grant, g2: Grant, sub: str | None = None, watch: str | None = None) -> list[str]:
+    """Through a router whose ACL is acl([g1, g2]): agent 1 declares tokens alive/1 and alive/7 and
+    puts 3 times on obs/1; agent 2 subscribes to `sub` or watches `watch`. What agent 2 got."""
+    ep = f"tls/127.0.0.1:{_free_port()}"
+    router = zenoh.open(zenoh.Config.from_json5(zenoh_router_config(ep, tls_listen(ROUTER, str(certs)), acl([g1, g2]))))
+    a1 = zenoh.open(zenoh.Config.from_json5(zenoh_client_config(ep, tls_connect(A1, str(certs)))))
+    a2 = zenoh.open(zenoh.Config.from_json5(zenoh_client_config(ep, tls_connect(A2, str(certs)))))
+    got: list[str] = []
+    try:
+        tokens = [a1.liveliness().declare_token(f"tvf/s/alive/{i}") for i in (1, 7)]
+        if sub is not None:
+            a2.declare_subscriber(sub, lambda x: got.append(str(x.key_expr)))
+        if watch is not None:
+            a2.liveliness().declare_subscriber(watch, lambda x: got.append(str(x.key_expr)), history=True)
+        time.sleep(0.3)
+        pub = a1.declare_publisher("tvf/s/obs/1")
+        time.sleep(0.3)
+        for _ in range(3):
+            pub.put(b"x")
+        time.sleep(0.3)
+        del tokens
+        return list(got)  # before the sessions close (agent 1's tokens' DELETEs)
+    finally:
+        for x in (a1, a2, router):
+            x.close()
+
+
+def test_the_zenoh_acl_facts_the_grants_rely_on(tmp_path: Path) -> None:
+    """Pins what the generated ACL relies on in the installed zenoh (see tvf_mesh.security)."""
+    certs = tmp_path / "certs"
+    make_certs(certs, [ROUTER, A1, A2], {"router": "127.0.0.1"}, "s", keep_ca_key=False)
+    obs1, everything = ("tvf/s/obs/1",), ("tvf/s/**",)
+    pub = Grant(A1, put=obs1, sees_subscribers=everything)
+    # the generated grants: delivered
+    assert _deliveries(certs, pub, Grant(A2, subscribe=obs1, receive=obs1), sub=obs1[0]) == [obs1[0]] * 3
+    assert _deliveries(certs, pub, Grant(A2, subscribe=everything, receive=everything), sub=everything[0]) == [obs1[0]] * 3
+    # a declaration is matched by inclusion: a rule on obs/1 does not admit a subscriber on tvf/s/**
+    assert _deliveries(certs, pub, Grant(A2, subscribe=obs1, receive=everything), sub=everything[0]) == []
+    # ... and the publisher must be told of it: without egress declare_subscriber nothing is sent
+    assert _deliveries(certs, Grant(A1, put=obs1), Grant(A2, subscribe=obs1, receive=obs1), sub=obs1[0]) == []
+    assert _deliveries(certs, Grant(A1, put=obs1, sees_subscribers=obs1), Grant(A2, subscribe=everything,
+                                                                                   receive=everything),
+                       sub=everything[0]) == []  # the recorder's case: hence sees_subscribers = tvf/s/**
+    # liveliness: declare (ingress liveliness_token) and be told (egress liveliness_token), per key;
+    # history=True needs no liveliness_query
+    tok = Grant(A1, tokens=("tvf/s/alive/1",))
+    watch = "tvf/s/alive/*"
+    assert _deliveries(certs, tok, Grant(A2, watch=(watch,), sees_tokens=("tvf/s/alive/*",)), watch=watch) == [
+        "tvf/s/alive/1"]  # alive/7: never declared
+    assert _deliveries(certs, Grant(A1, tokens=("tvf/s/alive/*",)), Grant(A2, watch=(watch,), sees_tokens=(
+        "tvf/s/alive/1",)), watch=watch) == ["tvf/s/alive/1"]  # alive/7 declared, not told
+    assert _deliveries(certs, tok, Grant(A2, watch=("tvf/s/alive/1",), sees_tokens=("tvf/s/alive/*",)),
+                       watch=watch) == []  # the watch itself is matched by inclusion
 
 
 @dataclass
