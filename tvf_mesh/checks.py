@@ -28,9 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import AssumptionError
+from .errors import AssumptionError, DesignError
 from .scenario import LEADER_PROTOCOLS, STATE_PROTOCOLS, Distribution, Edge, Graph, Scenario
 from .shapes import SHAPE_RESIDUAL_TOL, shape_residual_report
+from .topology import validation_grid
 
 FloatArray = NDArray[np.float64]
 
@@ -285,14 +286,11 @@ def check_full_access(graph: Graph) -> Check:
 
 
 def _u0_grid(scenario: Scenario) -> tuple[FloatArray, FloatArray]:
-    sim = scenario.simulation
-    step = min(sim.dt, 1e-2)
-    t = np.arange(math.floor(sim.duration / step + 1e-9) + 1, dtype=np.float64) * step
-    if t[-1] < sim.duration - 1e-12:
-        t = np.append(t, sim.duration)
+    t = validation_grid(scenario)
     if scenario.leader_input.zero:
         return t, np.zeros_like(t)
-    return t, np.linalg.norm(scenario.leader_input.evaluate(t), axis=-1)
+    with np.errstate(over="ignore"):  # ||u0|| of huge finite entries is inf: the bound check fails
+        return t, np.linalg.norm(scenario.leader_input.evaluate(t), axis=-1)
 
 
 def _support_min(d: Distribution) -> float:
@@ -433,9 +431,13 @@ def check_assumptions(scenario: Scenario, K1: FloatArray | None = None) -> list[
 
     K = K1 if K1 is not None else scenario.design.k1
     if K is not None:
-        rep = shape_residual_report(
-            scenario.shape, dyn.A, dyn.B, np.asarray(K, dtype=np.float64), scenario.simulation.duration
-        )
+        try:
+            rep = shape_residual_report(
+                scenario.shape, dyn.A, dyn.B, np.asarray(K, dtype=np.float64), scenario.simulation.duration
+            )
+        except DesignError as exc:  # no sample time inside a segment
+            checks.append(Check(SHAPE, False, f"the residual cannot be sampled: {exc}", ("shape",)))
+            return checks
         ok = rep.relative <= SHAPE_RESIDUAL_TOL
         fid = g.followers[rep.follower]
         checks.append(

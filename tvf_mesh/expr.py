@@ -5,7 +5,8 @@ files that may travel between hosts, so they are never handed to ``eval``/``exec
 the string is parsed with ``ast.parse(mode="eval")``, every node is checked against a whitelist and
 turned into a tree of closures over numpy float64 arrays.
 
-Grammar (everything else is rejected with an ExpressionError naming the construct and its column):
+Grammar (everything else is rejected with an ExpressionError "<where>: expected X, got <the construct>
+at column C of '<source>'"):
 
 * literals: int and float numbers (evaluated as float); names ``t``, ``pi``, ``e`` and the variable /
   constant names the caller allows;
@@ -22,6 +23,7 @@ callers check results for non-finite values (the topology loader does so on a gr
 from __future__ import annotations
 
 import ast
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
@@ -140,7 +142,7 @@ class Expr:
         missing = sorted(self.names - set(values))
         if missing:
             raise ExpressionError(
-                f"{self.where}: expression {self.src!r} needs {missing}, got only {sorted(values)}"
+                f"{self.where}: expected values for {missing} (used by {self.src!r}), got only {sorted(values)}"
             )
         env = {k: np.asarray(v, dtype=np.float64) for k, v in values.items()}
         shape = np.broadcast_shapes(*(a.shape for a in env.values())) if env else ()
@@ -165,8 +167,8 @@ class _Builder:
         self.constants = constants
         self.used: set[str] = set()
 
-    def fail(self, node: ast.AST, what: str) -> ExpressionError:
-        return ExpressionError(f"{self.where}: {what} at {_position(node, self.src)}")
+    def fail(self, node: ast.AST, expected: str, got: str) -> ExpressionError:
+        return ExpressionError(f"{self.where}: expected {expected}, got {got} at {_position(node, self.src)}")
 
     def allowed_names(self) -> str:
         return ", ".join(sorted({*self.variables, *self.constants, *BUILTIN_CONSTANTS}))
@@ -176,8 +178,13 @@ class _Builder:
             v = node.value
             if isinstance(v, bool) or not isinstance(v, int | float):
                 kind = "string" if isinstance(v, str | bytes) else type(v).__name__
-                raise self.fail(node, f"expected a real number, got {kind} literal {v!r}")
-            return _const(float(v))
+                raise self.fail(node, "a real number", f"{kind} literal {v!r}")
+            try:
+                return _const(float(v))
+            except OverflowError:  # an int literal beyond float64
+                raise self.fail(
+                    node, "a number below 1.8e308 in magnitude", f"an integer literal of {len(str(v))} digits"
+                ) from None
         if isinstance(node, ast.Name):
             return self.name(node)
         if isinstance(node, ast.UnaryOp):
@@ -186,11 +193,11 @@ class _Builder:
                 return lambda env: np.negative(operand(env))
             if isinstance(node.op, ast.UAdd):
                 return operand
-            raise self.fail(node, f"unary operator {type(node.op).__name__} is not allowed (only + and -)")
+            raise self.fail(node, "unary + or -", f"unary operator {type(node.op).__name__}")
         if isinstance(node, ast.BinOp):
             op = _BINOPS.get(type(node.op))
             if op is None:
-                raise self.fail(node, f"operator {type(node.op).__name__} is not allowed (only + - * / ** %)")
+                raise self.fail(node, "an operator among + - * / ** %", f"operator {type(node.op).__name__}")
             left, right = self.build(node.left), self.build(node.right)
             return lambda env: op(left(env), right(env))
         if isinstance(node, ast.Compare):
@@ -198,12 +205,12 @@ class _Builder:
         if isinstance(node, ast.Call):
             return self.call(node)
         what = _CONSTRUCT_NAMES.get(type(node), type(node).__name__)
-        raise self.fail(node, f"{what} is not allowed")
+        raise self.fail(node, "numbers, names, operators, comparisons and function calls", what)
 
     def name(self, node: ast.Name) -> _Fn:
         nm = node.id
         if nm.startswith("__"):
-            raise self.fail(node, f"dunder name {nm!r} is not allowed (no Python builtins, only math)")
+            raise self.fail(node, "a math name (no Python builtins)", f"dunder name {nm!r}")
         if nm in self.variables:
             self.used.add(nm)
             return lambda env: env[nm]
@@ -212,15 +219,15 @@ class _Builder:
         if nm in BUILTIN_CONSTANTS:
             return _const(BUILTIN_CONSTANTS[nm])
         if nm in FUNCTIONS:
-            raise self.fail(node, f"function {nm!r} used as a value (call it: {nm}(...))")
-        raise self.fail(node, f"unknown name {nm!r} (allowed: {self.allowed_names()})")
+            raise self.fail(node, "a number or a variable", f"function {nm!r} used as a value (call it: {nm}(...))")
+        raise self.fail(node, f"one of the names {self.allowed_names()}", f"unknown name {nm!r}")
 
     def compare(self, node: ast.Compare) -> _Fn:
         ops = []
         for op in node.ops:
             f = _CMPOPS.get(type(op))
             if f is None:
-                raise self.fail(node, f"comparison {type(op).__name__} is not allowed (only < <= > >= == !=)")
+                raise self.fail(node, "a comparison among < <= > >= == !=", f"comparison {type(op).__name__}")
             ops.append(f)
         operands = [self.build(node.left), *(self.build(c) for c in node.comparators)]
 
@@ -236,21 +243,21 @@ class _Builder:
     def call(self, node: ast.Call) -> _Fn:
         if not isinstance(node.func, ast.Name):
             what = _CONSTRUCT_NAMES.get(type(node.func), type(node.func).__name__)
-            raise self.fail(node, f"calls are allowed only on function names, got a call of a {what}")
+            raise self.fail(node, "a call of a function name", f"a call of a {what}")
         fname = node.func.id
         if fname.startswith("__"):
-            raise self.fail(node, f"dunder name {fname!r} is not allowed (no Python builtins, only math)")
+            raise self.fail(node, "a math function (no Python builtins)", f"dunder name {fname!r}")
         if node.keywords:
-            raise self.fail(node, f"keyword arguments are not allowed in {fname}(...)")
+            raise self.fail(node, f"positional arguments in {fname}(...)", "keyword arguments")
         arity = 1 if fname in _UNARY_FUNCS else 2 if fname in _BINARY_FUNCS else 3
         if fname not in FUNCTIONS:
-            raise self.fail(node, f"unknown function {fname!r} (allowed: {', '.join(FUNCTIONS)})")
+            raise self.fail(node, f"one of the functions {', '.join(FUNCTIONS)}", f"unknown function {fname!r}")
         for a in node.args:
             if isinstance(a, ast.Starred):
-                raise self.fail(a, f"starred argument is not allowed in {fname}(...)")
+                raise self.fail(a, f"plain arguments in {fname}(...)", "a starred argument")
         if len(node.args) != arity:
             plural = "argument" if arity == 1 else "arguments"
-            raise self.fail(node, f"function {fname!r} expected {arity} {plural}, got {len(node.args)}")
+            raise self.fail(node, f"{arity} {plural} for function {fname!r}", f"{len(node.args)}")
         args = [self.build(a) for a in node.args]
         if fname in _UNARY_FUNCS:
             f1 = _UNARY_FUNCS[fname]
@@ -292,7 +299,11 @@ def compile_expr(
     if bad:
         raise ExpressionError(f"{where}: expected constant names that are not functions, got {bad}")
     try:
-        tree = ast.parse(src.strip(), mode="eval")
+        # A SyntaxWarning ("invalid decimal literal" in "3not t") is a syntax error here, as it is under
+        # warnings-as-errors, instead of a line on stderr.
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", SyntaxWarning)
+            tree = ast.parse(src.strip(), mode="eval")
     except SyntaxError as exc:
         col = (exc.offset or 1) if exc.lineno in (None, 1) else exc.offset
         raise ExpressionError(

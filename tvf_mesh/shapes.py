@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
+from .errors import DesignError
 from .scenario import Shape
 
 FloatArray = NDArray[np.float64]
@@ -44,7 +45,11 @@ def sample_times(
     edges = [*starts, t_end]
     spans = [(a + margin, b - margin) for a, b in itertools.pairwise(edges) if b - a > 2 * margin]
     if not spans:
-        raise ValueError(f"expected t_end > {2 * margin:g} inside a segment, got t_end = {t_end:g}")
+        shown = ", ".join(f"{s:g}" for s in starts[:5]) + (", ..." if len(starts) > 5 else "")
+        raise DesignError(
+            f"shape samples: expected a segment longer than {2 * margin:g} s inside [0, {t_end:g}], got segment "
+            f"starts {shown}"
+        )
     lengths = np.array([b - a for a, b in spans])
     counts = np.maximum(1, np.round(samples * lengths / lengths.sum()).astype(int))
     # midpoints of equal sub-intervals: strictly inside each span
@@ -79,11 +84,28 @@ def fit_k1(shape: Shape, A: FloatArray, B: FloatArray, t_end: float, samples: in
     """K1 (p, n) such that ḃ_k = (A + B K1) b_k for the used base shapes b_k (see module docstring)."""
     A = np.asarray(A, dtype=np.float64)
     B = np.asarray(B, dtype=np.float64)
+    # Overflow (huge but finite A, B or shape values) shows as non-finite data, refused below.
+    with np.errstate(all="ignore"):
+        return _fit_k1(shape, A, B, t_end, samples)
+
+
+def _fit_k1(shape: Shape, A: FloatArray, B: FloatArray, t_end: float, samples: int) -> FloatArray:
     n, p = B.shape
     H, Hd = _base_data(shape, t_end, samples)
     R = Hd - A @ H  # want B K1 H = R
+    for name, M in (("b_k(t)", H), ("db_k/dt", Hd), ("db_k/dt - A b_k", R)):
+        if not np.all(np.isfinite(M)):
+            raise DesignError(
+                f"K1 from the shape: expected finite values of {name} on {H.shape[1]} samples, got non-finite "
+                f"ones (max |A| = {np.abs(A).max():g}, max finite |b_k| = {np.abs(H[np.isfinite(H)]).max(initial=0):g})"
+            )
     Bp, Hp = np.linalg.pinv(B), np.linalg.pinv(H, rcond=1e-10)
     k_ls = Bp @ R @ Hp  # minimum-norm least-squares solution of min ||B K1 H - R||_F
+    if not np.all(np.isfinite(k_ls)):
+        raise DesignError(
+            f"K1 from the shape: expected a finite least-squares K1, got non-finite entries "
+            f"(max |B| = {np.abs(B).max():g}, max |b_k| = {np.abs(H).max():g})"
+        )
     scale = max(1.0, float(np.abs(Hd).max(initial=0.0)))
 
     def data_res(K: FloatArray) -> float:
@@ -108,10 +130,14 @@ def fit_k1(shape: Shape, A: FloatArray, B: FloatArray, t_end: float, samples: in
         K = x.reshape(p, n)
         return np.concatenate([((B @ K @ Hs - Rs) * wd).ravel(), (_matpoly(coeffs, A + B @ K) * wp).ravel()])
 
+    if not (np.all(np.isfinite(coeffs)) and np.all(np.isfinite(residuals(k_ls.ravel())))):
+        return k_ls  # the mode condition overflows: keep the data fit
     sol = least_squares(
         residuals, k_ls.ravel(), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000
     )
     k_mode = np.asarray(sol.x, dtype=np.float64).reshape(p, n)
+    if not np.all(np.isfinite(k_mode)):
+        return k_ls
     poly_ok = float(np.abs(_matpoly(coeffs, A + B @ k_mode)).max()) * wp < 1e-8
     if poly_ok and data_res(k_mode) <= data_res(k_ls) + 1e-9:
         return k_mode
@@ -131,17 +157,19 @@ def shape_residual_report(
     shape: Shape, A: FloatArray, B: FloatArray, K1: FloatArray, t_end: float, samples: int = 400
 ) -> ShapeResidual:
     """Residual of ḣ_i = (A + B K1) h_i over samples strictly inside the segments of [0, t_end]."""
-    M = np.asarray(A, dtype=np.float64) + np.asarray(B, dtype=np.float64) @ np.asarray(K1, dtype=np.float64)
     t = sample_times(shape, t_end, samples)
-    h = shape.evaluate(t)  # (T, N, n)
-    hd = (shape.evaluate(t + DIFF_STEP) - shape.evaluate(t - DIFF_STEP)) / (2 * DIFF_STEP)
-    err = np.linalg.norm(hd - np.einsum("mn,tin->tim", M, h), axis=2)  # (T, N)
+    # Overflow (huge but finite A, B, K1 or shape values) gives an infinite residual, not a warning.
+    with np.errstate(all="ignore"):
+        M = np.asarray(A, dtype=np.float64) + np.asarray(B, dtype=np.float64) @ np.asarray(K1, dtype=np.float64)
+        h = shape.evaluate(t)  # (T, N, n)
+        hd = (shape.evaluate(t + DIFF_STEP) - shape.evaluate(t - DIFF_STEP)) / (2 * DIFF_STEP)
+        err = np.linalg.norm(hd - np.einsum("mn,tin->tim", M, h), axis=2)  # (T, N)
+        scale = max(1.0, float(np.linalg.norm(hd, axis=2).max()))
+    err = np.where(np.isnan(err), np.inf, err)
     ti, fi = np.unravel_index(int(np.argmax(err)), err.shape)
     absolute = float(err[ti, fi])
-    scale = max(1.0, float(np.linalg.norm(hd, axis=2).max()))
-    return ShapeResidual(
-        absolute=absolute, relative=absolute / scale, scale=scale, t=float(t[ti]), follower=int(fi)
-    )
+    relative = absolute / scale if np.isfinite(absolute / scale) else float("inf")
+    return ShapeResidual(absolute=absolute, relative=relative, scale=scale, t=float(t[ti]), follower=int(fi))
 
 
 def shape_residual(

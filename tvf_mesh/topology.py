@@ -90,7 +90,8 @@ File format (all tables except [dynamics], [agents], [shape] and [protocol] are 
 
     [simulation]
     duration = 200.0             # > 0 [s]
-    dt = 1e-3                    # 0 < dt <= duration [s]
+    dt = 1e-3                    # 0 < dt <= duration [s]; duration / min(dt, 0.01) <= 1e6 (the
+                                 # expressions are checked on that grid at load)
     record_rate = 50.0           # > 0 [Hz]
 
     [report]
@@ -172,6 +173,8 @@ _TOP_TABLES = (
     "report",
 )
 _REQUIRED_TOP = ("dynamics", "agents", "shape", "protocol")
+GRID_STEP = 1e-2  # the validation grid's step is min(dt, GRID_STEP) ...
+MAX_GRID_STEPS = 1_000_000  # ... and it has at most this many steps (memory: one float per step and base shape)
 
 
 def _kind(v: object) -> str:
@@ -324,7 +327,7 @@ class _Table:
 
 
 def _grid(duration: float, dt: float) -> FloatArray:
-    step = min(dt, 1e-2)
+    step = min(dt, GRID_STEP)
     n = math.floor(duration / step + 1e-9)
     t = np.arange(n + 1, dtype=np.float64) * step
     return t if t[-1] >= duration - 1e-12 else np.append(t, duration)
@@ -488,6 +491,7 @@ def _graph(
     known = set(followers) | set(external) | ({leader} if leader is not None else set())
     edges: list[Edge] = []
     seen: dict[tuple[int, int], str] = {}
+    into: dict[int, float] = {}  # sum of the in-weights of each agent (a row of the Laplacian)
 
     def parse(key: str, both: bool) -> None:
         if not tab.has(key):
@@ -517,6 +521,13 @@ def _graph(
                         loc, "no duplicate edges", got=f"edge {s} -> {d} again (first at {seen[(s, d)]})"
                     )
                 seen[(s, d)] = loc
+                into[d] = into.get(d, 0.0) + w
+                if not math.isfinite(into[d]):
+                    raise tab.err(
+                        loc,
+                        f"weights whose sum into agent {d} is finite (a row of the Laplacian)",
+                        got=f"weight {w:g} in {e}, which makes the sum overflow",
+                    )
                 edges.append(Edge(src=s, dst=d, weight=w))
 
     parse("edges", False)
@@ -538,6 +549,15 @@ def _simulation(file: str, raw: object) -> SimulationSpec:
     dt = tab.number("dt", d.dt, lo=0.0, strict=True)
     if dt > duration:
         raise tab.err("dt", f"a step <= duration = {duration:g}", got=f"{dt:g}")
+    steps = duration / min(dt, GRID_STEP)
+    if steps > MAX_GRID_STEPS:
+        key = "dt" if dt < GRID_STEP and duration / GRID_STEP <= MAX_GRID_STEPS else "duration"
+        raise tab.err(
+            key,
+            f"duration / min(dt, {GRID_STEP:g}) <= {MAX_GRID_STEPS:g} (the loader checks every expression on "
+            "that grid)",
+            got=f"{duration:g} / {min(dt, GRID_STEP):g} = {steps:.3g} steps",
+        )
     return SimulationSpec(
         duration=duration, dt=dt, record_rate=tab.number("record_rate", d.record_rate, lo=0.0, strict=True)
     )
@@ -809,6 +829,37 @@ def _report(file: str, raw: object, n: int, duration: float) -> ReportSpec:
     return ReportSpec(position=pos, snapshots=snaps)
 
 
+def _deepest(text: str) -> tuple[int, int, int]:
+    """(line, column, depth) of the deepest [ / { nesting, skipping strings and comments: a hint for a
+    message, not a TOML parser."""
+    depth, best, where = 0, 0, (1, 1)
+    line, col, quote, escaped, comment = 1, 0, "", False, False
+    for ch in text:
+        col += 1
+        if ch == "\n":
+            line, col, comment = line + 1, 0, False
+        elif comment:
+            continue
+        elif quote:
+            if escaped:
+                escaped = False
+            elif ch == "\\" and quote == '"':
+                escaped = True
+            elif ch == quote:
+                quote = ""
+        elif ch in "\"'":
+            quote = ch
+        elif ch == "#":
+            comment = True
+        elif ch in "[{":
+            depth += 1
+            if depth > best:
+                best, where = depth, (line, col)
+        elif ch in "]}":
+            depth = max(0, depth - 1)
+    return where[0], where[1], best
+
+
 def parse_scenario(text: str, path: str) -> Scenario:
     """Parse and validate a topology file's text; `path` names the file in messages."""
     file = str(path)
@@ -816,6 +867,12 @@ def parse_scenario(text: str, path: str) -> Scenario:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise TopologyError(f"{file}: expected valid TOML, got a syntax error: {exc}") from None
+    except RecursionError:  # tomllib recurses into nested arrays and inline tables
+        line, col, depth = _deepest(text)
+        raise TopologyError(
+            f"{file}: expected valid TOML, got arrays or inline tables nested too deeply for the parser "
+            f"({depth} levels at line {line}, column {col})"
+        ) from None
     for key in doc:
         if key not in _TOP_TABLES:
             raise TopologyError(

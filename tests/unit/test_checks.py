@@ -326,3 +326,20 @@ def test_random_rings_are_strongly_connected(n: int, data: st.DataObject) -> Non
     # dropping one ring edge leaves a path: every node its own component
     g2 = Graph(followers=g.followers, edges=tuple(edges[1:]))
     assert len(strongly_connected_components(g2)) == n
+
+
+# Found by tests/unit/test_fuzz_topology.py (pytest turns the RuntimeWarning one raised into an error).
+
+
+def test_overflowing_u0_fails_the_bound_without_a_warning() -> None:
+    s = scenario("bounded_input_tracking", u0='["1e308", "1e308", "0"]', extra_protocol="beta = 4.0")
+    (bound,) = [c for c in check_assumptions(s) if c.name == "leader input bounded by beta"]
+    assert not bound.ok and "max ||u0(t)|| = inf at t = 0 > beta = 4" in bound.detail
+
+
+def test_shape_residual_on_a_horizon_too_short_is_a_failed_check() -> None:
+    text = scenario().source_text.replace("duration = 20.0\ndt = 0.001", "duration = 1e-4\ndt = 1e-5")
+    s = parse_scenario(text, "t.toml")  # check_assumptions raised the sampler's ValueError
+    (shape,) = [c for c in check_assumptions(s, np.zeros((3, 6))) if c.name.startswith("shape satisfies")]
+    assert not shape.ok and shape.detail.startswith("the residual cannot be sampled: shape samples: expected a "
+                                                    "segment longer than 0.0002 s inside [0, 0.0001]")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -85,34 +86,34 @@ def test_floating_errors_do_not_warn() -> None:
 @pytest.mark.parametrize(
     ("src", "message"),
     [
-        ("__import__('os')", "dunder name '__import__' is not allowed"),
-        ("t.__class__", "attribute access is not allowed at column 1"),
-        ("(lambda: 1)()", "calls are allowed only on function names, got a call of a lambda at column 1"),
-        ("[1][0]", "subscript is not allowed at column 1"),
-        ("open('x')", "unknown function 'open' (allowed: abs, acos"),
-        ("foo(t)", "unknown function 'foo'"),
-        ("t + bar", "unknown name 'bar' (allowed: e, pi, r, t, w) at column 5"),
+        ("__import__('os')", "expected a math function (no Python builtins), got dunder name '__import__'"),
+        ("t.__class__", "got attribute access at column 1"),
+        ("(lambda: 1)()", "expected a call of a function name, got a call of a lambda at column 1"),
+        ("[1][0]", "got subscript at column 1"),
+        ("open('x')", "expected one of the functions abs, acos"),
+        ("foo(t)", "got unknown function 'foo'"),
+        ("t + bar", "expected one of the names e, pi, r, t, w, got unknown name 'bar' at column 5"),
         ("'abc'", "expected a real number, got string literal 'abc'"),
         ("1j * t", "expected a real number, got complex literal 1j"),
         ("True + t", "expected a real number, got bool literal True"),
-        ("(y := 2)", "assignment expression (walrus) is not allowed at column 2"),
-        ("[t for t in (1, 2)]", "list comprehension is not allowed"),
-        ("sin(x=1)", "keyword arguments are not allowed in sin(...)"),
-        ("sin(t, t)", "function 'sin' expected 1 argument, got 2"),
-        ("atan2(t)", "function 'atan2' expected 2 arguments, got 1"),
-        ("sin(*t)", "starred argument is not allowed in sin(...)"),
-        ("t if t else 1", "conditional expression (use where(cond, a, b)) is not allowed"),
-        ("t and 1", "boolean operator (and/or) is not allowed"),
-        ("sin", "function 'sin' used as a value"),
-        ("t // 2", "operator FloorDiv is not allowed"),
-        ("t @ t", "operator MatMult is not allowed"),
-        ("~t", "unary operator Invert is not allowed"),
-        ("not t", "unary operator Not is not allowed"),
-        ("t in (1, 2)", "comparison In is not allowed"),
-        ("t is 1", "comparison Is is not allowed"),
-        ("(1, 2)", "tuple is not allowed"),
-        ("{'a': 1}", "dict is not allowed"),
-        ("f'{t}'", "f-string is not allowed"),
+        ("(y := 2)", "got assignment expression (walrus) at column 2"),
+        ("[t for t in (1, 2)]", "got list comprehension at"),
+        ("sin(x=1)", "expected positional arguments in sin(...), got keyword arguments"),
+        ("sin(t, t)", "expected 1 argument for function 'sin', got 2"),
+        ("atan2(t)", "expected 2 arguments for function 'atan2', got 1"),
+        ("sin(*t)", "expected plain arguments in sin(...), got a starred argument"),
+        ("t if t else 1", "got conditional expression (use where(cond, a, b)) at"),
+        ("t and 1", "got boolean operator (and/or) at"),
+        ("sin", "expected a number or a variable, got function 'sin' used as a value"),
+        ("t // 2", "expected an operator among + - * / ** %, got operator FloorDiv"),
+        ("t @ t", "got operator MatMult"),
+        ("~t", "expected unary + or -, got unary operator Invert"),
+        ("not t", "got unary operator Not"),
+        ("t in (1, 2)", "expected a comparison among < <= > >= == !=, got comparison In"),
+        ("t is 1", "got comparison Is"),
+        ("(1, 2)", "got tuple at"),
+        ("{'a': 1}", "got dict at"),
+        ("f'{t}'", "got f-string at"),
         ("1 +", "expected an expression, got a syntax error"),
         ("import os", "expected an expression, got a syntax error"),
         ("", "expected an expression, got an empty string"),
@@ -127,7 +128,7 @@ def test_rejected(src: str, message: str) -> None:
 
 
 def test_position_is_reported() -> None:
-    msg = "attribute access is not allowed at column 8 of 'sin(t)+t.real'"
+    msg = "got attribute access at column 8 of 'sin(t)+t.real'"
     with pytest.raises(ExpressionError, match=re.escape(msg)):
         compile_expr("sin(t)+t.real", [], WHERE)
 
@@ -150,7 +151,7 @@ def test_length_and_node_limits() -> None:
 
 def test_call_checks_variables() -> None:
     e = compile_expr("t + phi", ["phi"], WHERE)
-    with pytest.raises(ExpressionError, match=r"needs \['phi'\]"):
+    with pytest.raises(ExpressionError, match=r"expected values for \['phi'\] \(used by 't \+ phi'\), got only \['t'\]"):
         e(t=np.zeros(2))
     with pytest.raises(ExpressionError, match=r"got unknown \['k'\]"):
         e(t=np.zeros(2), phi=1.0, k=2.0)
@@ -168,3 +169,32 @@ def test_module_never_calls_eval_exec_or_compile() -> None:
     tree = ast.parse(Path(expr_mod.__file__).read_text())
     called = {n.func.id for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
     assert not called & {"eval", "exec", "compile", "__import__"}
+
+
+# Found by tests/unit/test_fuzz_topology.py.
+
+
+def test_integer_literal_beyond_float64_is_an_expression_error() -> None:
+    # float(10**400) raised OverflowError out of the loader
+    with pytest.raises(ExpressionError) as info:
+        compile_expr("1" + "0" * 400, [], WHERE)
+    assert str(info.value).startswith(
+        f"{WHERE}: expected a number below 1.8e308 in magnitude, got an integer literal of 401 digits at column 1"
+    )
+
+
+def test_syntax_warning_is_a_syntax_error_not_a_line_on_stderr() -> None:
+    # "3not t" made ast.parse print "SyntaxWarning: invalid decimal literal" (an error only under -W error)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with pytest.raises(ExpressionError, match=r"got a syntax error \(invalid decimal literal\) at column 1"):
+            compile_expr("3not t", [], WHERE)
+    assert seen == []
+
+
+@pytest.mark.parametrize("src", ["__import__('os')", "t.real", "foo", "sin", "t // 2", "not t", "t in (1,)",
+                                 "(lambda: 1)()", "sin(x=t)", "sin(*t)", "open(t)", "sin(t, t)", "t if t else 1"])
+def test_every_rejection_says_expected_and_got(src: str) -> None:
+    with pytest.raises(ExpressionError) as info:
+        compile_expr(src, [], WHERE)
+    assert re.match(rf"{re.escape(WHERE)}: expected .+, got .+ at column \d+ of ", str(info.value)), info.value

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tvf_mesh.errors import DesignError
 from tvf_mesh.scenario import Scenario
 from tvf_mesh.shapes import (
     DIFF_STEP,
@@ -107,3 +108,29 @@ def test_sample_times_avoid_switches() -> None:
     assert set(seg.tolist()) == {0, 1, 2, 3}
     # horizons shorter than a later segment just drop it
     assert np.all(sample_times(s.shape, 60.0, 50) < 60.0)
+
+
+# Found by tests/unit/test_fuzz_topology.py (pytest turns the RuntimeWarnings they used to raise into errors).
+
+
+def test_horizon_too_short_to_sample_is_a_design_error() -> None:
+    s = load("example1")  # was a ValueError out of design()
+    with pytest.raises(DesignError, match=r"shape samples: expected a segment longer than 0\.0002 s inside "
+                                          r"\[0, 0\.0001\], got segment starts 0$"):
+        fit_k1(s.shape, s.dynamics.A, s.dynamics.B, 1e-4)
+
+
+def test_overflowing_a_is_a_design_error_not_a_warning() -> None:
+    s = load("example1")
+    A = np.array(s.dynamics.A)
+    A[0, 0] = 1e308  # A b_k overflows: was "RuntimeWarning: overflow encountered in matmul"
+    with pytest.raises(DesignError, match=r"K1 from the shape: expected finite values of db_k/dt - A b_k"):
+        fit_k1(s.shape, A, s.dynamics.B, 10.0)
+
+
+def test_overflowing_residual_is_infinite_not_a_warning() -> None:
+    s = load("example1")
+    K1 = np.zeros((3, 6))
+    K1[0, 0] = 1e308
+    rep = shape_residual_report(s.shape, s.dynamics.A, s.dynamics.B, K1, 10.0)
+    assert rep.absolute == np.inf and rep.relative == np.inf

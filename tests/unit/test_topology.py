@@ -600,10 +600,10 @@ def test_unsafe_expression_in_file_names_location() -> None:
     with pytest.raises(ExpressionError) as info:
         parse_scenario(make({"leader_input": 'u0 = ["1", "__import__(\'os\')", "0"]'}), FILE)
     assert str(info.value).startswith(
-        "base.toml: [leader_input] u0[1]: dunder name '__import__' is not allowed"
+        "base.toml: [leader_input] u0[1]: expected a math function (no Python builtins), got dunder name '__import__'"
     )
     with pytest.raises(
-        ExpressionError, match=re.escape("base.toml: [shape] components[0]: attribute access")
+        ExpressionError, match=re.escape("base.toml: [shape] components[0]: expected numbers, names, operators, comparisons and function calls, got attribute access")
     ):
         parse_scenario(
             make({"shape": BASE["shape"].replace('"-r*cos(w*t+phi) + r*sin(w*t+phi)"', '"t.real"')}), FILE
@@ -620,3 +620,37 @@ def test_load_reads_file(tmp_path: Path) -> None:
     p.write_text(make({"scenario": None}))
     s = load_scenario(p)
     assert s.name == "mine" and s.path == str(p)
+
+
+# Found by tests/unit/test_fuzz_topology.py.
+
+
+@pytest.mark.parametrize(
+    ("sim", "message"),
+    [
+        # dt = 1e-9 asked numpy for a 37 GiB validation grid (MemoryError, or the OOM killer)
+        ("duration = 5.0\ndt = 1e-9", "[simulation] dt: expected duration / min(dt, 0.01) <= 1e+06 (the loader "
+         "checks every expression on that grid), got 5 / 1e-09 = 5e+09 steps"),
+        ("duration = 1e300", "[simulation] duration: expected duration / min(dt, 0.01) <= 1e+06"),
+        ("duration = 20000.0\ndt = 0.01", "got 20000 / 0.01 = 2e+06 steps"),
+    ],
+)
+def test_horizon_beyond_the_validation_grid_is_refused(sim: str, message: str) -> None:
+    assert message in err(make({"simulation": sim}))
+
+
+@pytest.mark.parametrize("value", ["[" * 3000 + "]" * 3000, "{a = " * 3000 + "1" + "}" * 3000])
+def test_deep_nesting_is_a_located_topology_error(value: str) -> None:
+    # tomllib recursed into a RecursionError
+    got = err(make(extra={"report": f"snapshots = {value}"}))
+    assert got.startswith("base.toml: expected valid TOML, got arrays or inline tables nested too deeply for the "
+                          "parser (3000 levels at line ")
+
+
+def test_weights_whose_row_sum_overflows_are_refused() -> None:
+    # two finite 1.7e308 weights into follower 1 made an infinite Laplacian row
+    edges = BASE["graph"].replace("[3, 1, 1.0]", "[3, 1, 1.7e308], [2, 1, 1.7e308]")
+    assert err(make({"graph": edges})) == (
+        "base.toml: [graph] edges[5]: expected weights whose sum into agent 1 is finite (a row of the "
+        "Laplacian), got weight 1.7e+308 in [2, 1, 1.7e+308], which makes the sum overflow"
+    )
