@@ -24,3 +24,10 @@ def _numba_cache_dir() -> str:
 # Must be set before numba is imported (numba reads its configuration once, at import).
 if "NUMBA_CACHE_DIR" not in os.environ:
     os.environ["NUMBA_CACHE_DIR"] = _numba_cache_dir()
+
+# One BLAS/OpenMP thread: every matrix here is tiny, and a real-time (SCHED_FIFO) agent whose
+# LAPACK call waits on normal-priority BLAS workers spins while they cannot run: measured, a
+# follower predicting a lost leader with scipy's expm took both cores and stalled the whole
+# swarm for 1-2 s (until the kernel's RT throttling let the workers in). Must precede numpy's import.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")

@@ -273,6 +273,9 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
                        help="run the tick thread SCHED_FIFO (auto: when permitted)")
         p.add_argument("--phase", type=float, default=None, metavar="F",
                        help="tick phase as a fraction of the period in [0, 0.9) (default: spread by id)")
+        p.add_argument("--leader-timeout", type=_positive("--leader-timeout"), default=0.2, metavar="S",
+                       help="a follower hearing the leader declares it lost when its newest sample is older than "
+                            "this, and tracks the leader's model meanwhile (default 0.2 s)")
         p.add_argument("--state-dir", metavar="DIR", default=None,
                        help="keep each follower's plant state in DIR, so a restarted follower takes its plant "
                             "over (tvf swarm sets one per run)")
@@ -301,7 +304,7 @@ def _settings(args: argparse.Namespace) -> Any:
         start_lead=getattr(args, "start_lead", 1.0),
         await_members=members, net=net, phase=getattr(args, "phase", None),
         compensation=args.compensation, stale=args.stale, impairment=_impairment(args),
-        state_dir=getattr(args, "state_dir", None),
+        state_dir=getattr(args, "state_dir", None), leader_timeout=getattr(args, "leader_timeout", 0.2),
     )
 
 

@@ -17,7 +17,7 @@ from tests.conftest import ROOT
 from tests.integration.test_swarm import tvf, unique_topology
 from tvf_mesh.netreport import network_metrics
 from tvf_mesh.recording import part_paths, read_run
-from tvf_mesh.report import tracking_errors
+from tvf_mesh.report import formation_states, tracking_errors
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -160,3 +160,65 @@ def test_follower_sigkill_restart_rejoins_and_recovers(tmp_path: Path) -> None:
           f"{before:.3f}, peak {float(mx[t > down_from].max()):.1f}, back under 0.6 {back_s:.1f} s after the rejoin, "
           f"{tail:.3f} over the last 5 s; others' telemetry gap max "
           f"{max(float(np.max(np.diff(run.agents[a].t))) for a in (1, 2, 4, 5, 6)) * 1e3:.0f} ms")
+
+
+def test_leader_lost_followers_hold_the_formation_on_its_model_and_resume(tmp_path: Path) -> None:
+    """Freeze the leader for 3 s (SIGSTOP, then SIGCONT): the followers hearing it (1 and 4) declare
+    it lost within the 0.2 s timeout, track its model from the last sample (degraded mode, in their
+    telemetry and statistics), the formation holds together while the tracking error grows with the
+    leader's unknown input, nobody stops ticking, and tracking resumes when the leader is back."""
+    topo = unique_topology(tmp_path, "example1", "lost")
+    out = tmp_path / "run.mcap"
+    swarm = _swarm(topo, out, 30.0)
+    log0 = tmp_path / "run.logs" / "leader-0.log"
+    try:
+        pid = _pid(f"tvf_mesh.cli leader {topo} ", time.monotonic() + 90)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 90 and (not log0.exists() or "first tick" not in log0.read_text()):
+            time.sleep(0.1)
+        time.sleep(11.0)  # about t = 10 s: converged
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(pid, signal.SIGCONT)
+        _, err = swarm.communicate(timeout=150)
+    finally:
+        if swarm.poll() is None:
+            os.kill(pid, signal.SIGCONT)
+            swarm.kill()
+    assert swarm.returncode == 0, err[-2000:]
+    run = read_run(out)
+    finals = {a: [m for m in v if m.get("final")][-1] for a, v in run.stats.items() if a != 0}
+    episodes = {a: f["leader_lost"] for a, f in finals.items()}
+    for a in (1, 4):  # they hear the leader
+        ep = episodes[a]
+        assert ep["episodes"] == 1 and not ep["degraded_now"], ep
+        last = ep["last"]
+        assert 0.2 <= last["detected_after_s"] <= 0.21, last  # the timeout plus at most one tick
+        assert 2.5 < last["to_t"] - last["from_t"] < 3.6, last
+    for a in (2, 3, 5, 6):  # they learn of it only from the token, which a frozen process keeps
+        assert episodes[a]["episodes"] == 0, episodes[a]
+    lost_from = min(episodes[a]["last"]["from_t"] for a in (1, 4))
+    lost_to = max(episodes[a]["last"]["to_t"] for a in (1, 4))
+    deg = run.agents[1].get("degraded")
+    tt = run.agents[1].t
+    assert deg is not None and deg[(tt > lost_from + 0.05) & (tt < lost_to - 0.05)].min() == 1
+    assert deg[(tt < lost_from - 0.05) | (tt > lost_to + 0.05)].max() == 0
+    # nobody stopped ticking (a real-time tick spinning in BLAS once stalled everyone 1-2 s here)
+    gaps = {a: float(np.max(np.diff(run.agents[a].t))) for a in range(1, 7)}
+    assert max(gaps.values()) < 0.05, gaps
+    t, _, mx = tracking_errors(run)
+    xb = formation_states(run, t)
+    form = np.linalg.norm(xb - xb.mean(axis=1, keepdims=True), axis=2).max(axis=1)
+    out_sel = (t > lost_from) & (t < lost_to - 0.25)  # the return's transient starts at the first fresh sample
+    form_out, track_out = float(form[out_sel].max()), float(mx[out_sel].max())
+    assert form_out < 0.5, form_out  # the formation holds together on the predicted leader (seen: 0.29)
+    assert track_out > 1.0, track_out  # ... while it drifts from the real one (u_0 unknown; seen: 3.7)
+    after = (t > lost_to) & (mx > 0.6)
+    back_s = float(t[after].max() - lost_to) if after.any() else 0.0
+    assert back_s < 10.0, back_s
+    tail = float(mx[t > t.max() - 5.0].max())
+    assert tail < 0.6, tail
+    print(f"leader lost: detected after {episodes[1]['last']['detected_after_s']:.3f} s (followers 1, 4), degraded "
+          f"t = {lost_from:.2f} -> {lost_to:.2f} s; formation error during the outage {form_out:.3f}, tracking error "
+          f"up to {track_out:.2f}; return transient: formation error {float(form[t > lost_to - 0.25].max()):.2f}; back under 0.6 {back_s:.1f} s after the leader returned; last 5 s {tail:.3f}; "
+          f"others' telemetry gap max {max(gaps.values()) * 1e3:.0f} ms")

@@ -219,6 +219,36 @@ def test_rejoin_takes_the_plant_over_and_starts_the_observer_from_the_measuremen
         new.rejoin(np.full(saved.size, np.nan), 1, h.at(0))
 
 
+@pytest.mark.parametrize("comp", ["none", "derivative"])
+def test_a_lost_leader_is_replaced_by_its_model(comp: str) -> None:
+    """Follower 1 hears the leader (edge 0). A leader sample older than the timeout stands in as
+    e^{A age} w_0 (v_0 = 0) instead of being used as is or left out; a fresh one ends it."""
+    from scipy.linalg import expm
+
+    sc, gains = scenario_and_gains("example1")
+    view = local_view(sc, gains, 1)
+    step = FollowerStep(view, "continuous", DT, comp, leader_timeout=0.2)
+    e0 = int(np.flatnonzero(step.eleader)[0])
+    h = Prefetch(view.signal, DT)
+    msgs = np.zeros((step.E, 2 * step.n))
+    w0 = np.linspace(1.0, 2.0, step.n)
+    msgs[e0, : step.n] = w0
+    have = np.ones(step.E, dtype=np.bool_)
+    ts = np.zeros(step.E)
+    step.tick(h.at(0), msgs, have, 0, ts)  # fresh
+    assert not step.leader_lost and step.degraded_ticks == 0
+    k = 50  # 0.25 s after the sample
+    ts[:] = k * DT  # the other edges are fresh
+    ts[e0] = 0.0
+    step.tick(h.at(k), msgs, have, k, ts)
+    assert step.leader_lost and step.degraded_ticks == 1
+    assert np.allclose(step.emsg[e0, : step.n], expm(sc.dynamics.A * k * DT) @ w0, atol=1e-12)
+    assert np.array_equal(step.emsg[e0, step.n :], np.zeros(step.n)) and step.ea[e0] == step.weights[e0]
+    ts[e0] = (k + 1) * DT
+    step.tick(h.at(k + 1), msgs, have, k + 1, ts)
+    assert not step.leader_lost and step.degraded_ticks == 1
+
+
 def test_plant_state_file_survives_its_process(tmp_path: Path) -> None:
     from tvf_mesh.agents.runtime import PlantStateFile
 

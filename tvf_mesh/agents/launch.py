@@ -208,6 +208,8 @@ def swarm_children(
         timed += ["--phase", repr(settings.phase)]
     if settings.state_dir:
         timed += ["--state-dir", settings.state_dir]
+    if settings.leader_timeout != RunSettings.leader_timeout:
+        timed += ["--leader-timeout", repr(settings.leader_timeout)]
     kids = [Child("recorder", _tvf("record", path, "--out", str(out), *common), log_dir / "recorder.log")]
     fol = list(scenario.graph.followers)
     if per_process <= 1:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from tvf_mesh.agents.step import FollowerStep, LeaderStep, LinkBuffer, Prefetch
+from tvf_mesh.agents.step import DEFAULT_LEADER_TIMEOUT, FollowerStep, LeaderStep, LinkBuffer, Prefetch
 from tvf_mesh.errors import AgentError, TvfError
 from tvf_mesh.impair import Impairment, LinkSampler, on_exchange_grid
 from tvf_mesh.keys import SwarmKeys
@@ -72,6 +72,9 @@ class RunSettings:
     # where each follower keeps its plant's state (a memory-mapped file per agent) so that a restarted
     # process takes the plant over where the dead one left it (None: no persistence)
     state_dir: str | None = None
+    # a follower hearing the leader declares it lost when its newest sample is older than this, and
+    # tracks the leader's model meanwhile (degraded mode)
+    leader_timeout: float = DEFAULT_LEADER_TIMEOUT
 
     @property
     def period_ns(self) -> int:
@@ -87,7 +90,7 @@ class RunSettings:
             "telemetry_rate": self.telemetry_rate, "realtime": self.realtime, "start_lead": self.start_lead,
             "await_members": list(self.await_members), "phase": self.phase, "net": self.net.to_json(),
             "compensation": self.compensation, "stale": self.stale, "impairment": self.impairment.to_json(),
-            "state_dir": self.state_dir,
+            "state_dir": self.state_dir, "leader_timeout": self.leader_timeout,
         }
 
 
@@ -108,6 +111,8 @@ def check_settings(s: RunSettings) -> None:
         raise AgentError(f"--compensation: expected one of {', '.join(MODES)}, got {s.compensation!r}")
     if not (math.isfinite(s.stale) and s.stale > 0):
         raise AgentError(f"--stale: expected a positive number of seconds, got {s.stale}")
+    if not (math.isfinite(s.leader_timeout) and s.leader_timeout > 0):
+        raise AgentError(f"--leader-timeout: expected a positive number of seconds, got {s.leader_timeout}")
     xp = s.impairment.exchange_period
     if xp > 0 and abs(xp * s.rate - round(xp * s.rate)) > 1e-6:
         raise AgentError(f"--exchange-period: expected a whole number of tick periods (1/{s.rate:g} s), got {xp:g} s")
@@ -342,7 +347,8 @@ class _Agent:
 class Follower(_Agent):
     def __init__(self, view: LocalView, settings: RunSettings, session: zenoh.Session | None = None) -> None:
         # the compiled step is loaded before the token is declared: ready means ready to tick
-        self.core = FollowerStep(view, settings.variant, 1.0 / settings.rate, settings.compensation, settings.stale)
+        self.core = FollowerStep(view, settings.variant, 1.0 / settings.rate, settings.compensation, settings.stale,
+                                 settings.leader_timeout)
         self.core.warm()
         super().__init__(view, settings, session)
         self.h = Prefetch(view.signal, self.dt)
@@ -356,7 +362,16 @@ class Follower(_Agent):
         self.epoch_inbox = Inbox()
         self.epoch_sub = self.session.declare_subscriber(self.keys.epoch, self.epoch_inbox.callback)
         self.epoch_decoder = Decoder(self.keys, self.core.n)
-        self.alive = Liveliness(self.session, self.keys.alive_all, self.loop)
+        # the leader's token: every follower learns of the leader's loss from it, not only those
+        # hearing the leader (whose samples go stale first)
+        lid = view.scenario.graph.leader
+        self.leader_key = self.keys.alive(lid) if lid is not None else None
+        self.leader_token_seen = False
+        self.leader_token_gone = False
+        self.alive = Liveliness(self.session, self.keys.alive_all, self.loop, self._member)
+        self.degraded = False
+        self.degraded_since: float | None = None
+        self.leader_episodes: list[dict[str, Any]] = []
         self.msgs = np.zeros((len(ins), 2 * self.core.n))
         self.have = np.zeros(len(ins), dtype=np.bool_)
         self.t_samples = np.zeros(len(ins))
@@ -372,6 +387,37 @@ class Follower(_Agent):
             self.state_file = PlantStateFile(Path(settings.state_dir) / f"follower-{self.id}.state",
                                              self.core.plant_state().size)
         self.rejoined: dict[str, Any] | None = None
+
+    def _member(self, key: str, up: bool) -> None:
+        if key != self.leader_key:
+            return
+        if up:
+            if self.leader_token_gone:
+                log.warning("follower %s: the leader's token is back", self.id)
+            self.leader_token_seen, self.leader_token_gone = True, False
+        elif self.leader_token_seen:
+            self.leader_token_gone = True
+            log.warning("follower %s: the leader's token is gone (%s)", self.id, key)
+
+    def _track_degraded(self, t: float) -> None:
+        """Degraded mode = the leader predicted by the model (its samples stale) or its token gone."""
+        now = self.core.leader_lost or self.leader_token_gone
+        if now == self.degraded:
+            return
+        self.degraded = now
+        if now:
+            ages = [t - float(self.t_samples[e]) for e in range(len(self.order)) if self.core.eleader[e] and self.have[e]]
+            why = (f"no leader sample for {max(ages):.3f} s" if self.core.leader_lost and ages
+                   else "the leader's token is gone")
+            self.degraded_since = t
+            self.leader_episodes.append({"from_t": t, "detected_after_s": max(ages) if ages else None, "why": why})
+            log.warning("follower %s: leader lost at t = %.3f s (%s); degraded: the formation tracks the leader's "
+                        "model from its last sample", self.id, t, why)
+        else:
+            since = self.degraded_since if self.degraded_since is not None else t
+            if self.leader_episodes:
+                self.leader_episodes[-1]["to_t"] = t
+            log.warning("follower %s: leader back at t = %.3f s after %.3f s; tracking resumed", self.id, t, t - since)
 
     def _poll_epoch(self) -> None:
         for key, payload, _rx in self.epoch_inbox.drain():
@@ -469,6 +515,8 @@ class Follower(_Agent):
             log.error("follower %s: non-finite observer/plant state at t = %.3f s; stopping, nothing published", self.id, t)
             raise AgentError(f"follower {self.id}: state diverged (non-finite) at t = {t:.3f} s")
         tel["y"], tel["u"] = self.core.y, self.core.u
+        self._track_degraded(t)
+        tel["degraded"] = int(self.degraded)
         if self.state_file is not None:
             assert self.epoch_ns is not None
             self.state_file.save(self.epoch_ns, k + 1, self.core.plant_state())
@@ -483,6 +531,11 @@ class Follower(_Agent):
         body["guard_refused_ticks"] = self.core.guard_rejects
         body["rejected"] = dict(self.decoder.rejected)
         body["restarts_seen"] = {str(j): n for j, n in self.decoder.restarts.items()}
+        body["leader_lost"] = {"episodes": len(self.leader_episodes), "degraded_ticks": self.core.degraded_ticks,
+                               "degraded_now": self.degraded}
+        if self.leader_episodes:
+            last = self.leader_episodes[-1]
+            body["leader_lost"]["last"] = {k: v for k, v in last.items() if v is not None}
         if self.rejoined is not None:
             body["rejoined"] = self.rejoined
         return body

@@ -22,6 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import expm  # at import, not at the first lost-leader tick (an import stalls ~1 s)
 
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols import core
@@ -38,6 +39,13 @@ from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray
 from tvf_mesh.sim import UNICYCLE_SUBSTEPS, _leader_observer_zoh, build_params
 from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
 from tvf_mesh.wire import ObserverMsg
+
+DEFAULT_LEADER_TIMEOUT = 0.2  # s without a new leader sample before a follower predicts the leader
+
+
+def _expm(M: FloatArray) -> FloatArray:
+    out: FloatArray = expm(M)
+    return out
 
 
 class Prefetch:
@@ -91,7 +99,7 @@ class FollowerStep:
 
     def __init__(
         self, view: LocalView, variant: str | None, dt: float, compensation: str = "none",
-        stale: float = DEFAULT_STALE,
+        stale: float = DEFAULT_STALE, leader_timeout: float = DEFAULT_LEADER_TIMEOUT,
     ) -> None:
         if view.role != "follower":
             raise ValueError("FollowerStep needs a follower's view")
@@ -142,6 +150,13 @@ class FollowerStep:
         self._saved_S = self.S.copy()
         self._saved_EC = self.EC.copy()
         self._last_u = np.zeros(self.p)
+        # leader lost: a leader sample older than leader_timeout is replaced by the model's prediction
+        # w_0(t) = e^{A (t - t_s)} w_0(t_s) (its input u_0 is unknown, taken as 0), v_0 = 0
+        self.leader_timeout = float(leader_timeout)
+        self.leader_lost = False  # the last tick ran on a predicted leader
+        self.degraded_ticks = 0
+        self._pred_age = -1.0
+        self._pred_exp = np.eye(n)
 
     @property
     def x(self) -> FloatArray:
@@ -189,6 +204,8 @@ class FollowerStep:
             self.emsg[:] = msgs
         else:
             self._compensate(msgs, have, k, t_samples)
+        if t_samples is not None:
+            self._predict_lost_leader(msgs, have, k * self.dt, t_samples)
         self._saved_S[:] = self.S
         self._saved_EC[:] = self.EC
         core.tick_batch(
@@ -205,6 +222,32 @@ class FollowerStep:
             self.guard_rejects += 1
         self._last_u[:] = self.U[0]
         self.plant.advance(self.U[0])
+
+    def _predict_lost_leader(self, msgs: FloatArray, have: np.ndarray, t: float, t_samples: FloatArray) -> None:
+        """Degraded mode: the leader's last sample is older than leader_timeout (the leader stopped,
+        or its link is cut). Keep tracking the leader's model from that sample instead of leaving
+        the edge out: the formation holds together, on a leader estimate that drifts by u_0's effect
+        since the sample."""
+        lost = False
+        n = self.n
+        for e in np.flatnonzero(self.eleader):
+            if not have[e]:
+                continue
+            age = t - float(t_samples[e])
+            if age <= self.leader_timeout:
+                continue
+            lost = True
+            if abs(age - self._pred_age) > 1e-12:
+                self._pred_exp = _expm(self.P.A * age)
+                self._pred_age = age
+            self.emsg[e, :n] = self._pred_exp @ msgs[e, :n]
+            self.emsg[e, n:] = 0.0
+            self.ea[e] = self.weights[e]  # not left out as stale: the prediction stands in
+            if self.comp != NONE:
+                self.ERATE[e, :n] = self.P.A @ self.emsg[e, :n]  # the hold over the tick follows the model
+                self.ERATE[e, n:] = 0.0
+        self.leader_lost = lost
+        self.degraded_ticks += lost
 
     def _compensate(self, msgs: FloatArray, have: np.ndarray, k: int, t_samples: FloatArray) -> None:
         n2 = 2 * self.n
