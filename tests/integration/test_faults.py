@@ -32,6 +32,12 @@ def _pid(pattern: str, deadline: float) -> int:
     raise AssertionError(f"no process matching {pattern!r}")
 
 
+def _recovery(t: np.ndarray, err: np.ndarray, since: float, bound: float = 0.6) -> tuple[float, float]:
+    """(seconds after ``since`` until the error stays under bound, max error over the last 5 s)."""
+    above = (t > since) & (err > bound)
+    return (float(t[above].max() - since) if above.any() else 0.0), float(err[t > t.max() - 5.0].max())
+
+
 def _swarm(topo: Path, out: Path, duration: float, *extra: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [sys.executable, "-m", "tvf_mesh.cli", "swarm", str(topo), "--duration", repr(duration), "--out", str(out),
@@ -151,10 +157,8 @@ def test_follower_sigkill_restart_rejoins_and_recovers(tmp_path: Path) -> None:
     # recovery: the swarm's error after the rejoin falls back under the steady-state bound
     t, _, mx = tracking_errors(run)
     before = float(mx[(t > down_from - 1.0) & (t < down_from)].max())
-    after = (t > down_to) & (mx > 0.6)
-    back_s = float(t[after].max() - down_to) if after.any() else 0.0
+    back_s, tail = _recovery(t, mx, down_to)
     assert back_s < 15.0, back_s
-    tail = float(mx[t > t.max() - 5.0].max())
     assert tail < 0.6, tail
     print(f"follower SIGKILL: down {downtime:.2f} s (t = {down_from:.2f} -> {down_to:.2f} s); error before "
           f"{before:.3f}, peak {float(mx[t > down_from].max()):.1f}, back under 0.6 {back_s:.1f} s after the rejoin, "
@@ -213,12 +217,11 @@ def test_leader_lost_followers_hold_the_formation_on_its_model_and_resume(tmp_pa
     form_out, track_out = float(form[out_sel].max()), float(mx[out_sel].max())
     assert form_out < 0.5, form_out  # the formation holds together on the predicted leader (seen: 0.29)
     assert track_out > 1.0, track_out  # ... while it drifts from the real one (u_0 unknown; seen: 3.7)
-    after = (t > lost_to) & (mx > 0.6)
-    back_s = float(t[after].max() - lost_to) if after.any() else 0.0
+    back_s, tail = _recovery(t, mx, lost_to)
     assert back_s < 10.0, back_s
-    tail = float(mx[t > t.max() - 5.0].max())
     assert tail < 0.6, tail
     print(f"leader lost: detected after {episodes[1]['last']['detected_after_s']:.3f} s (followers 1, 4), degraded "
           f"t = {lost_from:.2f} -> {lost_to:.2f} s; formation error during the outage {form_out:.3f}, tracking error "
-          f"up to {track_out:.2f}; return transient: formation error {float(form[t > lost_to - 0.25].max()):.2f}; back under 0.6 {back_s:.1f} s after the leader returned; last 5 s {tail:.3f}; "
+          f"up to {track_out:.2f}; return transient: formation error {float(form[t > lost_to - 0.25].max()):.2f}; "
+          f"back under 0.6 {back_s:.1f} s after the leader returned; last 5 s {tail:.3f}; "
           f"others' telemetry gap max {max(gaps.values()) * 1e3:.0f} ms")
