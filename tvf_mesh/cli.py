@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -231,7 +232,86 @@ def _impair_args(p: argparse.ArgumentParser, compensation_default: str) -> None:
                    help="neighbour data refreshed every period and held between (0: every tick)")
     g.add_argument("--impair-link", action="append", default=[], metavar="SRC:DST", type=_edge,
                    help="apply the impairment only on these links (repeatable; default: every link)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the impairments")
+    g.add_argument("--seed", type=_seed("--seed"), default=0, help="seed of the impairments")
+
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+def _log_level(s: str) -> str:
+    if s.upper() not in LOG_LEVELS:
+        raise argparse.ArgumentTypeError(f"--log-level: expected one of {', '.join(LOG_LEVELS)}, got {s!r}")
+    return s.upper()
+
+
+def _seed(name: str) -> Any:
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a non-negative integer, got {s!r}") from None
+        if not 0 <= v < 2**63:
+            raise argparse.ArgumentTypeError(f"{name}: expected a non-negative integer below 2**63, got {s}")
+        return v
+
+    return parse
+
+
+def _id_list(flag: str, text: str) -> list[int]:
+    """Comma-separated agent ids, each once."""
+    try:
+        ids = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise TvfError(f"{flag}: expected comma-separated integer ids, got {text!r}") from None
+    if len(set(ids)) != len(ids):
+        raise TvfError(f"{flag}: expected each id once, got {text!r}")
+    return ids
+
+
+def _check_followers(flag: str, ids: Sequence[int], sc: Any) -> None:
+    fol = list(sc.graph.followers)
+    bad = [i for i in ids if i not in fol]
+    if bad:
+        raise TvfError(f"{flag}: expected followers among {fol}, got {bad}")
+
+
+def _check_run_inputs(args: argparse.Namespace, settings: Any, sc: Any) -> None:
+    """What the networked commands would otherwise refuse only in their processes (or never):
+    settings, link impairments on edges of the graph, the Zenoh configuration, the state folder."""
+    from tvf_mesh.agents.runtime import check_settings
+    from tvf_mesh.transport import zenoh_config
+
+    check_settings(settings)
+    edges = {(e.src, e.dst) for e in sc.graph.edges}
+    for a, b in settings.impairment.links:
+        if (a, b) not in edges:
+            raise TvfError(f"--impair-link {a}:{b}: expected an edge SRC:DST of the graph, got {a} -> {b}")
+    zenoh_config(settings.net)
+    sd = getattr(args, "state_dir", None)
+    if sd:
+        _writable_dir("--state-dir", Path(sd))
+
+
+def _writable_dir(flag: str, d: Path) -> None:
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        probe = d / f".tvf-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise TvfError(f"{flag} {d}: expected a writable folder, got: {e.strerror or e}") from e
+
+
+def _out_file(flag: str, path: str | Path) -> Path:
+    """An output file path: not a folder, and its folder can be made."""
+    p = Path(path)
+    if p.is_dir():
+        raise TvfError(f"{flag} {p}: expected a file path, got a folder")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TvfError(f"{flag} {p}: expected a file path in a folder that can be made, got: {e.strerror or e}") from e
+    return p
 
 
 def _at_least_one(name: str) -> Any:
@@ -279,7 +359,7 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
         p.add_argument("--state-dir", metavar="DIR", default=None,
                        help="keep each follower's plant state in DIR, so a restarted follower takes its plant "
                             "over (tvf swarm sets one per run)")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", type=_log_level, default="INFO", help="DEBUG, INFO, WARNING, ERROR or CRITICAL")
     _net_args(p)
     _impair_args(p, "derivative")
 
@@ -316,7 +396,7 @@ def _settings_router(args: argparse.Namespace) -> Any:
 
 def cmd_swarm(
     path: str, out: str, settings: Any, compare: bool, as_json: bool, row_ids: Sequence[int], per_process: int = 1,
-    restarts: int = 0,
+    restarts: int = 0, gains_path: str | None = None,
 ) -> int:
     from tvf_mesh.agents.launch import run_swarm
     from tvf_mesh.local import row_toml
@@ -331,7 +411,7 @@ def cmd_swarm(
             f = d / f"follower-{i}.toml"
             f.write_text(row_toml(sc, i))
             rows[i] = str(f)
-    res = run_swarm(path, out, settings, rows=rows, per_process=per_process, restarts=restarts)
+    res = run_swarm(path, out, settings, rows=rows, per_process=per_process, restarts=restarts, gains_file=gains_path)
     print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s")
     for name, codes in res.restarted.items():
         print(f"swarm: {name} died {len(codes)} time(s) (exit {', '.join(map(str, codes))}) and was restarted")
@@ -397,7 +477,7 @@ def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
     if args.compensation is not None and not _accepts(ap, "agent", "--compensation"):
         raise TvfError(f"--compensation {args.compensation}: expected `tvf agent` to accept --compensation, got an "
                        f"agent without it")
-    out = Path(args.out or str(Path("runs") / load_scenario(args.file).name / "lab.mcap"))
+    out = _out_file("--out", args.out or str(Path("runs") / load_scenario(args.file).name / "lab.mcap"))
     links = {n: Netem(d, j, loss) for n, d, loss, j in args.link}
     res = run_lab(args.file, str(out), args.duration, default=Netem(args.delay, args.jitter, args.loss),
                   links=links, compensation=args.compensation, backend=args.backend, seed=args.seed,
@@ -497,6 +577,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
             st = RunSettings(rate=args.rate, variant="continuous", duration=args.duration, wait=args.wait,
                              net=_net(args))
+            _check_run_inputs(args, st, sc)  # before the grid starts, not at its first networked run
             runners["net"] = ex.swarm_runner(args.file, st, args.seed, args.burst, args.tolerance)
     print(f"experiment: {len(cells)} cells x {sorted(runners)} -> {out_dir / 'results.csv'}")
     bar = Progress(len(cells) * len(runners), "experiment")
@@ -576,7 +657,7 @@ def build_parser() -> argparse.ArgumentParser:
     _run_args(p, timed=False)
 
     p = sub.add_parser("router", help="run a Zenoh router (for deployments without zenohd)")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", type=_log_level, default="INFO", help="DEBUG, INFO, WARNING, ERROR or CRITICAL")
     _net_args(p)
 
     p = sub.add_parser("swarm", help="local multi-process swarm: recorder, leader, one process per follower")
@@ -620,7 +701,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=_positive("--rate"), default=200.0)
     p.add_argument("--variant", default="continuous", help=argparse.SUPPRESS)
     p.add_argument("--wait", type=_positive("--wait"), default=30.0, help=argparse.SUPPRESS)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed("--seed"), default=0)
     p.add_argument("--log-level", default="WARNING", help=argparse.SUPPRESS)
     _net_args(p)
 
@@ -633,10 +714,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", type=_fraction("--loss"), default=0.0, help="Bernoulli packet loss, e.g. 5%%")
     p.add_argument("--link", type=_link, action="append", default=[], metavar="NAME=DELAY[/LOSS[/JITTER]]",
                    help="one host's own impairment (overrides the default; the router's too)")
-    p.add_argument("--compensation", metavar="MODE", help="passed to every follower")
+    p.add_argument("--compensation", choices=["none", "derivative", "align"], help="passed to every follower")
     p.add_argument("--backend", choices=["auto", "netem", "queue"], default="auto",
                    help="tc netem, or NFQUEUE + tvf_mesh.netqueue where the kernel lacks netem (auto)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the queue backend's jitter and loss")
+    p.add_argument("--seed", type=_seed("--seed"), default=0, help="seed of the queue backend's jitter and loss")
     p.add_argument("--compare-sim", action="store_true", help="report against the digital twin")
     p.add_argument("--json", action="store_true")
     p.add_argument("--cleanup", action="store_true",
@@ -689,22 +770,34 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.cmd == "agents":
             from tvf_mesh.agents import launch as _launch
+            from tvf_mesh.topology import load_scenario
 
-            try:
-                ids = [int(x) for x in args.ids.split(",") if x.strip()]
-            except ValueError:
-                raise TvfError(f"--ids: expected comma-separated integer ids, got {args.ids!r}") from None
+            ids = _id_list("--ids", args.ids)
             if not ids:
                 raise TvfError(f"--ids: expected at least one follower id, got {args.ids!r}")
-            return _launch.cmd_agents(args.file, ids, args.gains, _settings(args))
+            sc = load_scenario(args.file)
+            _check_followers("--ids", ids, sc)
+            st = _settings(args)
+            _check_run_inputs(args, st, sc)
+            return _launch.cmd_agents(args.file, ids, args.gains, st)
         if args.cmd == "router":
             from tvf_mesh.agents import launch
 
             return launch.cmd_router(_settings_router(args))
         if args.cmd in ("agent", "leader", "record"):
             from tvf_mesh.agents import launch
+            from tvf_mesh.topology import load_scenario
 
             st = _settings(args)
+            sc = load_scenario(args.file)
+            _check_run_inputs(args, st, sc)
+            members = [m for m in st.await_members if m != "recorder"]
+            known = {str(i) for i in sc.graph.followers}
+            if any(m not in known for m in members):
+                raise TvfError(f"--await: expected follower ids among {sorted(sc.graph.followers)} or 'recorder', "
+                               f"got {','.join(st.await_members)}")
+            if args.cmd == "record":
+                _out_file("--out", args.out)
             if args.cmd == "agent":
                 return launch.cmd_agent(args.file, args.agent_id, args.gains, st)
             if args.cmd == "leader":
@@ -713,21 +806,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "swarm":
             from tvf_mesh.topology import load_scenario
 
-            out = args.out or str(Path("runs") / load_scenario(args.file).name / "run.mcap")
-            ids = [int(x) for x in args.row_only.split(",") if x.strip()] if args.row_only else []
+            sc = load_scenario(args.file)
+            out = str(_out_file("--out", args.out or str(Path("runs") / sc.name / "run.mcap")))
+            ids = _id_list("--row-only", args.row_only) if args.row_only else []
+            _check_followers("--row-only", ids, sc)
+            st = _settings(args)
+            _check_run_inputs(args, st, sc)
             if args.per_process < 1:
                 raise TvfError(f"--per-process: expected an integer >= 1, got {args.per_process}")
             if args.restart < 0:
                 raise TvfError(f"--restart: expected an integer >= 0, got {args.restart}")
-            return cmd_swarm(args.file, out, _settings(args), args.compare_sim, args.json, ids, args.per_process,
-                             args.restart)
+            return cmd_swarm(args.file, out, st, args.compare_sim, args.json, ids, args.per_process,
+                             args.restart, args.gains)
         if args.cmd == "export-row":
             from tvf_mesh.local import row_toml
             from tvf_mesh.topology import load_scenario
 
             text = row_toml(load_scenario(args.file), args.agent_id)
             if args.out:
-                Path(args.out).write_text(text)
+                o = _out_file("--out", args.out)
+                try:
+                    o.write_text(text)
+                except OSError as e:
+                    raise TvfError(f"--out {o}: expected a writable file, got: {e.strerror or e}") from e
             else:
                 print(text, end="")
             return 0
@@ -736,7 +837,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "compose":
             from tvf_mesh.deploy import write_compose
 
-            for f in write_compose(args.file, args.out, args.duration):
+            _out_file("--out", args.out)
+            try:
+                written = write_compose(args.file, args.out, args.duration)
+            except OSError as e:
+                raise TvfError(f"--out {args.out}: expected a writable place for the compose file and deploy/, "
+                               f"got: {e}") from e
+            for f in written:
                 print(f"wrote {f}")
             return 0
         if args.cmd == "experiment":

@@ -673,7 +673,7 @@ def _read_file(p: Path, progress: bool | None) -> _FileRead:
     try:
         f = open(p, "rb")  # noqa: SIM115 - closed below
     except OSError as e:
-        raise RecordingError(f"cannot read run file {p}: {e.strerror or e} (errno {e.errno})") from e
+        raise RecordingError(f"run file {p}: expected a readable MCAP file, got: {e.strerror or e} (errno {e.errno})") from e
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     metadata: dict[str, dict[str, str]] = {}

@@ -71,64 +71,10 @@ def _findings(*groups: tuple[tuple[str, ...], str, tuple[str, ...], str]) -> dic
 
 
 NETWORKED = ("agent", "agents", "leader", "record", "swarm")
-KNOWN_FINDINGS: dict[tuple[str, str, str], str] = _findings(
-    # Crashes: an exception out of main, a traceback for the user.
-    (("simulate", "agent", "agents"), "--seed", ("-1", "-9999999999"),
-     "with --loss 10%: ValueError 'expected non-negative integer' from np.random.default_rng in "
-     "impair.LinkSampler (simulate: at its first link; agents: building the follower)"),
-    (("swarm",), "--row-only", ("x", "1,x"),
-     "ValueError \"invalid literal for int() with base 10: 'x'\" (cli.py parses --row-only with a bare int())"),
-    # Accepted, then refused only by the processes or runs started with it (or never).
-    (("swarm",), "--seed", ("-1", "-9999999999"), "with --loss 10%: accepted; every follower process then "
-     "dies of the ValueError above"),
-    (("experiment", "lab"), "--seed", ("-1", "-9999999999"), "accepted; the runs then fail (negative seed)"),
-    (("agent", "agents", "leader", "record", "swarm"), "--impair-link", ("0:0", "1:1", "2:1", "99:98"),
-     "accepted: a link that is not an edge of the graph is silently never impaired (simulate refuses it: "
-     "'link impairment: expected an edge of the graph')"),
-    (("agent", "agents", "leader", "record", "router", "swarm"), "--log-level", ("LOUD", "", "42x"),
-     "accepted: launch.setup_logging falls back to INFO for an unknown level"),
-    (("agents",), "--ids", ("1,1",), "accepted: two followers with id 1 in one process (same keys, same token)"),
-    (("leader",), "--await", ("99", "1,x"), "accepted: members that are not in the topology; the leader then "
-     "waits --wait seconds for tokens that never come"),
-    (("record",), "--rate", ("0.5", "5001", "1e6"), "accepted: cmd_record never runs check_settings (the "
-     "agents refuse these); the rate goes into the manifest's dt"),
-    (("record",), "--exchange-period", ("7ms", "0.0015"), "accepted (no check_settings in cmd_record)"),
-    (("record",), "--seed", ("-1", "-9999999999"), "accepted (no check_settings in cmd_record); the manifest "
-     "then carries a seed the digital twin cannot use"),
-    (("record",), "--out", ("<folder>",), "accepted: an existing folder is taken for an earlier part of the "
-     "run and the recording goes to '<folder>.part1'"),
-    (("swarm",), "--gains", ("<missing>", "<folder>", "<empty>", "<json list>", "<not json>", "<binary>"),
-     "accepted and ignored: run_swarm always designs the gains itself"),
-    (("swarm",), "--zenoh-config", ("<missing>", "<folder>", "<binary>"), "accepted: refused only by each "
-     "spawned process (the agents refuse it at start)"),
-    (("swarm",), "--connect", ("nonsense", "tcp/", ""), "accepted: refused only by each spawned process"),
-    (("swarm",), "--listen", ("nonsense", "tcp/", ""), "accepted: refused only by each spawned process"),
-    (("swarm",), "--state-dir", ("<empty>", "<in /proc>"), "accepted: refused only by each spawned follower"),
-    (("swarm",), "--out", ("<folder>",), "accepted: the recorder process then writes '<folder>.part1'"),
-    (("experiment",), "--rate", ("0.5", "5001", "1e6"), "accepted: refused only when the first networked run "
-     "starts (run_swarm's check_settings), after the grid has begun"),
-    (("experiment",), "--zenoh-config", ("<missing>", "<folder>", "<binary>"), "accepted: refused only when "
-     "the networked runs start"),
-    (("experiment",), "--connect", ("nonsense", "tcp/", ""), "accepted: refused only when the networked runs start"),
-    (("experiment",), "--listen", ("nonsense", "tcp/", ""), "accepted: refused only when the networked runs start"),
-    (("lab",), "--compensation", ("kalman", "none,kalman", "", ","), "accepted: passed to every follower, "
-     "which refuses it after the namespaces are up"),
-    (("lab",), "--out", ("<folder>", "<under a file>", "<in /proc>"), "accepted up to the namespaces "
-     "(run_lab does not check the run file's folder first)"),
-    # Refused, but the message does not name the flag or does not say what was expected and found.
-    (("export-row",), "--out", ("<folder>", "<under a file>", "<in /proc>"), "bare OSError text from main's "
-     "OSError handler, e.g. \"[Errno 21] Is a directory: '...'\" (no flag, no expected/got)"),
-    (("compose",), "--out", ("<folder>", "<under a file>", "<in /proc>"), "bare OSError text, e.g. "
-     "\"[Errno 20] Not a directory: '.../deploy'\""),
-    (("swarm",), "--out", ("<under a file>", "<in /proc>"), "bare OSError text from run_swarm's mkdir, e.g. "
-     "\"[Errno 17] File exists: '...'\""),
-    (("record",), "--out", ("<under a file>", "<in /proc>"), "'cannot write run file X: cannot create its "
-     "folder: File exists' (no expected/got)"),
-    (("report", "recover"), "FILE", ("<missing>", "<folder>"), "'cannot read run file X: No such file or "
-     "directory (errno 2)' (recording.py; no expected/got)"),
-    (("swarm",), "--row-only", ("0",), "names --id instead of --row-only: '--id: expected a follower "
-     "among [1, ..., 6], got 0'"),
-)
+# The first run of this fuzz found 115 failing combinations (tracebacks for a negative --seed and a
+# non-integer --row-only; flags accepted and refused only by spawned processes, or never; messages
+# without the flag or expected/got); all fixed in cli.py, launch.py and recording.py.
+KNOWN_FINDINGS: dict[tuple[str, str, str], str] = _findings()
 
 
 # ---------------------------------------------------------------- the sandbox

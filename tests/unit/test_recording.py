@@ -228,7 +228,7 @@ def test_truncated_file_recovers_complete_chunks(tmp_path: Path) -> None:
 
 
 def test_unreadable_files(tmp_path: Path) -> None:
-    with pytest.raises(RecordingError, match=r"cannot read run file .*absent\.mcap.*No such file"):
+    with pytest.raises(RecordingError, match=r"run file .*absent\.mcap: expected a readable MCAP file, got: No such file"):
         read_run(tmp_path / "absent.mcap")
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"this is not an mcap file at all")

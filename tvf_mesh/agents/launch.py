@@ -233,7 +233,7 @@ def swarm_children(
 
 def run_swarm(
     path: str, out: str, settings: RunSettings, *, rows: dict[int, str] | None = None,
-    grace_s: float = 20.0, per_process: int = 1, restarts: int = 0,
+    grace_s: float = 20.0, per_process: int = 1, restarts: int = 0, gains_file: str | None = None,
 ) -> SwarmResult:
     """Run a local swarm to completion. Raises AgentError naming every process that failed.
 
@@ -248,7 +248,7 @@ def run_swarm(
     duration = settings.duration
     t0 = time.monotonic()
     sc = load_scenario(path)
-    gains = design(sc)
+    gains = load_gains(sc, gains_file)  # designed here when no --gains file is given
     require_assumptions(sc, gains.K1)
     local_view(sc, gains, sc.graph.followers[0])  # refuses protocols that cannot run networked
     outp = Path(out)
