@@ -481,7 +481,7 @@ def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
     links = {n: Netem(d, j, loss) for n, d, loss, j in args.link}
     res = run_lab(args.file, str(out), args.duration, default=Netem(args.delay, args.jitter, args.loss),
                   links=links, compensation=args.compensation, backend=args.backend, seed=args.seed,
-                  record_impairment=_accepts(ap, "record", "--impairment-json"))
+                  record_impairment=_accepts(ap, "record", "--impairment-json"), secure=not args.insecure)
     print(f"lab: {len(res.codes)} processes in namespaces {res.prefix}-* exited "
           f"{sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s; impairment ({res.backend}): "
           f"{json.dumps(res.impairment['hosts'])}")
@@ -680,6 +680,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.add_argument("--out", default="docker-compose.yml", help="compose file (Zenoh configs go to deploy/ beside it)")
     p.add_argument("--duration", type=_positive("--duration"), help="agents' run time in s (default: until stopped)")
+    p.add_argument("--insecure", action="store_true",
+                   help="plain TCP, no certificates, no access control (default: mutual TLS + an ACL from the topology)")
 
     p = sub.add_parser("experiment", help="grid of runs over delay x loss (x jitter x compensation), networked "
                                           "and simulated; CSV, plot, table; resumable")
@@ -718,6 +720,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["auto", "netem", "queue"], default="auto",
                    help="tc netem, or NFQUEUE + tvf_mesh.netqueue where the kernel lacks netem (auto)")
     p.add_argument("--seed", type=_seed("--seed"), default=0, help="seed of the queue backend's jitter and loss")
+    p.add_argument("--insecure", action="store_true",
+                   help="plain TCP, no certificates, no access control (default: mutual TLS + an ACL from the topology)")
     p.add_argument("--compare-sim", action="store_true", help="report against the digital twin")
     p.add_argument("--json", action="store_true")
     p.add_argument("--cleanup", action="store_true",
@@ -839,7 +843,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             _out_file("--out", args.out)
             try:
-                written = write_compose(args.file, args.out, args.duration)
+                written = write_compose(args.file, args.out, args.duration, secure=not args.insecure)
             except OSError as e:
                 raise TvfError(f"--out {args.out}: expected a writable place for the compose file and deploy/, "
                                f"got: {e}") from e
