@@ -453,7 +453,10 @@ class RunWriter:
         except OSError as e:
             raise RecordingError(f"cannot finish run file {self.path}: {e}") from e
         finally:
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError as e:  # the buffered tail could not be written either (disk full)
+                raise RecordingError(f"cannot finish run file {self.path}: {e}") from e
 
 
 # ----------------------------------------------------------------------------------------------

@@ -225,3 +225,37 @@ def test_leader_lost_followers_hold_the_formation_on_its_model_and_resume(tmp_pa
           f"up to {track_out:.2f}; return transient: formation error {float(form[t > lost_to - 0.25].max()):.2f}; "
           f"back under 0.6 {back_s:.1f} s after the leader returned; last 5 s {tail:.3f}; "
           f"others' telemetry gap max {max(gaps.values()) * 1e3:.0f} ms")
+
+
+def test_recorder_on_a_full_disk_stops_cleanly_and_keeps_what_it_wrote(tmp_path: Path) -> None:
+    """The run file hits a size limit mid-run (RLIMIT_FSIZE: writes fail with EFBIG, as on a full
+    disk): the recorder says so, stops, and leaves a readable file with every chunk it finished;
+    the launcher stops the swarm and names the recorder's error."""
+    import resource
+
+    limit = 3_000_000
+
+    def small_disk() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    topo = unique_topology(tmp_path, "example1", "full")
+    out = tmp_path / "run.mcap"
+    swarm = subprocess.Popen(
+        [sys.executable, "-m", "tvf_mesh.cli", "swarm", str(topo), "--duration", "30", "--out", str(out)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=small_disk,
+    )
+    _, err = swarm.communicate(timeout=150)
+    assert swarm.returncode == 2, err[-2000:]
+    assert "recorder (exit 2)" in err and "File too large" in err, err[-2000:]
+    rec_log = (tmp_path / "run.logs" / "recorder.log").read_text()
+    assert "stopping the recording" in rec_log and "Traceback" not in rec_log, rec_log[-2000:]
+    assert out.stat().st_size <= limit
+    run = read_run(out, parts=False)
+    assert run.truncated and sorted(run.observers) == [0, 1, 2, 3, 4, 5, 6]
+    for aid, obs in run.observers.items():
+        seq = np.sort(np.asarray(obs.fields["seq"], dtype=np.int64))
+        assert seq[0] == 0 and seq.size > 500 and np.array_equal(np.diff(seq), np.ones(seq.size - 1)), aid
+    kept_s = max(float(obs.log_time_ns.max() - obs.log_time_ns.min()) / 1e9 for obs in run.observers.values())
+    print(f"full disk: the recorder stopped at the {limit / 1e6:.0f} MB limit; the file keeps {kept_s:.1f} s "
+          f"({sum(o.log_time_ns.size for o in run.observers.values())} observer samples, contiguous); the swarm "
+          f"stopped with exit 2 naming it")

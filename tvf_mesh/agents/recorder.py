@@ -20,6 +20,7 @@ from typing import Any
 
 from tvf_mesh.agents.runtime import RunSettings, install_signals
 from tvf_mesh.design import Gains
+from tvf_mesh.errors import RecordingError
 from tvf_mesh.keys import SwarmKeys
 from tvf_mesh.recording import RunWriter, next_part_path
 from tvf_mesh.scenario import Scenario
@@ -84,6 +85,7 @@ class Recorder:
         self.stop = asyncio.Event()
         self.started_ns = time.time_ns()
         self.drain_max_s = 0.0
+        self.failure: RecordingError | None = None  # a write failed (disk full...): stop, keep the file
         # Zenoh's receive threads need the GIL for the callback; while they wait, TCP backpressure
         # reaches the senders (whose reliable publishers then block). Keep every GIL hold short:
         # a short switch interval, and no full garbage collections over the writer's many objects.
@@ -127,8 +129,18 @@ class Recorder:
     def drain(self) -> int:
         t0 = time.perf_counter()
         items = self.inbox.drain()
+        if self.failure is not None:
+            return 0
         for key, payload, rx in items:
-            self._write(key, payload, rx)
+            try:
+                self._write(key, payload, rx)
+            except RecordingError as e:
+                self.failure = e
+                log.error("recorder: %s; stopping the recording. %s keeps every chunk written before (%d "
+                          "messages; read it with tvf report, or tvf recover)", e, self.writer.path,
+                          self.writer.message_count)
+                self.stop.set()
+                break
         took = time.perf_counter() - t0
         if took > self.drain_max_s:
             self.drain_max_s = took
@@ -158,6 +170,12 @@ class Recorder:
         undeclare(self.token)
         close_session(self.session)
         self.drain()  # whatever arrived before the session closed
+        if self.failure is not None:
+            try:
+                self.writer.close()
+            except RecordingError as e:
+                log.error("recorder: %s (the file ends with its last complete chunk)", e)
+            return
         self.writer.write_metadata("tvf.recorder", {
             "pid": os.getpid(), "host": socket.gethostname(), "started_ns": self.started_ns,
             "stopped_ns": time.time_ns(), "accepted": self.decoder.accepted,
@@ -181,6 +199,8 @@ async def run_recorder(
         await rec.run()
     finally:
         rec.close()
+    if rec.failure is not None:
+        raise rec.failure  # the CLI prints it as `tvf record: error: ...` and exits 2
     return 0
 
 
