@@ -151,6 +151,8 @@ class Recorder:
             self.drain()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.stop.wait(), timeout=DRAIN_INTERVAL_S)
+        if self.failure is not None:
+            return  # nothing more can be written: no point waiting for the agents' final statistics
         # a signal to the whole process group also stops the agents: their final statistics are
         # still on the way
         t0 = time.monotonic()
