@@ -314,6 +314,25 @@ def _out_file(flag: str, path: str | Path) -> Path:
     return p
 
 
+def _seconds_signed(name: str) -> Any:
+    def parse(s: str) -> float:
+        neg = s.startswith("-")
+        v: float = _seconds(name)(s[1:] if neg else s)
+        return -v if neg else v
+
+    return parse
+
+
+def _skew(s: str) -> tuple[int, float]:
+    a, sep, b = s.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        return int(a), float(_seconds_signed("--skew")(b))
+    except (ValueError, argparse.ArgumentTypeError):
+        raise argparse.ArgumentTypeError(f"--skew: expected ID:OFFSET like 3:200ms or 3:-0.1, got {s!r}") from None
+
+
 def _at_least_one(name: str) -> Any:
     return _number(name, lambda v: v >= 1, "a number >= 1")
 
@@ -356,6 +375,11 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
         p.add_argument("--leader-timeout", type=_positive("--leader-timeout"), default=0.2, metavar="S",
                        help="a follower hearing the leader declares it lost when its newest sample is older than "
                             "this, and tracks the leader's model meanwhile (default 0.2 s)")
+        p.add_argument("--max-clock-offset", type=_seconds("--max-clock-offset"), default=0.05, metavar="S",
+                       help="a follower refuses to close the loop when its clock and the leader's differ by more "
+                            "(measured from the epoch beacon; default 0.05 s)")
+        p.add_argument("--clock-offset", type=_seconds_signed("--clock-offset"), default=0.0, metavar="S",
+                       help="inject a clock skew: this agent's wall clock runs S ahead (testing; default 0)")
         p.add_argument("--state-dir", metavar="DIR", default=None,
                        help="keep each follower's plant state in DIR, so a restarted follower takes its plant "
                             "over (tvf swarm sets one per run)")
@@ -385,6 +409,7 @@ def _settings(args: argparse.Namespace) -> Any:
         await_members=members, net=net, phase=getattr(args, "phase", None),
         compensation=args.compensation, stale=args.stale, impairment=_impairment(args),
         state_dir=getattr(args, "state_dir", None), leader_timeout=getattr(args, "leader_timeout", 0.2),
+        clock_offset=getattr(args, "clock_offset", 0.0), max_clock_offset=getattr(args, "max_clock_offset", 0.05),
     )
 
 
@@ -396,7 +421,7 @@ def _settings_router(args: argparse.Namespace) -> Any:
 
 def cmd_swarm(
     path: str, out: str, settings: Any, compare: bool, as_json: bool, row_ids: Sequence[int], per_process: int = 1,
-    restarts: int = 0, gains_path: str | None = None,
+    restarts: int = 0, gains_path: str | None = None, skews: dict[int, float] | None = None,
 ) -> int:
     from tvf_mesh.agents.launch import run_swarm
     from tvf_mesh.local import row_toml
@@ -411,7 +436,8 @@ def cmd_swarm(
             f = d / f"follower-{i}.toml"
             f.write_text(row_toml(sc, i))
             rows[i] = str(f)
-    res = run_swarm(path, out, settings, rows=rows, per_process=per_process, restarts=restarts, gains_file=gains_path)
+    res = run_swarm(path, out, settings, rows=rows, per_process=per_process, restarts=restarts, gains_file=gains_path,
+                    skews=skews)
     print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s")
     for name, codes in res.restarted.items():
         print(f"swarm: {name} died {len(codes)} time(s) (exit {', '.join(map(str, codes))}) and was restarted")
@@ -529,6 +555,10 @@ def _print_network(m: dict[str, Any]) -> None:
         print(f"  link {ln.get('src')} -> {ln.get('dst')}: received {ln.get('received')}, lost {ln.get('lost')}, "
               f"reordered {ln.get('reordered')}, delivery {f(ln.get('delivery'))}; age rx-send p50 "
               f"{f(a.get('p50'), ' ms')} p99 {f(a.get('p99'), ' ms')}; tick-sample p99 {f(t.get('p99'), ' ms')}")
+    clock = m.get("clock_offset_ms") or {}
+    if clock:
+        print("clock offset against the recorder (delay included): " + ", ".join(
+            f"{a} {v:+.2f} ms" for a, v in clock.items()) + f"; spread {f(m.get('clock_offset_spread_ms'), ' ms')}")
     if m.get("rejected"):
         print(f"rejected messages by reason: {m['rejected']}")
     if "sim_tracking_error_max_last_10s" in m:
@@ -670,6 +700,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-lead", type=_positive("--start-lead"), default=1.0)
     p.add_argument("--per-process", type=int, default=1, metavar="K",
                    help="followers per OS process (default 1; K > 1 packs K followers into one process)")
+    p.add_argument("--skew", type=_skew, action="append", default=[], metavar="ID:S",
+                   help="inject a clock skew into agent ID (repeatable; testing the clock-offset check)")
     p.add_argument("--restart", type=int, default=0, metavar="N",
                    help="restart a follower process or the recorder that dies, up to N times each (a follower "
                         "takes its plant over, a recorder writes the run's next part); default 0: a death stops "
@@ -820,8 +852,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise TvfError(f"--per-process: expected an integer >= 1, got {args.per_process}")
             if args.restart < 0:
                 raise TvfError(f"--restart: expected an integer >= 0, got {args.restart}")
+            skews = dict(args.skew)
+            bad = [i for i in skews if i not in sc.graph.followers and i != sc.graph.leader]
+            if bad:
+                raise TvfError(f"--skew: expected agent ids of the topology, got {bad}")
             return cmd_swarm(args.file, out, st, args.compare_sim, args.json, ids, args.per_process,
-                             args.restart, args.gains)
+                             args.restart, args.gains, skews)
         if args.cmd == "export-row":
             from tvf_mesh.local import row_toml
             from tvf_mesh.topology import load_scenario

@@ -116,6 +116,10 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         (o.log_time_ns - o.publish_time_ns) / 1e6 for o in run.observers.values() if len(o)
     ]
     rec_age = np.concatenate(obs_age) if obs_age else np.zeros(0)
+    # each sender's clock against the recorder's: receive - send = delay - offset, so the smallest
+    # value is the offset's best estimate (too small by the minimum one-way delay, ~0.1 ms on loopback)
+    clock = {str(a): float(-np.min((o.log_time_ns - o.publish_time_ns) / 1e6))
+             for a, o in sorted(run.observers.items()) if len(o)}
     ticks = sum(int(s.get("tick", {}).get("ticks", 0)) for s in finals.values())
     misses = sum(int(s.get("tick", {}).get("deadline_misses", 0)) for s in finals.values())
     jit = [float(s["tick"]["jitter_p99_ms"]) for s in finals.values() if isinstance(s.get("tick"), dict)]
@@ -134,6 +138,8 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "link_age_ms": {"median": _pct(rx, 50), "p99": _pct(rx, 99), "max": _pct(rx, 100)},
         "sample_age_at_tick_ms": {"median": _pct(tk, 50), "p99": _pct(tk, 99), "max": _pct(tk, 100)},
         "recorder_age_ms": {"median": _pct(rec_age, 50), "p99": _pct(rec_age, 99)},
+        "clock_offset_ms": clock,
+        "clock_offset_spread_ms": (max(clock.values()) - min(clock.values())) if clock else None,
         "tick_jitter_p99_ms": max(jit) if jit else None,
         "tick_lateness_p99_ms": max(late) if late else None,
         "deadline_miss_fraction": misses / ticks if ticks else None,

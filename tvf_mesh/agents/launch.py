@@ -195,7 +195,7 @@ def _tvf(*args: str) -> list[str]:
 
 def swarm_children(
     path: str, out: Path, gains_path: Path, settings: RunSettings, scenario: Scenario, log_dir: Path,
-    rows: dict[int, str] | None = None, per_process: int = 1,
+    rows: dict[int, str] | None = None, per_process: int = 1, skews: dict[int, float] | None = None,
 ) -> list[Child]:
     """The processes of a local swarm: recorder, followers, leader (in start order)."""
     common = ["--gains", str(gains_path), "--rate", repr(settings.rate), "--wait", repr(settings.wait),
@@ -210,12 +210,19 @@ def swarm_children(
         timed += ["--state-dir", settings.state_dir]
     if settings.leader_timeout != RunSettings.leader_timeout:
         timed += ["--leader-timeout", repr(settings.leader_timeout)]
+    if settings.max_clock_offset != RunSettings.max_clock_offset:
+        timed += ["--max-clock-offset", repr(settings.max_clock_offset)]
+
+    def skew(i: int) -> list[str]:
+        return ["--clock-offset", repr(skews[i])] if skews and i in skews else []
+
     kids = [Child("recorder", _tvf("record", path, "--out", str(out), *common), log_dir / "recorder.log")]
     fol = list(scenario.graph.followers)
     if per_process <= 1:
         for i in fol:
             file = (rows or {}).get(i, path)
-            kids.append(Child(f"follower-{i}", _tvf("agent", file, "--id", str(i), *timed), log_dir / f"follower-{i}.log"))
+            kids.append(Child(f"follower-{i}", _tvf("agent", file, "--id", str(i), *timed, *skew(i)),
+                              log_dir / f"follower-{i}.log"))
     else:
         for c in range(0, len(fol), per_process):
             grp = fol[c : c + per_process]
@@ -225,7 +232,8 @@ def swarm_children(
         members = ",".join(members_of(scenario.graph.followers, True))
         kids.append(Child(
             f"leader-{scenario.graph.leader}",
-            _tvf("leader", path, *timed, "--await", members, "--start-lead", repr(settings.start_lead)),
+            _tvf("leader", path, *timed, "--await", members, "--start-lead", repr(settings.start_lead),
+                 *skew(scenario.graph.leader)),
             log_dir / f"leader-{scenario.graph.leader}.log",
         ))
     return kids
@@ -234,6 +242,7 @@ def swarm_children(
 def run_swarm(
     path: str, out: str, settings: RunSettings, *, rows: dict[int, str] | None = None,
     grace_s: float = 20.0, per_process: int = 1, restarts: int = 0, gains_file: str | None = None,
+    skews: dict[int, float] | None = None,
 ) -> SwarmResult:
     """Run a local swarm to completion. Raises AgentError naming every process that failed.
 
@@ -265,7 +274,9 @@ def run_swarm(
     warm_compiled(sc, gains, settings)
     if per_process > 1 and rows:
         raise AgentError("--per-process and --row-only: expected one of them, got both")
-    kids = swarm_children(path, outp, gains_path, settings, sc, log_dir, rows, per_process)
+    if skews and per_process > 1:
+        raise AgentError("--skew and --per-process: expected one of them (agents sharing a process share its clock)")
+    kids = swarm_children(path, outp, gains_path, settings, sc, log_dir, rows, per_process, skews)
     stopping = False
 
     def forward(sig: int, _frm: object) -> None:

@@ -45,6 +45,8 @@ STATS_INTERVAL_S = 1.0
 DEFAULT_COMPENSATION = "derivative"  # wins in every case measured (docs/delay.md); "none" is the paper's
 PHASE_SPAN = 0.9  # tick phases spread over [0, 0.9) periods (see phase_of)
 EPOCH_INTERVAL_S = 0.5
+DEFAULT_MAX_CLOCK_OFFSET = 0.05  # s; the delay compensation's useful range is ~25 ms
+CLOCK_BEACONS = 3  # epoch beacons whose best offset must exceed the bound before a follower refuses
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,11 @@ class RunSettings:
     # a follower hearing the leader declares it lost when its newest sample is older than this, and
     # tracks the leader's model meanwhile (degraded mode)
     leader_timeout: float = DEFAULT_LEADER_TIMEOUT
+    # clock skew: an injected offset of this agent's wall clock (testing, the lab), and the largest
+    # apparent offset to the leader's clock (from the epoch beacon's stamps) a follower accepts
+    # before it closes the loop
+    clock_offset: float = 0.0
+    max_clock_offset: float = DEFAULT_MAX_CLOCK_OFFSET
 
     @property
     def period_ns(self) -> int:
@@ -91,6 +98,7 @@ class RunSettings:
             "await_members": list(self.await_members), "phase": self.phase, "net": self.net.to_json(),
             "compensation": self.compensation, "stale": self.stale, "impairment": self.impairment.to_json(),
             "state_dir": self.state_dir, "leader_timeout": self.leader_timeout,
+            "clock_offset": self.clock_offset, "max_clock_offset": self.max_clock_offset,
         }
 
 
@@ -111,6 +119,10 @@ def check_settings(s: RunSettings) -> None:
         raise AgentError(f"--compensation: expected one of {', '.join(MODES)}, got {s.compensation!r}")
     if not (math.isfinite(s.stale) and s.stale > 0):
         raise AgentError(f"--stale: expected a positive number of seconds, got {s.stale}")
+    if not (math.isfinite(s.clock_offset) and abs(s.clock_offset) <= 3600.0):
+        raise AgentError(f"--clock-offset: expected seconds in [-3600, 3600], got {s.clock_offset}")
+    if not (math.isfinite(s.max_clock_offset) and s.max_clock_offset > 0):
+        raise AgentError(f"--max-clock-offset: expected a positive number of seconds, got {s.max_clock_offset}")
     if not (math.isfinite(s.leader_timeout) and s.leader_timeout > 0):
         raise AgentError(f"--leader-timeout: expected a positive number of seconds, got {s.leader_timeout}")
     xp = s.impairment.exchange_period
@@ -231,6 +243,9 @@ class _Agent:
         self.seq = {"obs": 0, "tel": 0, "stats": 0}
         # incarnation: this process's start (us; exact in JSON and float64). A restarted agent sends
         # a larger one, so receivers take its seq restarting at 0 as a new sequence, not a replay.
+        # this agent's wall clock = the host's + an injected offset (0 but in skew tests); every stamp
+        # and schedule below is on it, the kernel timer gets real times
+        self.off_ns = int(round(settings.clock_offset * 1e9))
         self.inc = time.time_ns() // 1000
         self.realtime = False  # set by run_agent once every subscription exists
         self.ticks = TickStats(self.period_ns)
@@ -249,12 +264,16 @@ class _Agent:
         """One period from t_k: returns the telemetry of t_k (before the step)."""
         raise NotImplementedError
 
+    def now_ns(self) -> int:
+        """This agent's wall clock (the host's plus the injected offset)."""
+        return time.time_ns() + self.off_ns
+
     def on_tick(self, k: int, wake_ns: int) -> bool:
         """Pre-tick (initial sample), or one step; the observer sample goes out last, so the tick
-        ends at once and Zenoh's sending thread gets the CPU."""
+        ends at once and Zenoh's sending thread gets the CPU. wake_ns is the host's clock."""
         assert self.epoch_ns is not None
         start = time.time_ns()
-        sched = self.epoch_ns + self.phase_ns + k * self.period_ns
+        sched = self.epoch_ns - self.off_ns + self.phase_ns + k * self.period_ns  # on the host's clock
         if k == self.k0 - 1:  # pre-tick: send the initial sample for t_{k0}
             self.put_obs(self.k0 * self.dt, *self.sample())
             return True
@@ -282,18 +301,19 @@ class _Agent:
 
     async def periodic(self) -> None:
         assert self.epoch_ns is not None
-        await run_periodic(self.epoch_ns + self.phase_ns, self.period_ns, self.k0 - 1, self.safe_tick, self.stop)
+        await run_periodic(self.epoch_ns - self.off_ns + self.phase_ns, self.period_ns, self.k0 - 1, self.safe_tick,
+                           self.stop)
         if self.failure is not None:
             raise self.failure
 
     # -- publishing ----------------------------------------------------------------------------
     def put_obs(self, t: float, w: np.ndarray, v: np.ndarray) -> None:
-        self.pub_obs.put(encode_observer(self.id, self.seq["obs"], t, time.time_ns(), w, v, inc=self.inc))
+        self.pub_obs.put(encode_observer(self.id, self.seq["obs"], t, self.now_ns(), w, v, inc=self.inc))
         self.seq["obs"] += 1
 
     def put_record(self, kind: str, t: float, body: dict[str, Any]) -> None:
         pub = {"tel": self.pub_tel, "stats": self.pub_stats}[kind]
-        pub.put(encode_record(kind, self.id, self.seq[kind], t, time.time_ns(), body, inc=self.inc))
+        pub.put(encode_record(kind, self.id, self.seq[kind], t, self.now_ns(), body, inc=self.inc))
         self.seq[kind] += 1
 
     def recent(self, final: bool) -> int | None:
@@ -321,7 +341,7 @@ class _Agent:
         """First tick k0: 0 when ready before the epoch, else the first slot at least half a period
         ahead. The pre-tick k0 - 1 sends the initial sample stamped t_{k0}."""
         assert self.epoch_ns is not None
-        ahead = time.time_ns() + self.period_ns // 2 - self.epoch_ns
+        ahead = self.now_ns() + self.period_ns // 2 - self.epoch_ns
         k_pre = max(-1, -(-ahead // self.period_ns))
         return int(k_pre) + 1
 
@@ -331,7 +351,7 @@ class _Agent:
     def close(self, t: float) -> None:
         try:
             self.pub_stats.put(
-                encode_record("stats", self.id, self.seq["stats"], t, time.time_ns(), self.stats_body(True), inc=self.inc)
+                encode_record("stats", self.id, self.seq["stats"], t, self.now_ns(), self.stats_body(True), inc=self.inc)
             )
             self.seq["stats"] += 1
             # let the last samples leave before the session closes: a lossy link (the lab) can hold a
@@ -387,6 +407,8 @@ class Follower(_Agent):
             self.state_file = PlantStateFile(Path(settings.state_dir) / f"follower-{self.id}.state",
                                              self.core.plant_state().size)
         self.rejoined: dict[str, Any] | None = None
+        self.clock_apparent: float | None = None  # s: min |receive - send| of the epoch beacons
+        self.clock_beacons = 0
 
     def _member(self, key: str, up: bool) -> None:
         if key != self.leader_key:
@@ -420,18 +442,41 @@ class Follower(_Agent):
             log.warning("follower %s: leader back at t = %.3f s after %.3f s; tracking resumed", self.id, t, t - since)
 
     def _poll_epoch(self) -> None:
-        for key, payload, _rx in self.epoch_inbox.drain():
+        for key, payload, rx in self.epoch_inbox.drain():
             try:
                 m = self.epoch_decoder.decode(key, payload)
             except Rejection:
                 continue
             if isinstance(m, RecordMsg) and m.kind == "epoch":
+                # receive - send on two clocks: the leader's offset plus the delay (>= 0); its
+                # smallest value over the beacons is the best estimate of the clock offset
+                apparent = (rx + self.off_ns - m.sent_ns) / 1e9
+                self.clock_beacons += 1
+                if self.clock_apparent is None or abs(apparent) < abs(self.clock_apparent):
+                    self.clock_apparent = apparent
                 e = int(m.body["epoch_ns"])
                 if self.epoch_ns is not None and e != self.epoch_ns:
                     log.warning("follower %s: epoch changed from %d to %d; keeping the first", self.id, self.epoch_ns, e)
                     continue
                 self.epoch_ns = e
                 self.epoch_body = m.body
+
+    def _clock_ok(self) -> bool:
+        """Refuse to close the loop on a clock that disagrees with the leader's beyond the bound: the
+        epoch (t = 0) is a wall-clock instant, so a skewed follower would tick early or late. One
+        beacon delayed by a busy start can look like skew: beyond the bound, wait for more beacons,
+        and refuse only when the best of CLOCK_BEACONS still is."""
+        off = self.clock_apparent
+        if off is not None and abs(off) > self.s.max_clock_offset and self.clock_beacons < CLOCK_BEACONS:
+            return False
+        if off is not None and abs(off) > self.s.max_clock_offset:
+            raise AgentError(
+                f"follower {self.id}: clock offset to the leader {off * 1e3:+.1f} ms (the smallest receive - send "
+                f"of {self.clock_beacons} epoch beacons, delay included): expected within +-{self.s.max_clock_offset * 1e3:g} ms "
+                f"(--max-clock-offset); synchronise the hosts' clocks (NTP/PTP) before closing the loop")
+        if off is not None:
+            log.info("follower %s: clock offset to the leader %+.3f ms (delay included)", self.id, off * 1e3)
+        return True
 
     async def wait_ready(self) -> None:
         need = [self.keys.alive(j) for j in self.order]
@@ -440,7 +485,7 @@ class Follower(_Agent):
         while True:
             self._poll_epoch()
             missing = [j for j, k in zip(self.order, need, strict=True) if k not in self.alive.alive]
-            if not missing and self.epoch_ns is not None:
+            if not missing and self.epoch_ns is not None and self._clock_ok():
                 return
             now = time.monotonic()
             if now >= deadline:
@@ -460,7 +505,8 @@ class Follower(_Agent):
                 pass
 
     def _drain(self) -> None:
-        for key, payload, rx in self.inbox.drain():
+        for key, payload, rx_host in self.inbox.drain():
+            rx = rx_host + self.off_ns
             try:
                 m = self.decoder.decode(key, payload)
             except Rejection as r:
@@ -485,7 +531,7 @@ class Follower(_Agent):
         self._drain()
         ages_tick: list[float | None] = []
         ages_rx: list[float | None] = []
-        now_ns = time.time_ns() if self.samplers is not None else None
+        now_ns = self.now_ns() if self.samplers is not None else None
         for e, j in enumerate(self.order):
             held = self.links[j].select(t, now_ns)
             if held is None:
@@ -531,6 +577,7 @@ class Follower(_Agent):
         body["guard_refused_ticks"] = self.core.guard_rejects
         body["rejected"] = dict(self.decoder.rejected)
         body["restarts_seen"] = {str(j): n for j, n in self.decoder.restarts.items()}
+        body["clock_offset_to_leader_ms"] = None if self.clock_apparent is None else self.clock_apparent * 1e3
         body["leader_lost"] = {"episodes": len(self.leader_episodes), "degraded_ticks": self.core.degraded_ticks,
                                "degraded_now": self.degraded}
         if self.leader_episodes:
@@ -585,7 +632,7 @@ class Leader(_Agent):
     def put_epoch(self) -> None:
         assert self.epoch_ns is not None
         body = {"epoch_ns": self.epoch_ns, "rate": self.s.rate, "duration": self.s.duration, "leader": self.id}
-        self.pub_epoch.put(encode_record("epoch", self.id, self.epoch_seq, 0.0, time.time_ns(), body, inc=self.inc))
+        self.pub_epoch.put(encode_record("epoch", self.id, self.epoch_seq, 0.0, self.now_ns(), body, inc=self.inc))
         self.epoch_seq += 1
 
     async def _epoch_beacon(self) -> None:
@@ -610,7 +657,7 @@ class Leader(_Agent):
             if missing:
                 log.warning("leader %s: after %g s still missing %s; starting without them", self.id, self.s.wait, sorted(missing))
         # t = 0 a little ahead, on a whole millisecond, so every member has the epoch before it
-        now = time.time_ns()
+        now = self.now_ns()
         self.epoch_ns = ((now + int(self.s.start_lead * 1e9)) // 1_000_000) * 1_000_000
         beacon = asyncio.ensure_future(self._epoch_beacon())
         try:
