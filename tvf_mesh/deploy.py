@@ -30,6 +30,7 @@ from typing import Any, Literal
 from tvf_mesh import security
 from tvf_mesh.errors import DeployError
 from tvf_mesh.scenario import Scenario
+from tvf_mesh.transport import CLIENT_RETRY
 
 SUBNET = "10.213.0.0/24"
 ZENOH_PORT = 7447
@@ -122,9 +123,11 @@ def zenoh_router_config(listen: str = f"tcp/0.0.0.0:{ZENOH_PORT}", tls: Mapping[
 
 
 def zenoh_client_config(router_endpoint: str, tls: Mapping[str, Any] | None = None) -> str:
-    """Every other service's Zenoh config (JSON5): client of the one router, no scouting; a
-    secure plan adds the service's own certificate."""
-    body: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [router_endpoint]}, "scouting": _NO_SCOUTING}
+    """Every other service's Zenoh config (JSON5): client of the one router, reconnecting to it
+    within 0.5 s of its return should it restart (transport.CLIENT_RETRY), no scouting; a secure
+    plan adds the service's own certificate."""
+    body: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [router_endpoint], "retry": dict(CLIENT_RETRY)},
+                            "scouting": _NO_SCOUTING}
     if tls is not None:
         body["transport"] = {"link": {"tls": dict(tls)}}
     return _json5("client", body)

@@ -59,6 +59,43 @@ def _accounted(
     return sent, got, int(groups.size)
 
 
+def link_gaps(run: RunData) -> dict[tuple[int, int], tuple[float, float]]:
+    """(src, dst) -> (longest interval without a new sample, swarm time it began), per link, from
+    the receivers' telemetry.
+
+    Each telemetry row holds, per in-link, the age of the sample in use (tick - sample time) and
+    its receive - send age; a new sample's arrival is its sample time plus the latter (within a
+    tick of the true swarm time: samples are stamped one period ahead; a constant clock offset
+    cancels). The gap is the longest interval between successive arrivals, or from the last one to
+    the receiver's last row (a link that never came back). Resolution: one telemetry period (a
+    row every 20 ms by default). A hole in the recorded telemetry (a recorder down) is
+    indistinguishable from a link gap and counts as one."""
+    out: dict[tuple[int, int], tuple[float, float]] = {}
+    for dst, series in run.agents.items():
+        src, tick, rx = series.get("src"), series.get("age_tick_ms"), series.get("age_rx_ms")
+        if series.role != "follower" or src is None or tick is None or rx is None or not len(series):
+            continue
+        if not (src.ndim == tick.ndim == rx.ndim == 2 and src.shape == tick.shape == rx.shape):
+            continue
+        t_end = float(np.nanmax(series.t))
+        for e in range(src.shape[1]):
+            ids = src[np.isfinite(src[:, e]), e]
+            u = series.t - tick[:, e] / 1e3  # sample time in use
+            ok = np.isfinite(u) & np.isfinite(rx[:, e])
+            if ids.size == 0 or not ok.any():
+                continue
+            u_ok = u[ok]
+            new = np.concatenate(([True], np.abs(np.diff(u_ok)) > 1e-9))
+            arrivals = np.sort((u_ok + rx[ok, e] / 1e3)[new])
+            ends = np.append(arrivals, max(t_end, float(arrivals[-1])))
+            d = np.diff(ends)
+            if d.size == 0:
+                continue
+            k = int(np.argmax(d))
+            out[(int(ids[0]), int(dst))] = (float(d[k]), float(ends[k]))
+    return out
+
+
 def network_metrics(run: RunData) -> dict[str, Any]:
     """Accounting and timing figures of a networked run (see the issue's list of JSON fields)."""
     finals = _final_stats(run)
@@ -74,6 +111,10 @@ def network_metrics(run: RunData) -> dict[str, Any]:
     for dst, st in finals.items():
         for ln in (st.get("links") or {}).values():
             links.append({"dst": dst, **{k: v for k, v in ln.items() if k != "age_steps"}})
+    gaps = link_gaps(run)
+    for ln in links:
+        g = gaps.get((int(ln.get("src", -1)), int(ln["dst"])))
+        ln["link_gap_max_s"], ln["link_gap_from_t"] = (g[0], g[1]) if g is not None else (None, None)
     deliveries = [float(ln["delivery"]) for ln in links if ln.get("delivery") is not None]
     # recorded / sent, per agent and stream, by sequence numbers
     sent_total = 0
@@ -138,6 +179,7 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "link_age_ms": {"median": _pct(rx, 50), "p99": _pct(rx, 99), "max": _pct(rx, 100)},
         "sample_age_at_tick_ms": {"median": _pct(tk, 50), "p99": _pct(tk, 99), "max": _pct(tk, 100)},
         "recorder_age_ms": {"median": _pct(rec_age, 50), "p99": _pct(rec_age, 99)},
+        "link_gap_max_s": max(g for g, _ in gaps.values()) if gaps else None,
         "clock_offset_ms": clock,
         "clock_offset_spread_ms": (max(clock.values()) - min(clock.values())) if clock else None,
         "tick_jitter_p99_ms": max(jit) if jit else None,
@@ -223,4 +265,4 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     }
 
 
-__all__ = ["compare_sim", "measured_links", "network_metrics"]
+__all__ = ["compare_sim", "link_gaps", "measured_links", "network_metrics"]

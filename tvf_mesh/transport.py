@@ -30,6 +30,12 @@ log = logging.getLogger(__name__)
 MODES = ("peer", "client", "router")
 # Default peer mode listens on loopback only; multicast scouting finds the other processes.
 DEFAULT_PEER_LISTEN = ("tcp/127.0.0.1:0",)
+# A client that loses its router reconnects on its own and its session declares its subscribers,
+# publishers and liveliness tokens again on the new link (zenoh 1.10.2, tested). Zenoh's default
+# retry schedule is 1, 2, 4, 4, ... s after the loss, so a router back after 3.5 s was found 3.5 s
+# late; clients retry every 0.1-0.5 s instead (reconnected within 0.5 s of the router's return).
+# Applied to every client session whose config does not set connect/retry itself.
+CLIENT_RETRY: dict[str, float] = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,8 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
             cfg.insert_json5("connect/endpoints", json.dumps(list(net.connect)))
         if not net.scouting:
             cfg.insert_json5("scouting/multicast/enabled", "false")
+        if net.mode == "client" and json.loads(cfg.get_json("connect/retry")) is None:
+            cfg.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
     except Exception as e:
         raise TransportError(f"zenoh config: expected valid endpoints, got {net.to_json()}: {e}") from e
     return cfg
@@ -210,4 +218,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["DEFAULT_PEER_LISTEN", "MODES", "Inbox", "Liveliness", "NetConfig", "PolledInbox", "TransportError", "close_session", "open_session", "undeclare", "zenoh_config"]
+__all__ = ["CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "MODES", "Inbox", "Liveliness", "NetConfig", "PolledInbox", "TransportError", "close_session", "open_session", "undeclare", "zenoh_config"]

@@ -1,13 +1,17 @@
 """tvf_mesh.netreport.measured_links: the digital twin's per-link delay and hold probability from
-the receivers' final age histograms (synthetic RunData)."""
+the receivers' final age histograms; link_gaps: the longest interval without a new sample per link,
+from the receivers' telemetry (synthetic RunData)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
-from tvf_mesh.netreport import measured_links
-from tvf_mesh.recording import RunData
+import numpy as np
+import pytest
+
+from tvf_mesh.netreport import link_gaps, measured_links, network_metrics
+from tvf_mesh.recording import AgentSeries, RunData
 
 PERIOD = 0.005
 
@@ -69,3 +73,41 @@ def test_the_final_stats_message_is_used_and_empty_histograms_skipped() -> None:
     # agents without links (the leader) and no stats at all
     assert measured_links(run_with({0: [final({})], 1: [{"final": True}]}), PERIOD) == ()
     assert measured_links(run_with({}), PERIOD) == ()
+
+
+def follower_series(aid: int, t: np.ndarray, src: list[int], tick_ms: np.ndarray, rx_ms: np.ndarray) -> AgentSeries:
+    n = t.size
+    z = np.zeros(n, dtype=np.int64)
+    fields = {"src": np.tile(np.asarray(src, dtype=np.float64), (n, 1)), "age_tick_ms": tick_ms, "age_rx_ms": rx_ms}
+    return AgentSeries(aid, "follower", t, z, z, z, fields)
+
+
+def test_link_gap_is_the_longest_interval_between_new_samples() -> None:
+    """Telemetry every 20 ms of a follower with two in-links: link 0 -> 4 silent from 10.0 to
+    15.2 s (the sample in use ages, then one arrives 30 ms after it was sent), link 3 -> 4 fine
+    but dead for the last 2 s, and a third column that never received anything."""
+    t = np.round(np.arange(0.0, 20.0, 0.02), 6)
+    tick = np.full((t.size, 3), np.nan)
+    rx = np.full((t.size, 3), np.nan)
+    tick[:, :2], rx[:, :2] = 5.0, 2.0  # the newest sample: 5 ms old at the tick, received 2 ms after it was sent
+    cut = (t >= 10.0) & (t < 15.2)
+    tick[cut, 0] = (t[cut] - 9.995) * 1e3  # held: the sample of 9.995 s
+    tick[t >= 15.2, 0], rx[t >= 15.2, 0] = 30.0, 30.0  # after the cut: 30 ms old, 30 ms in flight
+    dead = t >= 18.0
+    tick[dead, 1] = (t[dead] - 17.995) * 1e3
+    run = RunData(path=Path("synthetic.mcap"), manifest={}, agents={4: follower_series(4, t, [0, 3, 6], tick, rx)},
+                  counts={})
+    gaps = link_gaps(run)
+    assert sorted(gaps) == [(0, 4), (3, 4)]  # the column without a sample has no gap
+    g, start = gaps[(0, 4)]
+    # last arrival before the cut: 9.995 + 2 ms; first after: 15.17 + 30 ms
+    assert start == pytest.approx(9.997, abs=1e-9) and g == pytest.approx(15.2 - 9.997, abs=1e-9)
+    g3, start3 = gaps[(3, 4)]  # to the end of the receiver's telemetry (19.98 s)
+    assert start3 == pytest.approx(17.997, abs=1e-9) and g3 == pytest.approx(19.98 - 17.997, abs=1e-9)
+    # the report carries them per link and overall
+    stats = {4: [final({"0": link(0, {"1": 10}), "3": link(3, {"1": 10})})]}
+    m = network_metrics(RunData(path=Path("synthetic.mcap"), manifest={}, agents=run.agents, counts={}, stats=stats))
+    by_src = {ln["src"]: ln for ln in m["links"]}
+    assert by_src[0]["link_gap_max_s"] == pytest.approx(5.203) and by_src[0]["link_gap_from_t"] == pytest.approx(9.997)
+    assert by_src[3]["link_gap_max_s"] == pytest.approx(1.983)
+    assert m["link_gap_max_s"] == pytest.approx(5.203)
