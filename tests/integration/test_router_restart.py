@@ -1,0 +1,146 @@
+"""The Zenoh router of a routed swarm killed (SIGKILL) mid-run and restarted on the same endpoint
+(issue 5): every process is a client of `tvf router`, so for the outage nothing reaches anyone.
+The clients reconnect on their own (zenoh re-declares their subscribers, publishers and liveliness
+tokens; transport.CLIENT_RETRY retries every 0.1-0.5 s) and the run continues."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT
+from tests.integration.test_faults import _recovery, _swarm
+from tests.integration.test_swarm import unique_topology
+from tvf_mesh.netreport import network_metrics
+from tvf_mesh.recording import read_run
+from tvf_mesh.report import tracking_errors
+
+pytestmark = pytest.mark.timeout(240)
+
+BOUND = 0.6  # Example 1's steady-state error bound (the fault tests' recovery criterion)
+
+
+def _router(ep: str, log: Path) -> tuple[subprocess.Popen[bytes], int]:
+    """`tvf router` on `ep`; returns it and the wall time (ns) it accepts connections from."""
+    host, port = ep.removeprefix("tcp/").rsplit(":", 1)
+    with open(log, "ab") as fh:
+        p = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "router", "--listen", ep], cwd=ROOT,
+                             stdout=fh, stderr=subprocess.STDOUT)
+    end = time.monotonic() + 30
+    while time.monotonic() < end and p.poll() is None:
+        try:
+            socket.create_connection((host, int(port)), 0.2).close()
+            return p, time.time_ns()
+        except OSError:
+            time.sleep(0.01)
+    p.kill()
+    raise AssertionError(f"router on {ep} not accepting: {log.read_text()[-1000:]}")
+
+
+def test_router_sigkill_restart_clients_reconnect_and_the_run_continues(tmp_path: Path) -> None:
+    """Example 1 through `tvf router` (every process a client, no scouting). At t ~ 10 s the router
+    is SIGKILLed and 2 s later started again on the same endpoint (it accepts ~1 s after that:
+    Python's start-up). Every client reconnects within 0.5 s of its return, every link carries
+    samples again, the followers hearing the leader ran degraded on its model meanwhile (and the
+    others too: the leader's token went with the router), the error is back under 0.6 and stays
+    there, every agent exits 0 with its final statistics recorded."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    rlog = tmp_path / "router.log"
+    router, _ = _router(ep, rlog)
+    topo = unique_topology(tmp_path, "example1", "rtr")
+    out = tmp_path / "run.mcap"
+    swarm = _swarm(topo, out, 28.0, "--mode", "client", "--connect", ep, "--no-scouting")
+    log0 = tmp_path / "run.logs" / "leader-0.log"
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 90 and (not log0.exists() or "first tick" not in log0.read_text()):
+            assert swarm.poll() is None, swarm.communicate()[1][-2000:]
+            time.sleep(0.1)
+        time.sleep(11.0)  # about t = 10 s: converged
+        kill_ns = time.time_ns()
+        os.kill(router.pid, signal.SIGKILL)
+        router.wait()
+        time.sleep(2.0)
+        router, up_ns = _router(ep, rlog)
+        stdout, err = swarm.communicate(timeout=150)
+    finally:
+        if swarm.poll() is None:
+            swarm.kill()
+        router.send_signal(signal.SIGINT)
+        router.wait(timeout=20)
+    # every agent process exited 0 (the launcher exits non-zero naming any that did not)
+    assert swarm.returncode == 0, stdout[-1000:] + err[-2000:]
+    run = read_run(out)
+    net = network_metrics(run)
+    assert net["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
+    epoch_ns = int(run.stats[0][-1]["epoch_ns"])
+    t_kill, t_up = (kill_ns - epoch_ns) / 1e9, (up_ns - epoch_ns) / 1e9
+    downtime = t_up - t_kill
+    assert 8.0 < t_kill < 13.0 and 2.0 < downtime < 4.5, (t_kill, downtime)
+    # the exchange resumed on every link (9 edges): the receivers used new samples after the restart
+    # at the telemetry rate, and the longest interval without one spans the outage plus the reconnect
+    links = {(ln["src"], ln["dst"]): ln for ln in net["links"]}
+    assert sorted(links) == [(0, 1), (0, 4), (1, 2), (2, 3), (3, 1), (3, 6), (4, 5), (5, 6), (6, 4)]
+    fresh: dict[tuple[int, int], int] = {}
+    for (src, dst), ln in links.items():
+        tel = run.agents[dst]
+        e = list(tel["src"][-1].astype(int)).index(src)
+        after = tel.t > t_up + 1.0
+        used = tel.t[after] - tel["age_tick_ms"][after, e] / 1e3
+        fresh[(src, dst)] = int(np.unique(used[np.isfinite(used)]).size)
+        assert fresh[(src, dst)] > 0.9 * 50 * (float(tel.t[-1]) - t_up - 1.0), (src, dst, fresh[(src, dst)])
+        gap, gap_from = ln["link_gap_max_s"], ln["link_gap_from_t"]
+        assert abs(gap_from - t_kill) < 0.1, (src, dst, gap_from, t_kill)
+        assert downtime - 0.05 < gap < downtime + 1.0, (src, dst, gap, downtime)
+    # the last link back had its first new sample within a second of the router's return (seen: 0.37 s)
+    reconnect = max(ln["link_gap_from_t"] + ln["link_gap_max_s"] for ln in links.values()) - t_up
+    assert 0.0 < reconnect < 1.0, reconnect
+    # the recorder reconnected too: every sender's observer stream in the file resumes
+    for aid, obs in run.observers.items():
+        rec = (obs.log_time_ns - epoch_ns) / 1e9
+        assert ((rec > t_kill + 0.05) & (rec < t_up)).sum() == 0, aid  # nothing recorded while the router was down
+        assert (rec > t_up).sum() > 0.9 * 200 * (28.0 - t_up - 1.0), aid
+    # degraded meanwhile: 1 and 4 lost the leader's samples (after the 0.2 s timeout) and every
+    # follower lost the leader's token with the router; one episode each, over by the end
+    finals = {a: [m for m in v if m.get("final")][-1] for a, v in run.stats.items() if a != 0}
+    spans: list[tuple[float, float]] = []
+    for a in range(1, 7):
+        ep_ = finals[a]["leader_lost"]
+        assert ep_["episodes"] == 1 and not ep_["degraded_now"], (a, ep_)
+        last = ep_["last"]
+        assert abs(last["from_t"] - t_kill) < 0.25 and 0 < last["to_t"] - t_up < 1.0, (a, last)
+        spans.append((last["from_t"], last["to_t"]))
+        deg = run.agents[a]["degraded"]
+        assert deg[(run.agents[a].t > t_up + 1.0)].max() == 0, a
+    # ... and their neighbours' samples, older than 0.5 s, were left out (stale edges)
+    assert all(finals[a]["stale_edge_ticks"] > 0 for a in (2, 3, 5, 6)), {a: finals[a]["stale_edge_ticks"] for a in finals}
+    # recovery: back under the steady-state bound, and under it for the last 5 s
+    t, _, mx = tracking_errors(run)
+    before = float(mx[(t > t_kill - 2.0) & (t < t_kill)].max())
+    peak = float(mx[t > t_kill].max())
+    back_s, tail = _recovery(t, mx, t_up)
+    assert before < BOUND, before
+    assert back_s < 8.0, back_s  # seen: 3.5 s
+    assert tail < BOUND, tail
+    per_link = ", ".join(f"{s}->{d} {ln['link_gap_max_s']:.2f}" for (s, d), ln in sorted(links.items()))
+    print(f"router SIGKILL at t = {t_kill:.2f} s, accepting again at t = {t_up:.2f} s (down {downtime:.2f} s); "
+          f"clients reconnected {reconnect:.2f} s after; link gaps "
+          f"{min(ln['link_gap_max_s'] for ln in links.values()):.2f}-"
+          f"{max(ln['link_gap_max_s'] for ln in links.values()):.2f} s "
+          f"({per_link}); "
+          f"fresh samples per link after the restart {min(fresh.values())}-{max(fresh.values())}; followers 1-6 "
+          f"degraded from t = {min(a for a, _ in spans):.2f}-{max(a for a, _ in spans):.2f} to "
+          f"{min(b for _, b in spans):.2f}-{max(b for _, b in spans):.2f} s; error before "
+          f"{before:.3f}, peak {peak:.2f}, back under {BOUND} {back_s:.1f} s after the router returned, "
+          f"{tail:.3f} over the last 5 s")
