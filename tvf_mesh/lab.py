@@ -18,6 +18,13 @@ tvf_mesh.netqueue holds their verdicts (this project's VMs have no sch_netem).
 Zenoh runs over TCP (the deployment's transport): a lost packet is retransmitted, so injected loss
 shows up as late messages (the retransmission timeout), not as missing sequence numbers.
 
+Links can be cut at run time (``cuts``: 100 % loss on one host's egress from swarm time T0 for a
+duration, then its own profile again). The lab learns the epoch from the leader's log and hands the
+timed changes to tvf_mesh.netqueue's schedule, so cuts need the queue backend (auto picks it). With
+every packet the host sends dropped, its TCP connection to the router stalls both ways (its ACKs
+are dropped too); after the restore the segments wait for the next retransmission timeout, which
+has backed off meanwhile (Linux: 0.2 s doubling), so a link comes back some time after its cut ends.
+
 Secure by default, like `tvf compose`: the plan's mutual TLS and access control (tvf_mesh.deploy,
 tvf_mesh.security), with a CA made for the run in ``<run>.lab/certs/`` whose key is deleted once the
 run's certificates are signed (``secure=False`` runs the plain-TCP plan).
@@ -28,7 +35,9 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -37,12 +46,15 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tvf_mesh import security
 from tvf_mesh.agents.launch import Child, failure_tails, stop_children
 from tvf_mesh.deploy import Plan, Service, make_plan
 from tvf_mesh.errors import LabError
+
+if TYPE_CHECKING:
+    from tvf_mesh.netqueue import Change, QueueProfile
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +62,7 @@ PREFIX = "tvflab-"
 BRIDGE = "br0"
 HOST_IF = "eth0"
 CERT_DAYS = 7  # the lab's CA and certificates live for one run; a week covers a long experiment
+_EPOCH_LINE = re.compile(r"leader \d+: epoch (\d+) ")
 
 
 @dataclass(frozen=True)
@@ -81,6 +94,36 @@ class Netem:
 
     def to_json(self) -> dict[str, float]:
         return {"delay_ms": self.delay_s * 1e3, "jitter_ms": self.jitter_s * 1e3, "loss": self.loss}
+
+
+@dataclass(frozen=True)
+class LinkCut:
+    """One host's link cut at run time: every packet it sends dropped from swarm time `start_t` for
+    `duration_s` seconds, then its own profile again."""
+
+    host: str
+    start_t: float
+    duration_s: float
+
+    def __post_init__(self) -> None:
+        if not (self.host and math.isfinite(self.start_t) and self.start_t >= 0 and math.isfinite(self.duration_s)
+                and self.duration_s > 0):
+            raise LabError(f"link cut: expected a host, a start time >= 0 and a duration > 0 (swarm seconds), "
+                           f"got {self}")
+
+    def to_json(self) -> dict[str, Any]:
+        return {"host": self.host, "from_t": self.start_t, "duration_s": self.duration_s, "loss": 1.0}
+
+
+def parse_cut(s: str) -> LinkCut:
+    """`HOST:T0:DURATION` (swarm seconds, an optional trailing s), e.g. ``leader:10:5``."""
+    parts = s.split(":")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        return LinkCut(parts[0], float(parts[1].removesuffix("s")), float(parts[2].removesuffix("s")))
+    except (ValueError, LabError):
+        raise LabError(f"--cut: expected HOST:T0:DURATION in swarm seconds like leader:10:5, got {s!r}") from None
 
 
 @dataclass(frozen=True)
@@ -163,13 +206,40 @@ def impair_commands(lay: Layout, imp: Mapping[str, Netem], backend: str) -> list
     return cmds
 
 
-def queue_argv(lay: Layout, imp: Mapping[str, Netem], python: str, seed: int, stats: str) -> list[str]:
+def _queue_profile(lay: Layout, name: str, v: Netem, loss: float | None = None) -> QueueProfile:
     from tvf_mesh.netqueue import QueueProfile
 
-    profs = [QueueProfile(lay.host(n).queue, round(v.delay_s * 1e6), round(v.jitter_s * 1e6), v.loss)
-             for n, v in imp.items()]
+    return QueueProfile(lay.host(name).queue, round(v.delay_s * 1e6), round(v.jitter_s * 1e6),
+                        v.loss if loss is None else loss)
+
+
+def queue_argv(lay: Layout, imp: Mapping[str, Netem], python: str, seed: int, stats: str,
+               schedule: str | None = None) -> list[str]:
+    sched = ["--schedule", schedule] if schedule else []
     return ["ip", "netns", "exec", lay.hub, python, "-m", "tvf_mesh.netqueue", "--seed", str(seed),
-            "--stats", stats, *(p.arg() for p in profs)]
+            "--stats", stats, *sched, *(_queue_profile(lay, n, v).arg() for n, v in imp.items())]
+
+
+def cut_changes(lay: Layout, imp: Mapping[str, Netem], cuts: Sequence[LinkCut], epoch_ns: int) -> list[Change]:
+    """netqueue's schedule of `cuts` for a run whose t = 0 is `epoch_ns`: 100 % loss at each cut's
+    start, the host's own profile (`imp`, default none) at its end."""
+    from tvf_mesh.netqueue import Change
+
+    out: list[Change] = []
+    for c in cuts:
+        own = imp.get(c.host, Netem())
+        out.append(Change(epoch_ns + round(c.start_t * 1e9), _queue_profile(lay, c.host, own, 1.0)))
+        out.append(Change(epoch_ns + round((c.start_t + c.duration_s) * 1e9), _queue_profile(lay, c.host, own)))
+    return sorted(out, key=lambda ch: ch.at_ns)
+
+
+def epoch_of_leader_log(path: Path) -> int | None:
+    """The epoch (ns) the leader fixed, from its log line ("leader 0: epoch <ns> (t = 0 in ...")."""
+    try:
+        m = _EPOCH_LINE.search(path.read_text(errors="replace"))
+    except OSError:
+        return None
+    return int(m.group(1)) if m else None
 
 
 def spawn_argv(lay: Layout, name: str, python: str) -> list[str]:
@@ -186,8 +256,9 @@ def health_argv(lay: Layout, name: str, python: str) -> list[str] | None:
 
 
 def impairment_profile(plan: Plan, imp: Mapping[str, Netem], default: Netem, backend: str,
-                       seed: int) -> dict[str, Any]:
+                       seed: int, cuts: Sequence[LinkCut] = ()) -> dict[str, Any]:
     """What the run's manifest records about the network (the recorder's --impairment-json)."""
+    extra = {"cuts": [c.to_json() for c in cuts]} if cuts else {}
     return {
         "kind": "lab", "backend": backend, "seed": seed, "transport": "tls" if plan.secure else "tcp",
         "security": "mtls+acl" if plan.secure else "none", "subnet": plan.subnet,
@@ -196,6 +267,7 @@ def impairment_profile(plan: Plan, imp: Mapping[str, Netem], default: Netem, bac
         "default": default.to_json(),
         "hosts": {n: v.to_json() for n, v in imp.items()},
         "addresses": {s.name: s.address for s in plan.services},
+        **extra,
     }
 
 
@@ -285,15 +357,35 @@ class LabResult:
     logs: dict[str, str] = field(default_factory=dict)
     interrupted: bool = False
     packets: dict[str, dict[str, int]] = field(default_factory=dict)  # queue backend: host -> packets, dropped
+    epoch_ns: int | None = None  # t = 0 of the run (known to the lab when it scheduled cuts)
+    # cuts: host -> the profile changes netqueue applied, each {"t": swarm s, "planned_t", "loss",
+    # "first_packet_t": when the host's next packet came (None: none did)}
+    changes: dict[str, list[dict[str, float | None]]] = field(default_factory=dict)
 
 
-def _queue_counts(path: Path, lay: Layout) -> dict[str, dict[str, int]]:
+def _queue_stats(path: Path) -> dict[str, Any]:
     try:
         raw = json.loads(path.read_text())
     except (OSError, ValueError):
         return {}
+    return raw if isinstance(raw, dict) else {}
+
+
+def _queue_counts(path: Path, lay: Layout) -> dict[str, dict[str, int]]:
     names = {str(h.queue): h.service.name for h in lay.hosts}
-    return {names.get(q, q): {"packets": int(c["packets"]), "dropped": int(c["dropped"])} for q, c in raw.items()}
+    return {names.get(q, q): {"packets": int(c["packets"]), "dropped": int(c["dropped"])}
+            for q, c in _queue_stats(path).items()}
+
+
+def _queue_changes(path: Path, lay: Layout, epoch_ns: int) -> dict[str, list[dict[str, float | None]]]:
+    names = {str(h.queue): h.service.name for h in lay.hosts}
+    def t(ns: object) -> float | None:
+        return (int(ns) - epoch_ns) / 1e9 if isinstance(ns, int) else None
+
+    return {names.get(q, q): [{"t": t(ch["applied_ns"]), "planned_t": t(ch["at_ns"]), "loss": float(ch["loss"]),
+                               "first_packet_t": t(ch.get("first_packet_ns"))}
+                              for ch in c.get("changes", [])]
+            for q, c in _queue_stats(path).items() if c.get("changes")}
 
 
 class _Stop(Exception):
@@ -304,11 +396,12 @@ def run_lab(
     path: str, out: str, duration: float, *, default: Netem = Netem(), links: Mapping[str, Netem] | None = None,
     compensation: str | None = None, record_impairment: bool = True, backend: str = "auto", seed: int = 0,
     prefix: str | None = None, grace_s: float = 20.0, wait: float = 30.0, start_lead: float = 1.0,
-    secure: bool = True,
+    secure: bool = True, cuts: Sequence[LinkCut] = (),
 ) -> LabResult:
     """Run the plan of topology `path` for `duration` s in namespaces; every namespace it made is
     deleted before this returns or raises (SIGINT/SIGTERM stop the run early, also during setup).
-    `secure`: mutual TLS and the topology's access control (the default)."""
+    `secure`: mutual TLS and the topology's access control (the default). `cuts`: links cut at run
+    time (module docstring; the queue backend)."""
     from tvf_mesh.agents.launch import warm_compiled
     from tvf_mesh.agents.runtime import RunSettings
     from tvf_mesh.checks import require_assumptions
@@ -327,6 +420,12 @@ def run_lab(
     # the plan without impairment names the hosts; the impairment is then recorded in the real plan
     probe = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", secure=secure)
     imp = impairments(probe, default, links or {})
+    names = [sv.name for sv in probe.services]
+    for c in cuts:
+        if c.host not in names:
+            raise LabError(f"--cut {c.host}:...: expected a host of the plan ({', '.join(names)}), got {c.host!r}")
+    # a cut host's packets go through the queue even when it has no impairment of its own
+    queued = {**{c.host: Netem() for c in cuts}, **imp}
     stopping = False
     kids: list[Child] = []
 
@@ -340,14 +439,22 @@ def run_lab(
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     made: list[str] = []
     profile: dict[str, Any] = {}
+    epoch_ns: int | None = None
+    lay: Layout | None = None
+    stats_path = sched_path = Path()
     try:
-        if imp and backend == "auto":
+        if cuts and backend not in ("auto", "queue"):
+            raise LabError(f"lab cuts: expected the queue backend (netqueue changes profiles at run time), got "
+                           f"{backend!r}")
+        if cuts:
+            backend = "queue"
+        elif imp and backend == "auto":
             require_tools(("tc",))
             backend = "netem" if netem_supported(f"{prefix}-probe", made) else "queue"
         elif not imp:
             backend = "none"
         require_tools(("tc",) if backend == "netem" else ("iptables",) if backend == "queue" else ())
-        profile = impairment_profile(probe, imp, default, backend, seed)
+        profile = impairment_profile(probe, imp, default, backend, seed, cuts)
         plan = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", compensation=compensation,
                          impairment=profile if record_impairment else None, wait=wait, start_lead=start_lead,
                          secure=secure)
@@ -367,8 +474,10 @@ def run_lab(
         (run_dir / f"{outp.stem}.impairment.json").write_text(json.dumps(profile, indent=1) + "\n")
         stats_path = run_dir / f"{outp.stem}.netqueue.json"
         stats_path.unlink(missing_ok=True)
+        sched_path = run_dir / f"{outp.stem}.schedule.json"
+        sched_path.unlink(missing_ok=True)
         warm_compiled(sc, gains, RunSettings())  # compile once, before the processes race to
-        cmds = setup_commands(lay) + (impair_commands(lay, imp, backend) if backend != "none" else [])
+        cmds = setup_commands(lay) + (impair_commands(lay, queued, backend) if backend != "none" else [])
         for argv in cmds:
             if stopping:
                 raise _Stop
@@ -387,7 +496,7 @@ def run_lab(
 
         py = sys.executable
         if backend == "queue":
-            start("netqueue", queue_argv(lay, imp, py, seed, str(stats_path)))
+            start("netqueue", queue_argv(lay, queued, py, seed, str(stats_path), str(sched_path) if cuts else None))
         for s in plan.services:
             if stopping:
                 raise _Stop
@@ -404,6 +513,13 @@ def run_lab(
                 break
             if any(k.proc is not None and k.proc.poll() not in (None, 0) for k in kids):
                 break  # one failed: stop the rest
+            if cuts and epoch_ns is None:
+                epoch_ns = epoch_of_leader_log(log_dir / "leader.log")
+                if epoch_ns is not None:  # t = 0 is start_lead ahead: the schedule is there before it
+                    from tvf_mesh.netqueue import write_schedule
+
+                    write_schedule(str(sched_path), cut_changes(lay, imp, cuts, epoch_ns))
+                    log.info("lab: cuts scheduled %s (epoch %d)", [c.to_json() for c in cuts], epoch_ns)
             time.sleep(0.1)
     except _Stop:
         pass
@@ -416,9 +532,11 @@ def run_lab(
             for sig, handler in old.items():
                 signal.signal(sig, handler)
     res = LabResult(outp, run_dir, {k.name: k.code for k in kids}, time.monotonic() - t0, prefix, backend,
-                    profile, {k.name: str(k.log_path) for k in kids}, stopping)
-    if backend == "queue":
-        res.packets = _queue_counts(run_dir / f"{outp.stem}.netqueue.json", lay)
+                    profile, {k.name: str(k.log_path) for k in kids}, stopping, epoch_ns=epoch_ns)
+    if backend == "queue" and lay is not None:
+        res.packets = _queue_counts(stats_path, lay)
+        if epoch_ns is not None:
+            res.changes = _queue_changes(stats_path, lay, epoch_ns)
     if not stopping and any(c != 0 for c in res.codes.values()):
         raise LabError("lab: expected every process to exit 0, got " + failure_tails(kids))
     return res
@@ -447,5 +565,6 @@ def _stop_all(kids: list[Child]) -> None:
             time.sleep(0.5)  # last messages in flight reach the recorder
 
 
-__all__ = ["PREFIX", "LabResult", "Layout", "Netem", "cleanup_leftovers", "impair_commands", "impairment_profile",
-           "impairments", "layout", "run_lab", "setup_commands", "spawn_argv"]
+__all__ = ["PREFIX", "LabResult", "Layout", "LinkCut", "Netem", "cleanup_leftovers", "cut_changes", "epoch_of_leader_log",
+           "impair_commands", "impairment_profile", "impairments", "layout", "parse_cut", "run_lab", "setup_commands",
+           "spawn_argv"]

@@ -9,9 +9,16 @@ payload stays in the kernel (copy mode META): only the packet id crosses to user
 Verdicts may be given in any order, so jitter reorders packets as netem's does. The process runs
 SCHED_FIFO when permitted, so the release times hold within ~0.1 ms under load.
 
-Run as `python -m tvf_mesh.netqueue [--seed S] [--stats FILE] K=DELAY_US/JITTER_US/LOSS ...` in the
-namespace whose iptables rules queue the packets; it stops on SIGINT/SIGTERM and then writes the
-packets it saw and dropped per queue to FILE (JSON).
+Run as `python -m tvf_mesh.netqueue [--seed S] [--stats FILE] [--schedule FILE] K=DELAY_US/JITTER_US/LOSS
+...` in the namespace whose iptables rules queue the packets; it stops on SIGINT/SIGTERM and then
+writes the packets it saw and dropped per queue, and the profile changes it applied (each with the
+time of the first packet queued after it), to FILE (JSON).
+
+Profiles change at run time through the schedule (`--schedule FILE`): a JSON object
+``{"changes": [{"at_ns": T, "queue": K, "delay_us": D, "jitter_us": J, "loss": P}, ...]}`` that may
+be written (atomically: write and rename) or rewritten while netqueue runs; it is re-read within
+50 ms of a change, and each change takes effect on packets queued from wall-clock time T (ns since
+the Unix epoch) on, once. ``loss`` 1 cuts the link (the lab's ``cuts``).
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import struct
 import sys
 import time
 from dataclasses import dataclass
+from typing import Any
 
 NETLINK_NETFILTER = 12
 NFNL_SUBSYS_QUEUE = 3
@@ -61,9 +69,94 @@ class QueueProfile:
             prof = QueueProfile(int(q), int(d), int(j), float(p))
         except ValueError:
             raise ValueError(f"queue profile: expected K=DELAY_US/JITTER_US/LOSS, got {s!r}") from None
-        if not (0 <= prof.queue < 65536 and prof.delay_us >= 0 and prof.jitter_us >= 0 and 0 <= prof.loss < 1):
-            raise ValueError(f"queue profile: expected queue in [0, 65535], delays >= 0, loss in [0, 1), got {s!r}")
+        prof.check(repr(s))
         return prof
+
+    def check(self, what: str) -> None:
+        if not (0 <= self.queue < 65536 and self.delay_us >= 0 and self.jitter_us >= 0 and 0 <= self.loss <= 1):
+            raise ValueError(f"queue profile: expected queue in [0, 65535], delays >= 0, loss in [0, 1], got {what}")
+
+
+@dataclass(frozen=True)
+class Change:
+    """A scheduled profile: from wall-clock time `at_ns` on, `profile` holds for its queue."""
+
+    at_ns: int
+    profile: QueueProfile
+
+    def to_json(self) -> dict[str, int | float]:
+        p = self.profile
+        return {"at_ns": self.at_ns, "queue": p.queue, "delay_us": p.delay_us, "jitter_us": p.jitter_us, "loss": p.loss}
+
+    @staticmethod
+    def from_json(obj: object) -> Change:
+        def number(v: object, kind: Any) -> bool:
+            return isinstance(v, kind) and not isinstance(v, bool)
+
+        keys = ("at_ns", "queue", "delay_us", "jitter_us")
+        if not (isinstance(obj, dict) and all(number(obj.get(k), int) for k in keys)
+                and number(obj.get("loss"), int | float)):
+            raise ValueError(f"schedule change: expected {{at_ns, queue, delay_us, jitter_us: integers, loss: "
+                             f"a number}}, got {obj!r}")
+        ch = Change(obj["at_ns"], QueueProfile(obj["queue"], obj["delay_us"], obj["jitter_us"], float(obj["loss"])))
+        ch.profile.check(repr(obj))
+        return ch
+
+
+def write_schedule(path: str, changes: list[Change]) -> None:
+    """Write a schedule atomically (a reader never sees half a file)."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump({"changes": [c.to_json() for c in changes]}, f)
+    os.replace(tmp, path)
+
+
+class Schedule:
+    """The changes of a schedule file not yet applied, re-read when the file changes."""
+
+    POLL_S = 0.05
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.todo: list[Change] = []
+        self.done: set[tuple[int, int]] = set()
+        self._stamp: tuple[int, int] | None = None
+        self._next_poll = 0.0
+
+    def poll(self, mono_now: float) -> None:
+        if mono_now < self._next_poll:
+            return
+        self._next_poll = mono_now + self.POLL_S
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return
+        if (st.st_mtime_ns, st.st_size) == self._stamp:
+            return
+        try:
+            with open(self.path) as f:
+                raw = json.load(f)
+            changes = [Change.from_json(c) for c in raw["changes"]]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            print(f"netqueue: schedule {self.path}: expected {{\"changes\": [...]}}, got: {e}; keeping the last one",
+                  file=sys.stderr, flush=True)
+            return
+        self._stamp = (st.st_mtime_ns, st.st_size)
+        self.todo = sorted((c for c in changes if (c.at_ns, c.profile.queue) not in self.done),
+                           key=lambda c: c.at_ns)
+
+    def due(self, wall_ns: int) -> list[Change]:
+        out: list[Change] = []
+        while self.todo and self.todo[0].at_ns <= wall_ns:
+            c = self.todo.pop(0)
+            self.done.add((c.at_ns, c.profile.queue))
+            out.append(c)
+        return out
+
+    def wait_s(self, wall_ns: int) -> float:
+        """How long the loop may sleep: until the next change, and at most one poll period."""
+        nxt = (self.todo[0].at_ns - wall_ns) / 1e9 if self.todo else self.POLL_S
+        return max(0.0, min(self.POLL_S, nxt))
 
 
 def _msg(msg_type: int, res_id: int, attrs: list[tuple[int, bytes]], seq: int) -> bytes:
@@ -91,8 +184,11 @@ def bind(sock: socket.socket, prof: QueueProfile, seq: int) -> None:
     sock.send(_msg(NFQNL_MSG_CONFIG, prof.queue, [(NFQA_CFG_QUEUE_MAXLEN, struct.pack("!I", QUEUE_MAXLEN))], seq + 2))
 
 
-def run(profiles: list[QueueProfile], seed: int, stats: str | None = None) -> int:
+def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, schedule: str | None = None) -> int:
     by_queue = {p.queue: p for p in profiles}
+    sched = Schedule(schedule) if schedule else None
+    applied: dict[int, list[dict[str, int | float]]] = {p.queue: [] for p in profiles}
+    first_after: dict[int, dict[str, int | float]] = {}  # queue -> its last change, until a packet comes
     rng = random.Random(seed)
     sock = socket.socket(socket.AF_NETLINK, socket.SOCK_RAW, NETLINK_NETFILTER)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
@@ -116,10 +212,23 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None) -> in
     print(f"netqueue: queues {[p.arg() for p in profiles]}", file=sys.stderr, flush=True)
     while not stop:
         now = time.monotonic()
+        if sched is not None:
+            sched.poll(now)
+            for ch in sched.due(time.time_ns()):
+                if ch.profile.queue not in by_queue:
+                    print(f"netqueue: schedule: queue {ch.profile.queue} is not one of {sorted(by_queue)}; ignored",
+                          file=sys.stderr, flush=True)
+                    continue
+                by_queue[ch.profile.queue] = ch.profile
+                applied[ch.profile.queue].append({**ch.to_json(), "applied_ns": time.time_ns()})
+                first_after[ch.profile.queue] = applied[ch.profile.queue][-1]
+                print(f"netqueue: queue {ch.profile.queue} now {ch.profile.arg()}", file=sys.stderr, flush=True)
         while pending and pending[0][0] <= now:
             _, _, q, pid = heapq.heappop(pending)
             sock.send(_msg(NFQNL_MSG_VERDICT, q, [(NFQA_VERDICT_HDR, struct.pack("!II", NF_ACCEPT, pid))], 0))
         timeout = max(0.0, pending[0][0] - time.monotonic()) if pending else 0.2
+        if sched is not None:
+            timeout = min(timeout, sched.wait_s(time.time_ns()))
         try:
             ready, _, _ = select.select([sock], [], [], timeout)
         except InterruptedError:
@@ -146,6 +255,8 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None) -> in
                     if hdr is not None and prof is not None:
                         pid = struct.unpack_from("!I", hdr, 0)[0]
                         counts[q][0] += 1
+                        if q in first_after:  # the host's first packet since the change (after a cut: TCP's)
+                            first_after.pop(q)["first_packet_ns"] = time.time_ns()
                         if prof.loss > 0 and rng.random() < prof.loss:
                             counts[q][1] += 1
                             sock.send(_msg(NFQNL_MSG_VERDICT, q, [(NFQA_VERDICT_HDR, struct.pack("!II", NF_DROP, pid))], 0))
@@ -167,7 +278,7 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None) -> in
     sock.close()
     if stats:
         with open(stats, "w") as f:
-            json.dump({str(q): {"packets": c[0], "dropped": c[1]} for q, c in counts.items()}, f)
+            json.dump({str(q): {"packets": c[0], "dropped": c[1], "changes": applied[q]} for q, c in counts.items()}, f)
     return 0
 
 
@@ -175,6 +286,7 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m tvf_mesh.netqueue", description="userspace netem over NFQUEUE")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stats", metavar="FILE", help="write per-queue packet/drop counts (JSON) on exit")
+    ap.add_argument("--schedule", metavar="FILE", help="timed profile changes (JSON, re-read when it changes)")
     ap.add_argument("queues", nargs="+", metavar="K=DELAY_US/JITTER_US/LOSS")
     args = ap.parse_args(argv)
     try:
@@ -182,7 +294,7 @@ def main(argv: list[str]) -> int:
     except ValueError as e:
         print(f"netqueue: {e}", file=sys.stderr)
         return 2
-    return run(profiles, args.seed, args.stats)
+    return run(profiles, args.seed, args.stats, args.schedule)
 
 
 if __name__ == "__main__":

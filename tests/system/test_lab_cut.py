@@ -1,0 +1,114 @@
+"""A link cut for 5 s in the netns lab (issue 5): Example 1 with every packet the leader's host
+sends dropped from t = 10 s to t = 15 s (tvf_mesh.netqueue's schedule, set by `tvf lab`'s cuts),
+then restored. Needs root."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import TOPOLOGIES
+from tests.integration.test_router_restart import BOUND, recovered
+from tvf_mesh.lab import LinkCut, run_lab
+from tvf_mesh.netreport import network_metrics
+from tvf_mesh.recording import read_run
+
+pytestmark = [
+    pytest.mark.skipif(os.geteuid() != 0, reason="tvf lab needs root (network namespaces, veth, traffic control): "
+                                                 "run the suite as root to include it"),
+    pytest.mark.timeout(240),
+]
+
+EX1 = TOPOLOGIES / "example1.toml"
+CUT_FROM, CUT_S = 10.0, 5.0
+
+
+def namespaces(prefix: str) -> list[str]:
+    out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=True).stdout
+    return [ln.split()[0] for ln in out.splitlines() if ln.startswith(prefix)]
+
+
+def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) -> None:
+    """Every packet the leader's host sends is dropped for t in [10, 15) s. Followers 1 and 4 (the
+    only ones hearing the leader) declare it lost 0.2 s in and track its model (degraded); the
+    others keep ticking on fresh data from their neighbours. TCP comes back only at its next
+    retransmission after the restore, so the leader's links return late (figures below); then
+    the error falls back under 0.6 and stays there."""
+    out = tmp_path / "cut.mcap"
+    t0 = time.monotonic()
+    res = run_lab(str(EX1), str(out), 30.0, cuts=[LinkCut("leader", CUT_FROM, CUT_S)])
+    wall = time.monotonic() - t0
+    assert set(res.codes.values()) == {0}, res.codes
+    assert namespaces(res.prefix) == [] and wall < 90.0
+    assert res.backend == "queue" and res.impairment["cuts"] == [
+        {"host": "leader", "from_t": CUT_FROM, "duration_s": CUT_S, "loss": 1.0}]
+    # netqueue applied the cut and the restore on time (seen: within 1 ms), and dropped what the leader sent
+    cut, restore = res.changes["leader"]
+    assert (cut["loss"], restore["loss"]) == (1.0, 0.0)
+    for c in (cut, restore):
+        assert c["t"] is not None and c["planned_t"] is not None and 0.0 <= c["t"] - c["planned_t"] < 0.06, c
+    cut_on, cut_off = float(cut["t"] or 0.0), float(restore["t"] or 0.0)
+    dropped = res.packets["leader"]["dropped"]
+    assert dropped > 0, res.packets
+    # the leader's host sent nothing more until TCP's retransmission timer fired (backed off during the cut)
+    assert restore["first_packet_t"] is not None
+    first_tx = float(restore["first_packet_t"]) - cut_off
+    assert 0.0 < first_tx < 4.0, first_tx
+
+    run = read_run(out)
+    net = network_metrics(run)
+    assert net["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
+    links = {(ln["src"], ln["dst"]): ln for ln in net["links"]}
+    assert len(links) == 9
+    # the report's gap: the leader's two links are silent from the cut until TCP resumes; the others not
+    back = {}
+    for dst in (1, 4):
+        ln = links[(0, dst)]
+        assert abs(ln["link_gap_from_t"] - cut_on) < 0.05, ln
+        assert CUT_S < ln["link_gap_max_s"] < CUT_S + 4.0, ln
+        back[dst] = ln["link_gap_from_t"] + ln["link_gap_max_s"]
+    tcp_delay = max(back.values()) - cut_off
+    others = {k: ln["link_gap_max_s"] for k, ln in links.items() if k[0] != 0}
+    assert max(others.values()) < 0.2, others  # seen: 25-55 ms
+    assert net["link_gap_max_s"] == max(ln["link_gap_max_s"] for ln in links.values())
+    # 1 and 4 degraded: the leader declared lost 0.2 s in, its model tracked until its samples were back
+    finals = {a: [m for m in v if m.get("final")][-1] for a, v in run.stats.items() if a != 0}
+    for a in (1, 4):
+        ep = finals[a]["leader_lost"]
+        assert ep["episodes"] == 1 and not ep["degraded_now"], ep
+        last = ep["last"]
+        assert 0.2 <= last["detected_after_s"] <= 0.21 and abs(last["from_t"] - (cut_on + 0.2)) < 0.05, last
+        assert 0.0 < last["to_t"] - back[a] < 0.3, (last, back[a])  # the first fresh sample ends it
+        tel = run.agents[a]
+        deg = tel["degraded"]
+        assert deg[(tel.t > cut_on + 0.25) & (tel.t < cut_off)].min() == 1
+        assert deg[(tel.t < cut_on) | (tel.t > last["to_t"] + 0.05)].max() == 0
+    # the others never knew: no episode, no stale edge; and every follower kept ticking (telemetry every 20 ms)
+    for a in (2, 3, 5, 6):
+        assert finals[a]["leader_lost"]["episodes"] == 0 and finals[a]["stale_edge_ticks"] == 0, finals[a]
+    tel_gap = {a: float(np.max(np.diff(run.agents[a].t))) for a in range(1, 7)}
+    assert max(tel_gap.values()) < 0.05, tel_gap
+    # the leader's reliable (congestion control BLOCK) publishers filled its queue during the cut: its
+    # tick waited in put() until zenoh closed the session (wait_before_close, 5 s); what it published
+    # before the client reconnected was lost: counted by the followers as lost, not hidden
+    lead = [m for m in run.stats[0] if m.get("final")][-1]["tick"]
+    lost = {d: links[(0, d)]["lost"] for d in (1, 4)}
+    # recovery: back under the steady-state bound (seen: 5.1-5.4 s after the restore), under it for the last 5 s
+    before, peak, back_s, tail = recovered(run, cut_on, cut_off, 10.0)
+    gap_txt = ", ".join(f"0->{d} {links[(0, d)]['link_gap_max_s']:.2f}" for d in (1, 4))
+    print(f"lab link cut (leader's host, t = {cut_on:.3f} -> {cut_off:.3f} s): {dropped} packets dropped; the host's "
+          f"first packet {first_tx:.2f} s after the restore; leader links back at t = "
+          f"{', '.join(f'{b:.2f}' for b in back.values())} s (TCP delay {tcp_delay:.2f} s), gap "
+          f"{gap_txt} s, other links' gap "
+          f"max {max(others.values()) * 1e3:.0f} ms; followers 1, 4 degraded from t = "
+          f"{finals[1]['leader_lost']['last']['from_t']:.2f} to {finals[1]['leader_lost']['last']['to_t']:.2f} s; "
+          f"leader tick late up to {lead['late_max_ms'] / 1e3:.2f} s ({lead['deadline_misses']} deadline misses), "
+          f"observer messages lost 0->1 {lost[1]}, 0->4 {lost[4]}; followers' telemetry gap max "
+          f"{max(tel_gap.values()) * 1e3:.0f} ms; error before {before:.3f}, peak {peak:.1f}, back under {BOUND} "
+          f"{back_s:.2f} s after the restore ({back_s - tcp_delay:.2f} s after the links), last 5 s {tail:.3f}; "
+          f"wall {wall:.1f} s")
