@@ -20,12 +20,26 @@ from tests.conftest import ROOT
 from tests.integration.test_faults import _recovery, _swarm
 from tests.integration.test_swarm import unique_topology
 from tvf_mesh.netreport import network_metrics
-from tvf_mesh.recording import read_run
+from tvf_mesh.recording import RunData, read_run
 from tvf_mesh.report import tracking_errors
 
 pytestmark = pytest.mark.timeout(240)
 
 BOUND = 0.6  # Example 1's steady-state error bound (the fault tests' recovery criterion)
+
+
+def recovered(run: RunData, fault_t: float, back_t: float, within_s: float) -> tuple[float, float, float, float]:
+    """The tracking error under BOUND over the 2 s before the fault, its peak after it, how long after
+    `back_t` it is back under BOUND for good (asserted < within_s), and its max over the last 5 s
+    (asserted under BOUND): (before, peak, back after, last 5 s)."""
+    t, _, mx = tracking_errors(run)
+    before = float(mx[(t > fault_t - 2.0) & (t < fault_t)].max())
+    peak = float(mx[t > fault_t].max())
+    back_s, tail = _recovery(t, mx, back_t, BOUND)
+    assert before < BOUND, before
+    assert back_s < within_s, (back_s, within_s)
+    assert tail < BOUND, tail
+    return before, peak, back_s, tail
 
 
 def _router(ep: str, log: Path) -> tuple[subprocess.Popen[bytes], int]:
@@ -125,14 +139,8 @@ def test_router_sigkill_restart_clients_reconnect_and_the_run_continues(tmp_path
         assert deg[(run.agents[a].t > t_up + 1.0)].max() == 0, a
     # ... and their neighbours' samples, older than 0.5 s, were left out (stale edges)
     assert all(finals[a]["stale_edge_ticks"] > 0 for a in (2, 3, 5, 6)), {a: finals[a]["stale_edge_ticks"] for a in finals}
-    # recovery: back under the steady-state bound, and under it for the last 5 s
-    t, _, mx = tracking_errors(run)
-    before = float(mx[(t > t_kill - 2.0) & (t < t_kill)].max())
-    peak = float(mx[t > t_kill].max())
-    back_s, tail = _recovery(t, mx, t_up)
-    assert before < BOUND, before
-    assert back_s < 8.0, back_s  # seen: 3.5 s
-    assert tail < BOUND, tail
+    # recovery: back under the steady-state bound (seen: 3.4-3.5 s after the return), under it for the last 5 s
+    before, peak, back_s, tail = recovered(run, t_kill, t_up, 8.0)
     per_link = ", ".join(f"{s}->{d} {ln['link_gap_max_s']:.2f}" for (s, d), ln in sorted(links.items()))
     print(f"router SIGKILL at t = {t_kill:.2f} s, accepting again at t = {t_up:.2f} s (down {downtime:.2f} s); "
           f"clients reconnected {reconnect:.2f} s after; link gaps "
