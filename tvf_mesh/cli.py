@@ -333,6 +333,25 @@ def _skew(s: str) -> tuple[int, float]:
         raise argparse.ArgumentTypeError(f"--skew: expected ID:OFFSET like 3:200ms or 3:-0.1, got {s!r}") from None
 
 
+def _cut(s: str) -> Any:
+    from tvf_mesh.lab import parse_cut
+
+    try:
+        return parse_cut(s)
+    except TvfError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _lab_skew(s: str) -> tuple[str, float]:
+    a, sep, b = s.partition(":")
+    try:
+        if not sep or not a:
+            raise ValueError
+        return a, float(_seconds_signed("--skew")(b))
+    except (ValueError, argparse.ArgumentTypeError):
+        raise argparse.ArgumentTypeError(f"--skew: expected SERVICE:OFFSET like follower-3:200ms, got {s!r}") from None
+
+
 def _at_least_one(name: str) -> Any:
     return _number(name, lambda v: v >= 1, "a number >= 1")
 
@@ -507,7 +526,8 @@ def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
     links = {n: Netem(d, j, loss) for n, d, loss, j in args.link}
     res = run_lab(args.file, str(out), args.duration, default=Netem(args.delay, args.jitter, args.loss),
                   links=links, compensation=args.compensation, backend=args.backend, seed=args.seed,
-                  record_impairment=_accepts(ap, "record", "--impairment-json"), secure=not args.insecure)
+                  record_impairment=_accepts(ap, "record", "--impairment-json"), secure=not args.insecure,
+                  cuts=args.cut, skews=dict(args.skew))
     print(f"lab: {len(res.codes)} processes in namespaces {res.prefix}-* exited "
           f"{sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s; impairment ({res.backend}): "
           f"{json.dumps(res.impairment['hosts'])}")
@@ -754,6 +774,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed("--seed"), default=0, help="seed of the queue backend's jitter and loss")
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP, no certificates, no access control (default: mutual TLS + an ACL from the topology)")
+    p.add_argument("--cut", type=_cut, action="append", default=[], metavar="HOST:T0:DURATION",
+                   help="cut HOST's link at swarm time T0 for DURATION s (100%% loss on its egress; queue backend)")
+    p.add_argument("--skew", type=_lab_skew, action="append", default=[], metavar="SERVICE:S",
+                   help="inject a clock skew into an agent's service, e.g. follower-3:200ms (testing)")
     p.add_argument("--compare-sim", action="store_true", help="report against the digital twin")
     p.add_argument("--json", action="store_true")
     p.add_argument("--cleanup", action="store_true",

@@ -169,11 +169,13 @@ def make_plan(
     wait: float | None = None,
     secure: bool = False,
     port: int = ZENOH_PORT,
+    skews: Mapping[str, float] | None = None,
 ) -> Plan:
     """The deployment of `scenario`, whose topology file is called `topology` in the working
     directory. Options left None are not passed (the CLI's defaults apply); `impairment` is
     recorded in the run's manifest via the recorder's --impairment-json. `secure`: mutual TLS and
-    the topology's access control (module docstring); `port`: the router's."""
+    the topology's access control (module docstring); `port`: the router's. `skews`: service name
+    (`leader`, `follower-<id>`) -> an injected clock offset in s (`--clock-offset`; testing the check)."""
     if not topology or "/" in topology:
         raise DeployError(f"topology: expected a file name in the working directory, got {topology!r}")
     if scenario.graph.leader is None:
@@ -183,6 +185,14 @@ def make_plan(
         raise DeployError(f"router port: expected 1-65535, got {port}")
     fol = list(scenario.graph.followers)
     names = ["router", "recorder", "leader", *(f"follower-{i}" for i in fol)]
+    skews = dict(skews or {})
+    bad = sorted(set(skews) - set(names[2:]))
+    if bad:
+        raise DeployError(f"clock skew: expected agent services ({', '.join(names[2:])}), got {', '.join(bad)}")
+
+    def skew(name: str) -> tuple[str, ...]:
+        return ("--clock-offset", _fmt(skews[name])) if name in skews else ()
+
     addr = dict(zip(names, _addresses(subnet, len(names)), strict=True))
     who = {p.service: p for p in security.principals(scenario)} if secure else {}
     endpoint = f"{'tls' if secure else 'tcp'}/{addr['router']}:{port}"
@@ -223,7 +233,7 @@ def make_plan(
         net, cfg, certs = client(f"follower-{i}")
         services.append(Service(
             f"follower-{i}", "follower", i, addr[f"follower-{i}"],
-            ("agent", topology, "--id", str(i), *timed, *comp, *net), (topology, cfg),
+            ("agent", topology, "--id", str(i), *timed, *comp, *skew(f"follower-{i}"), *net), (topology, cfg),
             (*healthy, ("recorder", "service_started")), secrets=certs))
     lead = ("--start-lead", _fmt(start_lead)) if start_lead is not None else ()
     members = ",".join([*(str(i) for i in fol), "recorder"])
@@ -231,7 +241,7 @@ def make_plan(
     net, cfg, certs = client("leader")
     services.append(Service(
         "leader", "leader", scenario.graph.leader, addr["leader"],
-        ("leader", topology, *timed, "--await", members, *lead, *net), (topology, cfg), healthy + after,
+        ("leader", topology, *timed, "--await", members, *lead, *skew("leader"), *net), (topology, cfg), healthy + after,
         secrets=certs))
     generated: tuple[tuple[str, str], ...]
     if secure:

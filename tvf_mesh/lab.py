@@ -396,7 +396,7 @@ def run_lab(
     path: str, out: str, duration: float, *, default: Netem = Netem(), links: Mapping[str, Netem] | None = None,
     compensation: str | None = None, record_impairment: bool = True, backend: str = "auto", seed: int = 0,
     prefix: str | None = None, grace_s: float = 20.0, wait: float = 30.0, start_lead: float = 1.0,
-    secure: bool = True, cuts: Sequence[LinkCut] = (),
+    secure: bool = True, cuts: Sequence[LinkCut] = (), skews: Mapping[str, float] | None = None,
 ) -> LabResult:
     """Run the plan of topology `path` for `duration` s in namespaces; every namespace it made is
     deleted before this returns or raises (SIGINT/SIGTERM stop the run early, also during setup).
@@ -418,7 +418,7 @@ def run_lab(
     run_dir = outp.parent
     topo = Path(path)
     # the plan without impairment names the hosts; the impairment is then recorded in the real plan
-    probe = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", secure=secure)
+    probe = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", secure=secure, skews=skews)
     imp = impairments(probe, default, links or {})
     names = [sv.name for sv in probe.services]
     for c in cuts:
@@ -457,7 +457,7 @@ def run_lab(
         profile = impairment_profile(probe, imp, default, backend, seed, cuts)
         plan = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", compensation=compensation,
                          impairment=profile if record_impairment else None, wait=wait, start_lead=start_lead,
-                         secure=secure)
+                         secure=secure, skews=skews)
         lay = layout(plan, prefix)
         run_dir.mkdir(parents=True, exist_ok=True)
         work = run_dir / f"{outp.stem}.lab"

@@ -98,6 +98,18 @@ def test_plan_options_reach_the_right_commands() -> None:
     assert p.service("leader").args[p.service("leader").args.index("--start-lead") + 1] == "2.0"
 
 
+def test_plan_injects_a_clock_skew_into_the_named_agent_only() -> None:
+    sc = load_scenario(EX1)
+    p = make_plan(sc, "example1.toml", skews={"follower-3": 0.2, "leader": -0.01})
+    f3 = p.service("follower-3").args
+    assert f3[f3.index("--clock-offset") + 1] == "0.2"
+    lead = p.service("leader").args
+    assert lead[lead.index("--clock-offset") + 1] == "-0.01"
+    assert all("--clock-offset" not in s.args for s in p.services if s.name not in ("follower-3", "leader"))
+    with pytest.raises(DeployError, match=r"clock skew: expected agent services \(leader, follower-1.*got recorder"):
+        make_plan(sc, "example1.toml", skews={"recorder": 0.1})
+
+
 def test_plan_refusals_say_expected_and_got() -> None:
     sc = load_scenario(EX1)
     with pytest.raises(DeployError, match=r"expected room for 9 services, got 1 addresses"):
