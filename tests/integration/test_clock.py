@@ -5,8 +5,6 @@ sender's offset against the recorder's clock."""
 
 from __future__ import annotations
 
-import json
-
 import pytest
 
 from tests.integration.test_swarm import tvf, unique_topology
@@ -29,18 +27,4 @@ def test_a_follower_refuses_to_close_the_loop_beyond_the_clock_bound(tmp_path) -
     assert "Traceback" not in log3
 
 
-def test_a_skew_within_the_bound_runs_and_the_report_measures_it(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    topo = unique_topology(tmp_path, "example1", "skew_ok")
-    out = tmp_path / "run.mcap"
-    r = tvf("swarm", str(topo), "--duration", "30", "--out", str(out), "--skew", "3:20ms", "--json", timeout=200)
-    assert r.returncode == 0, r.stderr[-2000:]
-    m = json.loads(r.stdout[r.stdout.index("{"): r.stdout.rindex("}") + 1])
-    clock = m["clock_offset_ms"]
-    # follower 3 runs 20 ms ahead of the recorder; the estimate is short by the minimum delay
-    assert 19.0 < clock["3"] <= 20.0, clock
-    assert all(abs(v) < 1.0 for a, v in clock.items() if a != "3"), clock
-    assert 19.0 < m["clock_offset_spread_ms"] < 21.0
-    assert m["tracking_error_max_last_10s"] < 0.6, m["tracking_error_max_last_10s"]
-    print(f"clock skew: follower 3 at +20 ms measured {clock['3']:+.2f} ms against the recorder (others "
-          f"{min(v for a, v in clock.items() if a != '3'):+.2f}..{max(v for a, v in clock.items() if a != '3'):+.2f} ms); "
-          f"tracking error over the last 10 s {m['tracking_error_max_last_10s']:.3f}")
+# A skew within the bound, measured by the report: test_faults.py::test_follower_restart_leader_loss_and_clock_skew_in_one_run

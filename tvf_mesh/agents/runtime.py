@@ -581,8 +581,14 @@ class Follower(_Agent):
         body["leader_lost"] = {"episodes": len(self.leader_episodes), "degraded_ticks": self.core.degraded_ticks,
                                "degraded_now": self.degraded}
         if self.leader_episodes:
+            def span(ep: dict[str, Any]) -> float:
+                return float(ep.get("to_t", self.k_last * self.dt)) - float(ep["from_t"])
+
             last = self.leader_episodes[-1]
             body["leader_lost"]["last"] = {k: v for k, v in last.items() if v is not None}
+            # the outage itself, when short hiccups (a late sample under load) come after it
+            longest = max(self.leader_episodes, key=span)
+            body["leader_lost"]["longest"] = {k: v for k, v in longest.items() if v is not None}
         if self.rejoined is not None:
             body["rejoined"] = self.rejoined
         return body
