@@ -7,7 +7,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -323,14 +323,20 @@ def _seconds_signed(name: str) -> Any:
     return parse
 
 
-def _skew(s: str) -> tuple[int, float]:
+def _offset_of(s: str, name: Callable[[str], Any], example: str) -> tuple[Any, float]:
+    """`WHO:OFFSET` of --skew: (name(WHO), signed seconds)."""
     a, sep, b = s.partition(":")
     try:
-        if not sep:
+        if not sep or not a:
             raise ValueError
-        return int(a), float(_seconds_signed("--skew")(b))
+        return name(a), float(_seconds_signed("--skew")(b))
     except (ValueError, argparse.ArgumentTypeError):
-        raise argparse.ArgumentTypeError(f"--skew: expected ID:OFFSET like 3:200ms or 3:-0.1, got {s!r}") from None
+        raise argparse.ArgumentTypeError(f"--skew: expected {example}, got {s!r}") from None
+
+
+def _skew(s: str) -> tuple[int, float]:
+    who, off = _offset_of(s, int, "ID:OFFSET like 3:200ms or 3:-0.1")
+    return int(who), off
 
 
 def _cut(s: str) -> Any:
@@ -343,13 +349,8 @@ def _cut(s: str) -> Any:
 
 
 def _lab_skew(s: str) -> tuple[str, float]:
-    a, sep, b = s.partition(":")
-    try:
-        if not sep or not a:
-            raise ValueError
-        return a, float(_seconds_signed("--skew")(b))
-    except (ValueError, argparse.ArgumentTypeError):
-        raise argparse.ArgumentTypeError(f"--skew: expected SERVICE:OFFSET like follower-3:200ms, got {s!r}") from None
+    who, off = _offset_of(s, str, "SERVICE:OFFSET like follower-3:200ms")
+    return str(who), off
 
 
 def _at_least_one(name: str) -> Any:

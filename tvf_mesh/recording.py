@@ -648,16 +648,20 @@ class _FileRead:
     complete: bool
 
 
-def part_paths(path: str | Path) -> list[Path]:
-    """The further files of a run recorded by restarted recorders: ``<stem>.part<k><suffix>`` beside
-    it, in order of k."""
-    p = Path(path)
+def _parts(p: Path) -> list[tuple[int, Path]]:
+    """(k, file) of every ``<stem>.part<k><suffix>`` beside p, in order of k."""
     found: list[tuple[int, Path]] = []
     for q in p.parent.glob(f"{p.stem}.part*{p.suffix}"):
         k = q.name[len(p.stem) + 5 : len(q.name) - len(p.suffix)]
         if k.isdigit():
             found.append((int(k), q))
-    return [q for _, q in sorted(found)]
+    return sorted(found)
+
+
+def part_paths(path: str | Path) -> list[Path]:
+    """The further files of a run recorded by restarted recorders: ``<stem>.part<k><suffix>`` beside
+    it, in order of k."""
+    return [q for _, q in _parts(Path(path))]
 
 
 def next_part_path(path: str | Path) -> tuple[Path, int]:
@@ -666,8 +670,7 @@ def next_part_path(path: str | Path) -> tuple[Path, int]:
     p = Path(path)
     if not p.exists() or (p.is_file() and p.stat().st_size == 0):
         return p, 0
-    parts = part_paths(p)
-    k = 1 + max((int(q.name[len(p.stem) + 5 : len(q.name) - len(p.suffix)]) for q in parts), default=0)
+    k = 1 + max((k for k, _ in _parts(p)), default=0)
     return p.with_name(f"{p.stem}.part{k}{p.suffix}"), k
 
 

@@ -157,11 +157,11 @@ class PlantStateFile:
         except OSError as e:
             raise AgentError(f"--state-dir: expected a writable directory for {path.name}, got: {e}") from e
         self.head[0] = -1  # invalid until the first save
+        self.head[3] = self.size
 
     def save(self, epoch_ns: int, k: int, values: np.ndarray) -> None:
         self.vals[:] = values
         self.head[1] = epoch_ns
-        self.head[3] = self.size
         self.head[2] = k
         self.head[0] = self.MAGIC
 

@@ -118,6 +118,7 @@ class FollowerStep:
         self.weights = np.array([e.weight for e in view.in_edges], dtype=np.float64)
         self.ea = self.weights.copy()
         self.eleader = np.array([e.leader for e in view.in_edges], dtype=np.bool_)
+        self.leader_edges = np.flatnonzero(self.eleader).tolist()  # the lost-leader check runs every tick
         self.emsg = np.zeros((E, 2 * n))
         self.erel = np.zeros((E, n))
         self.EC = np.full(E, float(sc.protocol.c_edge0))
@@ -230,7 +231,7 @@ class FollowerStep:
         since the sample."""
         lost = False
         n = self.n
-        for e in np.flatnonzero(self.eleader):
+        for e in self.leader_edges:
             if not have[e]:
                 continue
             age = t - float(t_samples[e])
