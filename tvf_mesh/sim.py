@@ -26,7 +26,14 @@ from tvf_mesh.errors import SimulationError
 from tvf_mesh.impair import Impairment
 from tvf_mesh.protocols import core
 from tvf_mesh.protocols.core import Params, jit
-from tvf_mesh.protocols.predict import DEFAULT_STALE, compensate_edge, mode_code, ring_push, ring_slots
+from tvf_mesh.protocols.predict import (
+    DEFAULT_STALE,
+    compensate_edge,
+    leader_model,
+    mode_code,
+    ring_push,
+    ring_slots,
+)
 from tvf_mesh.scenario import PROTOCOLS, STATE_PROTOCOLS, FloatArray, Scenario
 from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
 
@@ -99,6 +106,7 @@ def _kernel(
     lat: np.ndarray, latr: np.ndarray, hist: FloatArray, hist_pos: int, ideal: bool,
     RT: FloatArray, RV: FloatArray, RO: FloatArray, RP: np.ndarray, hold: FloatArray, ea_eff: FloatArray,
     comp: int, stale_steps: int, MEASP: FloatArray, MRATE: FloatArray, ERATE: FloatArray,
+    LE: FloatArray, LG: FloatArray, LGp: FloatArray,
     h_chunk: FloatArray, u0_chunk: FloatArray, k0: int, dt: float, rec_every: int, record: bool,
     err_out: FloatArray, lest_out: FloatArray,
     rec_t: FloatArray, rec_x: FloatArray, rec_h: FloatArray, rec_u: FloatArray, rec_s: FloatArray,
@@ -184,7 +192,7 @@ def _kernel(
                         continue
                     ea_eff[e] = ea[e]
                     compensate_edge(comp, n, src < 0, kg * dt, RT[e], RV[e], RO[e], RP[e : e + 1], msg_now[i],
-                                    mbuf, ERATE[e])
+                                    mbuf, ERATE[e], dt, LE, LG, LGp, P.A, P.B)
                     for kk in range(2 * n):
                         hold[e, kk] = mbuf[kk]
         # 4. metrics at t_k
@@ -494,6 +502,8 @@ def simulate(
     ea_eff = ea.copy()
     hist_pos = 0
     stale_steps = int(math.floor(stale / h + 1e-9))
+    # the leader's model over every age an edge may still use (leader edges beyond the horizon)
+    LE, LG, LGp = leader_model(P.A, P.B, h, stale_steps if comp != 0 and has_leader else 0)
     MEASP = np.zeros((N, n))
     MRATE = np.zeros((N, n))
     ERATE = np.zeros((E, 2 * n))
@@ -545,7 +555,7 @@ def simulate(
             nrec, hist_pos = _kernel(
                 P, plant, Phi, Gm, um, uJ, uL, has_leader, x0, q0, w0, Pho, Gou, Gox,
                 X, QV, S, EC, indptr, esrc, ea, eleader, lat, latr, hist, hist_pos, ideal,
-                RT, RV, RO, RP, hold, ea_eff, comp, stale_steps, MEASP, MRATE, ERATE,
+                RT, RV, RO, RP, hold, ea_eff, comp, stale_steps, MEASP, MRATE, ERATE, LE, LG, LGp,
                 hc, uc, k0, h, rec_every, record, err[k0 : k0 + K], lest[k0 : k0 + K],
                 bufs["t"], bufs["x"], bufs["h"], bufs["u"], bufs["s"], bufs["c"], bufs["err"],
                 bufs["x0"], bufs["w0"], bufs["u0"], sub,

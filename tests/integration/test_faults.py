@@ -122,9 +122,10 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
        starts its observer from its own measurement, and the swarm is back under the Example 1
        steady-state bound (0.6) within 15 s (before phase 2); the others never stop ticking;
     2. the leader frozen for 3 s (SIGSTOP, SIGCONT) at t ~ 24 s: the followers hearing it (1, 4)
-       declare it lost within the 0.2 s timeout and track its model (degraded mode in telemetry and
-       statistics); the formation holds together while the tracking error grows with the leader's
-       unknown input; tracking resumes when it returns;
+       declare it lost within the 0.2 s timeout and track its model, its input held at the last
+       estimate (degraded mode in telemetry and statistics); the formation holds at its level before
+       the outage, also over the 0.2 s before the detection, while the tracking error grows with
+       the leader's input's change since its last sample; tracking resumes when it returns;
     3. follower 5's clock 20 ms ahead all along (within the 50 ms bound): the report measures it."""
     topo = unique_topology(tmp_path, "example1", "faults")
     out = tmp_path / "run.mcap"
@@ -195,10 +196,17 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
     # during 2: the formation holds on the predicted leader while it drifts from the real one
     xb = formation_states(run, t)
     form = np.linalg.norm(xb - xb.mean(axis=1, keepdims=True), axis=2).max(axis=1)
-    out_sel = (t > lost_from) & (t < lost_to - 0.25)  # the return's transient starts at the first fresh sample
+    # from the freeze (0.2 s before its detection) until the return's transient at the first fresh sample
+    out_sel = (t > lost_from - 0.25) & (t < lost_to - 0.25)
     form_out, track_out = float(form[out_sel].max()), float(mx[out_sel].max())
-    assert form_out < 0.5, form_out  # seen: 0.29
-    assert track_out > 1.0, track_out  # u_0 unknown; seen: 3.7
+    pre = (t > lost_from - 2.5) & (t < lost_from - 0.5)
+    form_pre, track_pre = float(form[pre].max()), float(mx[pre].max())
+    # seen: 0.067 (0.06 before). Holding the sample over the detection window instead of predicting
+    # it by the model gave 0.29-0.39 here and 0.69 once in CI
+    assert form_out < 0.25 and form_out < form_pre + 0.15, (form_out, form_pre)
+    # the leader estimate drifts by u_0's change since the last sample: seen 1.6 (with u_0 taken as
+    # 0 it was 3.7-4.8); an outage that changed nothing would leave it at its level before (0.1)
+    assert 2.0 * track_pre < track_out < 3.0, (track_out, track_pre)
     back_lost, tail = _recovery(t, mx, lost_to)
     assert back_lost < 10.0, back_lost
     assert tail < 0.6, tail
@@ -209,7 +217,8 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
           f"{before:.3f}, peak {float(mx[(t > down_from) & (t < lost_from)].max()):.1f}, back under 0.6 "
           f"{back_restart:.1f} s after the rejoin.\nleader lost: detected after "
           f"{episodes[1]['longest']['detected_after_s']:.3f} s (followers 1, 4), degraded t = {lost_from:.2f} -> "
-          f"{lost_to:.2f} s; formation error during the outage {form_out:.3f}, tracking error up to {track_out:.2f}; "
+          f"{lost_to:.2f} s; formation error during the outage {form_out:.3f} ({form_pre:.3f} before), tracking error "
+          f"up to {track_out:.2f} ({track_pre:.3f} before); "
           f"return transient: formation error {float(form[t > lost_to - 0.25].max()):.2f}; back under 0.6 "
           f"{back_lost:.1f} s after the return; last 5 s {tail:.3f}.\nothers' telemetry gap max "
           f"{max(gaps.values()) * 1e3:.0f} ms; clock of follower 5 (+20 ms) measured {clock['5']:+.2f} ms")

@@ -135,8 +135,11 @@ def test_router_sigkill_restart_clients_reconnect_and_the_run_continues(tmp_path
         last = ep_["longest"]
         assert abs(last["from_t"] - t_kill) < 0.25 and 0 < last["to_t"] - t_up < 1.0, (a, last)
         spans.append((last["from_t"], last["to_t"]))
-        deg = run.agents[a]["degraded"]
-        assert deg[(run.agents[a].t > t_up + 1.0)].mean() < 0.01, a  # at most short hiccups
+        deg, tt = run.agents[a]["degraded"], run.agents[a].t
+        # at most short hiccups after the reconnect (a late sample under load: one of 0.26 s seen in
+        # CI, none here), none over the last 5 s
+        hiccups_s = float(deg[tt > t_up + 1.0].sum()) * float(np.median(np.diff(tt)))
+        assert hiccups_s < 0.5 and deg[tt > tt[-1] - 5.0].max() == 0, (a, hiccups_s)
     # ... and their neighbours' samples, older than 0.5 s, were left out (stale edges)
     assert all(finals[a]["stale_edge_ticks"] > 0 for a in (2, 3, 5, 6)), {a: finals[a]["stale_edge_ticks"] for a in finals}
     # recovery: back under the steady-state bound (seen: 3.4-3.5 s after the return), under it for the last 5 s

@@ -169,6 +169,32 @@ def test_warm_on_a_fresh_step_changes_nothing(name: str) -> None:
 
 
 @pytest.mark.parametrize("name", ["example1", "example2"])
+def test_warm_of_a_compensating_step_that_hears_the_leader_leaves_no_trace(name: str) -> None:
+    """warm() also runs the predictor and the lost-leader prediction once (so that no tick loads
+    them); none of it shows: state, counters, rings and degraded mode are as before, and the step
+    then runs exactly like one never warmed."""
+    sc, gains = scenario_and_gains(name)
+    view = local_view(sc, gains, 1)
+    assert any(e.leader for e in view.in_edges)
+    step = FollowerStep(view, "continuous", DT, "derivative")
+    before = _snapshot(step)
+    step.warm()
+    for a, b in zip(before, _snapshot(step), strict=True):
+        assert np.array_equal(a, b)
+    assert (step.degraded_ticks, step.leader_lost, step.stale_edges, step.guard_rejects) == (0, False, 0, 0)
+    cold = FollowerStep(view, "continuous", DT, "derivative")
+    h = Prefetch(view.signal, DT)
+    for st in (step, cold):
+        for k in range(80):
+            ts = np.full(st.E, k * DT)
+            ts[st.eleader] = min(k, 20) * DT  # the leader's samples stop at t = 0.1 s: lost after 0.3 s
+            st.tick(h.at(k), np.full((st.E, 2 * st.n), 0.1 * (min(k, 20) + 1)), np.ones(st.E, dtype=np.bool_), k, ts)
+    for a, b in zip(_snapshot(step), _snapshot(cold), strict=True):
+        assert np.array_equal(a, b)
+    assert step.degraded_ticks == cold.degraded_ticks == 80 - 61
+
+
+@pytest.mark.parametrize("name", ["example1", "example2"])
 def test_warm_after_ticks_keeps_state(name: str) -> None:
     sc, gains = scenario_and_gains(name)
     view = local_view(sc, gains, 2)

@@ -13,7 +13,18 @@ from tvf_mesh.agents.step import FollowerStep, LeaderStep, Prefetch
 from tvf_mesh.errors import SimulationError
 from tvf_mesh.impair import Impairment
 from tvf_mesh.local import local_view
-from tvf_mesh.protocols.predict import ALIGN, DERIVATIVE, NONE, mode_code, predict, predict_np
+from tvf_mesh.protocols.predict import (
+    ALIGN,
+    DERIVATIVE,
+    MAX_HORIZON,
+    NONE,
+    compensate_edge,
+    leader_model,
+    mode_code,
+    predict,
+    predict_np,
+    ring_push,
+)
 from tvf_mesh.scenario import FloatArray
 from tvf_mesh.sim import SimResult, simulate
 
@@ -76,6 +87,51 @@ def test_none_and_zero_age_pass_the_sample_through() -> None:
     assert np.array_equal(predict_np(DERIVATIVE, N, False, 0.1, 0.0, mj, mp, z, z, z), mj)
 
 
+def _edge_ring(times: list[float], msgs: list[FloatArray]) -> tuple[FloatArray, FloatArray, FloatArray, np.ndarray]:
+    m = msgs[0].size
+    rt, rv, ro, pos = np.full(8, np.nan), np.zeros((8, m)), np.zeros((8, m)), np.zeros(1, dtype=np.int64)
+    for t, v in zip(times, msgs, strict=True):
+        ring_push(rt, rv, ro, pos, t, v, np.zeros(m))
+    return rt, rv, ro, pos
+
+
+def test_a_leader_edge_beyond_the_horizon_follows_the_leaders_model() -> None:
+    """The leader's samples carry no feedback, so an old one is predicted by the full age with the
+    leader's model and the input its last two samples imply: exact for a constant input, where
+    the capped derivative is 0.27 off at 100 ms. A follower's edge stays capped at 25 ms."""
+    from scipy.linalg import expm
+
+    sc, _ = scenario_and_gains("example1")
+    A, B = sc.dynamics.A, sc.dynamics.B
+    n, p = B.shape
+    dt = 0.005
+    Maug = np.zeros((n + p, n + p))
+    Maug[:n, :n], Maug[:n, n:] = A, B
+    w_start, u = np.linspace(-2.0, 3.0, n), np.array([1.0, -0.5, 2.5])
+
+    def w(t: float) -> FloatArray:  # w' = A w + B u from w_start, u constant
+        return np.asarray((expm(Maug * t) @ np.r_[w_start, u])[:n], dtype=np.float64)
+
+    samples = [np.r_[w(t), np.zeros(n)] for t in (1.0, 1.005)]
+    rt, rv, ro, pos = _edge_ring([1.0, 1.005], samples)
+    LE, LG, LGp = leader_model(A, B, dt, 40)
+    now = 1.105  # 100 ms old
+    out, rate = np.empty(2 * n), np.empty(2 * n)
+    age = compensate_edge(DERIVATIVE, n, True, now, rt, rv, ro, pos, np.zeros(2 * n), out, rate, dt, LE, LG, LGp, A, B)
+    assert age == pytest.approx(0.1)
+    assert np.max(np.abs(out[:n] - w(now))) < 1e-9 and np.array_equal(out[n:], np.zeros(n))
+    assert np.max(np.abs(rate[:n] - (A @ w(now) + B @ u))) < 1e-8
+    # a follower's edge with the same samples: extrapolated by MAX_HORIZON only, then held
+    fout = np.empty(2 * n)
+    compensate_edge(DERIVATIVE, n, False, now, rt, rv, ro, pos, np.zeros(2 * n), fout, rate, dt, LE, LG, LGp, A, B)
+    capped = samples[1] + MAX_HORIZON / 0.005 * (samples[1] - samples[0])
+    assert np.max(np.abs(fout - capped)) < 1e-12
+    assert np.max(np.abs(fout[:n] - w(now))) > 0.25  # measured 0.27
+    # mode none: the paper's sample-and-hold, leader or not
+    compensate_edge(NONE, n, True, now, rt, rv, ro, pos, np.zeros(2 * n), out, rate, dt, LE, LG, LGp, A, B)
+    assert np.array_equal(out, samples[1])
+
+
 def test_unknown_mode_is_rejected_with_the_choices() -> None:
     with pytest.raises(SimulationError, match=r"--compensation: expected one of none, derivative, align, got 'kalman'"):
         mode_code("kalman")
@@ -89,7 +145,7 @@ DELAY_TICKS = 4  # 20 ms
 
 
 @cache
-def _lockstep(name: str, mode: str) -> tuple[FloatArray, FloatArray, dict[int, FollowerStep]]:
+def _lockstep(name: str, mode: str, delay_ticks: int = DELAY_TICKS) -> tuple[FloatArray, FloatArray, dict[int, FollowerStep]]:
     sc, gains = scenario_and_gains(name)
     g = sc.graph
     assert g.leader is not None
@@ -107,7 +163,7 @@ def _lockstep(name: str, mode: str) -> tuple[FloatArray, FloatArray, dict[int, F
         x0 = leader.plant.measure().copy()
         X = [steps[i].plant.measure().copy() for i in g.followers]
         err[k] = max(float(np.linalg.norm(X[j] - hs[i].at(k) - x0)) for j, i in enumerate(g.followers))
-        ks = k - DELAY_TICKS  # the newest sample that has arrived
+        ks = k - delay_ticks  # the newest sample that has arrived
         new: dict[int, FloatArray] = {}
         for i in g.followers:
             ins = views[i].in_edges
@@ -123,17 +179,21 @@ def _lockstep(name: str, mode: str) -> tuple[FloatArray, FloatArray, dict[int, F
 
 
 @cache
-def _reference(name: str, mode: str) -> SimResult:
+def _reference(name: str, mode: str, delay_ticks: int = DELAY_TICKS) -> SimResult:
     sc, gains = scenario_and_gains(name)
     return simulate(sc, gains, duration=TICKS * DT, dt=DT, variant="continuous",
-                    link=Impairment(delay=DELAY_TICKS * DT), compensation=mode)
+                    link=Impairment(delay=delay_ticks * DT), compensation=mode)
 
 
-@pytest.mark.parametrize("name", ["example1", "example2"])
-@pytest.mark.parametrize("mode", ["derivative", "align"])
-def test_agents_compensate_exactly_as_the_simulator(name: str, mode: str) -> None:
-    err, S, _ = _lockstep(name, mode)
-    res = _reference(name, mode)
+@pytest.mark.parametrize(("name", "mode", "delay_ticks"), [
+    ("example1", "derivative", DELAY_TICKS), ("example2", "derivative", DELAY_TICKS),
+    ("example1", "align", DELAY_TICKS), ("example2", "align", DELAY_TICKS),
+    # 50 ms: beyond MAX_HORIZON, so the leader's edges take the leader-model path
+    ("example1", "derivative", 10), ("example2", "derivative", 10),
+])
+def test_agents_compensate_exactly_as_the_simulator(name: str, mode: str, delay_ticks: int) -> None:
+    err, S, _ = _lockstep(name, mode, delay_ticks)
+    res = _reference(name, mode, delay_ticks)
     # to rounding, amplified by the rates' differences over dt (x 200): measured up to 2e-9 relative
     scale = max(1.0, float(np.max(np.abs(res.final_state["S"]))))
     assert float(np.max(np.abs(S - res.final_state["S"]))) / scale < 1e-8

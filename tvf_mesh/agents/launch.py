@@ -133,9 +133,10 @@ def warm_compiled(scenario: Scenario, gains: Gains, settings: RunSettings) -> No
 
     from tvf_mesh.agents.step import FollowerStep
 
-    fid = scenario.graph.followers[0]
-    step = FollowerStep(local_view(scenario, gains, fid), settings.variant, 1.0 / settings.rate,
-                        settings.compensation, settings.stale)
+    views = [local_view(scenario, gains, f) for f in scenario.graph.followers]
+    # one that hears the leader compiles the lost-leader prediction as well
+    view = next((v for v in views if any(e.leader for e in v.in_edges)), views[0])
+    step = FollowerStep(view, settings.variant, 1.0 / settings.rate, settings.compensation, settings.stale)
     step.warm()
 
 

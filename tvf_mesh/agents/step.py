@@ -31,7 +31,10 @@ from tvf_mesh.protocols.predict import (
     DEFAULT_STALE,
     NONE,
     compensate_edge,
+    leader_model,
+    leader_prev,
     mode_code,
+    predict_leader,
     ring_push,
     ring_slots,
 )
@@ -43,9 +46,14 @@ from tvf_mesh.wire import ObserverMsg
 DEFAULT_LEADER_TIMEOUT = 0.2  # s without a new leader sample before a follower predicts the leader
 
 
-def _expm(M: FloatArray) -> FloatArray:
-    out: FloatArray = expm(M)
-    return out
+def _leader_model_at(A: FloatArray, B: FloatArray, age: float) -> tuple[FloatArray, FloatArray]:
+    """e^{A age} and Γ(age) = ∫_0^age e^{A τ} dτ B, for ages beyond the precomputed table."""
+    n, p = B.shape
+    M = np.zeros((n + p, n + p))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    X: FloatArray = expm(M * age)
+    return np.ascontiguousarray(X[:n, :n]), np.ascontiguousarray(X[:n, n:])
 
 
 class Prefetch:
@@ -156,8 +164,15 @@ class FollowerStep:
         self.leader_timeout = float(leader_timeout)
         self.leader_lost = False  # the last tick ran on a predicted leader
         self.degraded_ticks = 0
+        # the leader's model over the ages a leader edge is predicted by the compensation (up to the
+        # staleness limit); longer outages compute theirs (one per tick)
+        self.LE, self.LG, self.LGp = leader_model(
+            self.P.A, self.P.B, self.dt, int(math.ceil(self.stale / self.dt)) + 1 if self.comp != NONE else 0,
+        )
         self._pred_age = -1.0
-        self._pred_exp = np.eye(n)
+        self._pred_exp = (np.eye(n), np.zeros((n, self.p)))
+        self._pred_out = np.zeros(2 * n)
+        self._pred_rate = np.zeros(2 * n)
 
     @property
     def x(self) -> FloatArray:
@@ -226,11 +241,13 @@ class FollowerStep:
 
     def _predict_lost_leader(self, msgs: FloatArray, have: np.ndarray, t: float, t_samples: FloatArray) -> None:
         """Degraded mode: the leader's last sample is older than leader_timeout (the leader stopped,
-        or its link is cut). Keep tracking the leader's model from that sample instead of leaving
-        the edge out: the formation holds together, on a leader estimate that drifts by u_0's effect
-        since the sample."""
+        or its link is cut). Keep tracking the leader's model from that sample, its input held at
+        the last estimate (:func:`predict_leader`; 0 in mode none, which keeps no sample history),
+        instead of leaving the edge out: the formation holds together, on a leader estimate that
+        drifts by how much u_0 changed since the sample."""
         lost = False
         n = self.n
+        steps = self.LE.shape[0] - 1
         for e in self.leader_edges:
             if not have[e]:
                 continue
@@ -238,15 +255,23 @@ class FollowerStep:
             if age <= self.leader_timeout:
                 continue
             lost = True
-            if abs(age - self._pred_age) > 1e-12:
-                self._pred_exp = _expm(self.P.A * age)
-                self._pred_age = age
-            self.emsg[e, :n] = self._pred_exp @ msgs[e, :n]
+            a = int(round(age / self.dt))
+            if a <= steps:
+                Ea, Ga = self.LE[a], self.LG[a]
+            else:
+                if abs(age - self._pred_age) > 1e-12:
+                    self._pred_exp = _leader_model_at(self.P.A, self.P.B, age)
+                    self._pred_age = age
+                Ea, Ga = self._pred_exp
+            q, sp = leader_prev(self.RT[e], self.RP[e : e + 1], self.dt, steps) if self.comp != NONE else (-1, 0)
+            prev = self.RV[e, q] if q >= 0 else msgs[e]
+            predict_leader(n, Ea, Ga, self.LE[sp], self.LGp[sp], self.P.A, self.P.B, msgs[e], prev, q >= 0,
+                           self._pred_out, self._pred_rate)
+            self.emsg[e, :n] = self._pred_out[:n]
             self.emsg[e, n:] = 0.0
             self.ea[e] = self.weights[e]  # not left out as stale: the prediction stands in
             if self.comp != NONE:
-                self.ERATE[e, :n] = self.P.A @ self.emsg[e, :n]  # the hold over the tick follows the model
-                self.ERATE[e, n:] = 0.0
+                self.ERATE[e] = self._pred_rate  # the hold over the tick follows the model
         self.leader_lost = lost
         self.degraded_ticks += lost
 
@@ -282,7 +307,8 @@ class FollowerStep:
                 self.stale_edges += 1
                 continue
             compensate_edge(self.comp, self.n, bool(self.eleader[e]), t, self.RT[e], self.RV[e], self.RO[e],
-                            self.RP[e : e + 1], self.own, self.emsg[e], self.ERATE[e])
+                            self.RP[e : e + 1], self.own, self.emsg[e], self.ERATE[e], self.dt, self.LE, self.LG,
+                            self.LGp, self.P.A, self.P.B)
 
     def plant_state(self) -> FloatArray:
         """The plant's state as one vector (linear state, then the unicycle's q): what a controller
@@ -317,6 +343,11 @@ class FollowerStep:
         if self.comp != NONE:  # compiles the predictor too; its per-edge state is reset below
             self.tick(np.zeros(self.n), np.zeros((self.E, 2 * self.n)), np.ones(self.E, dtype=np.bool_), 0,
                       np.zeros(self.E))
+        if self.leader_edges:  # and the lost-leader prediction (a first call in a tick loads it: ms to s)
+            k = int(round(2.0 * self.leader_timeout / self.dt)) + 1
+            self.tick(np.zeros(self.n), np.zeros((self.E, 2 * self.n)), np.ones(self.E, dtype=np.bool_), k,
+                      np.zeros(self.E))
+            self.leader_lost, self.degraded_ticks, self._pred_age = False, 0, -1.0
         self.S[:], self.EC[:], self.plant.x, self.plant.q, self.U[:], self.stats[:] = saved
         self.RT[:] = np.nan
         self.RP[:] = 0

@@ -22,14 +22,23 @@ Extrapolation stops at MAX_HORIZON (25 ms): an older sample is predicted by 25 m
 staleness limit a sample is no longer used: the edge is left out of the sums, as an edge that never
 delivered. The leader's v_0 is 0 by the protocol and is never predicted.
 
+The leader's edges are the exception to the cap (any mode but ``none``): the leader hears no one, so
+its samples carry no feedback, and the cap's reason (a delayed loop whose adaptive gains grow on
+the prediction's residual) does not apply. Beyond MAX_HORIZON a leader sample is predicted by the
+full age with the leader's model, its input held at the value the last two samples imply
+(:func:`predict_leader`). Holding it instead (at 25 ms) made a leader outage's first 0.2 s, before
+it is declared lost, the worst of it: the followers hearing the leader braked on the held sample
+and the formation error rose from 0.06 to 0.2-0.43 (in-process Example 1, leader frozen at t = 20-28 s).
+
 Pure and compiled: the simulator's kernel and an agent's tick call the same function.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import expm, pinv
 
-from tvf_mesh.protocols.core import jit
+from tvf_mesh.protocols.core import jit, jit_inline
 from tvf_mesh.scenario import FloatArray
 
 NONE = 0
@@ -79,6 +88,75 @@ def predict(
         out[k] = mj[k]
 
 
+def leader_model(A: FloatArray, B: FloatArray, dt: float, steps: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The leader's model over 0..steps ticks: E[s] = e^{A s dt}, G[s] = Γ(s dt) = ∫_0^{s dt} e^{A τ} dτ B
+    and Gp[s] = G[s]⁺ (Gp[0] = 0), for :func:`predict_leader`. (steps + 1, n, n), (.., n, p), (.., p, n)."""
+    n, p = B.shape
+    M = np.zeros((n + p, n + p))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    E = np.zeros((steps + 1, n, n))
+    G = np.zeros((steps + 1, n, p))
+    Gp = np.zeros((steps + 1, p, n))
+    for s in range(steps + 1):
+        X = expm(M * (s * dt))
+        E[s], G[s] = X[:n, :n], X[:n, n:]
+        if s:
+            Gp[s] = pinv(G[s])
+    return E, G, Gp
+
+
+@jit_inline
+def _affine(M: FloatArray, x: FloatArray, G: FloatArray, u: FloatArray, add: bool, out: FloatArray) -> None:
+    """out = M x, plus G u when ``add`` (M is rows x cols; x, out may be longer)."""
+    for k in range(M.shape[0]):
+        acc = 0.0
+        for j in range(M.shape[1]):
+            acc += M[k, j] * x[j]
+        if add:
+            for q in range(G.shape[1]):
+                acc += G[k, q] * u[q]
+        out[k] = acc
+
+
+@jit
+def predict_leader(
+    n: int, Ea: FloatArray, Ga: FloatArray, Es: FloatArray, Gps: FloatArray, A: FloatArray, B: FloatArray,
+    mj: FloatArray, mj_prev: FloatArray, use_prev: bool, out: FloatArray, rate_out: FloatArray,
+) -> None:
+    """A leader sample mj = [w_0(t_s), v_0] predicted by an age a with the leader's model: once its
+    observer has converged, w_0' = A w_0 + B u_0, so w_0(t_s + a) = e^{A a} w_0(t_s) + Γ(a) û_0 with
+    û_0 = Γ(s)⁺ (w_0(t_s) − e^{A s} w_0(t_s − s)) from the previous sample mj_prev, s earlier (exact for
+    an input constant between them; 0 without one). Ea, Ga: e^{A a}, Γ(a); Es, Gps: e^{A s}, Γ(s)⁺.
+    rate_out = A out + B û_0 (the tick's hold follows the model); v_0 stays as sent."""
+    u = np.zeros(B.shape[1])
+    if use_prev:
+        d = np.empty(n)
+        _affine(Es, mj_prev, B, u, False, d)
+        for k in range(n):
+            d[k] = mj[k] - d[k]
+        _affine(Gps, d, B, u, False, u)
+    _affine(Ea, mj, Ga, u, True, out)
+    _affine(A, out, B, u, True, rate_out)
+    for k in range(n, 2 * n):
+        out[k] = mj[k]
+        rate_out[k] = 0.0
+
+
+@jit
+def leader_prev(rt: FloatArray, pos: np.ndarray, dt: float, steps: int) -> tuple[int, int]:
+    """(slot, ticks before the newest) of a leader edge's previous sample for the input estimate;
+    (-1, 0) when there is none within ``steps`` ticks."""
+    p = int(pos[0])
+    q = ring_prev(rt, pos, float(rt[p]) - 0.5 * dt)
+    if q < 0:
+        return -1, 0
+    s = int(round((float(rt[p]) - float(rt[q])) / dt))
+    if s < 1 or s > steps:
+        return -1, 0
+    return q, s
+
+
 @jit
 def ring_push(rt: FloatArray, rv: FloatArray, ro: FloatArray, pos: np.ndarray, t: float, v: FloatArray,
               own: FloatArray) -> None:
@@ -116,8 +194,12 @@ def ring_prev(rt: FloatArray, pos: np.ndarray, t_max: float) -> int:
 def compensate_edge(
     mode: int, n: int, leader: bool, now: float, rt: FloatArray, rv: FloatArray, ro: FloatArray,
     pos: np.ndarray, own_now: FloatArray, out: FloatArray, rate_out: FloatArray,
+    dt: float, LE: FloatArray, LG: FloatArray, LGp: FloatArray, A: FloatArray, B: FloatArray,
 ) -> float:
     """Predict an edge's newest sample to ``now``; returns its age (NaN: nothing received yet).
+
+    A leader edge older than MAX_HORIZON is predicted by the leader's model (:func:`predict_leader`)
+    from the tables LE, LG, LGp of :func:`leader_model`, for ages they cover (else as the others).
 
     The slope comes from the newest sample and the newest one at least one age older (span >= age):
     extrapolating by the age over a shorter span would amplify the samples' high-frequency content
@@ -128,6 +210,14 @@ def compensate_edge(
     if ts != ts:
         return ts
     age = now - ts
+    if leader and mode != NONE and age > MAX_HORIZON:
+        steps = LE.shape[0] - 1
+        a = int(round(age / dt))
+        if a <= steps:
+            q, s = leader_prev(rt, pos, dt, steps)
+            qq = q if q >= 0 else p
+            predict_leader(n, LE[a], LG[a], LE[s], LGp[s], A, B, rv[p], rv[qq], q >= 0, out, rate_out)
+            return age
     if age > MAX_HORIZON:
         age = MAX_HORIZON
     q = ring_prev(rt, pos, ts - (age if age > 0.0 else 0.0) - 1e-12)
@@ -159,5 +249,5 @@ def predict_np(mode: int, n: int, leader: bool, age: float, span: float, mj: Flo
     return out
 
 
-__all__ = ["ALIGN", "DEFAULT_MODE", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "mode_code",
-           "predict", "predict_np", "ring_prev", "ring_push", "ring_slots"]
+__all__ = ["ALIGN", "DEFAULT_MODE", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "leader_model",
+           "leader_prev", "mode_code", "predict", "predict_leader", "predict_np", "ring_prev", "ring_push", "ring_slots"]
