@@ -160,7 +160,7 @@ class FollowerStep:
         self._saved_EC = self.EC.copy()
         self._last_u = np.zeros(self.p)
         # leader lost: a leader sample older than leader_timeout is replaced by the model's prediction
-        # w_0(t) = e^{A (t - t_s)} w_0(t_s) (its input u_0 is unknown, taken as 0), v_0 = 0
+        # w_0(t) = e^{A (t - t_s)} w_0(t_s) + Γ(t - t_s) û_0, û_0 from its last two samples, v_0 = 0
         self.leader_timeout = float(leader_timeout)
         self.leader_lost = False  # the last tick ran on a predicted leader
         self.degraded_ticks = 0
