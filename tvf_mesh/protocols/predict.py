@@ -45,7 +45,6 @@ NONE = 0
 DERIVATIVE = 1
 ALIGN = 2
 MODES = {"none": NONE, "derivative": DERIVATIVE, "align": ALIGN}
-DEFAULT_MODE = "align"
 DEFAULT_STALE = 0.5  # s: longer than any delay or loss burst of the experiments, short vs. the shapes
 # Longest extrapolation. Predicting by the full age at 50 ms made both examples diverge (the adaptive
 # gains grow on the prediction's residual until the delayed loop's fast poles go unstable, t ~ 40-60 s);
@@ -249,5 +248,5 @@ def predict_np(mode: int, n: int, leader: bool, age: float, span: float, mj: Flo
     return out
 
 
-__all__ = ["ALIGN", "DEFAULT_MODE", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "leader_model",
+__all__ = ["ALIGN", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "leader_model",
            "leader_prev", "mode_code", "predict", "predict_leader", "predict_np", "ring_prev", "ring_push", "ring_slots"]
