@@ -22,7 +22,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm  # at import, not at the first lost-leader tick (an import stalls ~1 s)
 
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols import core
@@ -32,6 +31,7 @@ from tvf_mesh.protocols.predict import (
     NONE,
     compensate_edge,
     leader_model,
+    leader_model_at,
     leader_prev,
     mode_code,
     predict_leader,
@@ -44,16 +44,6 @@ from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, z
 from tvf_mesh.wire import ObserverMsg
 
 DEFAULT_LEADER_TIMEOUT = 0.2  # s without a new leader sample before a follower predicts the leader
-
-
-def _leader_model_at(A: FloatArray, B: FloatArray, age: float) -> tuple[FloatArray, FloatArray]:
-    """e^{A age} and Γ(age) = ∫_0^age e^{A τ} dτ B, for ages beyond the precomputed table."""
-    n, p = B.shape
-    M = np.zeros((n + p, n + p))
-    M[:n, :n] = A
-    M[:n, n:] = B
-    X: FloatArray = expm(M * age)
-    return np.ascontiguousarray(X[:n, :n]), np.ascontiguousarray(X[:n, n:])
 
 
 class Prefetch:
@@ -260,7 +250,7 @@ class FollowerStep:
                 Ea, Ga = self.LE[a], self.LG[a]
             else:
                 if abs(age - self._pred_age) > 1e-12:
-                    self._pred_exp = _leader_model_at(self.P.A, self.P.B, age)
+                    self._pred_exp = leader_model_at(self.P.A, self.P.B, age)
                     self._pred_age = age
                 Ea, Ga = self._pred_exp
             q, sp = leader_prev(self.RT[e], self.RP[e : e + 1], self.dt, steps) if self.comp != NONE else (-1, 0)

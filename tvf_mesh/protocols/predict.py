@@ -36,7 +36,7 @@ Pure and compiled: the simulator's kernel and an agent's tick call the same func
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import expm, pinv
+from scipy.linalg import expm, pinv  # at import: a first use inside an agent's tick stalled it ~1 s
 
 from tvf_mesh.protocols.core import jit, jit_inline
 from tvf_mesh.scenario import FloatArray
@@ -87,19 +87,25 @@ def predict(
         out[k] = mj[k]
 
 
-def leader_model(A: FloatArray, B: FloatArray, dt: float, steps: int) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The leader's model over 0..steps ticks: E[s] = e^{A s dt}, G[s] = Γ(s dt) = ∫_0^{s dt} e^{A τ} dτ B
-    and Gp[s] = G[s]⁺ (Gp[0] = 0), for :func:`predict_leader`. (steps + 1, n, n), (.., n, p), (.., p, n)."""
+def leader_model_at(A: FloatArray, B: FloatArray, age: float) -> tuple[FloatArray, FloatArray]:
+    """e^{A age} and Γ(age) = ∫_0^age e^{A τ} dτ B, from one exponential of [[A, B], [0, 0]]."""
     n, p = B.shape
     M = np.zeros((n + p, n + p))
     M[:n, :n] = A
     M[:n, n:] = B
+    X = expm(M * age)
+    return np.ascontiguousarray(X[:n, :n]), np.ascontiguousarray(X[:n, n:])
+
+
+def leader_model(A: FloatArray, B: FloatArray, dt: float, steps: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The leader's model over 0..steps ticks: E[s] = e^{A s dt}, G[s] = Γ(s dt) and Gp[s] = G[s]⁺
+    (Gp[0] = 0), for :func:`predict_leader`. (steps + 1, n, n), (.., n, p), (.., p, n)."""
+    n, p = B.shape
     E = np.zeros((steps + 1, n, n))
     G = np.zeros((steps + 1, n, p))
     Gp = np.zeros((steps + 1, p, n))
     for s in range(steps + 1):
-        X = expm(M * (s * dt))
-        E[s], G[s] = X[:n, :n], X[:n, n:]
+        E[s], G[s] = leader_model_at(A, B, s * dt)
         if s:
             Gp[s] = pinv(G[s])
     return E, G, Gp
@@ -249,4 +255,5 @@ def predict_np(mode: int, n: int, leader: bool, age: float, span: float, mj: Flo
 
 
 __all__ = ["ALIGN", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "leader_model",
-           "leader_prev", "mode_code", "predict", "predict_leader", "predict_np", "ring_prev", "ring_push", "ring_slots"]
+           "leader_model_at", "leader_prev", "mode_code", "predict", "predict_leader", "predict_np", "ring_prev",
+           "ring_push", "ring_slots"]
