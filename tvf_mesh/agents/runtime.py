@@ -428,7 +428,7 @@ class Follower(_Agent):
             return
         self.degraded = now
         if now:
-            ages = [t - float(self.t_samples[e]) for e in range(len(self.order)) if self.core.eleader[e] and self.have[e]]
+            ages = [t - float(self.t_samples[e]) for e in self.core.leader_edges if self.have[e]]
             why = (f"no leader sample for {max(ages):.3f} s" if self.core.leader_lost and ages
                    else "the leader's token is gone")
             self.degraded_since = t
