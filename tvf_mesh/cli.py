@@ -50,6 +50,17 @@ def _positive(name: str) -> Any:
     return _number(name, lambda v: v > 0, "a positive number")
 
 
+def _net_priority(s: str) -> int:
+    want = "0 (normal policy) or 1-9, below the tick's 10"
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--net-priority: expected {want}, got {s!r}") from None
+    if not 0 <= v <= 9:
+        raise argparse.ArgumentTypeError(f"--net-priority: expected {want}, got {s!r}")
+    return v
+
+
 def _fraction(name: str) -> Any:
     def parse(s: str) -> float:
         try:
@@ -390,6 +401,9 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
                        help="telemetry samples per second (default 50; every tick at most)")
         p.add_argument("--realtime", choices=["auto", "on", "off"], default="auto",
                        help="run the tick thread SCHED_FIFO (auto: when permitted)")
+        p.add_argument("--net-priority", type=_net_priority, default=None, metavar="P",
+                       help="SCHED_FIFO priority of Zenoh's and the callbacks' threads when the tick is real-time, "
+                            "below the tick's 10 (default 5; 0: normal policy)")
         p.add_argument("--phase", type=float, default=None, metavar="F",
                        help="tick phase as a fraction of the period in [0, 0.9) (default: spread by id)")
         p.add_argument("--leader-timeout", type=_positive("--leader-timeout"), default=0.2, metavar="S",
@@ -422,7 +436,10 @@ def _settings(args: argparse.Namespace) -> Any:
     members: tuple[str, ...] = ()
     if getattr(args, "await_members", None):
         members = tuple(m.strip() for m in args.await_members.split(",") if m.strip())
+    prio = getattr(args, "net_priority", None)
+    extra = {} if prio is None else {"net_priority": prio}  # else the RunSettings default
     return RunSettings(
+        **extra,
         rate=args.rate, variant=args.variant, duration=getattr(args, "duration", None), wait=args.wait,
         telemetry_rate=getattr(args, "telemetry_rate", 50.0), realtime=getattr(args, "realtime", "auto"),
         start_lead=getattr(args, "start_lead", 1.0),

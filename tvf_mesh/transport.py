@@ -13,6 +13,8 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
+import re
 import threading
 import time
 from collections import deque
@@ -168,6 +170,54 @@ class PolledInbox(Inbox):
         undeclare(self._sub)
 
 
+# Zenoh's runtime threads (zenoh-runtime names them <pool>-<n>: tx, rx, net, acc, app) and the
+# threads zenoh-python runs Python callbacks on ("Thread-N (pyo3-closure)").
+_ZENOH_THREAD = re.compile(r"^(tx|rx|net|acc|app)-\d+$")
+_CALLBACK_THREAD = "pyo3-closure"
+
+
+def network_threads() -> dict[int, str]:
+    """Native thread ids -> names of this process's Zenoh threads and zenoh-python callback threads."""
+    out: dict[int, str] = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for t in tids:
+        try:
+            with open(f"/proc/self/task/{t}/comm") as f:
+                name = f.read().strip()
+        except OSError:  # the thread ended meanwhile
+            continue
+        if _ZENOH_THREAD.match(name):
+            out[int(t)] = name
+    for th in threading.enumerate():
+        if _CALLBACK_THREAD in th.name and th.native_id is not None:
+            out[th.native_id] = th.name
+    return out
+
+
+def raise_network_threads(priority: int, done: set[int]) -> int:
+    """SCHED_FIFO at ``priority`` for every network thread not in ``done`` (added to it); returns
+    how many were raised now. Why: a sample's path from a sender's put to the receiver's callback
+    crosses five of these threads (sender tx; receiver net, rx, callback; the GIL). At the normal
+    policy each waits behind every other process's CFS work on a busy host, which measured as a
+    1-1.5 ms p90 observer age on Example 1 against 0.3 ms for a bare ping. Below the tick's
+    priority they never delay a tick. Threads that refuse (no permission, gone) are skipped."""
+    n = 0
+    for tid in network_threads():
+        if tid in done:
+            continue
+        done.add(tid)
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as e:
+            log.debug("thread %d: SCHED_FIFO %d refused (%s)", tid, priority, e)
+            continue
+        n += 1
+    return n
+
+
 class Liveliness:
     """Members alive on a key pattern, kept up to date on the loop thread."""
 
@@ -218,4 +268,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "MODES", "Inbox", "Liveliness", "NetConfig", "PolledInbox", "TransportError", "close_session", "open_session", "undeclare", "zenoh_config"]
+__all__ = ["CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "MODES", "Inbox", "Liveliness", "NetConfig", "PolledInbox", "TransportError", "close_session", "network_threads", "open_session", "raise_network_threads", "undeclare", "zenoh_config"]

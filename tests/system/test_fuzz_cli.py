@@ -238,7 +238,7 @@ def kind(action: argparse.Action) -> str:
     if action.choices is not None:
         return "choice"
     t = getattr(action.type, "__qualname__", "") if action.type is not None else "str"
-    for k in ("_number", "_seconds", "_fraction", "_list", "_edge", "_link"):
+    for k in ("_number", "_seconds", "_fraction", "_list", "_edge", "_link", "_net_priority"):
         if t.startswith(k):
             return k[1:]
     return {"int": "int", "float": "float"}.get(t, "str" if action.type is None else t)
@@ -256,6 +256,7 @@ TYPE_BAD: dict[str, list[str]] = {
     "link": ["x", "=20ms", "a=", "a=1/2/3/4", "a=fast", "a=5ms/120%", "a=5ms/5%/x", "follower-1", "a=-1ms"],
     "int": ["x", "1.5", "", "1e3", "0x10", "one", "nan"],
     "float": ["x", "", "one", "1,5"],
+    "net_priority": ["x", "", "1.5", "10", "-1", "99", "nan", "5x"],
 }
 # values the type accepts but the command must refuse, by (kind or flag)
 SEMANTIC_BAD: dict[str, list[str]] = {

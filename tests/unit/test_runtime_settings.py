@@ -29,6 +29,10 @@ def test_phases_are_spread_without_knowing_the_swarm_size() -> None:
         (RunSettings(phase=0.95), "--phase: expected a fraction of the period in [0, 0.9), got 0.95"),
         (RunSettings(telemetry_rate=0.0), "--telemetry-rate: expected a positive rate in Hz, got 0.0"),
         (RunSettings(realtime="max"), "--realtime: expected auto, on or off, got 'max'"),
+        (RunSettings(net_priority=10),
+         "--net-priority: expected 0 (normal policy) or 1-9, below the tick's 10, got 10"),
+        (RunSettings(net_priority=-1),
+         "--net-priority: expected 0 (normal policy) or 1-9, below the tick's 10, got -1"),
     ],
 )
 def test_bad_settings_are_refused_with_what_was_expected(settings: RunSettings, message: str) -> None:

@@ -207,6 +207,8 @@ def swarm_children(
     timed += ["--telemetry-rate", repr(settings.telemetry_rate), "--realtime", settings.realtime]
     if settings.phase is not None:
         timed += ["--phase", repr(settings.phase)]
+    if settings.net_priority != RunSettings.net_priority:
+        timed += ["--net-priority", str(settings.net_priority)]
     if settings.state_dir:
         timed += ["--state-dir", settings.state_dir]
     if settings.leader_timeout != RunSettings.leader_timeout:

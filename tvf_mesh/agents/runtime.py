@@ -36,13 +36,30 @@ from tvf_mesh.keys import SwarmKeys
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols.predict import DEFAULT_STALE, MODES
 from tvf_mesh.ticker import TickStats, run_periodic
-from tvf_mesh.transport import Inbox, Liveliness, NetConfig, close_session, open_session, undeclare
+from tvf_mesh.transport import (
+    Inbox,
+    Liveliness,
+    NetConfig,
+    close_session,
+    open_session,
+    raise_network_threads,
+    undeclare,
+)
 from tvf_mesh.wire import Decoder, ObserverMsg, RecordMsg, Rejection, encode_observer, encode_record
 
 log = logging.getLogger(__name__)
 
 STATS_INTERVAL_S = 1.0
 DEFAULT_COMPENSATION = "derivative"  # wins in every case measured (docs/delay.md); "none" is the paper's
+TICK_PRIORITY = 10  # SCHED_FIFO priority of the tick thread
+# SCHED_FIFO priority of Zenoh's and the callbacks' threads when the tick is real-time: below the
+# tick, above everything at the normal policy (measured on Example 1, 8 processes, 200 Hz: see
+# docs/benchmarks.md; at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age)
+NET_PRIORITY = 5
+# A Zenoh callback holding the GIL delays a due tick by up to the switch interval (5 ms by
+# default). Measured on Example 1 with the network threads raised: 0.1 ms gave no shorter ages
+# than 0.5 ms and 0.06-0.22 % deadline misses against 0.01-0.05 %.
+SWITCH_INTERVAL_S = 0.0005
 PHASE_SPAN = 0.9  # tick phases spread over [0, 0.9) periods (see phase_of)
 EPOCH_INTERVAL_S = 0.5
 DEFAULT_MAX_CLOCK_OFFSET = 0.05  # s; the delay compensation's useful range is ~25 ms
@@ -57,6 +74,8 @@ class RunSettings:
     wait: float = 30.0  # s to wait for in-neighbours / the epoch / awaited members
     telemetry_rate: float = 50.0  # Hz of telemetry samples (every k-th tick, k = round(rate / this))
     realtime: str = "auto"  # SCHED_FIFO for the tick thread: auto (when permitted), on, off
+    # SCHED_FIFO priority of the network threads when the tick is real-time (0: normal policy)
+    net_priority: int = NET_PRIORITY
     start_lead: float = 1.0  # s between fixing the epoch and t = 0 (leader)
     await_members: tuple[str, ...] = ()  # leader: members ("3", "recorder") whose tokens it awaits
     # Tick phase as a fraction of the period (None: spread by id). Agents computing at the same
@@ -94,7 +113,8 @@ class RunSettings:
     def to_json(self) -> dict[str, Any]:
         return {
             "rate": self.rate, "variant": self.variant, "duration": self.duration, "wait": self.wait,
-            "telemetry_rate": self.telemetry_rate, "realtime": self.realtime, "start_lead": self.start_lead,
+            "telemetry_rate": self.telemetry_rate, "realtime": self.realtime,
+            "net_priority": self.net_priority, "start_lead": self.start_lead,
             "await_members": list(self.await_members), "phase": self.phase, "net": self.net.to_json(),
             "compensation": self.compensation, "stale": self.stale, "impairment": self.impairment.to_json(),
             "state_dir": self.state_dir, "leader_timeout": self.leader_timeout,
@@ -115,6 +135,9 @@ def check_settings(s: RunSettings) -> None:
         raise AgentError(f"--telemetry-rate: expected a positive rate in Hz, got {s.telemetry_rate}")
     if s.realtime not in ("auto", "on", "off"):
         raise AgentError(f"--realtime: expected auto, on or off, got {s.realtime!r}")
+    if not (isinstance(s.net_priority, int) and 0 <= s.net_priority < TICK_PRIORITY):
+        raise AgentError(f"--net-priority: expected 0 (normal policy) or 1-{TICK_PRIORITY - 1}, below the tick's "
+                         f"{TICK_PRIORITY}, got {s.net_priority!r}")
     if s.compensation not in MODES:
         raise AgentError(f"--compensation: expected one of {', '.join(MODES)}, got {s.compensation!r}")
     if not (math.isfinite(s.stale) and s.stale > 0):
@@ -191,13 +214,27 @@ def make_realtime(mode: str) -> bool:
     if mode == "off" or not hasattr(os, "sched_setscheduler"):
         return False
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY))
     except OSError as e:
         if mode == "on":
             raise AgentError(f"--realtime on: expected permission for SCHED_FIFO (root or CAP_SYS_NICE), got: {e}") from e
         log.info("SCHED_FIFO not permitted (%s); ticking with the normal scheduler", e)
         return False
     return True
+
+
+class NetThreads:
+    """This process's network threads (Zenoh's and the callbacks'), raised to SCHED_FIFO at a
+    priority below the tick's. Rescanned once a second: Zenoh starts threads as links come up."""
+
+    def __init__(self, priority: int) -> None:
+        self.priority = priority
+        self.done: set[int] = set()
+        self.raised = 0
+
+    def scan(self) -> None:
+        if self.priority:
+            self.raised += raise_network_threads(self.priority, self.done)
 
 
 def quiet_gc() -> None:
@@ -248,6 +285,7 @@ class _Agent:
         self.off_ns = int(round(settings.clock_offset * 1e9))
         self.inc = time.time_ns() // 1000
         self.realtime = False  # set by run_agent once every subscription exists
+        self.net_threads: NetThreads | None = None  # set with it (shared by a process's agents)
         self.ticks = TickStats(self.period_ns)
         self.epoch_ns: int | None = None
         self.k_last = -1
@@ -327,6 +365,8 @@ class _Agent:
             "window": "run" if final else "last 1 s",
             "tick": self.ticks.summary(self.recent(final)), "sent": dict(self.seq), "k_last": self.k_last,
             "cpu_s": time.process_time(), "realtime": self.realtime,
+            "net_priority": self.net_threads.priority if self.net_threads else 0,
+            "net_threads_raised": self.net_threads.raised if self.net_threads else 0,
             "guard_trips": self.guard_trips,
         }
 
@@ -334,6 +374,8 @@ class _Agent:
         now = time.monotonic()
         if now - self._last_stats >= STATS_INTERVAL_S:
             self._last_stats = now
+            if self.net_threads is not None:
+                self.net_threads.scan()
             # after the tick (outside its timing), on the loop
             self.loop.call_soon(lambda: self.put_record("stats", t, self.stats_body(False)))
 
@@ -691,9 +733,9 @@ async def run_agent(view: LocalView, settings: RunSettings, ready: Callable[[], 
 
     fwd = asyncio.ensure_future(forward())
     agent.realtime = make_realtime(settings.realtime)
+    agent.net_threads = net_threads(agent.realtime, settings)
     quiet_gc()
-    # a Zenoh callback holding the GIL delays a due tick by up to the switch interval (5 ms default)
-    sys.setswitchinterval(0.0005)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     code = 0
     try:
         if ready is not None:
@@ -727,10 +769,11 @@ async def run_agents(views: Sequence[LocalView], settings: RunSettings) -> int:
 
         fwd = asyncio.ensure_future(forward())
         rt = make_realtime(settings.realtime)
+        nt = net_threads(rt, settings)
         for a in agents:
-            a.realtime = rt
+            a.realtime, a.net_threads = rt, nt
         quiet_gc()
-        sys.setswitchinterval(0.0005)
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         try:
             results = await asyncio.gather(*(a.run() for a in agents), return_exceptions=True)
         finally:
@@ -743,6 +786,16 @@ async def run_agents(views: Sequence[LocalView], settings: RunSettings) -> int:
             a.shutdown()
         close_session(session)
     return 0
+
+
+def net_threads(realtime: bool, settings: RunSettings) -> NetThreads | None:
+    """Raise the network threads now (every subscription exists) when the tick is real-time."""
+    if not realtime or not settings.net_priority:
+        return None
+    nt = NetThreads(settings.net_priority)
+    nt.scan()
+    log.info("network threads at SCHED_FIFO %d: %d", nt.priority, nt.raised)
+    return nt
 
 
 def members_of(ids: Sequence[int], recorder: bool) -> tuple[str, ...]:

@@ -1,0 +1,70 @@
+"""The network threads of a process with a real Zenoh session: found by name and raised to
+SCHED_FIFO below the tick, the calling (tick) thread left alone. Runs in a child process: Zenoh's
+runtime threads outlive a session, and raising them in the test process would change the timing
+of every later test."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+CHILD = r"""
+import json, os, threading, time
+import zenoh
+from tvf_mesh.transport import network_threads, raise_network_threads
+import socket
+with socket.socket() as k:  # a free loopback port for the listener
+    k.bind(("127.0.0.1", 0))
+    port = k.getsockname()[1]
+def session(role, ep):
+    cfg = zenoh.Config()
+    cfg.insert_json5(role + "/endpoints", json.dumps([ep]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(cfg)
+s = session("listen", f"tcp/127.0.0.1:{port}")
+peer = session("connect", f"tcp/127.0.0.1:{port}")  # a link: Zenoh's tx/rx threads start with it
+key = "tvf_test/net_threads/" + str(os.getpid())
+got = threading.Event()
+sub = s.declare_subscriber(key, lambda smp: got.set())
+deadline = time.monotonic() + 10.0
+while not got.is_set() and time.monotonic() < deadline:
+    peer.put(key, b"x")
+    got.wait(0.1)
+assert got.is_set(), "no sample over the link"
+done = set()
+first = raise_network_threads(5, done)
+again = raise_network_threads(5, done)
+def pol(tid):
+    return [os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority]
+print(json.dumps({"first": first, "again": again, "main": pol(threading.get_native_id()),
+                  "threads": {str(t): [n, *pol(t)] for t, n in network_threads().items()}}))
+sub.undeclare()
+peer.close()
+s.close()
+"""
+
+
+def test_network_threads_are_raised_below_the_tick_and_the_caller_is_not() -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=60, cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    threads = out["threads"]
+    names = [v[0] for v in threads.values()]
+    # Zenoh's pools and zenoh-python's callback thread are all found
+    for pool in ("tx-", "rx-", "net-"):
+        assert any(n.startswith(pool) for n in names), names
+    assert any("pyo3-closure" in n for n in names), names
+    assert out["main"] == [os.SCHED_OTHER, 0]  # the caller keeps its policy
+    assert out["again"] == 0  # each thread is raised once
+    if os.geteuid() == 0:  # permitted: every one at SCHED_FIFO 5
+        assert out["first"] == len(threads)
+        assert all(v[1:] == [os.SCHED_FIFO, 5] for v in threads.values()), threads
+    else:  # refused: counted as not raised, the threads left as they were
+        assert out["first"] == 0
+        assert all(v[1] == os.SCHED_OTHER for v in threads.values()), threads
