@@ -374,10 +374,13 @@ class _Agent:
         now = time.monotonic()
         if now - self._last_stats >= STATS_INTERVAL_S:
             self._last_stats = now
-            if self.net_threads is not None:
-                self.net_threads.scan()
             # after the tick (outside its timing), on the loop
-            self.loop.call_soon(lambda: self.put_record("stats", t, self.stats_body(False)))
+            self.loop.call_soon(self._periodic_stats, t)
+
+    def _periodic_stats(self, t: float) -> None:
+        if self.net_threads is not None:
+            self.net_threads.scan()
+        self.put_record("stats", t, self.stats_body(False))
 
     def first_tick(self) -> int:
         """First tick k0: 0 when ready before the epoch, else the first slot at least half a period
