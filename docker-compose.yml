@@ -88,6 +88,7 @@ services:
         target: "/tvf/certs/follower-1.pem"
       - source: "follower-1-key"
         target: "/tvf/certs/follower-1.key"
+    cap_add: ["SYS_NICE"]
   follower-2:
     image: "tvf-mesh:latest"
     build:
@@ -117,6 +118,7 @@ services:
         target: "/tvf/certs/follower-2.pem"
       - source: "follower-2-key"
         target: "/tvf/certs/follower-2.key"
+    cap_add: ["SYS_NICE"]
   follower-3:
     image: "tvf-mesh:latest"
     build:
@@ -146,6 +148,7 @@ services:
         target: "/tvf/certs/follower-3.pem"
       - source: "follower-3-key"
         target: "/tvf/certs/follower-3.key"
+    cap_add: ["SYS_NICE"]
   follower-4:
     image: "tvf-mesh:latest"
     build:
@@ -175,6 +178,7 @@ services:
         target: "/tvf/certs/follower-4.pem"
       - source: "follower-4-key"
         target: "/tvf/certs/follower-4.key"
+    cap_add: ["SYS_NICE"]
   follower-5:
     image: "tvf-mesh:latest"
     build:
@@ -204,6 +208,7 @@ services:
         target: "/tvf/certs/follower-5.pem"
       - source: "follower-5-key"
         target: "/tvf/certs/follower-5.key"
+    cap_add: ["SYS_NICE"]
   follower-6:
     image: "tvf-mesh:latest"
     build:
@@ -233,6 +238,7 @@ services:
         target: "/tvf/certs/follower-6.pem"
       - source: "follower-6-key"
         target: "/tvf/certs/follower-6.key"
+    cap_add: ["SYS_NICE"]
   leader:
     image: "tvf-mesh:latest"
     build:
@@ -274,6 +280,7 @@ services:
         target: "/tvf/certs/leader.pem"
       - source: "leader-key"
         target: "/tvf/certs/leader.key"
+    cap_add: ["SYS_NICE"]
 networks:
   tvf:
     ipam:
