@@ -84,7 +84,12 @@ def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) ->
         assert ep["episodes"] >= 1 and not ep["degraded_now"], ep  # a late sample can add a short one
         last = ep["longest"]
         assert 0.2 <= last["detected_after_s"] <= 0.21 and abs(last["from_t"] - (cut_on + 0.2)) < 0.05, last
-        assert 0.0 < last["to_t"] - back[a] < 0.3, (last, back[a])  # the first fresh sample ends it
+        # the first fresh sample ends it, or the leader's token when zenoh's replacing of the leader's
+        # session takes the old token away after that (seen: gone 0.11 s, back 0.32 s after the samples)
+        ends = max(back[a], last.get("token_back_t", 0.0))
+        assert -0.01 < last["to_t"] - ends < 0.3, (last, back[a])
+        if "token_gone_t" in last:
+            assert "token_back_t" in last and last["token_gone_t"] <= last["token_back_t"] <= last["to_t"], last
         tel = run.agents[a]
         deg = tel["degraded"]
         assert deg[(tel.t > cut_on + 0.25) & (tel.t < cut_off)].min() == 1

@@ -461,10 +461,20 @@ class Follower(_Agent):
         if up:
             if self.leader_token_gone:
                 log.warning("follower %s: the leader's token is back", self.id)
+                self._note_token("token_back_t")
             self.leader_token_seen, self.leader_token_gone = True, False
         elif self.leader_token_seen:
             self.leader_token_gone = True
             log.warning("follower %s: the leader's token is gone (%s)", self.id, key)
+            self._note_token("token_gone_t")
+
+    def _note_token(self, what: str) -> None:
+        """On the current degraded episode, the swarm time the leader's token went or came back.
+        When Zenoh replaces the leader's session after an outage, the old token's removal and the new
+        one can arrive after the new session's first samples: the episode then ends with the token,
+        and the record says so."""
+        if self.degraded and self.leader_episodes:
+            self.leader_episodes[-1][what] = max(self.k_last, 0) * self.dt
 
     def _track_degraded(self, t: float) -> None:
         """Degraded mode = the leader predicted by the model (its samples stale) or its token gone."""
