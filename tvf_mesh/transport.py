@@ -197,22 +197,23 @@ def network_threads() -> dict[int, str]:
     return out
 
 
-def raise_network_threads(priority: int, done: set[int]) -> int:
-    """SCHED_FIFO at ``priority`` for every network thread not in ``done`` (added to it); returns
-    how many were raised now. Why: a sample's path from a sender's put to the receiver's callback
-    crosses five of these threads (sender tx; receiver net, rx, callback; the GIL). At the normal
-    policy each waits behind every other process's CFS work on a busy host, which measured as a
-    1-1.5 ms p90 observer age on Example 1 against 0.3 ms for a bare ping. Below the tick's
-    priority they never delay a tick. Threads that refuse (no permission, gone) are skipped."""
+def raise_network_threads(priority: int, done: set[int], callback_priority: int | None = None) -> int:
+    """SCHED_FIFO for every network thread not in ``done`` (added to it): Zenoh's at ``priority``,
+    zenoh-python's callback threads at ``callback_priority`` (default: the same); returns how many
+    were raised now. Why: a sample's path from a sender's put to the receiver's callback crosses
+    the sender's tx thread and the receiver's net, rx and callback threads; at the normal policy
+    each waits behind every other process's work on a busy host. Threads that refuse (no
+    permission, gone) are skipped."""
     n = 0
-    for tid in network_threads():
+    for tid, name in network_threads().items():
         if tid in done:
             continue
         done.add(tid)
+        p = callback_priority if callback_priority is not None and _CALLBACK_THREAD in name else priority
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(p))
         except OSError as e:
-            log.debug("thread %d: SCHED_FIFO %d refused (%s)", tid, priority, e)
+            log.debug("thread %d (%s): SCHED_FIFO %d refused (%s)", tid, name, p, e)
             continue
         n += 1
     return n

@@ -52,9 +52,12 @@ log = logging.getLogger(__name__)
 STATS_INTERVAL_S = 1.0
 DEFAULT_COMPENSATION = "derivative"  # wins in every case measured (docs/delay.md); "none" is the paper's
 TICK_PRIORITY = 10  # SCHED_FIFO priority of the tick thread
-# SCHED_FIFO priority of Zenoh's and the callbacks' threads when the tick is real-time: below the
-# tick, above everything at the normal policy (measured on Example 1, 8 processes, 200 Hz: see
-# docs/benchmarks.md; at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age)
+# SCHED_FIFO priority of Zenoh's threads when the tick is real-time: below the tick, above
+# everything at the normal policy (measured on Example 1, 8 processes, 200 Hz: docs/benchmarks.md;
+# at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age). zenoh-python's callback
+# threads run at the tick's priority: they take the GIL the tick needs, and below it another
+# agent's tick could preempt one holding it while this agent's tick waits (at 5: age p99 1.0-1.4 ms,
+# and a ring of 30 at 50 Hz missed 2.6-3.1 % of its deadlines; at 10: 0.5 ms and 0.26 %).
 NET_PRIORITY = 5
 # A Zenoh callback holding the GIL delays a due tick by up to the switch interval (5 ms by
 # default). Measured on Example 1 with the network threads raised: 0.1 ms gave no shorter ages
@@ -224,17 +227,19 @@ def make_realtime(mode: str) -> bool:
 
 
 class NetThreads:
-    """This process's network threads (Zenoh's and the callbacks'), raised to SCHED_FIFO at a
-    priority below the tick's. Rescanned once a second: Zenoh starts threads as links come up."""
+    """This process's network threads raised to SCHED_FIFO: Zenoh's below the tick's priority, the
+    callbacks' at it (see NET_PRIORITY). Rescanned once a second: Zenoh starts threads as links
+    come up."""
 
     def __init__(self, priority: int) -> None:
         self.priority = priority
+        self.callback_priority = TICK_PRIORITY
         self.done: set[int] = set()
         self.raised = 0
 
     def scan(self) -> None:
         if self.priority:
-            self.raised += raise_network_threads(self.priority, self.done)
+            self.raised += raise_network_threads(self.priority, self.done, self.callback_priority)
 
 
 def quiet_gc() -> None:
@@ -366,6 +371,7 @@ class _Agent:
             "tick": self.ticks.summary(self.recent(final)), "sent": dict(self.seq), "k_last": self.k_last,
             "cpu_s": time.process_time(), "realtime": self.realtime,
             "net_priority": self.net_threads.priority if self.net_threads else 0,
+            "callback_priority": self.net_threads.callback_priority if self.net_threads else 0,
             "net_threads_raised": self.net_threads.raised if self.net_threads else 0,
             "guard_trips": self.guard_trips,
         }
@@ -807,7 +813,7 @@ def net_threads(realtime: bool, settings: RunSettings) -> NetThreads | None:
         return None
     nt = NetThreads(settings.net_priority)
     nt.scan()
-    log.info("network threads at SCHED_FIFO %d: %d", nt.priority, nt.raised)
+    log.info("network threads at SCHED_FIFO %d (callbacks %d): %d", nt.priority, nt.callback_priority, nt.raised)
     return nt
 
 
