@@ -199,17 +199,19 @@ def network_threads() -> dict[int, str]:
 
 def raise_network_threads(priority: int, done: set[int], callback_priority: int | None = None) -> int:
     """SCHED_FIFO for every network thread not in ``done`` (added to it): Zenoh's at ``priority``,
-    zenoh-python's callback threads at ``callback_priority`` (default: the same); returns how many
-    were raised now. Why: a sample's path from a sender's put to the receiver's callback crosses
-    the sender's tx thread and the receiver's net, rx and callback threads; at the normal policy
-    each waits behind every other process's work on a busy host. Threads that refuse (no
-    permission, gone) are skipped."""
+    zenoh-python's callback threads at ``callback_priority`` (None: the same; 0: left at the normal
+    policy); returns how many were raised now. Why: a sample's path from a sender's put to the
+    receiver's callback crosses the sender's tx thread and the receiver's net, rx and callback
+    threads; at the normal policy each waits behind every other process's work on a busy host.
+    Threads that refuse (no permission, gone) are skipped."""
     n = 0
     for tid, name in network_threads().items():
         if tid in done:
             continue
         done.add(tid)
         p = callback_priority if callback_priority is not None and _CALLBACK_THREAD in name else priority
+        if p == 0:
+            continue
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(p))
         except OSError as e:

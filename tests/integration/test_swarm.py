@@ -83,14 +83,14 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     for o in run.observers.values():
         lag = (o.log_time_ns - o.publish_time_ns) / 1e9
         assert float(np.min(lag)) > -0.01 and float(np.median(lag)) < 0.05
-    # as root, every agent ticks SCHED_FIFO 10, Zenoh's threads (at least tx, rx, net) run SCHED_FIFO 5
-    # and the callback threads 10; otherwise all stay at the normal policy
+    # as root, every agent ticks SCHED_FIFO 10 and Zenoh's threads (at least tx, rx, net) run SCHED_FIFO
+    # 5, the callback threads at the normal policy; otherwise all stay at the normal policy
     root = os.geteuid() == 0
     for aid, rows in run.stats.items():
         fin = [s for s in rows if s.get("final")][-1]
         assert fin["realtime"] is root, aid
-        assert fin["net_priority"] == (5 if root else 0) and fin["callback_priority"] == (10 if root else 0), aid
-        assert (fin["net_threads_raised"] >= 4) if root else (fin["net_threads_raised"] == 0), (aid, fin)
+        assert fin["net_priority"] == (5 if root else 0) and fin["callback_priority"] == 0, aid
+        assert (fin["net_threads_raised"] >= 3) if root else (fin["net_threads_raised"] == 0), (aid, fin)
     man = run.manifest
     assert man["source"] == "network" and man["settings"]["rate"] == 200.0
     assert man["settings"]["variant"] == "continuous"

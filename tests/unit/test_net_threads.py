@@ -1,5 +1,5 @@
 """The network threads of a process with a real Zenoh session: found by name and raised to
-SCHED_FIFO (Zenoh's below the tick, the callbacks' at it), the calling thread left alone. Runs in a child process: Zenoh's
+SCHED_FIFO below the tick (the callback threads left alone), the calling thread left alone. Runs in a child process: Zenoh's
 runtime threads outlive a session, and raising them in the test process would change the timing
 of every later test."""
 
@@ -37,8 +37,8 @@ while not got.is_set() and time.monotonic() < deadline:
     got.wait(0.1)
 assert got.is_set(), "no sample over the link"
 done = set()
-first = raise_network_threads(5, done, callback_priority=10)
-again = raise_network_threads(5, done, callback_priority=10)
+first = raise_network_threads(5, done, callback_priority=0)
+again = raise_network_threads(5, done, callback_priority=0)
 def pol(tid):
     return [os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority]
 print(json.dumps({"first": first, "again": again, "main": pol(threading.get_native_id()),
@@ -62,10 +62,12 @@ def test_network_threads_are_raised_below_the_tick_and_the_caller_is_not() -> No
     assert any("pyo3-closure" in n for n in names), names
     assert out["main"] == [os.SCHED_OTHER, 0]  # the caller keeps its policy
     assert out["again"] == 0  # each thread is raised once
-    if os.geteuid() == 0:  # permitted: Zenoh's at SCHED_FIFO 5, the callback threads at 10
-        assert out["first"] == len(threads)
+    n_cb = sum("pyo3-closure" in n for n in names)
+    if os.geteuid() == 0:  # permitted: Zenoh's at SCHED_FIFO 5, the callback threads left at the normal policy
+        assert out["first"] == len(threads) - n_cb
         for name, policy, prio in threads.values():
-            assert [policy, prio] == [os.SCHED_FIFO, 10 if "pyo3-closure" in name else 5], threads
+            want = [os.SCHED_OTHER, 0] if "pyo3-closure" in name else [os.SCHED_FIFO, 5]
+            assert [policy, prio] == want, threads
     else:  # refused: counted as not raised, the threads left as they were
         assert out["first"] == 0
         assert all(v[1] == os.SCHED_OTHER for v in threads.values()), threads

@@ -55,9 +55,9 @@ TICK_PRIORITY = 10  # SCHED_FIFO priority of the tick thread
 # SCHED_FIFO priority of Zenoh's threads when the tick is real-time: below the tick, above
 # everything at the normal policy (measured on Example 1, 8 processes, 200 Hz: docs/benchmarks.md;
 # at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age). zenoh-python's callback
-# threads run at the tick's priority: they take the GIL the tick needs, and below it another
-# agent's tick could preempt one holding it while this agent's tick waits (at 5: age p99 1.0-1.4 ms,
-# and a ring of 30 at 50 Hz missed 2.6-3.1 % of its deadlines; at 10: 0.5 ms and 0.26 %).
+# threads stay at the normal policy: at 5 a ring of 30 followers at 50 Hz missed 2.6-3.1 % of its
+# deadlines (0.4 % with them left alone), and at the tick's 10 one suite run froze every agent of a
+# swarm for 13-18 s.
 NET_PRIORITY = 5
 # A Zenoh callback holding the GIL delays a due tick by up to the switch interval (5 ms by
 # default). Measured on Example 1 with the network threads raised: 0.1 ms gave no shorter ages
@@ -227,13 +227,13 @@ def make_realtime(mode: str) -> bool:
 
 
 class NetThreads:
-    """This process's network threads raised to SCHED_FIFO: Zenoh's below the tick's priority, the
-    callbacks' at it (see NET_PRIORITY). Rescanned once a second: Zenoh starts threads as links
+    """This process's Zenoh threads raised to SCHED_FIFO below the tick's priority, the callback
+    threads left alone (see NET_PRIORITY). Rescanned once a second: Zenoh starts threads as links
     come up."""
 
     def __init__(self, priority: int) -> None:
         self.priority = priority
-        self.callback_priority = TICK_PRIORITY
+        self.callback_priority = 0  # the normal policy (see NET_PRIORITY)
         self.done: set[int] = set()
         self.raised = 0
 
