@@ -402,8 +402,8 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
         p.add_argument("--realtime", choices=["auto", "on", "off"], default="auto",
                        help="run the tick thread SCHED_FIFO (auto: when permitted)")
         p.add_argument("--net-priority", type=_net_priority, default=None, metavar="P",
-                       help="SCHED_FIFO priority of Zenoh's and the callbacks' threads when the tick is real-time, "
-                            "below the tick's 10 (default 5; 0: normal policy)")
+                       help="SCHED_FIFO priority of Zenoh's threads when the tick is real-time, "
+                            "below the tick's 10 (default 0: normal policy; 5 halves the observer age on a loaded host)")
         p.add_argument("--phase", type=float, default=None, metavar="F",
                        help="tick phase as a fraction of the period in [0, 0.9) (default: spread by id)")
         p.add_argument("--leader-timeout", type=_positive("--leader-timeout"), default=0.2, metavar="S",

@@ -57,7 +57,9 @@ TICK_PRIORITY = 10  # SCHED_FIFO priority of the tick thread
 # at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age). zenoh-python's callback
 # threads stay at the normal policy: at 5 a ring of 30 followers at 50 Hz missed 2.6-3.1 % of its
 # deadlines (0.4 % with them left alone), and at the tick's 10 one suite run froze every agent of a
-# swarm for 13-18 s.
+# swarm for 13-18 s. Opt-in (--net-priority 5): with it, the routed router-restart test twice
+# delivered 3-16 % too few fresh samples on the leader's link (the Python router, at the normal
+# policy, forwards every message behind the agents' raised threads); not yet resolved.
 NET_PRIORITY = 5
 # A Zenoh callback holding the GIL delays a due tick by up to the switch interval (5 ms by
 # default). Measured on Example 1 with the network threads raised: 0.1 ms gave no shorter ages
@@ -77,8 +79,9 @@ class RunSettings:
     wait: float = 30.0  # s to wait for in-neighbours / the epoch / awaited members
     telemetry_rate: float = 50.0  # Hz of telemetry samples (every k-th tick, k = round(rate / this))
     realtime: str = "auto"  # SCHED_FIFO for the tick thread: auto (when permitted), on, off
-    # SCHED_FIFO priority of the network threads when the tick is real-time (0: normal policy)
-    net_priority: int = NET_PRIORITY
+    # SCHED_FIFO priority of Zenoh's threads when the tick is real-time (0, the default: the normal
+    # policy; NET_PRIORITY is the measured choice, opt-in: see NET_PRIORITY)
+    net_priority: int = 0
     start_lead: float = 1.0  # s between fixing the epoch and t = 0 (leader)
     await_members: tuple[str, ...] = ()  # leader: members ("3", "recorder") whose tokens it awaits
     # Tick phase as a fraction of the period (None: spread by id). Agents computing at the same
