@@ -2,7 +2,8 @@
 
 1. one-way observer-message age on loopback (receive - send, median and p99) of an Example 1 swarm
    at 200 Hz, next to a bare zenoh-python ping (bench/zping.py: same rate, payload size, session
-   settings) run twice: alone on the machine, and alongside the swarm (same load);
+   settings) run twice: alone on the machine, and alongside the swarm (same load; by default with the
+   agents' thread priorities too, --alongside-sched normal for the normal policy);
 2. tick jitter p99 and deadline misses of that swarm (200 Hz, 8 processes);
 3. the largest swarm this machine holds at 50 Hz with < 1 % deadline misses: directed rings of N
    followers with Example 1's dynamics, one process per follower.
@@ -37,13 +38,15 @@ from tvf_mesh.report import run_metrics  # noqa: E402
 OBS_BYTES = 166  # an encoded observer message of Example 1 (n = 6)
 
 
-def ping(count: int, rate: float, tag: str) -> subprocess.Popen[bytes]:
+def ping(count: int, rate: float, tag: str, sched: str = "normal") -> subprocess.Popen[bytes]:
+    """A bare ping's two processes; sched "agent": with the agents' thread priorities (zping.py)."""
     out = Path(tempfile.gettempdir()) / f"tvf_zping_{os.getpid()}_{tag}.json"
     key = f"bench/zping/{os.getpid()}/{tag}"
     py = sys.executable
-    sub = subprocess.Popen([py, str(HERE / "zping.py"), "sub", key, str(count), str(out)])
+    env = {**os.environ, "ZPING_SCHED": sched}
+    sub = subprocess.Popen([py, str(HERE / "zping.py"), "sub", key, str(count), str(out)], env=env)
     time.sleep(0.5)
-    pub = subprocess.Popen([py, str(HERE / "zping.py"), "pub", key, str(count), str(rate), str(OBS_BYTES)])
+    pub = subprocess.Popen([py, str(HERE / "zping.py"), "pub", key, str(count), str(rate), str(OBS_BYTES)], env=env)
     pub.out = out  # type: ignore[attr-defined]
     pub.sub = sub  # type: ignore[attr-defined]
     return pub
@@ -105,6 +108,8 @@ def main() -> int:
     ap.add_argument("--sizes", default="10,20,30,40,50")
     ap.add_argument("--packed-sizes", default="50,100", help="sizes run with --per-process PACK")
     ap.add_argument("--pack", type=int, default=10)
+    ap.add_argument("--alongside-sched", choices=["agent", "normal"], default="agent",
+                    help="thread priorities of the ping run alongside the swarm (default: the agents')")
     ap.add_argument("--json")
     args = ap.parse_args()
     dur = 15.0 if args.quick else 30.0
@@ -116,12 +121,12 @@ def main() -> int:
     print(f"   median {alone['median_ms']:.3f} ms, p99 {alone['p99_ms']:.3f} ms")
 
     print(f"2. Example 1 swarm, 200 Hz, {dur:g} s, with the bare ping alongside ...", flush=True)
-    side = ping(int((dur + 12) * 200), 200.0, "alongside")
+    side = ping(int((dur + 12) * 200), 200.0, "alongside", args.alongside_sched)
     ex1 = swarm_case(ROOT / "topologies" / "example1.toml", work / "ex1.mcap", dur, 200.0, 50.0)
     along = ping_result(side)
     age = ex1["link_age_ms"]
     out["ping_alone"] = alone
-    out["ping_alongside"] = along
+    out["ping_alongside"] = {**along, "sched": args.alongside_sched}
     out["example1"] = {k: ex1[k] for k in ("processes", "link_age_ms", "tick_jitter_p99_ms", "tick_lateness_p99_ms",
                                            "deadline_miss_fraction", "observer_delivery_min", "recorded_fraction",
                                            "tracking_error_max_last_10s", "wall_s", "steal_ms")}
@@ -129,7 +134,7 @@ def main() -> int:
     out["ratio_p99_vs_alongside"] = age["p99"] / along["p99_ms"]
     out["ratio_median_vs_alone"] = age["median"] / alone["median_ms"]
     out["ratio_p99_vs_alone"] = age["p99"] / alone["p99_ms"]
-    print(f"   ours: median {age['median']:.3f} ms, p99 {age['p99']:.3f} ms; bare alongside: median "
+    print(f"   ours: median {age['median']:.3f} ms, p99 {age['p99']:.3f} ms; bare alongside ({args.alongside_sched} priorities): median "
           f"{along['median_ms']:.3f}, p99 {along['p99_ms']:.3f} -> ratios {out['ratio_median_vs_alongside']:.2f}, "
           f"{out['ratio_p99_vs_alongside']:.2f} (vs bare alone {out['ratio_median_vs_alone']:.2f}, "
           f"{out['ratio_p99_vs_alone']:.2f})")

@@ -5,16 +5,34 @@ held against (bench/net.py runs both in one invocation).
     zping.py pub KEY COUNT RATE SIZE [NSUBS]   # COUNT puts of SIZE bytes at RATE Hz, send stamp inside,
                                                # once NSUBS subscribers are ready (fan-out)
 Same session settings as the agents: peer mode, loopback listener, multicast scouting, BLOCK.
+With ZPING_SCHED=agent both ends also get the agents' scheduling (tvf_mesh.sched): Zenoh's threads
+at SCHED_FIFO NET_PRIORITY, the publishing thread at TICK_PRIORITY (like a tick), the callback
+threads left at the normal policy; the like-for-like control for a swarm on the same machine.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import struct
 import sys
 import time
+from pathlib import Path
 
 import zenoh
+
+AGENT_SCHED = os.environ.get("ZPING_SCHED") == "agent"
+if AGENT_SCHED:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from tvf_mesh.sched import NET_PRIORITY, TICK_PRIORITY
+    from tvf_mesh.transport import NetThreads
+
+    THREADS = NetThreads(NET_PRIORITY)
+
+
+def rescan() -> None:
+    if AGENT_SCHED:
+        THREADS.scan()
 
 
 def session() -> zenoh.Session:
@@ -36,6 +54,7 @@ def sub(key: str, count: int, out: str, idx: int = 0) -> None:
     tok = s.liveliness().declare_token(f"{key}/ready/{idx}")
     deadline = time.monotonic() + 60 + count / 50
     while len(lat) < count and time.monotonic() < deadline:
+        rescan()
         time.sleep(0.05)
     tok.undeclare()
     sb.undeclare()
@@ -52,6 +71,12 @@ def pub(key: str, count: int, rate: float, size: int, nsubs: int = 1) -> None:
         time.sleep(0.01)
     time.sleep(1.0)
     p = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    rescan()
+    if AGENT_SCHED:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY))
+        except OSError as e:  # as an agent would: tick at the normal policy
+            print(f"zping: SCHED_FIFO refused ({e})", file=sys.stderr)
     period = 1.0 / rate
     t0 = time.monotonic() + 0.1
     pad = b"\0" * max(0, size - 8)
@@ -61,6 +86,8 @@ def pub(key: str, count: int, rate: float, size: int, nsubs: int = 1) -> None:
         if d > 0:
             time.sleep(d)
         p.put(struct.pack("<q", time.time_ns()) + pad)
+        if k % 200 == 0:
+            rescan()
     time.sleep(0.5)
     ls.undeclare()
     s.close()

@@ -51,14 +51,22 @@ def _positive(name: str) -> Any:
 
 
 def _net_priority(s: str) -> int:
-    want = "0 (normal policy) or 1-9, below the tick's 10"
+    from tvf_mesh.sched import net_priority_problem
+
     try:
-        v = int(s)
+        v: object = int(s)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--net-priority: expected {want}, got {s!r}") from None
-    if not 0 <= v <= 9:
-        raise argparse.ArgumentTypeError(f"--net-priority: expected {want}, got {s!r}")
+        v = s
+    if (problem := net_priority_problem(v)) is not None:
+        raise argparse.ArgumentTypeError(problem)
+    assert isinstance(v, int)
     return v
+
+
+def _net_priority_arg(p: argparse.ArgumentParser, when: str) -> None:
+    p.add_argument("--net-priority", type=_net_priority, default=None, metavar="P",
+                   help=f"SCHED_FIFO priority of Zenoh's threads {when}, below the tick's 10 (default 5; "
+                        "0: the normal policy)")
 
 
 def _fraction(name: str) -> Any:
@@ -401,9 +409,7 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
                        help="telemetry samples per second (default 50; every tick at most)")
         p.add_argument("--realtime", choices=["auto", "on", "off"], default="auto",
                        help="run the tick thread SCHED_FIFO (auto: when permitted)")
-        p.add_argument("--net-priority", type=_net_priority, default=None, metavar="P",
-                       help="SCHED_FIFO priority of Zenoh's threads when the tick is real-time, "
-                            "below the tick's 10 (default 0: normal policy; 5 halves the observer age on a loaded host)")
+        _net_priority_arg(p, "when the tick is real-time")
         p.add_argument("--phase", type=float, default=None, metavar="F",
                        help="tick phase as a fraction of the period in [0, 0.9) (default: spread by id)")
         p.add_argument("--leader-timeout", type=_positive("--leader-timeout"), default=0.2, metavar="S",
@@ -453,7 +459,8 @@ def _settings(args: argparse.Namespace) -> Any:
 def _settings_router(args: argparse.Namespace) -> Any:
     from tvf_mesh.agents.runtime import RunSettings
 
-    return RunSettings(net=_net(args, "router"))
+    prio = args.net_priority
+    return RunSettings(net=_net(args, "router"), **({} if prio is None else {"net_priority": prio}))
 
 
 def cmd_swarm(
@@ -726,6 +733,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("router", help="run a Zenoh router (for deployments without zenohd)")
     p.add_argument("--log-level", type=_log_level, default="INFO", help="DEBUG, INFO, WARNING, ERROR or CRITICAL")
+    _net_priority_arg(p, "when permitted")
     _net_args(p)
 
     p = sub.add_parser("swarm", help="local multi-process swarm: recorder, leader, one process per follower")

@@ -197,28 +197,41 @@ def network_threads() -> dict[int, str]:
     return out
 
 
-def raise_network_threads(priority: int, done: set[int], callback_priority: int | None = None) -> int:
-    """SCHED_FIFO for every network thread not in ``done`` (added to it): Zenoh's at ``priority``,
-    zenoh-python's callback threads at ``callback_priority`` (None: the same; 0: left at the normal
-    policy); returns how many were raised now. Why: a sample's path from a sender's put to the
-    receiver's callback crosses the sender's tx thread and the receiver's net, rx and callback
-    threads; at the normal policy each waits behind every other process's work on a busy host.
-    Threads that refuse (no permission, gone) are skipped."""
+def raise_network_threads(priority: int, done: set[int]) -> int:
+    """SCHED_FIFO ``priority`` for every Zenoh runtime thread not in ``done`` (each thread found is
+    added to it); returns how many were raised now. zenoh-python's callback threads keep the normal
+    policy (tvf_mesh.sched says why). Why raise at all: a sample's path from a sender's put to the
+    receiver's callback crosses the sender's tx thread and the receiver's net and rx threads; at
+    the normal policy each waits behind every other process's work on a busy host. Threads that
+    refuse (no permission, gone) are skipped."""
     n = 0
     for tid, name in network_threads().items():
         if tid in done:
             continue
         done.add(tid)
-        p = callback_priority if callback_priority is not None and _CALLBACK_THREAD in name else priority
-        if p == 0:
+        if _CALLBACK_THREAD in name:
             continue
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(p))
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         except OSError as e:
-            log.debug("thread %d (%s): SCHED_FIFO %d refused (%s)", tid, name, p, e)
+            log.debug("thread %d (%s): SCHED_FIFO %d refused (%s)", tid, name, priority, e)
             continue
         n += 1
     return n
+
+
+class NetThreads:
+    """This process's Zenoh threads at SCHED_FIFO ``priority``, rescanned by ``scan`` (Zenoh starts
+    threads as links come up); ``raised`` counts the threads raised so far."""
+
+    def __init__(self, priority: int) -> None:
+        self.priority = priority
+        self.done: set[int] = set()
+        self.raised = 0
+
+    def scan(self) -> None:
+        if self.priority:
+            self.raised += raise_network_threads(self.priority, self.done)
 
 
 class Liveliness:

@@ -37,8 +37,8 @@ while not got.is_set() and time.monotonic() < deadline:
     got.wait(0.1)
 assert got.is_set(), "no sample over the link"
 done = set()
-first = raise_network_threads(5, done, callback_priority=0)
-again = raise_network_threads(5, done, callback_priority=0)
+first = raise_network_threads(5, done)
+again = raise_network_threads(5, done)
 def pol(tid):
     return [os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority]
 print(json.dumps({"first": first, "again": again, "main": pol(threading.get_native_id()),

@@ -107,13 +107,17 @@ def cmd_record(
 
 
 def cmd_router(settings: RunSettings) -> int:
-    """A Zenoh router from Python, for deployments without zenohd; runs until SIGINT/SIGTERM."""
-    from tvf_mesh.transport import close_session, open_session
+    """A Zenoh router from Python, for deployments without zenohd; runs until SIGINT/SIGTERM. Its
+    Zenoh threads run at the agents' network priority when permitted: every routed message crosses
+    them, and at the normal policy they forward behind the agents' raised threads (measured: the
+    routed router-restart test delivered 3-16 % too few fresh samples on the leader's link)."""
+    from tvf_mesh.transport import NetThreads, close_session, open_session
 
     setup_logging(name="router")
     net = replace(settings.net, mode="router", listen=settings.net.listen or ("tcp/0.0.0.0:7447",))
     sess = open_session(net)
     log.info("router %s listening on %s", sess.zid(), list(net.listen))
+    threads = NetThreads(settings.net_priority)
     stop = False
 
     def on_signal(_sig: int, _frm: object) -> None:
@@ -122,7 +126,12 @@ def cmd_router(settings: RunSettings) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    seen = -1
     while not stop:
+        threads.scan()  # links (and their threads) come and go with the clients
+        if threads.raised != seen:
+            seen = threads.raised
+            log.info("router: Zenoh's threads at SCHED_FIFO %d: %d raised", threads.priority, seen)
         time.sleep(0.1)
     close_session(sess)
     return 0

@@ -35,14 +35,15 @@ from tvf_mesh.impair import Impairment, LinkSampler, on_exchange_grid
 from tvf_mesh.keys import SwarmKeys
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols.predict import DEFAULT_STALE, MODES
+from tvf_mesh.sched import NET_PRIORITY, TICK_PRIORITY, net_priority_problem
 from tvf_mesh.ticker import TickStats, run_periodic
 from tvf_mesh.transport import (
     Inbox,
     Liveliness,
     NetConfig,
+    NetThreads,
     close_session,
     open_session,
-    raise_network_threads,
     undeclare,
 )
 from tvf_mesh.wire import Decoder, ObserverMsg, RecordMsg, Rejection, encode_observer, encode_record
@@ -51,16 +52,7 @@ log = logging.getLogger(__name__)
 
 STATS_INTERVAL_S = 1.0
 DEFAULT_COMPENSATION = "derivative"  # wins in every case measured (docs/delay.md); "none" is the paper's
-TICK_PRIORITY = 10  # SCHED_FIFO priority of the tick thread
-# SCHED_FIFO priority of Zenoh's threads when the tick is real-time: below the tick, above
-# everything at the normal policy (measured on Example 1, 8 processes, 200 Hz: docs/benchmarks.md;
-# at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age). zenoh-python's callback
-# threads stay at the normal policy: at 5 a ring of 30 followers at 50 Hz missed 2.6-3.1 % of its
-# deadlines (0.4 % with them left alone), and at the tick's 10 one suite run froze every agent of a
-# swarm for 13-18 s. Opt-in (--net-priority 5): with it, the routed router-restart test twice
-# delivered 3-16 % too few fresh samples on the leader's link (the Python router, at the normal
-# policy, forwards every message behind the agents' raised threads); not yet resolved.
-NET_PRIORITY = 5
+# the tick's and the network threads' SCHED_FIFO priorities: tvf_mesh.sched says why
 # A Zenoh callback holding the GIL delays a due tick by up to the switch interval (5 ms by
 # default). Measured on Example 1 with the network threads raised: 0.1 ms gave no shorter ages
 # than 0.5 ms and 0.06-0.22 % deadline misses against 0.01-0.05 %.
@@ -79,9 +71,8 @@ class RunSettings:
     wait: float = 30.0  # s to wait for in-neighbours / the epoch / awaited members
     telemetry_rate: float = 50.0  # Hz of telemetry samples (every k-th tick, k = round(rate / this))
     realtime: str = "auto"  # SCHED_FIFO for the tick thread: auto (when permitted), on, off
-    # SCHED_FIFO priority of Zenoh's threads when the tick is real-time (0, the default: the normal
-    # policy; NET_PRIORITY is the measured choice, opt-in: see NET_PRIORITY)
-    net_priority: int = 0
+    # SCHED_FIFO priority of Zenoh's threads when the tick is real-time (0: the normal policy)
+    net_priority: int = NET_PRIORITY
     start_lead: float = 1.0  # s between fixing the epoch and t = 0 (leader)
     await_members: tuple[str, ...] = ()  # leader: members ("3", "recorder") whose tokens it awaits
     # Tick phase as a fraction of the period (None: spread by id). Agents computing at the same
@@ -141,9 +132,8 @@ def check_settings(s: RunSettings) -> None:
         raise AgentError(f"--telemetry-rate: expected a positive rate in Hz, got {s.telemetry_rate}")
     if s.realtime not in ("auto", "on", "off"):
         raise AgentError(f"--realtime: expected auto, on or off, got {s.realtime!r}")
-    if not (isinstance(s.net_priority, int) and 0 <= s.net_priority < TICK_PRIORITY):
-        raise AgentError(f"--net-priority: expected 0 (normal policy) or 1-{TICK_PRIORITY - 1}, below the tick's "
-                         f"{TICK_PRIORITY}, got {s.net_priority!r}")
+    if (problem := net_priority_problem(s.net_priority)) is not None:
+        raise AgentError(problem)
     if s.compensation not in MODES:
         raise AgentError(f"--compensation: expected one of {', '.join(MODES)}, got {s.compensation!r}")
     if not (math.isfinite(s.stale) and s.stale > 0):
@@ -227,22 +217,6 @@ def make_realtime(mode: str) -> bool:
         log.info("SCHED_FIFO not permitted (%s); ticking with the normal scheduler", e)
         return False
     return True
-
-
-class NetThreads:
-    """This process's Zenoh threads raised to SCHED_FIFO below the tick's priority, the callback
-    threads left alone (see NET_PRIORITY). Rescanned once a second: Zenoh starts threads as links
-    come up."""
-
-    def __init__(self, priority: int) -> None:
-        self.priority = priority
-        self.callback_priority = 0  # the normal policy (see NET_PRIORITY)
-        self.done: set[int] = set()
-        self.raised = 0
-
-    def scan(self) -> None:
-        if self.priority:
-            self.raised += raise_network_threads(self.priority, self.done, self.callback_priority)
 
 
 def quiet_gc() -> None:
@@ -374,7 +348,6 @@ class _Agent:
             "tick": self.ticks.summary(self.recent(final)), "sent": dict(self.seq), "k_last": self.k_last,
             "cpu_s": time.process_time(), "realtime": self.realtime,
             "net_priority": self.net_threads.priority if self.net_threads else 0,
-            "callback_priority": self.net_threads.callback_priority if self.net_threads else 0,
             "net_threads_raised": self.net_threads.raised if self.net_threads else 0,
             "guard_trips": self.guard_trips,
         }
@@ -816,7 +789,7 @@ def net_threads(realtime: bool, settings: RunSettings) -> NetThreads | None:
         return None
     nt = NetThreads(settings.net_priority)
     nt.scan()
-    log.info("network threads at SCHED_FIFO %d (callbacks %d): %d", nt.priority, nt.callback_priority, nt.raised)
+    log.info("Zenoh's threads at SCHED_FIFO %d: %d", nt.priority, nt.raised)
     return nt
 
 
