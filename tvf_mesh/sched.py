@@ -1,15 +1,31 @@
-"""Real-time priorities of an agent process's threads (no heavy imports: the CLI checks flags with it).
+"""Real-time priorities of an agent process's threads, and the guard against one that spins (no
+heavy imports: the CLI checks flags with it).
 
 The tick thread runs SCHED_FIFO ``TICK_PRIORITY`` when permitted. Zenoh's runtime threads (and a
 ``tvf router``'s) run SCHED_FIFO ``NET_PRIORITY``: below the tick, above everything at the normal
 policy. Measured on Example 1, 8 processes at 200 Hz (docs/benchmarks.md): observer age p99 from
-2.7-3.3 ms down to 0.85-1.4 ms; at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age.
-zenoh-python's callback threads stay at the normal policy: at 5 a ring of 30 followers at 50 Hz
-missed 2.6-3.1 % of its deadlines (0.4 % with them left alone), and at the tick's 10 one suite run
-froze every agent of a swarm for 13-18 s.
+2.7-3.3 ms down to 0.82-1.4 ms; at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age.
+zenoh-python's callback threads stay at the normal policy. Raised, they run Python work whose volume
+the network decides:
+- at 5, under the tick, a ring of 30 followers at 50 Hz missed 2.6-3.1 % of its deadlines (0.4 %
+  left alone): another agent's tick preempts a callback that holds the GIL this agent's tick needs;
+- at the tick's 10 (Zenoh's at 5) one suite run froze every agent of a swarm for 13-18 s;
+- every network thread at 10 gave the best figures (age p99 0.42-0.51 ms, ring of 30 0.19 %), but
+  in both integration runs tried, the secure routed deployment's followers could not start while
+  its leader lived (they joined 50 s late, the moment it stopped). The guard below, armed in the
+  second, did not fire: no thread spun without a pause. Likely the leader's real-time callback work
+  starved the starting processes; not traced further.
 """
 
 from __future__ import annotations
+
+import logging
+import os
+import resource
+import signal
+from collections.abc import Callable
+
+log = logging.getLogger(__name__)
 
 TICK_PRIORITY = 10
 NET_PRIORITY = 5
@@ -21,3 +37,69 @@ def net_priority_problem(value: object) -> str | None:
         return None
     return (f"--net-priority: expected 0 (normal policy) or 1-{TICK_PRIORITY - 1}, below the tick's "
             f"{TICK_PRIORITY}, got {value!r}")
+
+
+# How long a SCHED_FIFO thread of ours may run without blocking (RLIMIT_RTTIME, soft) before the
+# process puts every real-time thread of its own back at the normal policy, and how long before the
+# kernel kills a process that could not (hard). A tick or a Zenoh thread blocks every few ms (a
+# catch-up of a 5 s hold is ~0.3 s of ticks, with GIL hand-offs that count as blocking); one that
+# does not is spinning, and at a real-time priority it starves every process at the normal policy
+# on its CPU. A bounded stall, then the normal policy, instead of a frozen host.
+RT_BUDGET_S = 1.0
+RT_KILL_S = 10.0
+
+
+def demote_realtime_threads() -> int:
+    """Every SCHED_FIFO/SCHED_RR thread of this process back to SCHED_OTHER; returns how many."""
+    n = 0
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return 0
+    for tid in tids:
+        try:
+            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                n += 1
+        except OSError:  # the thread ended meanwhile
+            continue
+    return n
+
+
+class RealtimeGuard:
+    """RLIMIT_RTTIME for a process that runs threads SCHED_FIFO: the kernel sends SIGXCPU when one
+    of them has run ``budget_s`` without blocking, and the handler demotes every real-time thread of
+    the process (``demote_realtime_threads``); past ``kill_s`` the kernel kills the process. Arm it
+    (from the main thread) before raising anything."""
+
+    def __init__(self, budget_s: float = RT_BUDGET_S, kill_s: float = RT_KILL_S) -> None:
+        self.budget_s = budget_s
+        self.kill_s = kill_s
+        self.armed = False
+        self.demotions = 0  # SIGXCPUs handled
+        self.threads_demoted = 0
+        self.on_demote: list[Callable[[], None]] = []  # e.g. stop raising network threads
+
+    def arm(self) -> bool:
+        if self.armed:
+            return True
+        rttime = getattr(resource, "RLIMIT_RTTIME", None)
+        if rttime is None:
+            return False
+        signal.signal(signal.SIGXCPU, self._on_xcpu)  # before the limit: SIGXCPU's default is to die
+        try:
+            resource.setrlimit(rttime, (int(self.budget_s * 1e6), int(self.kill_s * 1e6)))
+        except (OSError, ValueError) as e:
+            log.info("RLIMIT_RTTIME not set (%s): a spinning real-time thread would not be stopped", e)
+            return False
+        self.armed = True
+        return True
+
+    def _on_xcpu(self, _sig: int, _frame: object) -> None:
+        n = demote_realtime_threads()
+        self.demotions += 1
+        self.threads_demoted += n
+        for f in self.on_demote:
+            f()
+        log.warning("a real-time thread ran %.2f s without blocking (SIGXCPU): %d threads of this process back "
+                    "at the normal policy", self.budget_s, n)

@@ -233,6 +233,10 @@ class NetThreads:
         if self.priority:
             self.raised += raise_network_threads(self.priority, self.done)
 
+    def stop_raising(self) -> None:
+        """After a demotion (tvf_mesh.sched.RealtimeGuard): new threads keep the normal policy."""
+        self.priority = 0
+
 
 class Liveliness:
     """Members alive on a key pattern, kept up to date on the loop thread."""

@@ -91,6 +91,7 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
         assert fin["realtime"] is root, aid
         assert fin["net_priority"] == (5 if root else 0), (aid, fin)
         assert (fin["net_threads_raised"] >= 3) if root else (fin["net_threads_raised"] == 0), (aid, fin)
+        assert fin["rt_demotions"] == 0, (aid, fin)  # no real-time thread spun (tvf_mesh.sched)
     man = run.manifest
     assert man["source"] == "network" and man["settings"]["rate"] == 200.0
     assert man["settings"]["variant"] == "continuous"

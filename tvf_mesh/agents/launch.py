@@ -111,6 +111,7 @@ def cmd_router(settings: RunSettings) -> int:
     Zenoh threads run at the agents' network priority when permitted: every routed message crosses
     them, and at the normal policy they forward behind the agents' raised threads (measured: the
     routed router-restart test delivered 3-16 % too few fresh samples on the leader's link)."""
+    from tvf_mesh.sched import RealtimeGuard
     from tvf_mesh.transport import NetThreads, close_session, open_session
 
     setup_logging(name="router")
@@ -118,6 +119,9 @@ def cmd_router(settings: RunSettings) -> int:
     sess = open_session(net)
     log.info("router %s listening on %s", sess.zid(), list(net.listen))
     threads = NetThreads(settings.net_priority)
+    guard = RealtimeGuard()
+    if threads.priority and guard.arm():
+        guard.on_demote.append(threads.stop_raising)
     stop = False
 
     def on_signal(_sig: int, _frm: object) -> None:

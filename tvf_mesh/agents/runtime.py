@@ -35,7 +35,7 @@ from tvf_mesh.impair import Impairment, LinkSampler, on_exchange_grid
 from tvf_mesh.keys import SwarmKeys
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols.predict import DEFAULT_STALE, MODES
-from tvf_mesh.sched import NET_PRIORITY, TICK_PRIORITY, net_priority_problem
+from tvf_mesh.sched import NET_PRIORITY, TICK_PRIORITY, RealtimeGuard, net_priority_problem
 from tvf_mesh.ticker import TickStats, run_periodic
 from tvf_mesh.transport import (
     Inbox,
@@ -202,13 +202,18 @@ def phase_of(agent_id: int, phase: float | None) -> float:
     return ((agent_id * 0.6180339887498949) % 1.0) * PHASE_SPAN
 
 
+# one per process: RLIMIT_RTTIME and its SIGXCPU handler are the process's (tvf_mesh.sched)
+RT_GUARD = RealtimeGuard()
+
+
 def make_realtime(mode: str) -> bool:
     """SCHED_FIFO for the calling (tick) thread only: called after the Zenoh session has started its
-    own threads, so they keep the normal policy. The tick then preempts ordinary work at once
-    instead of waiting for a CFS time slice; it sleeps in epoll between ticks, so it cannot starve
-    the machine."""
+    own threads (net_threads raises those). The tick then preempts ordinary work at once instead of
+    waiting for a CFS time slice; it sleeps in epoll between ticks, and RT_GUARD puts the process
+    back at the normal policy should one of its real-time threads spin."""
     if mode == "off" or not hasattr(os, "sched_setscheduler"):
         return False
+    RT_GUARD.arm()
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY))
     except OSError as e:
@@ -349,6 +354,7 @@ class _Agent:
             "cpu_s": time.process_time(), "realtime": self.realtime,
             "net_priority": self.net_threads.priority if self.net_threads else 0,
             "net_threads_raised": self.net_threads.raised if self.net_threads else 0,
+            "rt_demotions": RT_GUARD.demotions,
             "guard_trips": self.guard_trips,
         }
 
@@ -788,6 +794,7 @@ def net_threads(realtime: bool, settings: RunSettings) -> NetThreads | None:
     if not realtime or not settings.net_priority:
         return None
     nt = NetThreads(settings.net_priority)
+    RT_GUARD.on_demote.append(nt.stop_raising)
     nt.scan()
     log.info("Zenoh's threads at SCHED_FIFO %d: %d", nt.priority, nt.raised)
     return nt
