@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from tvf_mesh.errors import TvfError
+from tvf_mesh.sched import NET_PRIORITY, TICK_PRIORITY, net_priority_problem
 
 
 def _jsonable(x: Any) -> Any:
@@ -51,8 +52,6 @@ def _positive(name: str) -> Any:
 
 
 def _net_priority(s: str) -> int:
-    from tvf_mesh.sched import net_priority_problem
-
     try:
         v: object = int(s)
     except ValueError:
@@ -65,8 +64,14 @@ def _net_priority(s: str) -> int:
 
 def _net_priority_arg(p: argparse.ArgumentParser, when: str) -> None:
     p.add_argument("--net-priority", type=_net_priority, default=None, metavar="P",
-                   help=f"SCHED_FIFO priority of Zenoh's threads {when}, below the tick's 10 (default 5; "
-                        "0: the normal policy)")
+                   help=f"SCHED_FIFO priority of Zenoh's threads {when}, below the tick's {TICK_PRIORITY} "
+                        f"(default {NET_PRIORITY}; 0: the normal policy)")
+
+
+def _net_priority_given(args: argparse.Namespace) -> dict[str, Any]:
+    """--net-priority as a RunSettings keyword when given (else the settings' default applies)."""
+    prio = getattr(args, "net_priority", None)
+    return {} if prio is None else {"net_priority": prio}
 
 
 def _fraction(name: str) -> Any:
@@ -442,10 +447,8 @@ def _settings(args: argparse.Namespace) -> Any:
     members: tuple[str, ...] = ()
     if getattr(args, "await_members", None):
         members = tuple(m.strip() for m in args.await_members.split(",") if m.strip())
-    prio = getattr(args, "net_priority", None)
-    extra = {} if prio is None else {"net_priority": prio}  # else the RunSettings default
     return RunSettings(
-        **extra,
+        **_net_priority_given(args),
         rate=args.rate, variant=args.variant, duration=getattr(args, "duration", None), wait=args.wait,
         telemetry_rate=getattr(args, "telemetry_rate", 50.0), realtime=getattr(args, "realtime", "auto"),
         start_lead=getattr(args, "start_lead", 1.0),
@@ -459,8 +462,7 @@ def _settings(args: argparse.Namespace) -> Any:
 def _settings_router(args: argparse.Namespace) -> Any:
     from tvf_mesh.agents.runtime import RunSettings
 
-    prio = args.net_priority
-    return RunSettings(net=_net(args, "router"), **({} if prio is None else {"net_priority": prio}))
+    return RunSettings(net=_net(args, "router"), **_net_priority_given(args))
 
 
 def cmd_swarm(
