@@ -34,6 +34,7 @@ from tvf_mesh.agents.runtime import RunSettings  # noqa: E402
 from tvf_mesh.netreport import network_metrics  # noqa: E402
 from tvf_mesh.recording import read_run  # noqa: E402
 from tvf_mesh.report import run_metrics  # noqa: E402
+from tvf_mesh.sched import DEFAULT_NET_PRIORITY, NET_PRIORITY  # noqa: E402
 
 OBS_BYTES = 166  # an encoded observer message of Example 1 (n = 6)
 
@@ -88,12 +89,12 @@ def steal_ms() -> float:
 
 
 def swarm_case(
-    topo: Path, out: Path, duration: float, rate: float, telemetry: float, per_process: int = 1,
+    topo: Path, out: Path, duration: float, rate: float, telemetry: float, net_priority: int, per_process: int = 1,
 ) -> dict[str, Any]:
     t0 = time.monotonic()
     st0 = steal_ms()
-    res = run_swarm(str(topo), str(out), RunSettings(rate=rate, duration=duration, telemetry_rate=telemetry, wait=120.0),
-                    grace_s=120.0, per_process=per_process)
+    settings = RunSettings(rate=rate, duration=duration, telemetry_rate=telemetry, wait=120.0, net_priority=net_priority)
+    res = run_swarm(str(topo), str(out), settings, grace_s=120.0, per_process=per_process)
     run = read_run(out)
     m = {**run_metrics(run), **network_metrics(run)}
     m["wall_s"] = time.monotonic() - t0
@@ -110,19 +111,23 @@ def main() -> int:
     ap.add_argument("--pack", type=int, default=10)
     ap.add_argument("--alongside-sched", choices=["agent", "normal"], default="agent",
                     help="thread priorities of the ping run alongside the swarm (default: the agents')")
+    ap.add_argument("--net-priority", type=int, default=NET_PRIORITY,
+                    help=f"the agents' --net-priority (default {NET_PRIORITY}, the low-latency setting; "
+                         f"the product's default is {DEFAULT_NET_PRIORITY})")
     ap.add_argument("--json")
     args = ap.parse_args()
     dur = 15.0 if args.quick else 30.0
     work = Path(tempfile.mkdtemp(prefix="tvf_bench_net_"))
-    out: dict[str, Any] = {"machine": f"{os.cpu_count()} cores", "duration_s": dur}
+    out: dict[str, Any] = {"machine": f"{os.cpu_count()} cores", "duration_s": dur, "net_priority": args.net_priority}
 
     print("1. bare zenoh ping alone, 200 Hz ...", flush=True)
     alone = ping_result(ping(int(dur * 200), 200.0, "alone"))
     print(f"   median {alone['median_ms']:.3f} ms, p99 {alone['p99_ms']:.3f} ms")
 
-    print(f"2. Example 1 swarm, 200 Hz, {dur:g} s, with the bare ping alongside ...", flush=True)
+    print(f"2. Example 1 swarm, 200 Hz, {dur:g} s, --net-priority {args.net_priority}, with the bare ping alongside ...",
+          flush=True)
     side = ping(int((dur + 12) * 200), 200.0, "alongside", args.alongside_sched)
-    ex1 = swarm_case(ROOT / "topologies" / "example1.toml", work / "ex1.mcap", dur, 200.0, 50.0)
+    ex1 = swarm_case(ROOT / "topologies" / "example1.toml", work / "ex1.mcap", dur, 200.0, 50.0, args.net_priority)
     along = ping_result(side)
     age = ex1["link_age_ms"]
     out["ping_alone"] = alone
@@ -149,7 +154,7 @@ def main() -> int:
             print(f"3. ring of {n} followers at 50 Hz, {dur:g} s, {how} ...", flush=True)
             topo = ring_topology(n, work / f"ring{n}_{pack}.toml")
             try:
-                m = swarm_case(topo, work / f"ring{n}_{pack}.mcap", dur, 50.0, 10.0, pack)
+                m = swarm_case(topo, work / f"ring{n}_{pack}.mcap", dur, 50.0, 10.0, args.net_priority, pack)
             except Exception as e:  # a size that fails is a result
                 rows.append({"followers": n, "per_process": pack, "error": str(e)[:300]})
                 print(f"   failed: {str(e)[:200]}")

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from tvf_mesh.errors import TvfError
-from tvf_mesh.sched import NET_PRIORITY, TICK_PRIORITY, net_priority_problem
+from tvf_mesh.sched import DEFAULT_NET_PRIORITY, NET_PRIORITY, TICK_PRIORITY, net_priority_problem
 
 
 def _jsonable(x: Any) -> Any:
@@ -65,7 +65,8 @@ def _net_priority(s: str) -> int:
 def _net_priority_arg(p: argparse.ArgumentParser, when: str) -> None:
     p.add_argument("--net-priority", type=_net_priority, default=None, metavar="P",
                    help=f"SCHED_FIFO priority of Zenoh's threads {when}, below the tick's {TICK_PRIORITY} "
-                        f"(default {NET_PRIORITY}; 0: the normal policy)")
+                        f"(default {DEFAULT_NET_PRIORITY}: the normal policy; {NET_PRIORITY} cuts the observer age "
+                        "on a loaded host to a third)")
 
 
 def _net_priority_given(args: argparse.Namespace) -> dict[str, Any]:

@@ -1,10 +1,14 @@
 """Real-time priorities of an agent process's threads, and the guard against one that spins (no
 heavy imports: the CLI checks flags with it).
 
-The tick thread runs SCHED_FIFO ``TICK_PRIORITY`` when permitted. Zenoh's runtime threads (and a
-``tvf router``'s) run SCHED_FIFO ``NET_PRIORITY``: below the tick, above everything at the normal
-policy. Measured on Example 1, 8 processes at 200 Hz (docs/benchmarks.md): observer age p99 from
-2.7-3.3 ms down to 0.82-1.4 ms; at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age.
+The tick thread runs SCHED_FIFO ``TICK_PRIORITY`` when permitted. With ``--net-priority
+NET_PRIORITY`` Zenoh's runtime threads (and a ``tvf router``'s) run SCHED_FIFO 5 as well: below the
+tick, above everything at the normal policy. Measured on Example 1, 8 processes at 200 Hz
+(docs/benchmarks.md): observer age p99 from 2.7-3.3 ms down to 0.82-1.4 ms; at 15, above the tick,
+jitter p99 rose to 1.1 ms for no gain in age. It is opt-in (``DEFAULT_NET_PRIORITY`` 0): with it the
+routed router-restart test failed in three of three fresh-clone suite runs (twice too few fresh
+samples on the leader's link, once a swarm-wide 145 ms pause of every sender at t = 8 s, before the
+fault) while it passed 6 of 6 times run alone; without it, in every suite run.
 zenoh-python's callback threads stay at the normal policy. Raised, they run Python work whose volume
 the network decides:
 - at 5, under the tick, a ring of 30 followers at 50 Hz missed 2.6-3.1 % of its deadlines (0.4 %
@@ -28,7 +32,8 @@ from collections.abc import Callable
 log = logging.getLogger(__name__)
 
 TICK_PRIORITY = 10
-NET_PRIORITY = 5
+NET_PRIORITY = 5  # the measured choice for --net-priority
+DEFAULT_NET_PRIORITY = 0  # opt-in (module docstring)
 
 
 def net_priority_problem(value: object) -> str | None:

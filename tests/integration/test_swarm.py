@@ -83,14 +83,12 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     for o in run.observers.values():
         lag = (o.log_time_ns - o.publish_time_ns) / 1e9
         assert float(np.min(lag)) > -0.01 and float(np.median(lag)) < 0.05
-    # as root every agent ticks SCHED_FIFO 10 and runs Zenoh's threads (at least tx, rx and net)
-    # at SCHED_FIFO 5 by default; otherwise neither
+    # as root every agent ticks SCHED_FIFO 10; Zenoh's threads stay at the normal policy by default
     root = os.geteuid() == 0
     for aid, rows in run.stats.items():
         fin = [s for s in rows if s.get("final")][-1]
         assert fin["realtime"] is root, aid
-        assert fin["net_priority"] == (5 if root else 0), (aid, fin)
-        assert (fin["net_threads_raised"] >= 3) if root else (fin["net_threads_raised"] == 0), (aid, fin)
+        assert fin["net_priority"] == 0 and fin["net_threads_raised"] == 0, (aid, fin)
         assert fin["rt_demotions"] == 0, (aid, fin)  # no real-time thread spun (tvf_mesh.sched)
     man = run.manifest
     assert man["source"] == "network" and man["settings"]["rate"] == 200.0
@@ -208,15 +206,19 @@ def test_garbage_and_impostors_are_counted_and_the_swarm_keeps_converging(tmp_pa
 def test_several_followers_per_process(tmp_path: Path) -> None:
     topo = unique_topology(tmp_path, "example1", "pack")
     out = tmp_path / "pack.mcap"
-    m = swarm(topo, out, 10.0, "--per-process", "3", "--net-priority", "0")
+    m = swarm(topo, out, 10.0, "--per-process", "3", "--net-priority", "5")
     assert m["processes"] == 4  # recorder, leader, two processes of three followers
     assert m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999  # type: ignore[operator]
     assert 0.67 <= float(m["ratio_to_sim"]) <= 1.5  # type: ignore[arg-type]
-    # --net-priority 0 (the opt-out) reaches every process: no Zenoh thread is raised anywhere
+    # --net-priority 5, as root: each process's Zenoh threads (at least tx, rx, net) at SCHED_FIFO 5,
+    # shared by the agents of a process; otherwise none
+    root = os.geteuid() == 0
     for aid, rows in read_run(out).stats.items():
         fin = [s for s in rows if s.get("final")][-1]
-        assert fin["net_priority"] == 0 and fin["net_threads_raised"] == 0, (aid, fin)
+        assert fin["net_priority"] == (5 if root else 0), (aid, fin)
+        assert (fin["net_threads_raised"] >= 3) if root else (fin["net_threads_raised"] == 0), (aid, fin)
+        assert fin["rt_demotions"] == 0, (aid, fin)
 
 
 def test_routed_swarm_through_the_python_router(tmp_path: Path) -> None:

@@ -35,7 +35,7 @@ from tvf_mesh.impair import Impairment, LinkSampler, on_exchange_grid
 from tvf_mesh.keys import SwarmKeys
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols.predict import DEFAULT_STALE, MODES
-from tvf_mesh.sched import NET_PRIORITY, TICK_PRIORITY, RealtimeGuard, net_priority_problem
+from tvf_mesh.sched import DEFAULT_NET_PRIORITY, TICK_PRIORITY, RealtimeGuard, net_priority_problem
 from tvf_mesh.ticker import TickStats, run_periodic
 from tvf_mesh.transport import (
     Inbox,
@@ -71,8 +71,9 @@ class RunSettings:
     wait: float = 30.0  # s to wait for in-neighbours / the epoch / awaited members
     telemetry_rate: float = 50.0  # Hz of telemetry samples (every k-th tick, k = round(rate / this))
     realtime: str = "auto"  # SCHED_FIFO for the tick thread: auto (when permitted), on, off
-    # SCHED_FIFO priority of Zenoh's threads when the tick is real-time (0: the normal policy)
-    net_priority: int = NET_PRIORITY
+    # SCHED_FIFO priority of Zenoh's threads when the tick is real-time (0: the normal policy;
+    # tvf_mesh.sched.NET_PRIORITY is the measured choice, opt-in)
+    net_priority: int = DEFAULT_NET_PRIORITY
     start_lead: float = 1.0  # s between fixing the epoch and t = 0 (leader)
     await_members: tuple[str, ...] = ()  # leader: members ("3", "recorder") whose tokens it awaits
     # Tick phase as a fraction of the period (None: spread by id). Agents computing at the same
