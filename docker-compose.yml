@@ -31,7 +31,6 @@ services:
         target: "/tvf/certs/router.pem"
       - source: "router-key"
         target: "/tvf/certs/router.key"
-    cap_add: ["SYS_NICE"]
   recorder:
     image: "tvf-mesh:latest"
     build:

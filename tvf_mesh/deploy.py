@@ -307,9 +307,10 @@ def compose_document(plan: Plan, *, context: str, config_sources: Mapping[str, s
             svc["secrets"] = [{"source": _secret_key(c), "target": f"{WORKDIR}/{c}"} for c in s.secrets]
         if s.role == "recorder":
             svc["volumes"] = [f"recording:{WORKDIR}/{DATA_DIR}"]
-        if s.role in ("router", "leader", "follower"):
-            # SCHED_FIFO for the tick and the network threads (--realtime auto, --net-priority); a
-            # container without the capability is refused it and runs at the normal policy
+        if s.role in ("leader", "follower"):
+            # SCHED_FIFO for the tick (--realtime auto) and, when asked, the network threads; a
+            # container without the capability is refused it and runs at the normal policy. The
+            # router's command does not raise its threads, so it is not granted the capability.
             svc["cap_add"] = ["SYS_NICE"]
         services[s.name] = svc
     doc = {

@@ -90,6 +90,8 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
         assert fin["realtime"] is root, aid
         assert fin["net_priority"] == 0 and fin["net_threads_raised"] == 0, (aid, fin)
         assert fin["rt_demotions"] == 0, (aid, fin)  # no real-time thread spun (tvf_mesh.sched)
+        steal = [s["host_steal_ms"] for s in rows]  # the host's steal counter: present, never decreasing
+        assert all(v is not None and v >= 0 for v in steal) and steal == sorted(steal), (aid, steal)
     man = run.manifest
     assert man["source"] == "network" and man["settings"]["rate"] == 200.0
     assert man["settings"]["variant"] == "continuous"

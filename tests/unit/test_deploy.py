@@ -146,9 +146,8 @@ def test_compose_round_trip_against_the_topology(ex1_plan: Any) -> None:
         assert c["build"] == {"context": ".", "dockerfile": "deploy/Dockerfile"}
         assert [m["target"] for m in c["configs"]] == [f"{WORKDIR}/{n}" for n in s.configs]
         assert c.get("depends_on", {}) == {d: {"condition": cond} for d, cond in s.depends_on}
-        # the agents may tick SCHED_FIFO, they and the router raise their network threads; the
-        # recorder does not ask for it
-        assert c.get("cap_add") == (["SYS_NICE"] if s.role in ("router", "leader", "follower") else None), s.name
+        # the agents may tick SCHED_FIFO; nothing else asks for it (least privilege)
+        assert c.get("cap_add") == (["SYS_NICE"] if s.role in ("leader", "follower") else None), s.name
     # followers' ids and their in-neighbours all come from the topology
     ids = {int(c["command"][c["command"].index("--id") + 1]) for n, c in svcs.items() if n.startswith("follower-")}
     assert ids == set(sc.graph.followers)

@@ -225,6 +225,16 @@ def make_realtime(mode: str) -> bool:
     return True
 
 
+def host_steal_ms() -> float | None:
+    """CPU time the hypervisor took from this machine since boot (/proc/stat "steal", all CPUs, in
+    10 ms jiffies): successive statistics tell a paused VM from a stall of our own."""
+    try:
+        with open("/proc/stat") as f:
+            return float(f.readline().split()[8]) * 10.0
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def quiet_gc() -> None:
     """No full collections while the loop runs. A gen-2 pass over a process's objects holds the GIL
     for tens of ms; the agent's Zenoh callbacks wait, its sockets fill, and the reliable publishers
@@ -356,6 +366,7 @@ class _Agent:
             "net_priority": self.net_threads.priority if self.net_threads else 0,
             "net_threads_raised": self.net_threads.raised if self.net_threads else 0,
             "rt_demotions": RT_GUARD.demotions,
+            "host_steal_ms": host_steal_ms(),
             "guard_trips": self.guard_trips,
         }
 
