@@ -3,7 +3,9 @@
 1. one-way observer-message age on loopback (receive - send, median and p99) of an Example 1 swarm
    at 200 Hz, next to a bare zenoh-python ping (bench/zping.py: same rate, payload size, session
    settings) run twice: alone on the machine, and alongside the swarm (same load; by default with the
-   agents' thread priorities too, --alongside-sched normal for the normal policy);
+   agents' thread priorities too, --alongside-sched normal for the normal policy); and, like for
+   like, a leader and one follower (plus the recorder) on an otherwise idle machine next to the same
+   ping with the agents' priorities;
 2. tick jitter p99 and deadline misses of that swarm (200 Hz, 8 processes);
 3. the largest swarm this machine holds at 50 Hz with < 1 % deadline misses: directed rings of N
    followers with Example 1's dynamics, one process per follower.
@@ -60,13 +62,19 @@ def ping_result(p: subprocess.Popen[bytes]) -> dict[str, Any]:
     return {"messages": int(lat.size), "median_ms": float(np.median(lat)), "p99_ms": float(np.percentile(lat, 99))}
 
 
+def ratio(age: dict[str, float], ping: dict[str, Any], q: str) -> float:
+    """Our age percentile q ("median", "p99") over the ping's."""
+    return float(age[q] / ping[f"{q}_ms"])
+
+
 def ring_topology(n: int, path: Path) -> Path:
-    """N followers with Example 1's dynamics on a directed ring fed by the leader at follower 1."""
+    """N followers with Example 1's dynamics on a directed ring fed by the leader at follower 1 (N = 1:
+    the leader and one follower, the pair held against the bare ping like for like)."""
     src = (ROOT / "topologies" / "example1.toml").read_text()
     head = src[: src.index("[agents]")]
     tail = src[src.index("[leader_input]"):]
     fol = ", ".join(str(i) for i in range(1, n + 1))
-    edges = ", ".join(["[0, 1, 1.0]"] + [f"[{i}, {i % n + 1}, 1.0]" for i in range(1, n + 1)])
+    edges = ", ".join(["[0, 1, 1.0]"] + [f"[{i}, {i % n + 1}, 1.0]" for i in range(1, n + 1) if n > 1])
     comps = src[src.index("components = ["): src.index("# phase of base shape")]
     shape = (
         "[shape]\nconstants = { r = 2.0, w = 2.0 }\n" + comps
@@ -124,6 +132,22 @@ def main() -> int:
     alone = ping_result(ping(int(dur * 200), 200.0, "alone"))
     print(f"   median {alone['median_ms']:.3f} ms, p99 {alone['p99_ms']:.3f} ms")
 
+    print("1b. like for like: the same ping with the agents' priorities, then a leader and one follower (+ recorder) "
+          "at 200 Hz, each alone on the machine ...", flush=True)
+    alone_agent = ping_result(ping(int(dur * 200), 200.0, "alone_agent", "agent"))
+    pair = swarm_case(ring_topology(1, work / "pair.toml"), work / "pair.mcap", dur, 200.0, 50.0, args.net_priority)
+    pa = pair["link_age_ms"]
+    out["ping_alone_agent_sched"] = alone_agent
+    out["pair"] = {k: pair[k] for k in ("processes", "link_age_ms", "tick_jitter_p99_ms", "deadline_miss_fraction",
+                                        "observer_delivery_min", "wall_s", "steal_ms")}
+    out["pair_ratio_median_vs_alone_agent"] = ratio(pa, alone_agent, "median")
+    out["pair_ratio_p99_vs_alone_agent"] = ratio(pa, alone_agent, "p99")
+    out["pair_ratio_p99_vs_alone"] = ratio(pa, alone, "p99")
+    print(f"   bare (agents' priorities): median {alone_agent['median_ms']:.3f} ms, p99 {alone_agent['p99_ms']:.3f} ms; "
+          f"ours (leader -> follower): median {pa['median']:.3f} ms, p99 {pa['p99']:.3f} ms -> ratios "
+          f"{out['pair_ratio_median_vs_alone_agent']:.2f}, {out['pair_ratio_p99_vs_alone_agent']:.2f} "
+          f"(p99 vs the normal-policy ping {out['pair_ratio_p99_vs_alone']:.2f})")
+
     print(f"2. Example 1 swarm, 200 Hz, {dur:g} s, --net-priority {args.net_priority}, with the bare ping alongside ...",
           flush=True)
     side = ping(int((dur + 12) * 200), 200.0, "alongside", args.alongside_sched)
@@ -135,10 +159,9 @@ def main() -> int:
     out["example1"] = {k: ex1[k] for k in ("processes", "link_age_ms", "tick_jitter_p99_ms", "tick_lateness_p99_ms",
                                            "deadline_miss_fraction", "observer_delivery_min", "recorded_fraction",
                                            "tracking_error_max_last_10s", "wall_s", "steal_ms")}
-    out["ratio_median_vs_alongside"] = age["median"] / along["median_ms"]
-    out["ratio_p99_vs_alongside"] = age["p99"] / along["p99_ms"]
-    out["ratio_median_vs_alone"] = age["median"] / alone["median_ms"]
-    out["ratio_p99_vs_alone"] = age["p99"] / alone["p99_ms"]
+    for q in ("median", "p99"):
+        out[f"ratio_{q}_vs_alongside"] = ratio(age, along, q)
+        out[f"ratio_{q}_vs_alone"] = ratio(age, alone, q)
     print(f"   ours: median {age['median']:.3f} ms, p99 {age['p99']:.3f} ms; bare alongside ({args.alongside_sched} priorities): median "
           f"{along['median_ms']:.3f}, p99 {along['p99_ms']:.3f} -> ratios {out['ratio_median_vs_alongside']:.2f}, "
           f"{out['ratio_p99_vs_alongside']:.2f} (vs bare alone {out['ratio_median_vs_alone']:.2f}, "

@@ -5,9 +5,10 @@ held against (bench/net.py runs both in one invocation).
     zping.py pub KEY COUNT RATE SIZE [NSUBS]   # COUNT puts of SIZE bytes at RATE Hz, send stamp inside,
                                                # once NSUBS subscribers are ready (fan-out)
 Same session settings as the agents: peer mode, loopback listener, multicast scouting, BLOCK.
-With ZPING_SCHED=agent both ends also get the agents' scheduling (tvf_mesh.sched): Zenoh's threads
-at SCHED_FIFO NET_PRIORITY, the publishing thread at TICK_PRIORITY (like a tick), the callback
-threads left at the normal policy; the like-for-like control for a swarm on the same machine.
+With ZPING_SCHED=agent both ends also get the agents' scheduling with --net-priority (tvf_mesh.sched):
+Zenoh's threads at SCHED_FIFO NET_PRIORITY, the publishing thread at TICK_PRIORITY (like a tick),
+the subscriber's callback on Zenoh's receive thread (tvf_mesh.transport.on_receive_thread); the
+like-for-like control for a swarm on the same machine.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ AGENT_SCHED = os.environ.get("ZPING_SCHED") == "agent"
 if AGENT_SCHED:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from tvf_mesh.sched import NET_PRIORITY, TICK_PRIORITY
-    from tvf_mesh.transport import NetThreads
+    from tvf_mesh.transport import NetThreads, on_receive_thread
 
     THREADS = NetThreads(NET_PRIORITY)
 
@@ -50,7 +51,7 @@ def sub(key: str, count: int, out: str, idx: int = 0) -> None:
         sent = struct.unpack_from("<q", sample.payload.to_bytes())[0]
         lat.append(rx - sent)
 
-    sb = s.declare_subscriber(key, cb)
+    sb = s.declare_subscriber(key, on_receive_thread(cb, True) if AGENT_SCHED else cb)
     tok = s.liveliness().declare_token(f"{key}/ready/{idx}")
     deadline = time.monotonic() + 60 + count / 50
     while len(lat) < count and time.monotonic() < deadline:

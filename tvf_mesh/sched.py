@@ -9,8 +9,12 @@ jitter p99 rose to 1.1 ms for no gain in age. It is opt-in (``DEFAULT_NET_PRIORI
 routed router-restart test failed in three of three fresh-clone suite runs (twice too few fresh
 samples on the leader's link, once a swarm-wide 145 ms pause of every sender at t = 8 s, before the
 fault) while it passed 6 of 6 times run alone; without it, in every suite run.
-zenoh-python's callback threads stay at the normal policy. Raised, they run Python work whose volume
-the network decides:
+With it, a follower's observer subscriptions run their callback (stamp the receive time, queue the
+sample: ~5 us of Python) on Zenoh's receive thread itself (``transport.on_receive_thread``), so
+a sample meets no thread at the normal policy on its way: Example 1 age p99 0.48-0.95 ms against
+0.82-1.28 ms through zenoh-python's callback thread (docs/benchmarks.md). zenoh-python's callback threads,
+which run the other callbacks (liveliness, epoch), stay at the normal policy. Raised, they run
+Python work whose volume the network decides:
 - at 5, under the tick, a ring of 30 followers at 50 Hz missed 2.6-3.1 % of its deadlines (0.4 %
   left alone): another agent's tick preempts a callback that holds the GIL this agent's tick needs;
 - at the tick's 10 (Zenoh's at 5) one suite run froze every agent of a swarm for 13-18 s;

@@ -135,6 +135,17 @@ class Inbox:
         return out
 
 
+def on_receive_thread(cb: Callable[[zenoh.Sample], None], on_rx: bool) -> Any:
+    """The handler for a subscription whose callback only stamps and queues (Inbox.callback): with
+    ``on_rx`` it runs on Zenoh's receive thread (``indirect=False``) instead of zenoh-python's
+    callback thread. With Zenoh's threads at SCHED_FIFO (--net-priority) that removes the one hop
+    left at the normal policy: a bare ping alongside an Example 1 swarm measured p99 0.54-0.55 ms
+    this way against 0.88-1.09 ms through the callback thread (docs/benchmarks.md). The receive thread
+    then waits for the GIL while this process's tick holds it (at most the switch interval); every
+    zenoh-python call releases the GIL while in Zenoh, so that wait cannot close a lock cycle."""
+    return zenoh.handlers.Callback(cb, indirect=False) if on_rx else cb
+
+
 class PolledInbox(Inbox):
     """A subscription whose samples Zenoh queues on the Rust side (FifoChannel), pulled by a polling
     thread that stamps the receive time. Unlike a Python callback, Zenoh's receive thread never waits

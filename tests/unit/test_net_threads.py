@@ -1,5 +1,6 @@
 """The network threads of a process with a real Zenoh session: found by name and raised to
-SCHED_FIFO below the tick (the callback threads left alone), the calling thread left alone. Runs in a child process: Zenoh's
+SCHED_FIFO below the tick (the callback threads left alone), the calling thread left alone; the
+observer callbacks on the receive thread. Runs in a child process: Zenoh's
 runtime threads outlive a session, and raising them in the test process would change the timing
 of every later test."""
 
@@ -13,12 +14,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 
-CHILD = r"""
-import json, os, threading, time
+# two sessions linked on a free loopback port: Zenoh's tx/rx threads start with the link
+LINKED = r"""
+import json, os, socket, threading, time
 import zenoh
-from tvf_mesh.transport import network_threads, raise_network_threads
-import socket
-with socket.socket() as k:  # a free loopback port for the listener
+from tvf_mesh.transport import network_threads, on_receive_thread, raise_network_threads
+with socket.socket() as k:
     k.bind(("127.0.0.1", 0))
     port = k.getsockname()[1]
 def session(role, ep):
@@ -27,7 +28,10 @@ def session(role, ep):
     cfg.insert_json5("scouting/multicast/enabled", "false")
     return zenoh.open(cfg)
 s = session("listen", f"tcp/127.0.0.1:{port}")
-peer = session("connect", f"tcp/127.0.0.1:{port}")  # a link: Zenoh's tx/rx threads start with it
+peer = session("connect", f"tcp/127.0.0.1:{port}")
+"""
+
+CHILD = LINKED + r"""
 key = "tvf_test/net_threads/" + str(os.getpid())
 got = threading.Event()
 sub = s.declare_subscriber(key, lambda smp: got.set())
@@ -71,3 +75,54 @@ def test_network_threads_are_raised_below_the_tick_and_the_caller_is_not() -> No
     else:  # refused: counted as not raised, the threads left as they were
         assert out["first"] == 0
         assert all(v[1] == os.SCHED_OTHER for v in threads.values()), threads
+
+
+CHILD_ON_RX = LINKED + r"""
+seen = {}
+def probe(tag):
+    def cb(smp):
+        tid = threading.get_native_id()
+        with open(f"/proc/self/task/{tid}/comm") as f:
+            comm = f.read().strip()
+        seen.setdefault(tag, []).append([comm, threading.current_thread().name, os.sched_getscheduler(0),
+                                         os.sched_getparam(0).sched_priority])
+    return cb
+base = "tvf_test/on_rx/" + str(os.getpid())
+subs = [s.declare_subscriber(base + "/rx", on_receive_thread(probe("rx"), True)),
+        s.declare_subscriber(base + "/cb", on_receive_thread(probe("cb"), False))]
+def send(n):
+    deadline = time.monotonic() + 10.0
+    while min(len(seen.get("rx", [])), len(seen.get("cb", []))) < n and time.monotonic() < deadline:
+        peer.put(base + "/rx", b"x")
+        peer.put(base + "/cb", b"x")
+        time.sleep(0.05)
+send(1)
+raised = raise_network_threads(5, set())
+seen.clear()
+send(3)
+print(json.dumps({"raised": raised, "seen": seen}))
+for sb in subs:
+    sb.undeclare()
+peer.close()
+s.close()
+"""
+
+
+def test_observer_callbacks_on_the_receive_thread_share_its_priority() -> None:
+    """on_receive_thread(cb, True): the callback runs on Zenoh's rx thread (raised with it);
+    False: on zenoh-python's callback thread, which stays at the normal policy."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run([sys.executable, "-c", CHILD_ON_RX], capture_output=True, text=True, timeout=60, cwd=ROOT,
+                       env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    rx, cb = out["seen"]["rx"], out["seen"]["cb"]
+    assert len(rx) >= 3 and len(cb) >= 3, out
+    assert all(c[0].startswith("rx-") for c in rx), rx
+    assert all("pyo3-closure" in c[1] for c in cb), cb
+    assert all(c[2:] == [os.SCHED_OTHER, 0] for c in cb), cb
+    if os.geteuid() == 0:
+        assert out["raised"] > 0
+        assert all(c[2:] == [os.SCHED_FIFO, 5] for c in rx), rx
+    else:
+        assert all(c[2:] == [os.SCHED_OTHER, 0] for c in rx), rx

@@ -43,6 +43,7 @@ from tvf_mesh.transport import (
     NetConfig,
     NetThreads,
     close_session,
+    on_receive_thread,
     open_session,
     undeclare,
 )
@@ -53,10 +54,14 @@ log = logging.getLogger(__name__)
 STATS_INTERVAL_S = 1.0
 DEFAULT_COMPENSATION = "derivative"  # wins in every case measured (docs/delay.md); "none" is the paper's
 # the tick's and the network threads' SCHED_FIFO priorities: tvf_mesh.sched says why
-# A Zenoh callback holding the GIL delays a due tick by up to the switch interval (5 ms by
-# default). Measured on Example 1 with the network threads raised: 0.1 ms gave no shorter ages
-# than 0.5 ms and 0.06-0.22 % deadline misses against 0.01-0.05 %.
-SWITCH_INTERVAL_S = 0.0005
+# GIL switch interval of an agent process: Python's 5 ms. A thread that waits longer than this
+# for the GIL makes its holder drop it, and the holder then sleeps until the waiter has run. The
+# waiters here (a callback stamping a sample, ~5 us of Python) need the GIL only briefly, and the
+# one long holder is the tick: at 0.5 ms every sample that arrived during a long tick preempted it
+# and had to be scheduled again (the likely mechanism, not traced). Example 1, 200 Hz, 15 s: tick
+# jitter p99 0.20-0.46 ms and misses 0.005-0.024 % at 5 ms against 0.72-1.22 ms and 0.02-0.65 % at
+# 0.5 ms (callbacks on the receive thread); 0.38 against 0.90 ms at --net-priority 0.
+SWITCH_INTERVAL_S = 0.005
 PHASE_SPAN = 0.9  # tick phases spread over [0, 0.9) periods (see phase_of)
 EPOCH_INTERVAL_S = 0.5
 DEFAULT_MAX_CLOCK_OFFSET = 0.05  # s; the delay compensation's useful range is ~25 ms
@@ -423,7 +428,9 @@ class Follower(_Agent):
         self.links = {j: LinkBuffer(j, self.dt) for j in ins}
         self.order = list(ins)
         self.inbox = Inbox()
-        self.subs = [self.session.declare_subscriber(self.keys.obs(j), self.inbox.callback) for j in ins]
+        on_rx = settings.net_priority > 0  # the receive thread is raised: stamp there (on_receive_thread)
+        self.subs = [self.session.declare_subscriber(self.keys.obs(j), on_receive_thread(self.inbox.callback, on_rx))
+                     for j in ins]
         self.epoch_inbox = Inbox()
         self.epoch_sub = self.session.declare_subscriber(self.keys.epoch, self.epoch_inbox.callback)
         self.epoch_decoder = Decoder(self.keys, self.core.n)
