@@ -32,7 +32,7 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 
 from tvf_mesh.agents.launch import run_swarm  # noqa: E402
-from tvf_mesh.agents.runtime import RunSettings  # noqa: E402
+from tvf_mesh.agents.runtime import RunSettings, host_steal_ms  # noqa: E402
 from tvf_mesh.netreport import network_metrics  # noqa: E402
 from tvf_mesh.recording import read_run  # noqa: E402
 from tvf_mesh.report import run_metrics  # noqa: E402
@@ -88,12 +88,9 @@ def ring_topology(n: int, path: Path) -> Path:
 
 
 def steal_ms() -> float:
-    """Time the hypervisor took the CPUs away (all CPUs, /proc/stat 'steal', jiffies of 10 ms)."""
-    try:
-        fields = Path("/proc/stat").read_text().splitlines()[0].split()
-        return float(fields[8]) * 10.0
-    except (OSError, IndexError, ValueError):
-        return float("nan")
+    """Time the hypervisor took the CPUs away since boot (the agents' stats carry the same figure)."""
+    v = host_steal_ms()
+    return float("nan") if v is None else v
 
 
 def swarm_case(
