@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from tvf_mesh.errors import TvfError
-from tvf_mesh.sched import DEFAULT_NET_PRIORITY, NET_PRIORITY, TICK_PRIORITY, net_priority_problem
+from tvf_mesh.sched import DEFAULT_NET_PRIORITY, TICK_PRIORITY, net_priority_problem
 
 
 def _jsonable(x: Any) -> Any:
@@ -65,8 +65,8 @@ def _net_priority(s: str) -> int:
 def _net_priority_arg(p: argparse.ArgumentParser, when: str) -> None:
     p.add_argument("--net-priority", type=_net_priority, default=None, metavar="P",
                    help=f"SCHED_FIFO priority of Zenoh's threads {when}, below the tick's {TICK_PRIORITY} "
-                        f"(default {DEFAULT_NET_PRIORITY}: the normal policy; {NET_PRIORITY} cuts the observer age "
-                        "on a loaded host to a third)")
+                        f"(default {DEFAULT_NET_PRIORITY}; 0: the normal policy, which on a saturated host "
+                        "lets the ticks wait for the GIL behind starved network threads)")
 
 
 def _net_priority_given(args: argparse.Namespace) -> dict[str, Any]:
@@ -603,6 +603,11 @@ def _print_network(m: dict[str, Any]) -> None:
         print(f"  link {ln.get('src')} -> {ln.get('dst')}: received {ln.get('received')}, lost {ln.get('lost')}, "
               f"reordered {ln.get('reordered')}, delivery {f(ln.get('delivery'))}; age rx-send p50 "
               f"{f(a.get('p50'), ' ms')} p99 {f(a.get('p99'), ' ms')}; tick-sample p99 {f(t.get('p99'), ' ms')}")
+    stalls = m.get("common_stalls") or []
+    if stalls:
+        print(f"common stalls (every agent behind its ticks at once, a pause of the host): {len(stalls)}, at t = "
+              + ", ".join(f"{x['from_t']:.2f} s ({x['ms']:.0f} ms)" for x in stalls[:8])
+              + (", ..." if len(stalls) > 8 else ""))
     clock = m.get("clock_offset_ms") or {}
     if clock:
         print("clock offset against the recorder (delay included): " + ", ".join(

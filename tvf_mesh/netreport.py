@@ -96,6 +96,53 @@ def link_gaps(run: RunData) -> dict[tuple[int, int], tuple[float, float]]:
     return out
 
 
+# A stall is counted when every agent's interval behind its tick grid overlaps for at least this long.
+# Telemetry (one row every 20 ms by default) starts an agent's interval at the first recorded late
+# tick, so a stall shows up to one telemetry period short; 40 ms is found whatever the phases.
+COMMON_STALL_MIN_MS = 40.0
+
+
+def _behind(series: Any) -> list[tuple[float, float]]:
+    """Merged swarm-time intervals [t, t + late] over one agent's telemetry rows with late >= 5 ms."""
+    late = series.get("late_ms")
+    if late is None or not len(series):
+        return []
+    lt = np.asarray(late, dtype=np.float64).reshape(-1)
+    t = np.asarray(series.t, dtype=np.float64)
+    sel = np.isfinite(lt) & np.isfinite(t) & (lt >= 5.0)
+    out: list[tuple[float, float]] = []
+    for a, b in sorted(zip(t[sel], t[sel] + lt[sel] / 1e3, strict=True)):
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], float(b)))
+        else:
+            out.append((float(a), float(b)))
+    return out
+
+
+def common_stalls(run: RunData, min_ms: float = COMMON_STALL_MIN_MS) -> list[dict[str, float]]:
+    """Intervals (swarm time) in which every agent, the leader included, was behind its tick grid at
+    once for at least ``min_ms``: what a pause of the whole host does (every process stopped, the
+    ticks caught up afterwards). A stall of the swarm's own (one slow process) is not common to all.
+    Each: ``from_t``, ``to_t``, ``ms``."""
+    per = [_behind(s) for s in run.agents.values() if s.get("late_ms") is not None and len(s)]
+    if len(per) < 2:
+        return []
+    common = per[0]
+    for other in per[1:]:
+        both: list[tuple[float, float]] = []
+        i = j = 0
+        while i < len(common) and j < len(other):
+            a, b = max(common[i][0], other[j][0]), min(common[i][1], other[j][1])
+            if a < b:
+                both.append((a, b))
+            if common[i][1] < other[j][1]:
+                i += 1
+            else:
+                j += 1
+        common = both
+    return [{"from_t": a, "to_t": b, "ms": (b - a) * 1e3} for a, b in common if (b - a) * 1e3 >= min_ms]
+
+
 def network_metrics(run: RunData) -> dict[str, Any]:
     """Accounting and timing figures of a networked run (see the issue's list of JSON fields)."""
     finals = _final_stats(run)
@@ -169,6 +216,7 @@ def network_metrics(run: RunData) -> dict[str, Any]:
     for s in finals.values():
         for k, v in (s.get("rejected") or {}).items():
             rejected[k] = rejected.get(k, 0) + int(v)
+    stalls = common_stalls(run)
     return {
         "processes": len(procs),
         "agents_with_final_stats": sorted(a for a, s in finals.items() if s.get("final")),
@@ -185,6 +233,8 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "tick_jitter_p99_ms": max(jit) if jit else None,
         "tick_lateness_p99_ms": max(late) if late else None,
         "deadline_miss_fraction": misses / ticks if ticks else None,
+        "common_stalls": stalls,
+        "common_stall_max_ms": max((x["ms"] for x in stalls), default=0.0),
         "ticks": ticks,
         "deadline_misses": misses,
         "rejected": rejected,

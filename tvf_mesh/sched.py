@@ -1,22 +1,28 @@
 """Real-time priorities of an agent process's threads, and the guard against one that spins (no
 heavy imports: the CLI checks flags with it).
 
-The tick thread runs SCHED_FIFO ``TICK_PRIORITY`` when permitted. With ``--net-priority
-NET_PRIORITY`` Zenoh's runtime threads (and a ``tvf router``'s) run SCHED_FIFO 5 as well: below the
-tick, above everything at the normal policy. Measured on Example 1, 8 processes at 200 Hz
-(docs/benchmarks.md): observer age p99 from 2.7-3.3 ms down to 0.82-1.4 ms; at 15, above the tick,
-jitter p99 rose to 1.1 ms for no gain in age. It is opt-in (``DEFAULT_NET_PRIORITY`` 0): with it the
-routed router-restart test failed in three of three fresh-clone suite runs (twice too few fresh
-samples on the leader's link, once a swarm-wide 145 ms pause of every sender at t = 8 s, before the
-fault) while it passed 6 of 6 times run alone; without it, in every suite run.
-With it, a follower's observer subscriptions run their callback (stamp the receive time, queue the
-sample: ~5 us of Python) on Zenoh's receive thread itself (``transport.on_receive_thread``), so
-a sample meets no thread at the normal policy on its way: Example 1 age p99 0.48-0.95 ms against
-0.82-1.28 ms through zenoh-python's callback thread (docs/benchmarks.md). zenoh-python's callback threads,
-which run the other callbacks (liveliness, epoch), stay at the normal policy. Raised, they run
-Python work whose volume the network decides:
-- at 5, under the tick, a ring of 30 followers at 50 Hz missed 2.6-3.1 % of its deadlines (0.4 %
-  left alone): another agent's tick preempts a callback that holds the GIL this agent's tick needs;
+The tick thread runs SCHED_FIFO ``TICK_PRIORITY`` when permitted, and by default (``--net-priority
+NET_PRIORITY``) Zenoh's runtime threads (and a ``tvf router``'s) run SCHED_FIFO 5: below the tick,
+above everything at the normal policy; ``--net-priority 0`` leaves them at the normal policy.
+Measured on Example 1, 8 processes at 200 Hz (docs/benchmarks.md): observer age p99 from 2.7-3.3 ms
+down to 0.82-1.4 ms; at 15, above the tick, jitter p99 rose to 1.1 ms for no gain in age.
+
+Why 5 is the default: Example 2 (12 processes at 200 Hz) keeps both cores 92-99 % busy. At 0 the
+ticks at SCHED_FIFO 10 took the CPU from the normal-policy threads that hold their own process's
+GIL, and then waited for that GIL: ticks 30 ms to 1.3 s late every few seconds, last-10-s error
+0.21-24.5 over six 60 s runs (c unbounded in two). At 5: 0.207-0.211 in three of three, clusters of late
+ticks only at the machine's own pauses. (Before the callbacks moved to the receive thread, 5 as the
+default failed the routed router-restart test in three of three fresh-clone suite runs.)
+
+A follower's observer subscriptions run their callback (stamp the receive time, queue the sample:
+~5 us of Python) on Zenoh's receive thread itself when it is raised (``transport.on_receive_thread``),
+so a sample meets no thread at the normal policy on its way: Example 1 age p99 0.48-0.95 ms against
+0.82-1.28 ms through zenoh-python's callback thread (docs/benchmarks.md). zenoh-python's callback
+threads, which run the other callbacks (liveliness, epoch), stay at the normal policy. Raised, they
+run Python work whose volume the network decides:
+- at 5, under the tick (measured before the observer callbacks moved to the receive thread), a ring
+  of 30 followers at 50 Hz missed 2.6-3.1 % of its deadlines (0.4 % left alone): another agent's
+  tick preempts a callback that holds the GIL this agent's tick needs;
 - at the tick's 10 (Zenoh's at 5) one suite run froze every agent of a swarm for 13-18 s;
 - every network thread at 10 gave the best figures (age p99 0.42-0.51 ms, ring of 30 0.19 %), but
   in both integration runs tried, the secure routed deployment's followers could not start while
@@ -37,7 +43,7 @@ log = logging.getLogger(__name__)
 
 TICK_PRIORITY = 10
 NET_PRIORITY = 5  # the measured choice for --net-priority
-DEFAULT_NET_PRIORITY = 0  # opt-in (module docstring)
+DEFAULT_NET_PRIORITY = NET_PRIORITY  # module docstring
 
 
 def net_priority_problem(value: object) -> str | None:

@@ -16,8 +16,8 @@ import pytest
 
 from tests.conftest import ROOT
 from tests.integration.test_swarm import tvf, unique_topology
-from tvf_mesh.netreport import network_metrics
-from tvf_mesh.recording import part_paths, read_run
+from tvf_mesh.netreport import common_stalls, network_metrics
+from tvf_mesh.recording import RunData, part_paths, read_run
 from tvf_mesh.report import formation_states, tracking_errors
 
 pytestmark = pytest.mark.timeout(240)
@@ -33,10 +33,39 @@ def _pid(pattern: str, deadline: float) -> int:
     raise AssertionError(f"no process matching {pattern!r}")
 
 
-def _recovery(t: np.ndarray, err: np.ndarray, since: float, bound: float = 0.6) -> tuple[float, float]:
-    """(seconds after ``since`` until the error stays under bound, max error over the last 5 s)."""
-    above = (t > since) & (err > bound)
-    return (float(t[above].max() - since) if above.any() else 0.0), float(err[t > t.max() - 5.0].max())
+# A pause of the whole host (every process stopped at once: 15-165 ms seen on this VM, unaccounted as
+# steal, docs/benchmarks.md) lifts Example 1's error for a moment whatever the fault under test:
+# every agent stopped 75, 120, 160 ms took it from 0.12 to 0.56, 0.82, 0.96, back under 0.6 within
+# 0.5 s. So the recovery criteria leave out STALL_EXCUSE_S after each common stall the report finds
+# (tvf_mesh.netreport.common_stalls), and fail if there are more than MAX_EXCUSED of them or one is
+# longer than MAX_EXCUSED_MS: that would be the swarm's own problem, not a passing pause.
+STALL_EXCUSE_S = 1.0
+MAX_EXCUSED = 3
+MAX_EXCUSED_MS = 250.0
+
+
+def excused(run: RunData, t: np.ndarray, since: float) -> np.ndarray:
+    """Samples of ``t`` within STALL_EXCUSE_S after a common stall that ended after ``since``."""
+    stalls = [x for x in common_stalls(run) if x["to_t"] > since]
+    assert len(stalls) <= MAX_EXCUSED and all(x["ms"] <= MAX_EXCUSED_MS for x in stalls), (since, stalls)
+    skip = np.zeros(t.shape, dtype=bool)
+    for x in stalls:
+        skip |= (t >= x["from_t"]) & (t <= x["to_t"] + STALL_EXCUSE_S)
+    if stalls:
+        print(f"excused {STALL_EXCUSE_S:g} s after each common stall (every agent behind at once): "
+              + ", ".join(f"t = {x['from_t']:.2f} s, {x['ms']:.0f} ms" for x in stalls))
+    return skip
+
+
+def _recovery(
+    t: np.ndarray, err: np.ndarray, since: float, bound: float = 0.6, skip: np.ndarray | None = None,
+) -> tuple[float, float]:
+    """(seconds after ``since`` until the error stays under bound, max error over the last 5 s),
+    leaving out the samples ``skip`` marks (see ``excused``)."""
+    keep = np.ones(t.shape, dtype=bool) if skip is None else ~skip
+    above = (t > since) & (err > bound) & keep
+    last = (t > t.max() - 5.0) & keep
+    return (float(t[above].max() - since) if above.any() else 0.0), float(err[last].max())
 
 
 def _swarm(topo: Path, out: Path, duration: float, *extra: str) -> subprocess.Popen[str]:
@@ -213,7 +242,7 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
     # the leader estimate drifts by u_0's change since the last sample: seen 1.6 (with u_0 taken as
     # 0 it was 3.7-4.8); an outage that changed nothing would leave it at its level before (0.1)
     assert 2.0 * track_pre < track_out < 3.0, (track_out, track_pre)
-    back_lost, tail = _recovery(t, mx, lost_to)
+    back_lost, tail = _recovery(t, mx, lost_to, skip=excused(run, t, lost_to))
     assert back_lost < 10.0, back_lost
     assert tail < 0.6, tail
     # 3. the clock skew, measured against the recorder (short by the minimum one-way delay)

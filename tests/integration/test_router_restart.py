@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT
-from tests.integration.test_faults import _recovery, _swarm
+from tests.integration.test_faults import _recovery, _swarm, excused
 from tests.integration.test_swarm import unique_topology
 from tvf_mesh.netreport import network_metrics
 from tvf_mesh.recording import RunData, read_run
@@ -31,14 +31,22 @@ BOUND = 0.6  # Example 1's steady-state error bound (the fault tests' recovery c
 def recovered(run: RunData, fault_t: float, back_t: float, within_s: float) -> tuple[float, float, float, float]:
     """The tracking error under BOUND over the 2 s before the fault, its peak after it, how long after
     `back_t` it is back under BOUND for good (asserted < within_s), and its max over the last 5 s
-    (asserted under BOUND): (before, peak, back after, last 5 s)."""
+    (asserted under BOUND): (before, peak, back after, last 5 s). A moment after a pause of the whole
+    host is left out of the last two (test_faults.excused)."""
     t, _, mx = tracking_errors(run)
     before = float(mx[(t > fault_t - 2.0) & (t < fault_t)].max())
     peak = float(mx[t > fault_t].max())
-    back_s, tail = _recovery(t, mx, back_t, BOUND)
+    skip = excused(run, t, back_t)
+    back_s, tail = _recovery(t, mx, back_t, BOUND, skip=skip)
+    # on failure, say when it was above (and the stalls of single agents, which are not excused)
+    above = t[(t > back_t) & (mx > BOUND) & ~skip]
+    late = {a: s["late_ms"].reshape(-1)[s.t > back_t] for a, s in run.agents.items() if s.get("late_ms") is not None}
+    where = (f"above {BOUND} at t = {above.min():.2f}..{above.max():.2f} s ({above.size} samples); largest "
+             f"lateness after t = {back_t:.2f} s per agent: "
+             + ", ".join(f"{a} {np.max(v, initial=0.0):.0f} ms" for a, v in late.items())) if above.size else ""
     assert before < BOUND, before
-    assert back_s < within_s, (back_s, within_s)
-    assert tail < BOUND, tail
+    assert back_s < within_s, (back_s, within_s, where)
+    assert tail < BOUND, (tail, where)
     return before, peak, back_s, tail
 
 

@@ -21,6 +21,7 @@ import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES
 from tvf_mesh.local import agent_initial
+from tvf_mesh.netreport import common_stalls
 from tvf_mesh.recording import read_run
 from tvf_mesh.report import tracking_errors
 from tvf_mesh.topology import load_scenario
@@ -83,12 +84,12 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     for o in run.observers.values():
         lag = (o.log_time_ns - o.publish_time_ns) / 1e9
         assert float(np.min(lag)) > -0.01 and float(np.median(lag)) < 0.05
-    # as root every agent ticks SCHED_FIFO 10; Zenoh's threads stay at the normal policy by default
+    # as root every agent ticks SCHED_FIFO 10 and its Zenoh threads (at least tx, rx, net) run at 5 by default
     root = os.geteuid() == 0
     for aid, rows in run.stats.items():
         fin = [s for s in rows if s.get("final")][-1]
         assert fin["realtime"] is root, aid
-        assert fin["net_priority"] == 0 and fin["net_threads_raised"] == 0, (aid, fin)
+        assert fin["net_priority"] == (5 if root else 0) and (fin["net_threads_raised"] >= 3) is root, (aid, fin)
         assert fin["rt_demotions"] == 0, (aid, fin)  # no real-time thread spun (tvf_mesh.sched)
         steal = [s["host_steal_ms"] for s in rows]  # the host's steal counter: present, never decreasing
         assert all(v is not None and v >= 0 for v in steal) and steal == sorted(steal), (aid, steal)
@@ -118,7 +119,25 @@ def test_row_only_agent_behaves_like_the_full_file_agent(tmp_path: Path) -> None
     assert m["observer_delivery_min"] is not None and m["observer_delivery_min"] >= 0.999
 
 
+def _agent_pids(parent: int) -> list[int]:
+    """The leader and follower processes `tvf swarm` (pid ``parent``) started."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        try:
+            if not d.name.isdigit() or int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) != parent:
+                continue
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"agent" in argv or b"leader" in argv:
+            pids.append(int(d.name))
+    return pids
+
+
 def test_sigint_stops_every_process_with_a_finished_mcap(tmp_path: Path) -> None:
+    """Interrupted mid-run, every process finishes cleanly. Before that, every agent process is
+    stopped (SIGSTOP) for 150 ms at once, as a pause of the host would: the report finds that one
+    common stall where it was (tvf_mesh.netreport.common_stalls)."""
     topo = unique_topology(tmp_path, "example1", "int")
     out = tmp_path / "int.mcap"
     p = subprocess.Popen(
@@ -131,6 +150,16 @@ def test_sigint_stops_every_process_with_a_finished_mcap(tmp_path: Path) -> None
         while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
             time.sleep(0.5)
         assert out.exists() and out.stat().st_size >= 200_000
+        pids = _agent_pids(p.pid)
+        assert len(pids) == 7, pids
+        for pid in pids:
+            os.kill(pid, signal.SIGSTOP)
+        stop_ns = time.time_ns()
+        time.sleep(0.15)
+        cont_ns = time.time_ns()  # before: once resumed, the agents' real-time catch-up can delay this process
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+        time.sleep(1.5)
         p.send_signal(signal.SIGINT)
         so, se = p.communicate(timeout=60)
     finally:
@@ -144,6 +173,16 @@ def test_sigint_stops_every_process_with_a_finished_mcap(tmp_path: Path) -> None
     logs = tmp_path / "int.logs"
     for f in logs.glob("*.log"):
         assert "Traceback" not in f.read_text(), f
+    # the stop in swarm time: telemetry's receive time minus its swarm time is the epoch (+ ~0.3 ms)
+    tel = run.agents[1]
+    epoch_s = float(np.median(tel.log_time_ns / 1e9 - tel.t))
+    t_stop, t_cont = stop_ns / 1e9 - epoch_s, cont_ns / 1e9 - epoch_s
+    stalls = common_stalls(run)
+    hit = [x for x in stalls if x["from_t"] - 0.03 < t_stop < x["to_t"]]
+    assert len(hit) == 1, (t_stop, stalls)
+    # it ends when the first process resumed; it starts at the latest first late telemetry row (one
+    # row every 20 ms), so it shows 0-20 ms short (and longer by the signals' spread)
+    assert -0.005 < hit[0]["to_t"] - t_cont < 0.03 and 120.0 < hit[0]["ms"] < 200.0, (t_stop, t_cont, hit)
 
 
 def test_follower_waits_bounded_and_names_who_is_missing(tmp_path: Path) -> None:
@@ -208,18 +247,17 @@ def test_garbage_and_impostors_are_counted_and_the_swarm_keeps_converging(tmp_pa
 def test_several_followers_per_process(tmp_path: Path) -> None:
     topo = unique_topology(tmp_path, "example1", "pack")
     out = tmp_path / "pack.mcap"
-    m = swarm(topo, out, 10.0, "--per-process", "3", "--net-priority", "5")
+    m = swarm(topo, out, 10.0, "--per-process", "3", "--net-priority", "0")
     assert m["processes"] == 4  # recorder, leader, two processes of three followers
     assert m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999  # type: ignore[operator]
     assert 0.67 <= float(m["ratio_to_sim"]) <= 1.5  # type: ignore[arg-type]
-    # --net-priority 5, as root: each process's Zenoh threads (at least tx, rx, net) at SCHED_FIFO 5,
-    # shared by the agents of a process; otherwise none
+    # --net-priority 0: Zenoh's threads left at the normal policy (the default, 5, is checked above);
+    # the tick still real-time as root
     root = os.geteuid() == 0
     for aid, rows in read_run(out).stats.items():
         fin = [s for s in rows if s.get("final")][-1]
-        assert fin["net_priority"] == (5 if root else 0), (aid, fin)
-        assert (fin["net_threads_raised"] >= 3) if root else (fin["net_threads_raised"] == 0), (aid, fin)
+        assert fin["realtime"] is root and fin["net_priority"] == 0 and fin["net_threads_raised"] == 0, (aid, fin)
         assert fin["rt_demotions"] == 0, (aid, fin)
 
 

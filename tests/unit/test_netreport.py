@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tvf_mesh.netreport import link_gaps, measured_links, network_metrics
+from tvf_mesh.netreport import common_stalls, link_gaps, measured_links, network_metrics
 from tvf_mesh.recording import AgentSeries, RunData
 
 PERIOD = 0.005
@@ -111,3 +111,53 @@ def test_link_gap_is_the_longest_interval_between_new_samples() -> None:
     assert by_src[0]["link_gap_max_s"] == pytest.approx(5.203) and by_src[0]["link_gap_from_t"] == pytest.approx(9.997)
     assert by_src[3]["link_gap_max_s"] == pytest.approx(1.983)
     assert m["link_gap_max_s"] == pytest.approx(5.203)
+
+
+def late_series(aid: int, t: np.ndarray, late_ms: np.ndarray) -> AgentSeries:
+    n = t.size
+    return AgentSeries(id=aid, role="leader" if aid == 0 else "follower", t=t, seq=np.arange(n),
+                       log_time_ns=np.zeros(n, dtype=np.int64), publish_time_ns=np.zeros(n, dtype=np.int64),
+                       fields={"late_ms": late_ms})
+
+
+def stalled(t: np.ndarray, start: float, ms: float, phase: float) -> np.ndarray:
+    """Telemetry lateness of an agent whose rows fall at t + phase, all stopped over [start, start + ms):
+    each row due in the stall starts when it ends (caught up at once), the others on time (0.1 ms)."""
+    late = np.full(t.size, 0.1)
+    due = t + phase
+    inside = (due >= start) & (due < start + ms / 1e3)
+    late[inside] = (start + ms / 1e3 - due[inside]) * 1e3
+    return late
+
+
+def test_a_common_stall_is_where_every_agent_was_behind_at_once() -> None:
+    """Three agents, telemetry every 20 ms at phases 0, 7 and 13 ms. All three stopped over
+    [5.0, 5.15) s (a host pause): one common stall, found from the latest first late row (5.013)
+    to the resume. Agent 2 alone stopped 300 ms at 8 s, agents 0 and 1 together 80 ms at 11 s:
+    not common to all, not counted. A 30 ms pause of everyone at 14 s is under the 40 ms floor."""
+    t = np.round(np.arange(0.0, 20.0, 0.02), 6)
+    phases = {0: 0.0, 1: 0.007, 2: 0.013}
+    agents = {}
+    for aid, ph in phases.items():
+        late = stalled(t, 5.0, 150.0, ph)
+        late = np.maximum(late, stalled(t, 14.0, 30.0, ph))
+        if aid == 2:
+            late = np.maximum(late, stalled(t, 8.0, 300.0, ph))
+        else:
+            late = np.maximum(late, stalled(t, 11.0, 80.0, ph))
+        agents[aid] = late_series(aid, t + ph, late)
+    run = RunData(path=Path("synthetic.mcap"), manifest={}, agents=agents, counts={})
+    stalls = common_stalls(run)
+    assert len(stalls) == 1, stalls
+    (s,) = stalls
+    assert s["from_t"] == pytest.approx(5.013, abs=1e-9) and s["to_t"] == pytest.approx(5.15, abs=1e-9)
+    assert s["ms"] == pytest.approx(137.0, abs=1e-6)
+    # with a lower floor the 30 ms one counts too (it starts at agent 2's first row in it, 14.013)
+    low = common_stalls(run, min_ms=10.0)
+    assert [round(x["from_t"], 3) for x in low] == [5.013, 14.013] and low[1]["ms"] == pytest.approx(17.0, abs=1e-6)
+    # a single agent has nothing to be common with; rows without late_ms are ignored
+    assert common_stalls(RunData(path=Path("synthetic.mcap"), manifest={}, agents={0: agents[0]}, counts={})) == []
+    # the report carries them
+    m = network_metrics(RunData(path=Path("synthetic.mcap"), manifest={}, agents=agents, counts={},
+                                stats={1: [final({})]}))
+    assert m["common_stalls"] == stalls and m["common_stall_max_ms"] == pytest.approx(137.0, abs=1e-6)
