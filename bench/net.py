@@ -136,7 +136,7 @@ def main() -> int:
     pa = pair["link_age_ms"]
     out["ping_alone_agent_sched"] = alone_agent
     out["pair"] = {k: pair[k] for k in ("processes", "link_age_ms", "tick_jitter_p99_ms", "deadline_miss_fraction",
-                                        "observer_delivery_min", "wall_s", "steal_ms")}
+                                        "observer_delivery_min", "wall_s", "steal_ms", "common_stalls")}
     out["pair_ratio_median_vs_alone_agent"] = ratio(pa, alone_agent, "median")
     out["pair_ratio_p99_vs_alone_agent"] = ratio(pa, alone_agent, "p99")
     out["pair_ratio_p99_vs_alone"] = ratio(pa, alone, "p99")
@@ -155,7 +155,8 @@ def main() -> int:
     out["ping_alongside"] = {**along, "sched": args.alongside_sched}
     out["example1"] = {k: ex1[k] for k in ("processes", "link_age_ms", "tick_jitter_p99_ms", "tick_lateness_p99_ms",
                                            "deadline_miss_fraction", "observer_delivery_min", "recorded_fraction",
-                                           "tracking_error_max_last_10s", "wall_s", "steal_ms")}
+                                           "tracking_error_max_last_10s", "wall_s", "steal_ms", "common_stalls",
+                                           "common_stall_max_ms")}
     for q in ("median", "p99"):
         out[f"ratio_{q}_vs_alongside"] = ratio(age, along, q)
         out[f"ratio_{q}_vs_alone"] = ratio(age, alone, q)
@@ -166,6 +167,9 @@ def main() -> int:
     print(f"   tick jitter p99 {ex1['tick_jitter_p99_ms']:.3f} ms, lateness p99 {ex1['tick_lateness_p99_ms']:.3f} ms, "
           f"deadline misses {100 * ex1['deadline_miss_fraction']:.3f} % (hypervisor steal during the run: "
           f"{ex1['steal_ms']:.0f} ms)")
+    if ex1["common_stalls"]:  # a pause of the whole machine shows in every figure above; name it
+        print("   common stalls (every agent behind at once: the machine paused): " + ", ".join(
+            f"t = {x['from_t']:.2f} s, {x['ms']:.0f} ms" for x in ex1["common_stalls"]))
 
     def ladder(sizes: list[int], pack: int) -> list[dict[str, Any]]:
         rows: list[dict[str, Any]] = []

@@ -460,10 +460,6 @@ def _settings(args: argparse.Namespace) -> Any:
     )
 
 
-def _settings_router(args: argparse.Namespace) -> Any:
-    from tvf_mesh.agents.runtime import RunSettings
-
-    return RunSettings(net=_net(args, "router"), **_net_priority_given(args))
 
 
 def cmd_swarm(
@@ -875,9 +871,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             _check_run_inputs(args, st, sc)
             return _launch.cmd_agents(args.file, ids, args.gains, st)
         if args.cmd == "router":
-            from tvf_mesh.agents import launch
+            from tvf_mesh.router import run_router  # light: nothing of the agents' (a restart's start-up)
 
-            return launch.cmd_router(_settings_router(args))
+            prio = getattr(args, "net_priority", None)
+            return run_router(_net(args, "router"), DEFAULT_NET_PRIORITY if prio is None else prio)
         if args.cmd in ("agent", "leader", "record"):
             from tvf_mesh.agents import launch
             from tvf_mesh.topology import load_scenario

@@ -69,8 +69,8 @@ def _router(ep: str, log: Path) -> tuple[subprocess.Popen[bytes], int]:
 
 def test_router_sigkill_restart_clients_reconnect_and_the_run_continues(tmp_path: Path) -> None:
     """Example 1 through `tvf router` (every process a client, no scouting). At t ~ 10 s the router
-    is SIGKILLed and 2 s later started again on the same endpoint (it accepts ~1 s after that:
-    Python's start-up). Every client reconnects within 0.5 s of its return, every link carries
+    is SIGKILLed and 2 s later started again on the same endpoint (it accepts 0.2-0.6 s after
+    that: Python's and Zenoh's start-up; 1.6-2.9 s while `tvf router` imported the agents' code). Every client reconnects within 0.5 s of its return, every link carries
     samples again, the followers hearing the leader ran degraded on its model meanwhile (and the
     others too: the leader's token went with the router), the error is back under 0.6 and stays
     there, every agent exits 0 with its final statistics recorded."""

@@ -27,18 +27,11 @@ from tvf_mesh.agents.runtime import RunSettings, check_settings, members_of
 from tvf_mesh.design import Gains, design, gains_from_json, gains_to_json
 from tvf_mesh.errors import AgentError, RecordingError
 from tvf_mesh.local import local_view
+from tvf_mesh.router import setup_logging
 from tvf_mesh.scenario import Scenario
 from tvf_mesh.topology import load_scenario
 
 log = logging.getLogger(__name__)
-
-
-def setup_logging(level: str = "INFO", name: str = "") -> None:
-    logging.basicConfig(
-        level=getattr(logging, level.upper(), logging.INFO),
-        format=f"%(asctime)s {name + ' ' if name else ''}%(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
 
 
 def load_gains(scenario: Scenario, gains_path: str | None) -> Gains:
@@ -104,41 +97,6 @@ def cmd_record(
     except OSError as e:
         raise RecordingError(f"cannot write run file {out}: cannot create its folder: {e.strerror or e}") from e
     return asyncio.run(run_recorder(sc, gains, out, settings, impairment))
-
-
-def cmd_router(settings: RunSettings) -> int:
-    """A Zenoh router from Python, for deployments without zenohd; runs until SIGINT/SIGTERM. Its
-    Zenoh threads run at the agents' network priority when permitted: every routed message crosses
-    them, and at the normal policy they forward behind the agents' raised threads (measured: the
-    routed router-restart test delivered 3-16 % too few fresh samples on the leader's link)."""
-    from tvf_mesh.sched import RealtimeGuard
-    from tvf_mesh.transport import NetThreads, close_session, open_session
-
-    setup_logging(name="router")
-    net = replace(settings.net, mode="router", listen=settings.net.listen or ("tcp/0.0.0.0:7447",))
-    sess = open_session(net)
-    log.info("router %s listening on %s", sess.zid(), list(net.listen))
-    threads = NetThreads(settings.net_priority)
-    guard = RealtimeGuard()
-    if threads.priority and guard.arm():
-        guard.on_demote.append(threads.stop_raising)
-    stop = False
-
-    def on_signal(_sig: int, _frm: object) -> None:
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    seen = -1
-    while not stop:
-        threads.scan()  # links (and their threads) come and go with the clients
-        if threads.raised != seen:
-            seen = threads.raised
-            log.info("router: Zenoh's threads at SCHED_FIFO %d: %d raised", threads.priority, seen)
-        time.sleep(0.1)
-    close_session(sess)
-    return 0
 
 
 def warm_compiled(scenario: Scenario, gains: Gains, settings: RunSettings) -> None:
@@ -375,4 +333,4 @@ def failure_tails(kids: list[Child]) -> str:
     return "; ".join(tails)
 
 
-__all__ = ["SwarmResult", "cmd_agent", "cmd_agents", "cmd_leader", "cmd_record", "cmd_router", "load_gains", "run_swarm", "swarm_children"]
+__all__ = ["SwarmResult", "cmd_agent", "cmd_agents", "cmd_leader", "cmd_record", "load_gains", "run_swarm", "swarm_children"]

@@ -1,0 +1,60 @@
+"""`tvf router`: a Zenoh router from Python, for deployments without zenohd; and the processes'
+logging set-up.
+
+A module of its own that imports nothing but Zenoh: a restarted router is back as soon as Python
+and Zenoh are up. Importing the agents' code (scipy among it) took 1.0 s of the router's 1.6-2.0 s
+start-up on an idle machine, and up to 2.9 s next to a running swarm.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import time
+from dataclasses import replace
+
+from tvf_mesh.sched import RealtimeGuard
+from tvf_mesh.transport import NetConfig, NetThreads, close_session, open_session
+
+log = logging.getLogger(__name__)
+
+
+def setup_logging(level: str = "INFO", name: str = "") -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format=f"%(asctime)s {name + ' ' if name else ''}%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def run_router(net: NetConfig, net_priority: int) -> int:
+    """Run until SIGINT/SIGTERM. Its Zenoh threads run at the agents' network priority when
+    permitted: every routed message crosses them, and at the normal policy they forward behind the
+    agents' raised threads (measured: the routed router-restart test delivered 3-16 % too few fresh
+    samples on the leader's link)."""
+    setup_logging(name="router")
+    net = replace(net, mode="router", listen=net.listen or ("tcp/0.0.0.0:7447",))
+    sess = open_session(net)
+    log.info("router %s listening on %s", sess.zid(), list(net.listen))
+    threads = NetThreads(net_priority)
+    guard = RealtimeGuard()
+    if threads.priority and guard.arm():
+        guard.on_demote.append(threads.stop_raising)
+    stop = False
+
+    def on_signal(_sig: int, _frm: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    seen = -1
+    while not stop:
+        threads.scan()  # links (and their threads) come and go with the clients
+        if threads.raised != seen:
+            seen = threads.raised
+            log.info("router: Zenoh's threads at SCHED_FIFO %d: %d raised", threads.priority, seen)
+        time.sleep(0.1)
+    close_session(sess)
+    return 0
