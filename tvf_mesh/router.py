@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import signal
 import sys
-import time
 from dataclasses import replace
 
 from tvf_mesh.sched import RealtimeGuard
@@ -33,6 +32,9 @@ def run_router(net: NetConfig, net_priority: int) -> int:
     permitted: every routed message crosses them, and at the normal policy they forward behind the
     agents' raised threads (measured: the routed router-restart test delivered 3-16 % too few fresh
     samples on the leader's link)."""
+    # SIGINT/SIGTERM blocked before Zenoh starts its threads (they inherit the mask), taken below
+    ends = {signal.SIGINT, signal.SIGTERM}
+    signal.pthread_sigmask(signal.SIG_BLOCK, ends)
     setup_logging(name="router")
     net = replace(net, mode="router", listen=net.listen or ("tcp/0.0.0.0:7447",))
     sess = open_session(net)
@@ -41,20 +43,13 @@ def run_router(net: NetConfig, net_priority: int) -> int:
     guard = RealtimeGuard()
     if threads.priority and guard.arm():
         guard.on_demote.append(threads.stop_raising)
-    stop = False
-
-    def on_signal(_sig: int, _frm: object) -> None:
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
     seen = -1
-    while not stop:
+    while True:
         threads.scan()  # links (and their threads) come and go with the clients
         if threads.raised != seen:
             seen = threads.raised
             log.info("router: Zenoh's threads at SCHED_FIFO %d: %d raised", threads.priority, seen)
-        time.sleep(0.1)
+        if signal.sigtimedwait(ends, 0.1) is not None:
+            break
     close_session(sess)
     return 0
