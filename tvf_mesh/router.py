@@ -13,8 +13,9 @@ import signal
 import sys
 from dataclasses import replace
 
+from tvf_mesh import transport
 from tvf_mesh.sched import RealtimeGuard
-from tvf_mesh.transport import NetConfig, NetThreads, close_session, open_session
+from tvf_mesh.transport import NetConfig, NetThreads
 
 log = logging.getLogger(__name__)
 
@@ -34,22 +35,25 @@ def run_router(net: NetConfig, net_priority: int) -> int:
     samples on the leader's link)."""
     # SIGINT/SIGTERM blocked before Zenoh starts its threads (they inherit the mask), taken below
     ends = {signal.SIGINT, signal.SIGTERM}
-    signal.pthread_sigmask(signal.SIG_BLOCK, ends)
-    setup_logging(name="router")
-    net = replace(net, mode="router", listen=net.listen or ("tcp/0.0.0.0:7447",))
-    sess = open_session(net)
-    log.info("router %s listening on %s", sess.zid(), list(net.listen))
-    threads = NetThreads(net_priority)
-    guard = RealtimeGuard()
-    if threads.priority and guard.arm():
-        guard.on_demote.append(threads.stop_raising)
-    seen = -1
-    while True:
-        threads.scan()  # links (and their threads) come and go with the clients
-        if threads.raised != seen:
-            seen = threads.raised
-            log.info("router: Zenoh's threads at SCHED_FIFO %d: %d raised", threads.priority, seen)
-        if signal.sigtimedwait(ends, 0.1) is not None:
-            break
-    close_session(sess)
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, ends)
+    try:
+        setup_logging(name="router")
+        net = replace(net, mode="router", listen=net.listen or ("tcp/0.0.0.0:7447",))
+        sess = transport.open_session(net)
+        log.info("router %s listening on %s", sess.zid(), list(net.listen))
+        threads = NetThreads(net_priority)
+        guard = RealtimeGuard()
+        if threads.priority and guard.arm():
+            guard.on_demote.append(threads.stop_raising)
+        seen = -1
+        while True:
+            threads.scan()  # links (and their threads) come and go with the clients
+            if threads.raised != seen:
+                seen = threads.raised
+                log.info("router: Zenoh's threads at SCHED_FIFO %d: %d raised", threads.priority, seen)
+            if signal.sigtimedwait(ends, 0.1) is not None:
+                break
+        transport.close_session(sess)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
     return 0
