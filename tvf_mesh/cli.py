@@ -460,8 +460,6 @@ def _settings(args: argparse.Namespace) -> Any:
     )
 
 
-
-
 def cmd_swarm(
     path: str, out: str, settings: Any, compare: bool, as_json: bool, row_ids: Sequence[int], per_process: int = 1,
     restarts: int = 0, gains_path: str | None = None, skews: dict[int, float] | None = None,

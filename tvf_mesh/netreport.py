@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from tvf_mesh.errors import RecordingError
-from tvf_mesh.recording import RunData
+from tvf_mesh.recording import AgentSeries, RunData
 
 
 def _final_stats(run: RunData) -> dict[int, dict[str, Any]]:
@@ -97,12 +97,13 @@ def link_gaps(run: RunData) -> dict[tuple[int, int], tuple[float, float]]:
 
 
 # A stall is counted when every agent's interval behind its tick grid overlaps for at least this long.
-# Telemetry (one row every 20 ms by default) starts an agent's interval at the first recorded late
-# tick, so a stall shows up to one telemetry period short; 40 ms is found whatever the phases.
+# Telemetry (one row every 20 ms by default) starts an agent's interval at its first late row, so a
+# stall shows up to one telemetry period short: a pause of 60 ms or more is counted whatever the
+# agents' phases (a 75 ms one already lifts Example 1's error to its 0.6 bound, docs/benchmarks.md).
 COMMON_STALL_MIN_MS = 40.0
 
 
-def _behind(series: Any) -> list[tuple[float, float]]:
+def _behind(series: AgentSeries) -> list[tuple[float, float]]:
     """Merged swarm-time intervals [t, t + late] over one agent's telemetry rows with late >= 5 ms."""
     late = series.get("late_ms")
     if late is None or not len(series):
