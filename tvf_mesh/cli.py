@@ -871,8 +871,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "router":
             from tvf_mesh.router import run_router  # light: nothing of the agents' (a restart's start-up)
 
-            prio = getattr(args, "net_priority", None)
-            return run_router(_net(args, "router"), DEFAULT_NET_PRIORITY if prio is None else prio)
+            return run_router(_net(args, "router"), _net_priority_given(args).get("net_priority", DEFAULT_NET_PRIORITY))
         if args.cmd in ("agent", "leader", "record"):
             from tvf_mesh.agents import launch
             from tvf_mesh.topology import load_scenario

@@ -105,10 +105,7 @@ COMMON_STALL_MIN_MS = 40.0
 
 def _behind(series: AgentSeries) -> list[tuple[float, float]]:
     """Merged swarm-time intervals [t, t + late] over one agent's telemetry rows with late >= 5 ms."""
-    late = series.get("late_ms")
-    if late is None or not len(series):
-        return []
-    lt = np.asarray(late, dtype=np.float64).reshape(-1)
+    lt = np.asarray(series["late_ms"], dtype=np.float64).reshape(-1)
     t = np.asarray(series.t, dtype=np.float64)
     sel = np.isfinite(lt) & np.isfinite(t) & (lt >= 5.0)
     out: list[tuple[float, float]] = []
