@@ -6,7 +6,11 @@
    agents' thread priorities too, --alongside-sched normal for the normal policy); and, like for
    like, a leader and one follower (plus the recorder) on an otherwise idle machine next to the same
    ping with the agents' priorities;
-2. tick jitter p99 and deadline misses of that swarm (200 Hz, 8 processes);
+2. tick jitter p99 and deadline misses of that swarm (200 Hz, 8 processes), and what the swarm
+   costs: start-up (command -> t = 0), the tick's own CPU per agent (thread time, median and p99),
+   the recorder's cost per message and worst lag, the host's busy fraction; next to the time a
+   plain Python loop of 20 M additions takes in the same invocation (the machine's speed that day:
+   divide by it to compare days);
 3. the largest swarm this machine holds at 50 Hz with < 1 % deadline misses: directed rings of N
    followers with Example 1's dynamics, one process per follower.
 
@@ -93,6 +97,37 @@ def steal_ms() -> float:
     return float("nan") if v is None else v
 
 
+def python_loop_s() -> float:
+    """Seconds for 20 M additions in a plain Python loop, best of three: this machine's speed today."""
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        acc = 0
+        for i in range(20_000_000):
+            acc += i
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def cost_figures(m: dict[str, Any]) -> dict[str, Any]:
+    """What a swarm run cost, from its report: start-up, tick CPU (followers and leader), recorder."""
+    timing = m.get("agent_timing") or {}
+    cpu = {a: t["tick_cpu_us"] for a, t in timing.items() if t.get("tick_cpu_us")}
+    busy = m.get("host_busy") or {}
+    return {
+        "startup_s": m.get("startup_s"),
+        "tick_cpu_us_median": {a: c["median"] for a, c in cpu.items()},
+        "tick_cpu_us_median_max": max((c["median"] for c in cpu.values()), default=None),
+        "tick_cpu_us_p99_max": max((c["p99"] for c in cpu.values()), default=None),
+        "put_max_ms": max(((t.get("put_max_ms") or 0.0) for t in timing.values()), default=None),
+        "recorder_lag_max_s": m.get("recorder_lag_max_s"),
+        "recorder_cost_us": m.get("recorder_cost_us"),
+        "host_busy_mean": max((b["mean"] for b in busy.values()), default=None),
+        "host_busy_max_1s": max((b["max_1s"] for b in busy.values()), default=None),
+        "worst_window": m.get("worst_window"),
+    }
+
+
 def swarm_case(
     topo: Path, out: Path, duration: float, rate: float, telemetry: float, net_priority: int, per_process: int = 1,
 ) -> dict[str, Any]:
@@ -124,6 +159,8 @@ def main() -> int:
     dur = 15.0 if args.quick else 30.0
     work = Path(tempfile.mkdtemp(prefix="tvf_bench_net_"))
     out: dict[str, Any] = {"machine": f"{os.cpu_count()} cores", "duration_s": dur, "net_priority": args.net_priority}
+    out["python_loop_20M_s"] = python_loop_s()
+    print(f"0. machine speed: 20 M additions in a Python loop take {out['python_loop_20M_s']:.2f} s", flush=True)
 
     print("1. bare zenoh ping alone, 200 Hz ...", flush=True)
     alone = ping_result(ping(int(dur * 200), 200.0, "alone"))
@@ -157,6 +194,7 @@ def main() -> int:
                                            "deadline_miss_fraction", "observer_delivery_min", "recorded_fraction",
                                            "tracking_error_max_last_10s", "wall_s", "steal_ms", "common_stalls",
                                            "common_stall_max_ms")}
+    out["example1_cost"] = cost_figures(ex1)
     for q in ("median", "p99"):
         out[f"ratio_{q}_vs_alongside"] = ratio(age, along, q)
         out[f"ratio_{q}_vs_alone"] = ratio(age, alone, q)
@@ -167,6 +205,13 @@ def main() -> int:
     print(f"   tick jitter p99 {ex1['tick_jitter_p99_ms']:.3f} ms, lateness p99 {ex1['tick_lateness_p99_ms']:.3f} ms, "
           f"deadline misses {100 * ex1['deadline_miss_fraction']:.3f} % (hypervisor steal during the run: "
           f"{ex1['steal_ms']:.0f} ms)")
+    c = out["example1_cost"]
+    def g(x: Any, unit: str = "") -> str:
+        return "n/a" if x is None else f"{x:.3g}{unit}"
+    print(f"   cost: start-up {g(c['startup_s'], ' s')}; tick CPU median up to {g(c['tick_cpu_us_median_max'], ' us')} "
+          f"(p99 up to {g(c['tick_cpu_us_p99_max'], ' us')}); recorder {g(c['recorder_cost_us'], ' us')} per message, "
+          f"worst lag {g(c['recorder_lag_max_s'], ' s')}; host busy {g(c['host_busy_mean'])} "
+          f"(busiest second {g(c['host_busy_max_1s'])})")
     if ex1["common_stalls"]:  # a pause of the whole machine shows in every figure above; name it
         print("   common stalls (every agent behind at once: the machine paused): " + ", ".join(
             f"t = {x['from_t']:.2f} s, {x['ms']:.0f} ms" for x in ex1["common_stalls"]))

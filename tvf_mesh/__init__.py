@@ -7,18 +7,27 @@ from pathlib import Path
 __version__ = "0.1.0"
 
 
+def source_hash() -> str:
+    """sha256 (hex) of every source file of the package: names the caches built from this code."""
+    h = hashlib.sha256()
+    for p in sorted(Path(__file__).parent.rglob("*.py")):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def cache_base() -> Path:
+    """`$XDG_CACHE_HOME/tvf_mesh` (default `~/.cache/tvf_mesh`): compiled code, designed gains."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "tvf_mesh"
+
+
 def _numba_cache_dir() -> str:
     """A compiled-code cache per version of the package's sources.
 
     numba invalidates a cached function only when its own file changes, not when a compiled
     function it calls (in another module) does, so a kernel could silently run stale code. Keying the
     whole cache by a hash of every source file rules that out."""
-    h = hashlib.sha256()
-    for p in sorted(Path(__file__).parent.rglob("*.py")):
-        h.update(p.name.encode())
-        h.update(p.read_bytes())
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return str(base / "tvf_mesh" / f"numba-{h.hexdigest()[:16]}")
+    return str(cache_base() / f"numba-{source_hash()[:16]}")
 
 
 # Must be set before numba is imported (numba reads its configuration once, at import).

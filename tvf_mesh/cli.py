@@ -463,6 +463,7 @@ def _settings(args: argparse.Namespace) -> Any:
 def cmd_swarm(
     path: str, out: str, settings: Any, compare: bool, as_json: bool, row_ids: Sequence[int], per_process: int = 1,
     restarts: int = 0, gains_path: str | None = None, skews: dict[int, float] | None = None,
+    launched_ns: int | None = None,
 ) -> int:
     from tvf_mesh.agents.launch import run_swarm
     from tvf_mesh.local import row_toml
@@ -478,7 +479,7 @@ def cmd_swarm(
             f.write_text(row_toml(sc, i))
             rows[i] = str(f)
     res = run_swarm(path, out, settings, rows=rows, per_process=per_process, restarts=restarts, gains_file=gains_path,
-                    skews=skews)
+                    skews=skews, launched_ns=launched_ns)
     print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s")
     for name, codes in res.restarted.items():
         print(f"swarm: {name} died {len(codes)} time(s) (exit {', '.join(map(str, codes))}) and was restarted")
@@ -589,14 +590,45 @@ def _print_network(m: dict[str, Any]) -> None:
     age = m.get("link_age_ms") or {}
     print(f"processes: {m['processes']}   observer delivery (lowest link): {f(m.get('observer_delivery_min'))}"
           f"   recorded fraction: {f(m.get('recorded_fraction'))}")
+    print(f"start-up (command -> t = 0): {f(m.get('startup_s'), ' s')}")
     print(f"link age (receive - send): median {f(age.get('median'), ' ms')}, p99 {f(age.get('p99'), ' ms')};"
           f" tick jitter p99 {f(m.get('tick_jitter_p99_ms'), ' ms')}; deadline misses {f(m.get('deadline_miss_fraction'))}")
+    if m.get("recorder_lag_max_s") is not None:  # netreport.recorder_metrics
+        dropped = {k: v for k, v in (m.get("recorder_dropped") or {}).items() if v}
+        print(f"recorder: worst lag {f(m['recorder_lag_max_s'], ' s')} (bound {f(m.get('recorder_lag_bound_s'), ' s')}),"
+              f" queue max {m.get('recorder_queue_max')}, {f(m.get('recorder_cost_us'), ' us')} per message,"
+              f" CPU {f(m.get('recorder_cpu_share'))} of a core, dropped {dropped or 'nothing'}")
+        if m.get("recorder_lag_exceeded") or dropped:
+            print(f"WARNING: the recorder fell behind: its lag reached {f(m['recorder_lag_max_s'], ' s')}, over the "
+                  f"{f(m.get('recorder_lag_bound_s'), ' s')} a kill -9 may lose" if m.get("recorder_lag_exceeded") else
+                  f"WARNING: the recorder dropped samples over its queue cap: {dropped}")
     for ln in m.get("links", []):
         a = ln.get("age_rx_ms") or {}
         t = ln.get("age_tick_ms") or {}
         print(f"  link {ln.get('src')} -> {ln.get('dst')}: received {ln.get('received')}, lost {ln.get('lost')}, "
               f"reordered {ln.get('reordered')}, delivery {f(ln.get('delivery'))}; age rx-send p50 "
               f"{f(a.get('p50'), ' ms')} p99 {f(a.get('p99'), ' ms')}; tick-sample p99 {f(t.get('p99'), ' ms')}")
+    timing = m.get("agent_timing") or {}
+    cpu = {a: t["tick_cpu_us"] for a, t in timing.items() if t.get("tick_cpu_us")}
+    if cpu:
+        worst = max(cpu, key=lambda a: cpu[a]["median"])
+        print(f"tick CPU (thread time per tick): median {f(min(c['median'] for c in cpu.values()), ' us')}"
+              f"-{f(cpu[worst]['median'], ' us')} over agents (highest: {worst}), p99 up to "
+              f"{f(max(c['p99'] for c in cpu.values()), ' us')}; longest put "
+              f"{f(max((t.get('put_max_ms') or 0.0) for t in timing.values()), ' ms')}")
+    for host, b in (m.get("host_busy") or {}).items():
+        print(f"host {host}: CPUs busy {100 * b['mean']:.0f} % over the run, {100 * b['max_1s']:.0f} % in its busiest second")
+    ww = m.get("worst_window")
+    if ww:
+        why = ("the host: " + ", ".join(x for x in (
+            f"steal {ww['host_steal_ms']:.0f} ms" if ww["host_steal_ms"] > 0 else "",
+            f"a common stall of {ww['common_stall_ms']:.0f} ms" if ww["common_stall_ms"] > 0 else "") if x)
+            if ww.get("host_explains") else "not the host (no steal, no common stall): the swarm's own")
+        print(f"worst second: t = {ww['from_t']:g}-{ww['to_t']:g} s, lateness up to {f(ww['late_max_ms'], ' ms')}, "
+              f"{ww['deadline_misses']} deadline misses"
+              + (f", host busy {100 * ww['host_busy_fraction']:.0f} %" if ww.get("host_busy_fraction") is not None else "")
+              + (f", recorder lag {f(ww.get('recorder_lag_max_s'), ' s')}" if ww.get("recorder_lag_max_s") is not None else "")
+              + f"; cause: {why}")
     stalls = m.get("common_stalls") or []
     if stalls:
         print(f"common stalls (every agent behind its ticks at once, a pause of the host): {len(stalls)}, at t = "
@@ -731,6 +763,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--impairment-json", metavar="PATH",
                    help="a JSON object stored as the manifest's 'impairment' (e.g. the lab's netem profile)")
+    p.add_argument("--launched-ns", type=int, metavar="NS",
+                   help="wall-clock ns of the command that launched the run (tvf swarm passes it: startup_s)")
     _run_args(p, timed=False)
 
     p = sub.add_parser("router", help="run a Zenoh router (for deployments without zenohd)")
@@ -890,7 +924,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return launch.cmd_agent(args.file, args.agent_id, args.gains, st)
             if args.cmd == "leader":
                 return launch.cmd_leader(args.file, args.gains, st)
-            return launch.cmd_record(args.file, args.out, args.gains, st, args.impairment_json)
+            return launch.cmd_record(args.file, args.out, args.gains, st, args.impairment_json, args.launched_ns)
         if args.cmd == "swarm":
             from tvf_mesh.topology import load_scenario
 
@@ -908,8 +942,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             bad = [i for i in skews if i not in sc.graph.followers and i != sc.graph.leader]
             if bad:
                 raise TvfError(f"--skew: expected agent ids of the topology, got {bad}")
+            from tvf_mesh.agents.launch import command_time_ns
+
             return cmd_swarm(args.file, out, st, args.compare_sim, args.json, ids, args.per_process,
-                             args.restart, args.gains, skews)
+                             args.restart, args.gains, skews, command_time_ns())
         if args.cmd == "export-row":
             from tvf_mesh.local import row_toml
             from tvf_mesh.topology import load_scenario

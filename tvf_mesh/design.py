@@ -16,15 +16,21 @@ certifies Re eig(A + F C) <= -decay.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.linalg as sla
-import scipy.signal as ssig
+import scipy.linalg as sla  # agents need it anyway (tvf_mesh.systems, protocols.predict)
 
 from tvf_mesh.errors import DesignError
 from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray, ObserverSpec, Scenario
+
+log = logging.getLogger(__name__)
 
 # Paper, Example 1 (printed to 3-4 digits).
 PAPER_EXAMPLE1: dict[str, list[list[float]]] = {
@@ -113,6 +119,8 @@ def solve_observer_lmi(A: FloatArray, C: FloatArray, spec: ObserverSpec, label: 
 
 def place_k2(A: FloatArray, B: FloatArray, poles: tuple[complex, ...]) -> FloatArray:
     """K2 with eig(A + B K2) = poles (scipy's place_poles returns K for A - B K)."""
+    import scipy.signal as ssig  # 1.4 s of import: only where a design runs, never in an agent given gains
+
     try:
         res = ssig.place_poles(A, B, np.array(poles, dtype=np.complex128))
     except (ValueError, np.linalg.LinAlgError) as exc:
@@ -288,3 +296,102 @@ def gains_from_json(d: Any, where: str = "gains") -> Gains:
         K1=K1, K2=K2, F=F, Gamma=Gam, Q=Q, S=S, F_tilde=m("F_tilde", False), Q_tilde=m("Q_tilde", False),
         source=str(d.get("source", "file")), certificate=dict(cert) if isinstance(cert, dict) else {},
     )
+
+
+def _fitted_k1(scenario: Scenario) -> FloatArray:
+    """K1 as `design` takes it when none is given: from the file, else fitted from the shape."""
+    if scenario.design.k1 is not None:
+        return np.asarray(scenario.design.k1, dtype=np.float64)
+    from tvf_mesh.shapes import fit_k1
+
+    dyn = scenario.dynamics
+    return np.asarray(fit_k1(scenario.shape, dyn.A, dyn.B, scenario.simulation.duration), dtype=np.float64)
+
+
+def design_key(scenario: Scenario, K1: FloatArray) -> str:
+    """sha256 (hex) of every input of `design(scenario, K1)` and of the code that computes it.
+
+    Covers: K1 (its float64 bytes: whatever shape, duration and fit produced it), A, B, C (bytes and
+    shapes), the [design] options `design` reads (K2 by poles or LQR with its weights, the observer
+    LMI's q_min, margin and decay, s_rhs, gains_preset), the protocol's name and gamma (state or
+    output LMI, Gamma), the package's sources (`tvf_mesh.source_hash`: any code change re-solves) and
+    the installed numpy, scipy, cvxpy and clarabel versions (a solver upgrade re-solves). Nothing else
+    enters `design`: not the graph, the initial conditions, the shape beyond K1, or any run setting."""
+    from importlib import metadata
+
+    from tvf_mesh import __version__, source_hash
+
+    h = hashlib.sha256()
+
+    def arr(name: str, a: FloatArray) -> None:
+        b = np.ascontiguousarray(a, dtype=np.float64)
+        h.update(f"{name}{b.shape}".encode())
+        h.update(b.tobytes())
+
+    for name, a in (("K1", K1), ("A", scenario.dynamics.A), ("B", scenario.dynamics.B), ("C", scenario.dynamics.C)):
+        arr(name, a)
+    spec = scenario.design
+    versions: dict[str, str | None] = {}
+    for dist in ("numpy", "scipy", "cvxpy", "clarabel"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
+    opts = {
+        "k2": [spec.k2.method, [[complex(z).real, complex(z).imag] for z in spec.k2.poles], list(spec.k2.lqr_q),
+               list(spec.k2.lqr_r)],
+        "observer": [spec.observer.q_min, spec.observer.margin, spec.observer.decay],
+        "s_rhs": spec.s_rhs, "gains_preset": spec.gains_preset,
+        "protocol": [scenario.protocol.name, scenario.protocol.gamma],
+        "code": [__version__, source_hash()], "versions": versions,
+    }
+    h.update(json.dumps(opts, sort_keys=True).encode())  # floats as repr: exact
+    return h.hexdigest()
+
+
+def design_cache_dir() -> Path:
+    from tvf_mesh import cache_base
+
+    return cache_base() / "gains"
+
+
+def design_cached(scenario: Scenario, cache_dir: Path | None = None) -> Gains:
+    """`design(scenario)`, read from `<cache_dir>/<design_key>.json` when an earlier one wrote it.
+
+    The LMI solve (with cvxpy's import) is most of a swarm launcher's start-up; the gains depend on
+    nothing but what `design_key` covers, so a hit returns the very matrices a new design would (JSON
+    floats round-trip exactly) with the certificate recomputed from them. A cache that cannot be read
+    or written, or a corrupt entry, is logged and the gains designed: the cache never fails a run."""
+    if scenario.design.gains_preset is not None:
+        return design(scenario)  # the printed numbers: nothing to solve
+    K1 = _fitted_k1(scenario)
+    key = design_key(scenario, K1)
+    path = (cache_dir if cache_dir is not None else design_cache_dir()) / f"{key}.json"
+    dyn = scenario.dynamics
+    state = scenario.protocol.name in STATE_PROTOCOLS
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        pass
+    except OSError as e:
+        log.warning("design cache: cannot read %s (%s); designing", path, e.strerror or e)
+    else:
+        try:
+            doc = json.loads(text)
+            if not isinstance(doc, dict) or doc.get("key") != key:
+                raise DesignError(f"expected an entry with key {key}, got {str(doc)[:60]!r}")
+            g = gains_from_json(doc.get("gains"), f"design cache {path}")
+            if not np.array_equal(g.K1, K1) or g.K2.shape != dyn.B.T.shape or g.Q.shape[0] != dyn.n:
+                raise DesignError("expected the key's K1 and matrices of the scenario's dimensions")
+            return _with_cert(dyn.A, dyn.B, dyn.C, g, state)
+        except (ValueError, TypeError, DesignError) as e:
+            log.warning("design cache: ignoring corrupt entry %s (%s); designing again", path, e)
+    g = design(scenario)  # fits the very K1 of the key again (deterministic, ~30 ms)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"key": key, "gains": gains_to_json(g)}, default=float))
+        os.replace(tmp, path)  # atomic: a concurrent reader sees the old entry or the whole new one
+    except OSError as e:
+        log.warning("design cache: cannot write %s (%s); the gains are designed, not cached", path, e.strerror or e)
+    return g

@@ -141,6 +141,107 @@ def common_stalls(run: RunData, min_ms: float = COMMON_STALL_MIN_MS) -> list[dic
     return [{"from_t": a, "to_t": b, "ms": (b - a) * 1e3} for a, b in common if (b - a) * 1e3 >= min_ms]
 
 
+# steal is counted in 10 ms jiffies: more than two of them in a second is the hypervisor's doing
+STEAL_EXPLAINS_MS = 20.0
+
+
+def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per agent (ids as strings, the leader included), from its final statistics: the tick's own
+    CPU time (thread CPU over the tick: drain, decode, compensation, protocol step, plant, publish,
+    telemetry), its longest publisher put and its largest lateness. None where a sender did not
+    measure it (an older version)."""
+    out: dict[str, dict[str, Any]] = {}
+    for aid, st in sorted(finals.items()):
+        tick: dict[str, Any] = st["tick"] if isinstance(st.get("tick"), dict) else {}
+        cpu = None
+        if tick.get("cpu_p50_us") is not None:
+            cpu = {"median": float(tick["cpu_p50_us"]), "p99": float(tick["cpu_p99_us"]),
+                   "max": float(tick.get("cpu_max_us", float("nan")))}
+        put = st.get("put_max_ms")
+        late = tick.get("late_max_ms")
+        out[str(aid)] = {"tick_cpu_us": cpu, "put_max_ms": None if put is None else float(put),
+                         "tick_lateness_max_ms": None if late is None else float(late)}
+    return out
+
+
+def _host_cpu(run: RunData) -> dict[str, list[tuple[float, int, int]]]:
+    """Per host: (swarm time, busy jiffies, total jiffies) of every statistics message that has them."""
+    per: dict[str, dict[int, tuple[float, int, int]]] = {}
+    for msgs in run.stats.values():
+        for m in msgs:
+            hc, t = m.get("host_cpu"), m.get("t")
+            if isinstance(hc, list) and len(hc) == 2 and isinstance(t, int | float) and math.isfinite(t):
+                per.setdefault(str(m.get("host")), {})[int(hc[1])] = (float(t), int(hc[0]), int(hc[1]))
+    return {h: sorted(v.values(), key=lambda r: r[2]) for h, v in per.items()}
+
+
+def host_busy(run: RunData) -> dict[str, dict[str, float]]:
+    """Per host, the fraction of all its CPUs busy (/proc/stat: not idle, not iowait) over the run
+    (``mean``) and in its busiest 1-second stretch between two statistics (``max_1s``), from the
+    agents' statistics: how close the swarm brought its host to saturation."""
+    out: dict[str, dict[str, float]] = {}
+    for host, rows in _host_cpu(run).items():
+        if len(rows) < 2 or rows[-1][2] <= rows[0][2]:
+            continue
+        mean = (rows[-1][1] - rows[0][1]) / (rows[-1][2] - rows[0][2])
+        worst = 0.0
+        j = 0
+        for i in range(1, len(rows)):
+            while j < i and rows[i][0] - rows[j + 1][0] >= 1.0:  # the shortest stretch of >= 1 s
+                j += 1
+            dt = rows[i][2] - rows[j][2]
+            if rows[i][0] - rows[j][0] >= 0.9 and dt > 0:
+                worst = max(worst, (rows[i][1] - rows[j][1]) / dt)
+        out[host] = {"mean": mean, "max_1s": worst}
+    return out
+
+
+def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> dict[str, Any] | None:
+    """The run's worst 1-second window of swarm time, by the largest tick lateness of any agent (then
+    by deadline misses), with what else happened in it: misses, the hosts' steal time, a common stall
+    (every agent behind at once) and the recorder's lag. So a bad number can be told at once to come
+    from the host (steal, a pause of every process) or from the swarm itself. From the agents'
+    per-second statistics (each covers the last second's ticks); None without them."""
+    win: dict[int, dict[str, float]] = {}
+    for msgs in run.stats.values():
+        prev_miss: int | None = None
+        prev_steal: float | None = None
+        for m in sorted((x for x in msgs if not x.get("final")), key=lambda x: float(x.get("t") or 0.0)):
+            t, tick = m.get("t"), m.get("tick")
+            if not isinstance(t, int | float) or not math.isfinite(t) or not isinstance(tick, dict):
+                continue
+            w = win.setdefault(int(math.floor(t)), {"late": 0.0, "misses": 0.0, "steal": 0.0, "lo": t, "hi": t})
+            w["lo"], w["hi"] = min(w["lo"], t), max(w["hi"], t)
+            w["late"] = max(w["late"], float(tick.get("late_max_ms") or 0.0))
+            miss = int(tick.get("deadline_misses") or 0)
+            if prev_miss is not None:
+                w["misses"] += max(0, miss - prev_miss)
+            prev_miss = miss
+            steal = m.get("host_steal_ms")
+            if isinstance(steal, int | float):
+                if prev_steal is not None:
+                    w["steal"] = max(w["steal"], float(steal) - prev_steal)
+                prev_steal = float(steal)
+    if not win:
+        return None
+    k = max(win, key=lambda i: (win[i]["late"], win[i]["misses"]))
+    w = win[k]
+    # each agent's statistics cover the second before they were sent, on its own phase (before
+    # t = 0: the start-up, the first ticks catching up to the grid)
+    lo, hi = w["lo"] - 1.0, w["hi"]
+    stall_ms = sum(min(hi, x["to_t"]) - max(lo, x["from_t"]) for x in (stalls or [])
+                   if x["to_t"] > lo and x["from_t"] < hi) * 1e3
+    busy = None
+    for rows in _host_cpu(run).values():
+        inside = [r for r in rows if lo <= r[0] <= hi]
+        if len(inside) >= 2 and inside[-1][2] > inside[0][2]:
+            b = (inside[-1][1] - inside[0][1]) / (inside[-1][2] - inside[0][2])
+            busy = b if busy is None else max(busy, b)
+    return {"from_t": lo, "to_t": hi, "late_max_ms": w["late"], "deadline_misses": int(w["misses"]),
+            "host_steal_ms": w["steal"], "common_stall_ms": stall_ms, "host_busy_fraction": busy,
+            "host_explains": bool(w["steal"] > STEAL_EXPLAINS_MS or stall_ms > 0.0)}
+
+
 def network_metrics(run: RunData) -> dict[str, Any]:
     """Accounting and timing figures of a networked run (see the issue's list of JSON fields)."""
     finals = _final_stats(run)
@@ -233,11 +334,16 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "deadline_miss_fraction": misses / ticks if ticks else None,
         "common_stalls": stalls,
         "common_stall_max_ms": max((x["ms"] for x in stalls), default=0.0),
+        "startup_s": startup_seconds(run),
+        "agent_timing": agent_timing(finals),
+        "host_busy": host_busy(run),
+        "worst_window": worst_window(run, stalls),
         "ticks": ticks,
         "deadline_misses": misses,
         "rejected": rejected,
         "links": links,
         "accounting": per_agent,
+        **recorder_metrics(run),  # the recorder's lag, queue, cost, drops (defined at the end)
     }
 
 
@@ -314,3 +420,61 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
 
 
 __all__ = ["compare_sim", "link_gaps", "measured_links", "network_metrics"]
+
+
+def startup_seconds(run: RunData) -> float | None:
+    """Command -> t = 0 in s: the leader's epoch (metadata tvf.epoch, epoch_ns) minus the wall-clock
+    time of the command that launched the run (manifest recorder.launched_ns, given by `tvf swarm`).
+    None when the run has either (a recorder started by hand, no epoch recorded)."""
+    import json
+
+    rec = run.manifest.get("recorder")
+    launched = rec.get("launched_ns") if isinstance(rec, dict) else None
+    # a restarted recorder's part names its records tvf.epoch@<part file>
+    names = sorted(k for k in run.metadata if k == "tvf.epoch" or k.startswith("tvf.epoch@"))
+    if not isinstance(launched, int) or not names:
+        return None
+    try:
+        epoch = json.loads(run.metadata[names[0]]["json"]).get("epoch_ns")
+    except (KeyError, ValueError, AttributeError):
+        return None
+    return (int(epoch) - launched) / 1e9 if isinstance(epoch, int) else None
+
+
+__all__ += ["startup_seconds"]
+
+
+def recorder_metrics(run: RunData) -> dict[str, Any]:
+    """The recorder's own figures over the run, from its 1 Hz tvf.RecorderStats (every recorder of
+    the run: a restarted one counts its seq and drops from 0 again): worst lag (what a kill -9 would
+    have lost) against RECORDER_LAG_BOUND_S, largest queue, per-message cost (median of the
+    per-second means, us of drain-thread CPU), drops by kind, CPU share, RSS. None/empty for runs
+    whose recorder wrote no statistics (simulator runs, older files)."""
+    from tvf_mesh.recording import RECORDER_LAG_BOUND_S
+
+    rows = run.recorder
+    lags = [float(r["lag_max_s"]) for r in rows if isinstance(r.get("lag_max_s"), int | float)]
+    costs = [float(r["cost_us"]) for r in rows if isinstance(r.get("cost_us"), int | float)]
+    cpu = [float(r["cpu_share"]) for r in rows if isinstance(r.get("cpu_share"), int | float) and not r.get("final")]
+    dropped: dict[str, int] = {}
+    last: dict[str, Any] | None = None
+    for r in [*rows, None]:  # the drop counters are cumulative per recorder: add up each one's last
+        if last is not None and (r is None or int(r.get("seq", 0)) <= int(last.get("seq", 0))):
+            for k, v in (last.get("dropped") or {}).items():
+                dropped[k] = dropped.get(k, 0) + int(v)
+        last = r
+    lag_max = max(lags) if lags else None
+    return {
+        "recorder_lag_max_s": lag_max,
+        "recorder_lag_bound_s": RECORDER_LAG_BOUND_S,
+        "recorder_lag_exceeded": lag_max is not None and lag_max > RECORDER_LAG_BOUND_S,
+        "recorder_queue_max": max((int(r.get("queue_max", 0)) for r in rows), default=None),
+        "recorder_cost_us": float(np.median(costs)) if costs else None,
+        "recorder_dropped": dropped,
+        "recorder_cpu_share": float(np.median(cpu)) if cpu else None,
+        "recorder_rss_mb_max": max((float(r["rss_mb"]) for r in rows if isinstance(r.get("rss_mb"), int | float)),
+                                   default=None),
+    }
+
+
+__all__ += ["recorder_metrics"]

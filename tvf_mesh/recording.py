@@ -6,23 +6,34 @@ Layout of a run file (one per simulation or networked run):
   ``manifest.json`` (so ``mcap`` CLI users and Foxglove both find it);
 * JSON messages (message encoding ``json``) with ``jsonschema`` schemas, so Foxglove can plot every
   field: ``tvf.Telemetry`` on ``tvf/<swarm>/telemetry/<id>``, ``tvf.Observer`` on
-  ``tvf/<swarm>/obs/<id>``, ``tvf.Link`` on ``tvf/<swarm>/link/<dst>/<src>``.
+  ``tvf/<swarm>/obs/<id>``, ``tvf.Stats`` on ``tvf/<swarm>/stats/<id>``, ``tvf.Link`` on
+  ``tvf/<swarm>/link/<dst>/<src>``, and the recorder's own ``tvf.RecorderStats`` (1 Hz: lag, queue,
+  rates, per-message cost, drops) on ``tvf/<swarm>/recorder`` (:attr:`RunData.recorder`).
 
-Non-finite floats are not JSON: the writer encodes NaN/±Inf as ``null`` and counts them
-(:attr:`RunWriter.nonfinite_count`); the reader turns ``null`` in numeric fields back into NaN.
+Encoding: orjson (numpy arrays natively), ~1-3 us a message; whatever it refuses goes through a
+recursive converter that names the offending field. Non-finite floats are not JSON: they are written
+as ``null`` and counted (:attr:`RunWriter.nonfinite_count`; counted only when the output holds a
+``null`` at all, with numpy on arrays); the reader turns ``null`` in numeric fields back into NaN.
+Messages go straight into the open chunk of mcap's Writer (``_ChunkAppender``, a fallback to
+``Writer.add_message`` for other mcap versions); chunks, indexes, summary and footer are mcap's, so
+any MCAP reader reads the files, and files written before (json.dumps) read the same.
 
 The writer finishes the chunk in progress and flushes the file at least once per ``flush_interval_s``
-(checked on every write, by wall clock, and on :meth:`RunWriter.flush`), so a killed writer loses at
-most the last interval. The reader scans the file linearly and recovers every complete chunk of a
-truncated file (:attr:`RunData.truncated` tells, :attr:`RunData.problems` says what was wrong).
+(checked on every write, by wall clock, on :meth:`RunWriter.maybe_flush` from a caller's clock, and on
+:meth:`RunWriter.flush`), so a killed writer loses at most the last interval;
+:attr:`RunWriter.unflushed_oldest_log_ns` says what is not on disk yet. The reader scans the file
+linearly and recovers every complete chunk of a truncated file (:attr:`RunData.truncated` tells,
+:attr:`RunData.problems` says what was wrong).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 import re
+import struct
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -31,7 +42,9 @@ from types import TracebackType
 from typing import IO, Any, Literal, cast
 
 import numpy as np
-from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
+import orjson
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
@@ -47,6 +60,10 @@ MANIFEST_METADATA = "tvf.manifest"
 MANIFEST_ATTACHMENT = "manifest.json"
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
+# The recorder's promise: what is on disk is at most this much older than the wall clock, so a
+# kill -9 of the recorder loses at most this last second (its lag, tvf.RecorderStats; the report
+# warns when a run exceeded it).
+RECORDER_LAG_BOUND_S = 1.0
 
 # ----------------------------------------------------------------------------------------------
 # Records: schemas, topics, JSON encoding
@@ -130,11 +147,42 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "additionalProperties": _NUM,
         "required": ["dst", "src"],
     },
+    "tvf.RecorderStats": {
+        "$schema": "http://json-schema.org/draft-07/schema#",
+        "title": "tvf.RecorderStats",
+        "description": "The recorder's own figures over the last second: lag (what a kill -9 now would lose), "
+                       "queue, rates, per-message cost, drops, CPU, memory.",
+        "type": "object",
+        "properties": {
+            "seq": {"type": "integer"},
+            "final": {"type": "boolean"},
+            "lag_s": {**_NUM, "description": "now - receive time of the oldest sample not yet on disk (s)"},
+            "lag_max_s": {**_NUM, "description": "largest lag over the last second (s)"},
+            "queue": {"type": "integer", "description": "samples received, waiting to be written"},
+            "queue_max": {"type": "integer", "description": "largest queue over the last second"},
+            "received_per_s": _NUM,
+            "written_per_s": _NUM,
+            "cost_us": {**_NUM, "description": "decode + validate + encode + write per message (us of the "
+                                               "drain thread's CPU), mean"},
+            "cost_wall_us": {**_NUM, "description": "the same in wall time (preemption included)"},
+            "drain_cpu_share": {**_NUM, "description": "the drain thread's CPU over the last second / wall"},
+            "dropped": {"type": "object", "additionalProperties": {"type": "integer"},
+                        "description": "samples dropped over the queue cap since the start, by kind"},
+            "dropped_total": {"type": "integer"},
+            "cpu_s": {**_NUM, "description": "process CPU time since the start (s)"},
+            "cpu_share": {**_NUM, "description": "CPU over the last second / wall (1 = one core)"},
+            "rss_mb": _NUM,
+            "flushes": {"type": "integer"},
+            "realtime": {"type": "boolean"},
+        },
+        "required": ["seq", "lag_s", "queue"],
+    },
 }
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_\-.]+$")
 _TOPIC = re.compile(
-    r"^tvf/(?P<swarm>[^/]+)/(?:(?P<kind>telemetry|obs|stats)/(?P<id>-?\d+)|link/(?P<dst>-?\d+)/(?P<src>-?\d+))$"
+    r"^tvf/(?P<swarm>[^/]+)/(?:(?P<kind>telemetry|obs|stats)/(?P<id>-?\d+)|link/(?P<dst>-?\d+)/(?P<src>-?\d+)"
+    r"|(?P<recorder>recorder))$"
 )
 
 
@@ -167,6 +215,11 @@ def stats_topic(swarm: str, agent_id: int) -> str:
     return f"tvf/{_check_swarm(swarm)}/stats/{_check_id('agent id', agent_id)}"
 
 
+def recorder_topic(swarm: str) -> str:
+    """``tvf/<swarm>/recorder`` (the recorder's own statistics, ``tvf.RecorderStats``)."""
+    return f"tvf/{_check_swarm(swarm)}/recorder"
+
+
 def link_topic(swarm: str, dst: int, src: int) -> str:
     """``tvf/<swarm>/link/<dst>/<src>`` (statistics of what dst receives from src)."""
     return f"tvf/{_check_swarm(swarm)}/link/{_check_id('dst', dst)}/{_check_id('src', src)}"
@@ -174,10 +227,11 @@ def link_topic(swarm: str, dst: int, src: int) -> str:
 
 @dataclass(frozen=True)
 class TopicInfo:
-    """A parsed tvf topic: kind is "telemetry", "obs", "stats" or "link"; ids are ints."""
+    """A parsed tvf topic: kind is "telemetry", "obs", "stats", "link" or "recorder"; ids are ints
+    (-1 for the recorder, which is no agent)."""
 
     swarm: str
-    kind: Literal["telemetry", "obs", "stats", "link"]
+    kind: Literal["telemetry", "obs", "stats", "link", "recorder"]
     agent_id: int  # the agent (telemetry/obs) or dst (link)
     src: int | None = None
 
@@ -190,6 +244,8 @@ def parse_topic(topic: str) -> TopicInfo | None:
     if m.group("kind") is not None:
         kind = cast(Literal["telemetry", "obs", "stats"], m.group("kind"))
         return TopicInfo(m.group("swarm"), kind, int(m.group("id")))
+    if m.group("recorder") is not None:
+        return TopicInfo(m.group("swarm"), "recorder", -1)
     return TopicInfo(m.group("swarm"), "link", int(m.group("dst")), int(m.group("src")))
 
 
@@ -234,16 +290,111 @@ def _jsonable(value: Any, where: str, counter: list[int]) -> Any:
     )
 
 
+def _count_nonfinite(value: Any) -> int:
+    """Non-finite floats in value (numpy arrays counted with numpy)."""
+    if isinstance(value, float):
+        return 0 if math.isfinite(value) else 1
+    if isinstance(value, np.ndarray):
+        return int(value.size - np.count_nonzero(np.isfinite(value))) if value.dtype.kind in "fc" else 0
+    if isinstance(value, np.floating):
+        return 0 if np.isfinite(value) else 1
+    if isinstance(value, Mapping):
+        return sum(_count_nonfinite(v) for v in value.values())
+    if isinstance(value, list | tuple):
+        return sum(_count_nonfinite(v) for v in value)
+    return 0
+
+
+# orjson writes numpy arrays and scalars natively and NaN/±Inf as null, at ~1-2 us for the recorder's
+# messages against ~60-80 us for _jsonable + json.dumps. Datetimes, dataclasses and subclasses are
+# passed through to the default (none), so they fail and take the exact path below like before.
+_ORJSON_OPTS = (orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_PASSTHROUGH_DATETIME | orjson.OPT_PASSTHROUGH_DATACLASS
+                | orjson.OPT_PASSTHROUGH_SUBCLASS)
+
+
 def encode_message(msg: Mapping[str, Any], where: str = "message") -> tuple[bytes, int]:
-    """JSON bytes of msg and the number of non-finite floats encoded as null."""
-    counter = [0]
-    plain = _jsonable(msg, where, counter)
-    return json.dumps(plain, allow_nan=False, separators=(",", ":")).encode(), counter[0]
+    """JSON bytes of msg and the number of non-finite floats encoded as null.
+
+    orjson first; without a ``null`` in its output nothing was non-finite (one byte search), with one
+    the values are counted. Whatever orjson refuses (non-str keys, ints beyond 64 bits, non-contiguous
+    arrays, other types) goes through the recursive converter, which names what is wrong."""
+    try:
+        data = orjson.dumps(msg, option=_ORJSON_OPTS)
+    except TypeError:  # orjson.JSONEncodeError is a TypeError
+        counter = [0]
+        plain = _jsonable(msg, where, counter)
+        return json.dumps(plain, allow_nan=False, separators=(",", ":")).encode(), counter[0]
+    return data, (_count_nonfinite(msg) if b"null" in data else 0)
 
 
 # ----------------------------------------------------------------------------------------------
 # Writer
 # ----------------------------------------------------------------------------------------------
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish
+_MESSAGE_OPCODE = 0x05
+
+
+class _MessageIndex(MessageIndex):
+    """A MessageIndex written with one struct call (mcap's writes two fields per message, ~2 us)."""
+
+    def write(self, stream: Any) -> None:
+        n = len(self.records)
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write(struct.pack(f"<HI{2 * n}Q", self.channel_id, 16 * n, *itertools.chain.from_iterable(self.records)))
+        stream.finish_record()
+
+
+class _ChunkAppender:
+    """Message records straight into the open chunk of an ``mcap.writer.Writer``.
+
+    ``Writer.add_message`` costs ~12-16 us a message in Python (a Message object, six buffer writes
+    and a seek per record); this packs the record with one struct call and keeps the writer's own
+    statistics and message indexes exactly as add_message does, so chunks, indexes, summary and
+    footer are still the writer's. It reaches into the writer's private state: :meth:`of` returns
+    None when this mcap version does not look like the one it was written against (1.6), and the
+    caller then uses add_message."""
+
+    def __init__(self, writer: Any) -> None:
+        self._stats = writer._Writer__statistics
+        self._chunks = writer._Writer__chunk_builder
+        self._chunk_size = int(writer._Writer__chunk_size)
+        self._finalize = writer._Writer__maybe_finalize_chunk
+
+    @classmethod
+    def of(cls, writer: Any) -> _ChunkAppender | None:
+        try:
+            app = cls(writer)
+            cb = app._chunks
+            ok = (cb is not None and hasattr(cb, "message_indices") and hasattr(cb, "num_messages")
+                  and hasattr(cb.record_writer, "_buffer") and hasattr(app._stats, "channel_message_counts"))
+        except AttributeError:
+            return None
+        return app if ok else None
+
+    def add(self, cid: int, log: int, data: bytes, pub: int, seq: int) -> None:
+        st = self._stats
+        if st.message_count == 0 or log < st.message_start_time:
+            st.message_start_time = log
+        if log > st.message_end_time:
+            st.message_end_time = log
+        st.channel_message_counts[cid] += 1
+        st.message_count += 1
+        cb = self._chunks
+        if cb.num_messages == 0 or log < cb.message_start_time:
+            cb.message_start_time = log
+        if log > cb.message_end_time:
+            cb.message_end_time = log
+        buf = cb.record_writer._buffer
+        idx = cb.message_indices.get(cid)
+        if idx is None:
+            idx = cb.message_indices[cid] = _MessageIndex(channel_id=cid, records=[])
+        idx.records.append((log, buf.tell()))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, 22 + len(data), cid, seq, log, pub))
+        buf.write(data)
+        if buf.tell() > self._chunk_size:
+            self._finalize()
 
 
 class RunWriter:
@@ -285,13 +436,22 @@ class RunWriter:
         self._flush_interval_s = float(flush_interval_s)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._seq: dict[str, int] = {}
         self._closed = False
         self.nonfinite_count = 0
         """Number of NaN/±Inf values encoded as null so far."""
         self.message_count = 0
         self.counts: dict[str, int] = {}
         """Messages written per topic."""
+        self.flush_count = 0
+        self.flushed_log_ns: int | None = None
+        """The newest log time on disk (flushed); None before the first message is."""
+        self.unflushed_oldest_log_ns: int | None = None
+        """The oldest log time written since the last flush (not on disk yet); None when none is."""
+        self._newest_log_ns: int | None = None
+        appender = _ChunkAppender.of(self._writer)
+        self.fast_path = appender is not None
+        """Messages go straight into the open chunk (see _ChunkAppender), not via Writer.add_message."""
+        self._add: Any = appender.add if appender is not None else self._add_message
         try:
             self._writer.start(profile="", library=f"tvf_mesh/{FORMAT}")
             self._writer.add_metadata(MANIFEST_METADATA, {"json": manifest_json.decode()})
@@ -356,34 +516,56 @@ class RunWriter:
         publish_time_ns: int,
     ) -> None:
         """Write one JSON message on topic (channel and schema registered on first use)."""
+        # the recorder's hot path (~2750 calls/s): exact-type checks first, the general ones after
         if self._closed:
             raise RecordingError(f"run file {self.path}: expected an open writer, got write() after close()")
-        if not isinstance(msg, Mapping):
+        if type(msg) is not dict and not isinstance(msg, Mapping):
             raise RecordingError(f"{topic}: expected a dict message, got {type(msg).__name__}")
-        log_ns, pub_ns = int(log_time_ns), int(publish_time_ns)
+        log_ns = log_time_ns if type(log_time_ns) is int else int(log_time_ns)
+        pub_ns = publish_time_ns if type(publish_time_ns) is int else int(publish_time_ns)
         if log_ns < 0 or pub_ns < 0:
             raise RecordingError(
                 f"{topic}: expected non-negative log/publish times (ns), got {log_ns}, {pub_ns}"
             )
         data, nbad = encode_message(msg, topic)
-        cid = self._channel(topic, schema_name)
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channel(topic, schema_name)
+        n = self.counts.get(topic, 0)  # messages on topic so far: the sequence when msg has no seq
         seq = msg.get("seq")
-        if isinstance(seq, int | np.integer) and not isinstance(seq, bool):
+        if type(seq) is int:
+            sequence = seq & 0xFFFFFFFF
+        elif isinstance(seq, np.integer):
             sequence = int(seq) & 0xFFFFFFFF
         else:
-            sequence = self._seq.get(topic, 0) & 0xFFFFFFFF
-        self._seq[topic] = self._seq.get(topic, 0) + 1
+            sequence = n & 0xFFFFFFFF
         try:
-            self._writer.add_message(
-                channel_id=cid, log_time=log_ns, data=data, publish_time=pub_ns, sequence=sequence
-            )
+            self._add(cid, log_ns, data, pub_ns, sequence)
         except OSError as e:
             raise RecordingError(f"cannot write run file {self.path}: {e}") from e
+        self.counts[topic] = n + 1
         self.nonfinite_count += nbad
         self.message_count += 1
-        self.counts[topic] = self.counts.get(topic, 0) + 1
+        u = self.unflushed_oldest_log_ns
+        if u is None or log_ns < u:
+            self.unflushed_oldest_log_ns = log_ns
+        u = self._newest_log_ns
+        if u is None or log_ns > u:
+            self._newest_log_ns = log_ns
         if time.monotonic() - self._last_flush >= self._flush_interval_s:
             self.flush()
+
+    def _add_message(self, cid: int, log: int, data: bytes, pub: int, seq: int) -> None:
+        self._writer.add_message(channel_id=cid, log_time=log, data=data, publish_time=pub, sequence=seq)
+
+    def maybe_flush(self) -> bool:
+        """Flush when something is not on disk yet and the flush interval has passed since the last
+        flush; for a caller's clock (the recorder's drain loop), so data waits at most the interval
+        even when no further write comes. True when it flushed."""
+        if self.unflushed_oldest_log_ns is None or time.monotonic() - self._last_flush < self._flush_interval_s:
+            return False
+        self.flush()
+        return True
 
     def write_telemetry(
         self, swarm: str, agent_id: int, msg: Mapping[str, Any], log_time_ns: int, publish_time_ns: int
@@ -442,6 +624,10 @@ class RunWriter:
         except OSError as e:
             raise RecordingError(f"cannot write run file {self.path}: {e}") from e
         self._last_flush = time.monotonic()
+        self.flush_count += 1
+        if self._newest_log_ns is not None:
+            self.flushed_log_ns = self._newest_log_ns
+        self.unflushed_oldest_log_ns = None
 
     def close(self) -> None:
         """Finish the file (last chunk, summary, footer) and close it. Idempotent."""
@@ -528,6 +714,9 @@ class RunData:
     truncated: bool = False
     problems: tuple[str, ...] = ()
     parts: tuple[Path, ...] = ()  # further files of the run merged in (restarted recorders)
+    # the recorder's own tvf.RecorderStats (1 Hz), in log-time order over every part, each with its
+    # "log_time_ns" added; empty for simulator runs and files of recorders that did not write them
+    recorder: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def followers(self) -> list[int]:
@@ -705,7 +894,7 @@ def _read_file(p: Path, progress: bool | None) -> _FileRead:
             if ch.message_encoding != MESSAGE_ENCODING:
                 return
             try:
-                msg = json.loads(rec.data)
+                msg = orjson.loads(rec.data)  # orjson.JSONDecodeError is a ValueError
             except (ValueError, UnicodeDecodeError) as e:
                 raise RecordingError(
                     f"run file {p}: topic {ch.topic}: expected a JSON message, got: {e}"
@@ -809,6 +998,7 @@ def read_run(path: str | Path, *, progress: bool | None = None, parts: bool = Tr
     observers: dict[int, TopicSeries] = {}
     links: dict[tuple[int, int], TopicSeries] = {}
     stats: dict[int, list[dict[str, Any]]] = {}
+    recorder: list[dict[str, Any]] = []
     for topic, r in raw.items():
         info = parse_topic(topic)
         if info is None or (isinstance(swarm, str) and info.swarm != swarm):
@@ -820,6 +1010,9 @@ def read_run(path: str | Path, *, progress: bool | None = None, parts: bool = Tr
         elif info.kind == "stats":
             # (incarnation, seq): a restarted agent counts seq from 0 again
             stats[info.agent_id] = sorted(r.msgs, key=lambda m: (int(m.get("inc", 0)), int(m.get("seq", -1))))
+        elif info.kind == "recorder":
+            recorder = sorted(({**m, "log_time_ns": lt} for m, lt in zip(r.msgs, r.log, strict=True)),
+                              key=lambda m: int(m["log_time_ns"]))
         elif info.src is not None:
             links[(info.agent_id, info.src)] = _series(topic, r)
     return RunData(
@@ -834,10 +1027,12 @@ def read_run(path: str | Path, *, progress: bool | None = None, parts: bool = Tr
         truncated=not complete,
         problems=tuple(problems),
         parts=tuple(extra),
+        recorder=recorder,
     )
 
 
-_SCHEMA_OF_KIND = {"telemetry": "tvf.Telemetry", "obs": "tvf.Observer", "stats": "tvf.Stats", "link": "tvf.Link"}
+_SCHEMA_OF_KIND = {"telemetry": "tvf.Telemetry", "obs": "tvf.Observer", "stats": "tvf.Stats", "link": "tvf.Link",
+                   "recorder": "tvf.RecorderStats"}
 
 
 def recover(path: str | Path, out: str | Path) -> dict[str, Any]:
@@ -876,6 +1071,7 @@ __all__ = [
     "FORMAT",
     "MANIFEST_ATTACHMENT",
     "MANIFEST_METADATA",
+    "RECORDER_LAG_BOUND_S",
     "SCHEMAS",
     "AgentSeries",
     "RunData",
@@ -889,6 +1085,7 @@ __all__ = [
     "parse_topic",
     "part_paths",
     "read_run",
+    "recorder_topic",
     "recover",
     "stats_topic",
     "telemetry_topic",

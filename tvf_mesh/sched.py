@@ -43,6 +43,11 @@ log = logging.getLogger(__name__)
 
 TICK_PRIORITY = 10
 NET_PRIORITY = 5  # the measured choice for --net-priority
+# The recorder's drain thread: above every normal-policy process, so the agents it
+# records (ticks at 10, Zenoh at 5, both cores busy on Example 2) cannot starve its writer (at the
+# normal policy its lag grew to 23 s over a 30 s run); below NET_PRIORITY, so writing never delays
+# a sample on its way between agents. Its Zenoh threads run at --net-priority like an agent's.
+RECORDER_PRIORITY = 3
 DEFAULT_NET_PRIORITY = NET_PRIORITY  # module docstring
 
 

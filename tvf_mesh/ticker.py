@@ -160,7 +160,9 @@ class TickStats:
     """Scheduling statistics of one agent. ``record`` is called once per tick.
 
     lateness = actual start - scheduled time; period = start - previous start; a deadline miss is a
-    tick that ended after the next tick's scheduled time (its work spilled into the next period).
+    tick that ended after the next tick's scheduled time (its work spilled into the next period);
+    cpu = the tick thread's CPU time over the tick (what the tick costs, unlike its wall-clock busy
+    time, which grows with whatever preempts it).
     """
 
     def __init__(self, period_ns: int) -> None:
@@ -168,13 +170,16 @@ class TickStats:
         self.late_us = array("d")
         self.period_us = array("d")
         self.busy_us = array("d")
+        self.cpu_us = array("d")
         self.misses = 0
         self.ticks = 0
         self._last_start: int | None = None
 
-    def record(self, scheduled_ns: int, start_ns: int, end_ns: int) -> bool:
+    def record(self, scheduled_ns: int, start_ns: int, end_ns: int, cpu_ns: int | None = None) -> bool:
         """Add one tick; returns True when it missed its deadline."""
         self.ticks += 1
+        if cpu_ns is not None:
+            self.cpu_us.append(cpu_ns / 1e3)
         self.late_us.append((start_ns - scheduled_ns) / 1e3)
         self.busy_us.append((end_ns - start_ns) / 1e3)
         if self._last_start is not None:
@@ -196,7 +201,7 @@ class TickStats:
         def pct(v: np.ndarray, q: float, scale: float = 1e-3) -> float:
             return float(np.percentile(v, q)) * scale if v.size else 0.0
 
-        late, busy = tail(self.late_us), tail(self.busy_us)
+        late, busy, cpu = tail(self.late_us), tail(self.busy_us), tail(self.cpu_us)
         jit = np.abs(tail(self.period_us) - self.period_ns / 1e3)
         return {
             "ticks": self.ticks,
@@ -210,6 +215,9 @@ class TickStats:
             "jitter_max_ms": pct(jit, 100),
             "busy_p50_ms": pct(busy, 50),
             "busy_p99_ms": pct(busy, 99),
+            "cpu_p50_us": pct(cpu, 50, 1.0),
+            "cpu_p99_us": pct(cpu, 99, 1.0),
+            "cpu_max_us": pct(cpu, 100, 1.0),
             "period_ms": self.period_ns / 1e6,
         }
 

@@ -910,15 +910,30 @@ def parse_scenario(text: str, path: str) -> Scenario:
     )
 
 
+# (path, text) -> its Scenario. Validating the expressions on the grid costs 0.2-1 s per load
+# (200 001 times x every base shape); an agent process loads its file twice (CLI checks, then the
+# command), and the children `tvf swarm` forks inherit the launcher's loads. parse_scenario is a pure
+# function of (text, path) and Scenario is frozen with read-only arrays, so sharing one is sound.
+_LOADED: dict[tuple[str, str], Scenario] = {}
+
+
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a topology file (TOML)."""
+    """Read and validate a topology file (TOML). The file is read every time; the same text is
+    parsed once per process."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise TopologyError(
             f"{path}: expected a readable UTF-8 TOML file, got {type(exc).__name__}: {exc}"
         ) from None
-    return parse_scenario(text, str(path))
+    key = (str(path), text)
+    sc = _LOADED.get(key)
+    if sc is None:
+        sc = parse_scenario(text, str(path))
+        if len(_LOADED) >= 16:  # a long process (tests, experiments) loading many files
+            _LOADED.pop(next(iter(_LOADED)))
+        _LOADED[key] = sc
+    return sc
 
 
 # Used by callers that want the grid the loader validated expressions on.

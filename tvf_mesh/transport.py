@@ -2,7 +2,8 @@
 
 zenoh-python runs callbacks on its own threads and forbids blocking in them, so a callback only
 stamps the receive time and appends ``(key, payload, rx_ns)`` to a deque (an atomic operation under
-the GIL); the agent drains the deque at its tick, the recorder every few milliseconds. Nothing is
+the GIL); the agent drains the deque at its tick, the recorder every 0.1 s (BoundedInbox: capped,
+drops counted). Nothing is
 decoded or written on a Zenoh thread. Liveliness changes, which are rare, are forwarded to the loop
 with ``call_soon_threadsafe``.
 """
@@ -146,38 +147,62 @@ def on_receive_thread(cb: Callable[[zenoh.Sample], None], on_rx: bool) -> Any:
     return zenoh.handlers.Callback(cb, indirect=False) if on_rx else cb
 
 
-class PolledInbox(Inbox):
-    """A subscription whose samples Zenoh queues on the Rust side (FifoChannel), pulled by a polling
-    thread that stamps the receive time. Unlike a Python callback, Zenoh's receive thread never waits
-    for the GIL here, so a busy consumer (the recorder writing MCAP) cannot stop it from reading its
-    sockets, and with reliable (BLOCK) publishers that would stall every sender. The stamp is taken
-    within ~``poll_s`` of arrival."""
+# Kinds a BoundedInbox may drop, in the order it drops them (key segment after the swarm):
+# telemetry first (50 Hz of it is a plot), then observer samples (the exchanged data); statistics
+# and the epoch (1 Hz, the run's accounting) are never dropped.
+DROPPABLE = ("telemetry", "obs")
 
-    def __init__(self, session: zenoh.Session, key: str, capacity: int = 1_000_000, poll_s: float = 0.0005) -> None:
+
+class BoundedInbox(Inbox):
+    """A subscription whose callback stamps the receive time, applies a cap and appends; with
+    ``on_rx`` it runs on Zenoh's receive thread (on_receive_thread). The recorder's intake: no
+    thread of its own competes with the consumer for the CPU and the GIL, and with the receive
+    thread raised the stamp is taken as the sample is read, whatever the consumer is doing. That
+    thread waits for the GIL while the consumer holds it: at most the switch interval per hold (the
+    recorder's compression and file writes release it).
+
+    Bounded: with ``cap`` samples waiting, telemetry is dropped from ``cap // 2`` on (and while the
+    oldest waiting sample is older than ``telemetry_age_s``) and observer samples from ``cap`` on
+    (or while it is older than ``obs_age_s``) (DROPPABLE); statistics and the epoch always get in (1 Hz each). ``dropped``
+    counts by kind, ``queue_max`` is the most samples that waited at once (the consumer may reset it)."""
+
+    def __init__(
+        self, session: zenoh.Session, key: str, cap: int | None = None, on_rx: bool = True,
+        telemetry_age_s: float | None = None, obs_age_s: float | None = None,
+    ) -> None:
         super().__init__()
-        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
-        self._poll_s = poll_s
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._pump, name=f"zenoh-poll {key}", daemon=True)
-        self._thread.start()
+        if cap is not None and cap < 2:
+            raise TransportError(f"BoundedInbox cap: expected at least 2 samples or None, got {cap!r}")
+        self.cap = cap if cap is not None else 1 << 62
+        self.on_rx = on_rx
+        self._soft = self.cap // 2
+        # telemetry is also dropped while the oldest waiting sample is older than this: a consumer
+        # that falls behind sheds its most expensive, least needed kind first (None: count only)
+        self._tel_age_ns = int(telemetry_age_s * 1e9) if telemetry_age_s is not None else 1 << 62
+        # ... and observer samples while it is older than this (a cap in seconds' worth: what waits
+        # stays within the consumer's lag bound, what does not fit is counted instead)
+        self._obs_age_ns = int(obs_age_s * 1e9) if obs_age_s is not None else 1 << 62
+        self.dropped: dict[str, int] = dict.fromkeys(DROPPABLE, 0)
+        self.queue_max = 0
+        self._sub = session.declare_subscriber(key, on_receive_thread(self._on_sample, on_rx))
 
-    def _pump(self) -> None:
-        sub: Any = self._sub
+    def _on_sample(self, s: zenoh.Sample) -> None:
+        rx = time.time_ns()
+        key = str(s.key_expr)
         items = self.items
-        while not self._stop.is_set():
-            got = False
-            while True:
-                s = sub.try_recv()
-                if s is None:
-                    break
-                got = True
-                items.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
-            if not got:
-                time.sleep(self._poll_s)
+        n = len(items)
+        # the drop policy (rare path): over half the cap, or (past a few samples) too old a backlog
+        age = rx - items[0][2] if n > 64 else 0
+        if n >= self._soft or age > self._tel_age_ns:
+            kind = key.split("/", 3)[2] if key.count("/") >= 3 else ""
+            if kind == "telemetry" or (kind == "obs" and (n >= self.cap or age > self._obs_age_ns)):
+                self.dropped[kind] += 1
+                return
+        items.append((key, s.payload.to_bytes(), rx))
+        if n >= self.queue_max:
+            self.queue_max = n + 1
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
         undeclare(self._sub)
 
 
@@ -299,4 +324,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "MODES", "Inbox", "Liveliness", "NetConfig", "PolledInbox", "TransportError", "close_session", "network_threads", "open_session", "raise_network_threads", "undeclare", "zenoh_config"]
+__all__ = ["CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "network_threads", "open_session", "raise_network_threads", "undeclare", "zenoh_config"]

@@ -36,7 +36,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any, Final, NoReturn
+from typing import Any, Final, NoReturn, cast
 
 import msgpack
 import numpy as np
@@ -271,8 +271,20 @@ def _check_map(d: dict[Any, Any], path: str, depth: int) -> None:
             raise Rejection("type", f"field {path!r}: expected str keys, got {_got(k)}")
         if len(k) > MAX_BODY_KEY_CHARS:
             raise Rejection("length", f"field {path!r}: expected keys of at most {MAX_BODY_KEY_CHARS} chars, got {_got(k)}")
-        p = f"{path}.{k}"
         tx = type(x)
+        if tx is float:  # the common cases first, without building the field's path
+            if math.isfinite(x) and -MAX_ABS_BODY_FLOAT <= x <= MAX_ABS_BODY_FLOAT:
+                continue
+        elif tx is list:
+            # a list of numbers, every one finite and within both ranges: no per-item call (a nan
+            # or inf anywhere makes the sum non-finite; anything else takes the exact path below)
+            if (len(x) <= MAX_BODY_LIST_ITEMS and _NUMBER_TYPES.issuperset(map(type, x))
+                    and (not x or (math.isfinite(sum(x)) and max(x) <= MAX_ABS_BODY_FLOAT
+                                   and min(x) >= -MAX_ABS_BODY_FLOAT))):
+                continue
+        elif (tx is int or tx is bool or x is None) and (tx is not int or _INT_MIN <= x <= _INT_MAX):
+            continue
+        p = f"{path}.{k}"
         if tx is dict:
             if depth >= MAX_BODY_DEPTH:
                 raise Rejection("type", f"field {p!r}: expected a scalar or list (maps nest at most {MAX_BODY_DEPTH} deep), got dict")
@@ -370,6 +382,20 @@ def _structural(payload: bytes, n: int | None) -> ObserverMsg | RecordMsg:
             _field_set_error(m)
         except Rejection as r:
             raise Rejection(r.reason, r.detail, kind=kind if type(kind) is str and kind in _FIELDS else None) from None
+    if kind == "obs" and n is not None:
+        # the receivers' hot path: exactly typed, in-range values take one pass of cheap checks;
+        # anything else goes through the exact checks below, which say what is wrong
+        sender, inc, seq, t, sent_ns, w, v = m["id"], m["inc"], m["seq"], m["t"], m["sent_ns"], m["w"], m["v"]
+        if (type(sender) is int and type(inc) is int and type(seq) is int and type(t) is float and type(sent_ns) is int
+                and 0 <= sender <= _INT_MAX and 0 <= inc < SENT_NS_LIMIT and 0 <= seq < SEQ_LIMIT
+                and -MAX_ABS_T <= t <= MAX_ABS_T and 0 <= sent_ns < SENT_NS_LIMIT
+                and type(w) is list and type(v) is list and len(w) == n and len(v) == n):
+            both = w + v
+            if not both or (_NUMBER_TYPES.issuperset(map(type, both)) and math.isfinite(sum(both))
+                            and max(both) <= MAX_ABS_OBS and min(both) >= -MAX_ABS_OBS):
+                arr = np.array(both, dtype=np.float64)
+                arr.setflags(write=False)
+                return ObserverMsg(sender, seq, t, sent_ns, arr[:n], arr[n:], inc)
     try:
         sender, inc, seq, t, sent_ns = _check_header(m)
         if kind == "obs":
@@ -395,6 +421,8 @@ def decode(payload: bytes, *, n: int | None = None) -> ObserverMsg | RecordMsg:
 
 
 def _as_int(x: object, name: str) -> int:
+    if type(x) is int:
+        return x
     if isinstance(x, bool | np.bool_):
         raise Rejection("type", f"field {name!r}: expected an int, got bool")
     try:
@@ -404,6 +432,8 @@ def _as_int(x: object, name: str) -> int:
 
 
 def _as_float(x: object, name: str) -> float:
+    if type(x) is float:
+        return x
     if isinstance(x, bool | np.bool_) or not isinstance(x, int | float | np.integer | np.floating):
         raise Rejection("type", f"field {name!r}: expected a float, got {type(x).__name__}")
     try:
@@ -427,12 +457,26 @@ def _as_vector(x: ArrayLike, name: str) -> list[float]:
     return values
 
 
+_SCALAR_TYPES: Final = frozenset((bool, int, float, str, type(None)))
+_FAST_DTYPES: Final = frozenset((np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)))
+
+
 def _plain(x: object, depth: int) -> object:
     """numpy and container types -> the python types msgpack and the body checks know."""
-    if x is None or type(x) in (bool, int, float, str):
+    tx = type(x)
+    if tx in _SCALAR_TYPES:
+        return x
+    # the agents' telemetry: float64 vectors and lists of plain scalars, converted without a
+    # call per element (tolist of these dtypes yields python scalars, nested lists for ndim > 1)
+    if tx is np.ndarray and cast(np.ndarray, x).dtype in _FAST_DTYPES:
+        return cast(np.ndarray, x).tolist()
+    if tx is list and _SCALAR_TYPES.issuperset(map(type, cast(list[Any], x))):
         return x
     if depth > MAX_BODY_DEPTH + 1:
         return x  # too deep for the checks anyway; stop here so cycles cannot recurse forever
+    if tx is dict:  # before the Mapping check below (an abc instance check per call)
+        return {(k if type(k) is str else str(k) if isinstance(k, str) else k):
+                (xi if type(xi) in _SCALAR_TYPES else _plain(xi, depth + 1)) for k, xi in cast(dict[Any, Any], x).items()}
     if isinstance(x, np.ndarray):
         return _plain(x.tolist(), depth)
     if isinstance(x, np.floating):
@@ -496,6 +540,37 @@ def encode_observer(
         raise WireError(f"cannot encode obs message: {r.detail}") from None
 
 
+class ObserverEncoder:
+    """The "obs" messages of one sender: :func:`encode_observer` for the tick's hot path. The same
+    checks the decoder makes, in their cheapest form for float64 vectors of a fixed length and plain
+    int/float header values (a few microseconds instead of tens); anything else, and anything a
+    check refuses, goes through :func:`encode_observer`, which raises the precise WireError."""
+
+    def __init__(self, sender: int, n: int, *, inc: int = 0) -> None:
+        self.sender = _as_int(sender, "id")
+        self.inc = _as_int(inc, "inc")
+        if not (0 <= self.sender <= _INT_MAX and 0 <= self.inc < SENT_NS_LIMIT):
+            raise WireError(f"cannot encode obs message: expected id >= 0 and inc in [0, 2**63), got {sender}, {inc}")
+        self.n = int(n)
+        self._packer = msgpack.Packer(use_bin_type=True, autoreset=True)
+
+    def encode(self, seq: int, t: float, sent_ns: int, w: FloatArray, v: FloatArray) -> bytes:
+        if type(w) is np.ndarray and type(v) is np.ndarray and w.dtype == np.float64 and v.dtype == np.float64:
+            wl, vl = w.tolist(), v.tolist()
+            both = wl + vl
+            n = self.n
+            if (type(seq) is int and 0 <= seq < SEQ_LIMIT and type(t) is float and -MAX_ABS_T <= t <= MAX_ABS_T
+                    and type(sent_ns) is int and 0 <= sent_ns < SENT_NS_LIMIT and len(wl) == n and len(vl) == n
+                    and _NUMBER_TYPES.issuperset(map(type, both)) and math.isfinite(sum(both))
+                    and max(both) <= MAX_ABS_OBS and min(both) >= -MAX_ABS_OBS):
+                payload: bytes = self._packer.pack({
+                    "ver": WIRE_VERSION, "kind": "obs", "id": self.sender, "inc": self.inc, "seq": seq, "t": t,
+                    "sent_ns": sent_ns, "w": wl, "v": vl,
+                })
+                return payload
+        return encode_observer(self.sender, seq, t, sent_ns, w, v, inc=self.inc)
+
+
 def encode_record(
     kind: str, sender: int, seq: int, t: float, sent_ns: int, body: Mapping[str, Any], *, inc: int = 0,
 ) -> bytes:
@@ -555,6 +630,7 @@ class Decoder:
         self.restarts: Counter[int] = Counter()  # sender -> incarnations seen after its first
         self._logged_at: dict[str, float] = {}
         self._key_of: dict[str, Callable[[int], str]] = {"obs": keys.obs, "tel": keys.telemetry, "stats": keys.stats}
+        self._keys: dict[tuple[str, int], str] = {}  # (kind, sender) -> its key, built once
 
     def last_seq(self, kind: str, sender: int) -> int | None:
         """The last accepted seq of (kind, sender) in its current incarnation, None before the first."""
@@ -573,7 +649,11 @@ class Decoder:
             sender = msg.sender
             # keys.parse(key) == (segment, sender) iff key equals the built key (parse is canonical),
             # and comparing strings is cheaper than parsing on the hot path.
-            expected = self.keys.epoch if kind == "epoch" else self._key_of[kind](sender)
+            expected = self._keys.get((kind, sender))
+            if expected is None:
+                expected = self.keys.epoch if kind == "epoch" else self._key_of[kind](sender)
+                if len(self._keys) < 4096:  # bounded: a flood of garbage ids cannot grow it
+                    self._keys[(kind, sender)] = expected
             if key != expected:
                 raise Rejection("wrong_key", f"expected key {expected} for sender {sender}, got {key!r}", kind=kind)
             if self.senders is not None and sender not in self.senders:

@@ -4,6 +4,7 @@ and a full disk."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -13,9 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.records import Channel, Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from tests.conftest import ROOT
 from tests.integration.test_swarm import tvf, unique_topology
+from tvf_mesh.agents.recorder import QUEUE_CAP
 from tvf_mesh.netreport import common_stalls, network_metrics
 from tvf_mesh.recording import RunData, part_paths, read_run
 from tvf_mesh.report import formation_states, tracking_errors
@@ -76,8 +80,8 @@ def _swarm(topo: Path, out: Path, duration: float, *extra: str) -> subprocess.Po
 
 
 def test_recorder_sigkill_keeps_everything_but_the_last_flush_interval(tmp_path: Path) -> None:
-    """SIGKILL the recorder mid-run: every sample it received more than a flush interval (1 s)
-    before the kill is in its truncated file, contiguous by sequence numbers; the supervisor starts
+    """SIGKILL the recorder mid-run: every sample it received more than its lag bound (1 s; it
+    flushes every 0.25 s) before the kill is in its truncated file, contiguous by sequence numbers; the supervisor starts
     a new recorder, which writes the run's next part; read_run merges both and `tvf recover` turns
     them into one finished file."""
     topo = unique_topology(tmp_path, "example1", "kill")
@@ -106,7 +110,7 @@ def test_recorder_sigkill_keeps_everything_but_the_last_flush_interval(tmp_path:
         seq = np.asarray(obs.fields["seq"], dtype=np.int64)
         # nothing missing in what was kept: a contiguous run of sequence numbers
         assert seq.size > 200 and np.array_equal(np.diff(np.sort(seq)), np.ones(seq.size - 1)), aid
-        # and it reaches to within one flush interval (1 s) of the kill: every sample the recorder
+        # and it reaches to within the lag bound (1 s) of the kill: every sample the recorder
         # received more than 1 s before it died is in the file
         lag_s = (kill_ns - int(obs.log_time_ns.max())) / 1e9
         assert 0.0 <= lag_s <= 1.1, (aid, lag_s)
@@ -141,6 +145,97 @@ def test_recorder_sigkill_keeps_everything_but_the_last_flush_interval(tmp_path:
           f"{sum(o.log_time_ns.size for o in first.observers.values())} observer samples in the first file; "
           f"recorder down {downtime:.2f} s ({lost} messages sent meanwhile, not recorded); "
           f"{sum(fixed.counts.values())} messages in the recovered file")
+
+
+def _host_state() -> str:
+    """Load average and the hypervisor's steal since boot: what a timing failure is read against."""
+    try:
+        load = Path("/proc/loadavg").read_text().split()[:3]
+        steal_ms = float(Path("/proc/stat").read_text().split("\n", 1)[0].split()[8]) * 10.0
+    except (OSError, IndexError, ValueError):
+        return "host state unknown"
+    return f"load average {' '.join(load)}, steal since boot {steal_ms:.0f} ms"
+
+
+def _newest_on_disk_ns(path: Path) -> tuple[int, int]:
+    """(newest log_time, messages) of the agents' messages in a truncated MCAP file, read with the
+    plain mcap stream reader (the recorder's own statistics, stamped when written, left out)."""
+    newest, n = 0, 0
+    own: set[int] = set()
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, emit_chunks=True).records:
+                inner = breakup_chunk(rec) if isinstance(rec, Chunk) else [rec]
+                for m in inner:
+                    if isinstance(m, Channel) and m.topic.endswith("/recorder"):
+                        own.add(m.id)
+                    elif isinstance(m, Message) and m.channel_id not in own:
+                        newest, n = max(newest, m.log_time), n + 1
+        except Exception:  # the file ends mid-record: everything before it was read
+            pass
+    return newest, n
+
+
+@pytest.mark.parametrize(("base", "duration", "kill_at", "strict"),
+                         [("example1", 38.0, 30.0, True), ("example2", 34.0, 26.0, False)])
+def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
+    tmp_path: Path, base: str, duration: float, kill_at: float, strict: bool,
+) -> None:
+    """SIGKILL the recorder late in the run (t >= kill_at, after the epoch), with every agent still
+    sending: the killed file's newest message, read with mcap's own stream reader, is at most 1.5 s
+    older than the kill (the recorder flushes every 0.25 s and stays within its 1 s lag bound: at the
+    normal policy it once fell 23 s behind over a 30 s run). The report of the whole run (both
+    parts) says the recorder's worst lag stayed within 1 s.
+
+    Example 2 (12 processes) keeps both cores of a 2-core host busy with real-time agents, which
+    leave the recorder (below them) too little CPU on a busy day: there the test asserts that the
+    degradation is honest and bounded instead: what the kill lost is what the recorder's own last
+    lag figure said it would, at most QUEUE_CAP samples waited, and a lag over the bound was logged
+    and printed as a WARNING by the report."""
+    topo = unique_topology(tmp_path, base, "latekill")
+    out = tmp_path / "run.mcap"
+    log = tmp_path / "run.logs" / "recorder.log"
+    swarm = _swarm(topo, out, duration, "--restart", "1")
+    try:
+        pid = _pid(f"tvf_mesh.cli record .*--out {out}", time.monotonic() + 90)
+        deadline = time.monotonic() + 120
+        epoch_ns = None
+        while epoch_ns is None and time.monotonic() < deadline:
+            text = log.read_text() if log.exists() else ""
+            found = [ln.split("recorder: epoch ", 1)[1].split()[0] for ln in text.splitlines() if "recorder: epoch " in ln]
+            epoch_ns = int(found[0]) if found else None
+            time.sleep(0.2)
+        assert epoch_ns is not None, f"no epoch in {log}"
+        while time.time_ns() < epoch_ns + int(kill_at * 1e9):
+            time.sleep(0.05)
+        kill_ns = time.time_ns()
+        os.kill(pid, signal.SIGKILL)
+        newest_ns, n = _newest_on_disk_ns(out)  # before the restarted recorder writes anything
+        stdout, err = swarm.communicate(timeout=150)
+    finally:
+        if swarm.poll() is None:
+            swarm.kill()
+    assert swarm.returncode == 0, err[-2000:]
+    report = json.loads(out.with_suffix(".report.json").read_text())
+    state = f"{_host_state()}; common stalls {report.get('common_stalls')}"
+    lost_s = (kill_ns - newest_ns) / 1e9
+    first = read_run(out, parts=False)
+    assert first.truncated and first.recorder
+    said = max(float(r["lag_max_s"]) for r in first.recorder[-2:])  # its last figures before the kill
+    lag = report.get("recorder_lag_max_s")
+    figures = (f"{base}: newest message on disk {lost_s:.3f} s before the kill ({n} messages); recorder lag "
+               f"max {lag} s (bound 1.0), last said {said:.2f} s, queue max {report.get('recorder_queue_max')}, "
+               f"{report.get('recorder_cost_us')} us per message, dropped {report.get('recorder_dropped')}; {state}")
+    assert n > 1000 and 0.0 <= lost_s <= 1.5 + (0.0 if strict else said), figures
+    assert lag is not None and report.get("recorder_queue_max", 0) <= QUEUE_CAP + 100, figures  # + stats
+    if strict:  # drops are allowed (counted, logged, reported): they are how the bound holds on a busy day
+        assert lag <= 1.0, figures
+    elif lag > 1.0:  # loud: logged at once, and the report's WARNING line
+        assert "recorder: falling behind" in log.read_text(), figures
+        assert "WARNING: the recorder fell behind" in stdout, figures
+    print(f"{base} recorder SIGKILL at t = {kill_at:g} s: newest message on disk {lost_s:.3f} s before the kill; "
+          f"recorder lag max {lag:.3f} s, cost {report.get('recorder_cost_us')} us per message, "
+          f"CPU {report.get('recorder_cpu_share')} of a core; {_host_state()}")
 
 
 def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) -> None:

@@ -19,7 +19,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from tests.conftest import ROOT, TOPOLOGIES
+from tests.conftest import ROOT, TOPOLOGIES, scenario_and_gains
+from tvf_mesh.agents.launch import warm_compiled
+from tvf_mesh.agents.runtime import RunSettings
 from tvf_mesh.local import agent_initial
 from tvf_mesh.netreport import common_stalls
 from tvf_mesh.recording import read_run
@@ -55,12 +57,42 @@ def swarm(topo: Path, out: Path, duration: float, *extra: str) -> dict[str, obje
     return m
 
 
+def _host_state() -> str:
+    """Load average and the CPUs' steal time so far: what a slow start-up was up against."""
+    cpu = Path("/proc/stat").read_text().splitlines()[0].split()
+    steal_s = int(cpu[8]) / os.sysconf("SC_CLK_TCK") if len(cpu) > 8 else float("nan")
+    return f"load average {Path('/proc/loadavg').read_text().split()[:3]}, steal {steal_s:.1f} s since boot"
+
+
 def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) -> None:
     topo = unique_topology(tmp_path, "example1", "ex1")
     out = tmp_path / "run.mcap"
+    # the start-up bound below is for warm caches: a fresh clone's one numba compilation happens here
+    sc, gains = scenario_and_gains("example1")
+    warm_compiled(sc, gains, RunSettings(duration=16.0))
+    steal0 = _host_state()
     m = swarm(topo, out, 16.0)
+    # command -> t = 0: the children are forked from the warmed launcher (measured 3.5-4 s on 2 busy
+    # cores; exec'd interpreters took 18-23 s); 15 s is the margin of a 3x slower day
+    assert m["startup_s"] is not None and 0.0 < float(m["startup_s"]) <= 15.0, (  # type: ignore[arg-type]
+        f"startup_s {m['startup_s']}; host before: {steal0}; after: {_host_state()}")
     # 1 leader + 6 followers + 1 recorder, each its own process
     assert m["processes"] == 8
+    # the tick's own CPU, per agent (thread time over the tick, everything included): 0.15-0.25 ms
+    # on this machine's quiet days, the target 0.25 ms; 3x that is the margin of a slow day
+    timing = m["agent_timing"]
+    assert isinstance(timing, dict) and sorted(timing) == [str(i) for i in range(7)], timing
+    cpu = {a: t["tick_cpu_us"] for a, t in timing.items()}
+    assert all(c is not None and 0.0 < c["median"] <= c["p99"] for c in cpu.values()), cpu
+    assert max(c["median"] for c in cpu.values()) <= 750.0, (
+        f"tick CPU medians {({a: round(c['median']) for a, c in cpu.items()})} us; worst second "
+        f"{m['worst_window']}; host busy {m['host_busy']}; {_host_state()}")
+    assert all(t["put_max_ms"] is not None and t["tick_lateness_max_ms"] is not None for t in timing.values())
+    ww = m["worst_window"]  # named, with the host's share of it
+    assert isinstance(ww, dict) and ww["to_t"] > ww["from_t"] and isinstance(ww["host_explains"], bool), ww
+    busy = m["host_busy"]
+    assert isinstance(busy, dict) and len(busy) == 1, busy
+    assert all(0.0 < b["mean"] <= b["max_1s"] <= 1.0 for b in busy.values()), busy
     assert m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     # loopback accounting
     assert m["observer_delivery_min"] is not None and m["observer_delivery_min"] >= 0.999

@@ -161,3 +161,41 @@ def test_a_common_stall_is_where_every_agent_was_behind_at_once() -> None:
     m = network_metrics(RunData(path=Path("synthetic.mcap"), manifest={}, agents=agents, counts={},
                                 stats={1: [final({})]}))
     assert m["common_stalls"] == stalls and m["common_stall_max_ms"] == pytest.approx(137.0, abs=1e-6)
+
+
+def _periodic(t: float, late_max: float, misses: int, steal: float, busy: int, total: int, **tick: Any) -> dict[str, Any]:
+    return {"t": t, "host": "h", "host_steal_ms": steal, "host_cpu": [busy, total],
+            "tick": {"late_max_ms": late_max, "deadline_misses": misses, **tick}}
+
+
+def test_agent_timing_host_busy_and_the_worst_window_from_periodic_statistics() -> None:
+    from tvf_mesh.netreport import agent_timing, host_busy, worst_window
+
+    # two agents on one host, statistics every second; at t = 5 agent 1 is 40 ms late with 3 new
+    # misses while the host lost 60 ms to steal: that window is the worst, and the host explains it
+    a0 = [_periodic(float(t), 0.4, 0, 10.0 * t, 50 * t, 200 * t) for t in range(1, 9)]
+    a1 = [_periodic(float(t), 40.0 if t == 5 else 0.5, 3 if t >= 5 else 0, 10.0 * t + (60.0 if t >= 5 else 0.0),
+                    50 * t + (100 if t >= 5 else 0), 200 * t) for t in range(1, 9)]
+    a1.append({**a1[-1], "final": True, "put_max_ms": 0.25,
+               "tick": {**a1[-1]["tick"], "cpu_p50_us": 120.0, "cpu_p99_us": 300.0, "cpu_max_us": 900.0}})
+    run = run_with({0: a0, 1: a1})
+    w = worst_window(run, [])
+    assert w is not None
+    assert (w["from_t"], w["to_t"]) == (4.0, 5.0)  # the second before the statistics sent at t = 5
+    assert w["late_max_ms"] == 40.0 and w["deadline_misses"] == 3
+    assert w["host_steal_ms"] == pytest.approx(70.0) and w["host_explains"] is True
+    # the same lateness without steal or a common stall: the swarm's own
+    for m in a1:
+        m["host_steal_ms"] = 10.0 * float(m["t"])
+    w = worst_window(run, [])
+    assert w is not None and w["host_steal_ms"] == pytest.approx(10.0) and w["host_explains"] is False
+    w = worst_window(run, [{"from_t": 4.5, "to_t": 4.6, "ms": 100.0}])
+    assert w is not None and w["common_stall_ms"] == pytest.approx(100.0) and w["host_explains"] is True
+    assert worst_window(run_with({})) is None
+    # busy fraction: the host's rows from both agents (deduplicated by jiffies), 0.25 mean to t = 4
+    hb = host_busy(run)["h"]
+    assert 0.25 < hb["mean"] < 0.4 and hb["max_1s"] == pytest.approx(0.75)
+    timing = agent_timing({0: {"final": True, "tick": a0[-1]["tick"]}, 1: a1[-1]})
+    assert timing["1"] == {"tick_cpu_us": {"median": 120.0, "p99": 300.0, "max": 900.0}, "put_max_ms": 0.25,
+                           "tick_lateness_max_ms": 0.5}
+    assert timing["0"]["tick_cpu_us"] is None and timing["0"]["put_max_ms"] is None

@@ -23,13 +23,13 @@ PERIOD_NS = 10 * MS
 
 def test_tick_stats_summary_of_synthetic_ticks() -> None:
     st = TickStats(PERIOD_NS)
-    # (scheduled, start, end) in ns
+    # (scheduled, start, end, the tick thread's CPU) in ns
     ticks = [
-        (0, 100_000, 2_100_000),  # 0.1 ms late, 2 ms busy
-        (10 * MS, 10_300_000, 11_300_000),  # 0.3 ms late, 1 ms busy
-        (20 * MS, 21_000_000, 30_000_000),  # ends exactly at the next tick's time: not a miss
-        (30 * MS, 35_000_000, 40_000_001),  # 1 ns past the next tick's time: a miss
-        (40 * MS, 40_000_000, 40_500_000),  # on time
+        (0, 100_000, 2_100_000, 150_000),  # 0.1 ms late, 2 ms busy
+        (10 * MS, 10_300_000, 11_300_000, 100_000),  # 0.3 ms late, 1 ms busy
+        (20 * MS, 21_000_000, 30_000_000, 400_000),  # ends exactly at the next tick's time: not a miss
+        (30 * MS, 35_000_000, 40_000_001, 200_000),  # 1 ns past the next tick's time: a miss
+        (40 * MS, 40_000_000, 40_500_000, 120_000),  # on time
     ]
     misses = [st.record(*t) for t in ticks]
     assert misses == [False, False, False, True, False]
@@ -41,7 +41,10 @@ def test_tick_stats_summary_of_synthetic_ticks() -> None:
     assert set(s) == {
         "ticks", "deadline_misses", "deadline_miss_fraction", "late_p50_ms", "late_p99_ms", "late_max_ms",
         "jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "busy_p50_ms", "busy_p99_ms", "period_ms",
+        "cpu_p50_us", "cpu_p99_us", "cpu_max_us",
     }
+    assert s["cpu_p50_us"] == pytest.approx(150.0) and s["cpu_max_us"] == pytest.approx(400.0)
+    assert list(st.cpu_us) == [150.0, 100.0, 400.0, 200.0, 120.0]
     assert s["ticks"] == 5
     assert s["deadline_misses"] == 1
     assert s["deadline_miss_fraction"] == 0.2
@@ -66,6 +69,7 @@ def test_tick_stats_empty_and_single() -> None:
         "ticks": 0, "deadline_misses": 0, "deadline_miss_fraction": 0.0, "late_p50_ms": 0.0,
         "late_p99_ms": 0.0, "late_max_ms": 0.0, "jitter_p50_ms": 0.0, "jitter_p99_ms": 0.0,
         "jitter_max_ms": 0.0, "busy_p50_ms": 0.0, "busy_p99_ms": 0.0, "period_ms": 5.0,
+        "cpu_p50_us": 0.0, "cpu_p99_us": 0.0, "cpu_max_us": 0.0,
     }
     assert st.record(1_000 * MS, 1_000 * MS + 20 * MS, 1_000 * MS + 21 * MS) is True  # started after its deadline
     s = st.summary()

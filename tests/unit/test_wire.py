@@ -665,3 +665,20 @@ def test_fuzz_decoder_never_raises_anything_but_rejection(case: tuple[str, bytes
         assert isinstance(msg, RecordMsg) and msg.kind in ("tel", "stats", "epoch")
         assert isinstance(msg.body, dict)
     assert key == own_key(msg.kind if isinstance(msg, RecordMsg) else "obs", msg.sender)
+
+
+def test_the_observer_encoder_packs_what_encode_observer_packs_and_refuses_the_same() -> None:
+    from tvf_mesh.wire import ObserverEncoder
+
+    enc = ObserverEncoder(3, 2, inc=77)
+    w, v = np.array([0.5, -1.0]), np.array([2.0, 3.0])
+    assert enc.encode(5, 0.125, 10**18, w, v) == encode_observer(3, 5, 0.125, 10**18, w, v, inc=77)
+    assert decode(enc.encode(6, 0.13, 1, w, v), n=2) == decode(encode_observer(3, 6, 0.13, 1, w, v, inc=77), n=2)
+    # everything the fast path does not take goes through encode_observer: same result or same error
+    assert enc.encode(7, 1, 2, [1, 2], (3.0, 4.0)) == encode_observer(3, 7, 1, 2, [1, 2], (3.0, 4.0), inc=77)  # type: ignore[arg-type]
+    for bad_w, t, seq in ((np.array([np.nan, 0.0]), 0.0, 1), (np.array([1e13, 0.0]), 0.0, 1),
+                          (w, float("inf"), 1), (w, 0.0, -1), (np.zeros(3), 0.0, 1)):
+        with pytest.raises(WireError):
+            enc.encode(seq, t, 1, bad_w, v)
+    with pytest.raises(WireError):
+        ObserverEncoder(-1, 2)

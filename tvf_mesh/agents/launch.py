@@ -1,16 +1,24 @@
 """Process entry points (`tvf agent|leader|record|router|swarm`) and the local multi-process launcher.
 
-The launcher designs the gains once and hands every process the same gains file (each agent could
-design its own from its dynamics alone: the design never uses the graph), warms the compiled
-protocol cache, then starts the recorder, the followers and the leader as separate OS processes,
-each with its own Zenoh session. The leader awaits every member's liveliness token before it fixes
-the epoch. When the agents have finished their duration the launcher stops the recorder with
-SIGINT; SIGINT/SIGTERM to the launcher are forwarded to every child, which all finish cleanly.
+The launcher designs the gains once (or reads them from the design cache) and hands every process
+the same gains file (each agent could design its own from its dynamics alone: the design never uses
+the graph), warms the compiled protocol cache, then starts the recorder, the followers and the
+leader as separate OS processes, each with its own Zenoh session. They are forked from the
+launcher (a zygote: imports, scenario, gains and compiled protocol are already in memory; 8 fresh
+interpreters cost 8 x ~4 s of CPU on 2 cores) with the argv a `python -m tvf_mesh.cli` child would
+have, so ps, pgrep -f and /proc/<pid>/cmdline show the same processes as before. The leader
+awaits every member's liveliness token before it fixes the epoch. When the agents have finished
+their duration the launcher stops the recorder with SIGINT; SIGINT/SIGTERM to the launcher are
+forwarded to every child, which all finish cleanly.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import ctypes
+import gc
+import io
 import json
 import logging
 import os
@@ -19,12 +27,13 @@ import signal
 import subprocess
 import sys
 import time
+import traceback
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from tvf_mesh.agents.runtime import RunSettings, check_settings, members_of
-from tvf_mesh.design import Gains, design, gains_from_json, gains_to_json
+from tvf_mesh.design import Gains, design_cached, gains_from_json, gains_to_json
 from tvf_mesh.errors import AgentError, RecordingError
 from tvf_mesh.local import local_view
 from tvf_mesh.router import setup_logging
@@ -36,7 +45,7 @@ log = logging.getLogger(__name__)
 
 def load_gains(scenario: Scenario, gains_path: str | None) -> Gains:
     if gains_path is None:
-        return design(scenario)
+        return design_cached(scenario)
     p = Path(gains_path)
     try:
         data = json.loads(p.read_text())
@@ -77,6 +86,7 @@ def cmd_leader(path: str, gains_path: str | None, settings: RunSettings) -> int:
 
 def cmd_record(
     path: str, out: str, gains_path: str | None, settings: RunSettings, impairment_json: str | None = None,
+    launched_ns: int | None = None,
 ) -> int:
     from tvf_mesh.agents.recorder import run_recorder
 
@@ -96,7 +106,7 @@ def cmd_record(
         Path(out).parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise RecordingError(f"cannot write run file {out}: cannot create its folder: {e.strerror or e}") from e
-    return asyncio.run(run_recorder(sc, gains, out, settings, impairment))
+    return asyncio.run(run_recorder(sc, gains, out, settings, impairment, launched_ns=launched_ns))
 
 
 def warm_compiled(scenario: Scenario, gains: Gains, settings: RunSettings) -> None:
@@ -111,20 +121,237 @@ def warm_compiled(scenario: Scenario, gains: Gains, settings: RunSettings) -> No
     step.warm()
 
 
+# ---- the zygote: `tvf swarm` forks its children ------------------------------------------------
+#
+# Measured (Example 1, warm caches): exec'd children each paid ~2.5 s of imports, 0.3-1 s loading the
+# topology and 1-2.5 s loading the compiled protocol from numba's cache; 8 of them on 2 cores put t = 0
+# ~18-20 s after the command. Forked, they start with all of that in memory.
+#
+# Forking is safe only while the launcher has one thread and no Zenoh session: run_swarm opens none,
+# `import zenoh` starts no thread (its runtime starts with the first session), numba compiles and
+# loads in the calling thread, and OpenBLAS runs single-threaded (OPENBLAS_NUM_THREADS=1, set by
+# tvf_mesh/__init__). /proc/self/task of the launcher at the fork holds its main thread only;
+# fork_child checks that and logs otherwise.
+
+_PR_SET_NAME = 15
+_PR_SET_MM = 35
+_PR_SET_MM_MAP = 14
+_TITLE: list[ctypes.Array[ctypes.c_char]] = []  # the child's argv bytes: the kernel points at them
+
+
+class _MmMap(ctypes.Structure):
+    """struct prctl_mm_map (linux/prctl.h)."""
+
+    _fields_ = (
+        ("start_code", ctypes.c_uint64), ("end_code", ctypes.c_uint64), ("start_data", ctypes.c_uint64),
+        ("end_data", ctypes.c_uint64), ("start_brk", ctypes.c_uint64), ("brk", ctypes.c_uint64),
+        ("start_stack", ctypes.c_uint64), ("arg_start", ctypes.c_uint64), ("arg_end", ctypes.c_uint64),
+        ("env_start", ctypes.c_uint64), ("env_end", ctypes.c_uint64), ("auxv", ctypes.c_void_p),
+        ("auxv_size", ctypes.c_uint32), ("exe_fd", ctypes.c_uint32),
+    )
+
+
+def set_process_title(argv: list[str]) -> None:
+    """/proc/self/cmdline := argv (NUL-separated, exactly as exec'd with it), comm := argv[0]'s name.
+
+    The launcher's own argv area is too small for a child's argv, and writing past it into the
+    environment makes the kernel show one space-joined string (what setproctitle does). prctl
+    PR_SET_MM_MAP points the kernel's arg_start/arg_end at a buffer of our own instead; it needs no
+    capability when the exe link is left alone (CAP_SYS_RESOURCE, which PR_SET_MM_ARG_START needs,
+    is missing in containers). Where it is refused (a kernel without CONFIG_CHECKPOINT_RESTORE, a
+    seccomp filter), setproctitle: ps and pgrep -f then still show the same command line."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    name = os.path.basename(argv[0]).encode()[:15]
+    libc.prctl(_PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0)
+    data = b"\0".join(a.encode() for a in argv) + b"\0"
+    buf = ctypes.create_string_buffer(data, len(data))
+    _TITLE[:] = [buf]
+    try:
+        st = [int(x) for x in Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[1:]]
+        f = {k: st[i - 4] for k, i in (("start_code", 26), ("end_code", 27), ("start_stack", 28), ("start_data", 45),
+                                         ("end_data", 46), ("start_brk", 47), ("env_start", 50), ("env_end", 51))}
+        libc.sbrk.restype = ctypes.c_void_p
+        brk = libc.sbrk(0)
+        addr = ctypes.addressof(buf)
+        mm = _MmMap(**f, brk=brk or f["start_brk"], arg_start=addr, arg_end=addr + len(data), auxv=None, auxv_size=0,
+                    exe_fd=0xFFFFFFFF)
+        if libc.prctl(_PR_SET_MM, _PR_SET_MM_MAP, ctypes.byref(mm), ctypes.sizeof(mm), 0) == 0:
+            return
+        err = ctypes.get_errno()
+    except (OSError, ValueError, IndexError) as e:
+        err = getattr(e, "errno", 0) or 0
+    import setproctitle  # one string, not an argv: b"agent" is no element of the cmdline then
+
+    setproctitle.setproctitle(" ".join(argv))
+    log.debug("process title by setproctitle (prctl PR_SET_MM_MAP: %s)", os.strerror(err) if err else "failed")
+
+
+class ForkedProcess:
+    """A Popen-like handle of a child forked by `fork_child`: pid, args, poll, wait, send_signal,
+    terminate, kill, returncode (negative: the signal that ended it), as the launcher uses Popen."""
+
+    def __init__(self, pid: int, args: list[str]) -> None:
+        self.pid = pid
+        self.args = args
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:  # reaped elsewhere: its status is lost (Popen says 0 too)
+                self.returncode = 0
+            else:
+                if pid == self.pid:
+                    self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        if timeout is None:
+            while self.poll() is None:
+                try:
+                    _, status = os.waitpid(self.pid, 0)
+                except ChildProcessError:
+                    self.returncode = 0
+                else:
+                    self.returncode = os.waitstatus_to_exitcode(status)
+        end = time.monotonic() + (timeout or 0.0)
+        delay = 0.001
+        while self.poll() is None:
+            if time.monotonic() >= end:
+                raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
+            time.sleep(delay)
+            delay = min(2 * delay, 0.05)
+        assert self.returncode is not None
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:  # never signal a reaped pid: it may be someone else's by now
+            os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+_CLI = ["-m", "tvf_mesh.cli"]
+
+
+def fork_child(argv: list[str], log_path: Path, append: bool = False) -> ForkedProcess:
+    """Start `argv` (`python -m tvf_mesh.cli ARGS`) as a fork of this process running
+    `tvf_mesh.cli.main(ARGS)`: its own session, stdout and stderr on log_path, default signal
+    dispositions and mask, fresh logging, the same cmdline; it always ends in os._exit."""
+    if argv[1:3] != _CLI:
+        raise AgentError(f"fork_child: expected a `python -m tvf_mesh.cli ...` argv, got {argv[:3]}")
+    threads = os.listdir("/proc/self/task")
+    if len(threads) > 1:  # a fork keeps only the calling thread: locks the others held stay held
+        log.warning("fork_child: the launcher runs %d threads (expected 1: %s); forking anyway", len(threads),
+                    ", ".join(Path(f"/proc/self/task/{t}/comm").read_text().strip() for t in threads))
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | (os.O_APPEND if append else os.O_TRUNC), 0o644)
+    for stream in (sys.stdout, sys.stderr):  # else the child writes the launcher's buffered output again
+        stream.flush()
+    # SIGINT/SIGTERM held until the child has its own handlers: the launcher's forward() (which
+    # signals the other children) must never run in a child
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        pid = os.fork()
+        if pid == 0:
+            _child_main(argv, fd)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        os.close(fd)
+    return ForkedProcess(pid, argv)
+
+
+def _child_main(argv: list[str], fd: int) -> NoReturn:
+    code = 1
+    try:
+        os.setsid()  # like start_new_session: a terminal's ^C reaches the launcher only, which forwards it
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        # as Popen(close_fds=True): nothing the launcher inherited (a caller's pipe, flock's lock) stays
+        # open in the child. The launcher itself holds no descriptor a Python object owns (checked:
+        # /proc/<launcher>/fd at the forks is 0-2 plus what its caller passed down)
+        os.closerange(3, os.sysconf("SC_OPEN_MAX"))
+        for sig in signal.valid_signals():  # the dispositions a fresh interpreter starts with
+            if sig in (signal.SIGKILL, signal.SIGSTOP):
+                continue
+            with contextlib.suppress(OSError, ValueError):
+                signal.signal(sig, signal.SIG_IGN if sig in (signal.SIGPIPE, signal.SIGXFSZ) else signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.set_wakeup_fd(-1)
+        signal.pthread_sigmask(signal.SIG_SETMASK, set())
+        set_process_title(argv)
+        # as PYTHONUNBUFFERED=1 had it: every line in the log at once, for failure_tails and the tests
+        os.environ["PYTHONUNBUFFERED"] = "1"
+        sys.stdout = io.TextIOWrapper(io.FileIO(1, "w", closefd=False), write_through=True, line_buffering=True)
+        sys.stderr = io.TextIOWrapper(io.FileIO(2, "w", closefd=False), write_through=True, line_buffering=True,
+                                      errors="backslashreplace")
+        root = logging.getLogger()
+        for h in list(root.handlers):  # setup_logging's basicConfig must configure this process
+            root.removeHandler(h)
+        gc.enable()
+        from tvf_mesh.cli import main
+
+        code = main(argv[3:])
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if not isinstance(e.code, int | None):
+            print(e.code, file=sys.stderr)
+    except KeyboardInterrupt:  # an interpreter dies of the SIGINT it did not handle: so does this child
+        _flush()
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGINT)
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    finally:
+        _flush()
+        os._exit(code & 0xFF)  # never the launcher's stack, atexit handlers or finally blocks
+
+
+def _flush() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            stream.flush()
+
+
+def command_time_ns() -> int:
+    """Wall-clock ns at which this process started: when the user ran the command.
+
+    /proc/self/stat starttime is in clock ticks since boot (CLOCK_BOOTTIME); /proc/stat's btime
+    would date the boot to the whole second only, so the boot is dated as now minus CLOCK_BOOTTIME.
+    Where that cannot be read (or makes no sense: in the future, or over an hour ago), now."""
+    now = time.time_ns()
+    try:
+        ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        t = now - time.clock_gettime_ns(time.CLOCK_BOOTTIME) + ticks * 10**9 // os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return now
+    return t if now - 3600 * 10**9 < t <= now else now
+
+
 @dataclass
 class Child:
     name: str
     argv: list[str]
     log_path: Path
-    proc: subprocess.Popen[bytes] | None = None
+    proc: subprocess.Popen[bytes] | ForkedProcess | None = None
     started: float = 0.0
     code: int | None = None
     exits: list[int] = field(default_factory=list)  # exit codes of earlier processes (restarted)
+    fork: bool = False  # forked from this process (tvf swarm) rather than exec'd (tvf lab: netns exec)
 
     def start(self, env: dict[str, str]) -> None:
-        fh = open(self.log_path, "ab" if self.exits else "wb")  # noqa: SIM115 - the child owns it
-        self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-        fh.close()
+        if self.fork:
+            self.proc = fork_child(self.argv, self.log_path, append=bool(self.exits))
+        else:
+            fh = open(self.log_path, "ab" if self.exits else "wb")  # noqa: SIM115 - the child owns it
+            self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                                         start_new_session=True)
+            fh.close()
         self.started = time.monotonic()
 
 
@@ -216,15 +443,22 @@ def swarm_children(
 def run_swarm(
     path: str, out: str, settings: RunSettings, *, rows: dict[int, str] | None = None,
     grace_s: float = 20.0, per_process: int = 1, restarts: int = 0, gains_file: str | None = None,
-    skews: dict[int, float] | None = None,
+    skews: dict[int, float] | None = None, launched_ns: int | None = None,
 ) -> SwarmResult:
     """Run a local swarm to completion. Raises AgentError naming every process that failed.
+
+    launched_ns: wall-clock ns of the command (`command_time_ns()` of `tvf swarm`; default now),
+    recorded in the manifest so that the report tells command -> t = 0 (`startup_s`). The children
+    are forked from this process (see fork_child); TVF_SWARM_FORK=0 in the environment exec's fresh
+    interpreters instead, as before (for comparison).
 
     restarts: a follower process or the recorder that dies is started again (same arguments) up
     to this many times each; a restarted follower takes its plant over from the run's state
     directory, a restarted recorder writes the next file of the run. 0: a failure stops the swarm."""
     from tvf_mesh.checks import require_assumptions
 
+    if launched_ns is None:
+        launched_ns = time.time_ns()
     check_settings(settings)
     if settings.duration is None:
         raise AgentError("--duration: expected the swarm's run time in seconds, got none")
@@ -251,6 +485,18 @@ def run_swarm(
     if skews and per_process > 1:
         raise AgentError("--skew and --per-process: expected one of them (agents sharing a process share its clock)")
     kids = swarm_children(path, outp, gains_path, settings, sc, log_dir, rows, per_process, skews)
+    kids[0].argv += ["--launched-ns", str(launched_ns)]  # the recorder: into the manifest
+    fork = os.environ.get("TVF_SWARM_FORK", "1") != "0"
+    threads = len(os.listdir("/proc/self/task"))
+    if fork and threads > 1:  # e.g. `tvf experiment` after a simulation or a Zenoh session in-process
+        log.info("swarm: this process runs %d threads; exec'ing the children instead of forking them", threads)
+        fork = False
+    for k in kids:
+        k.fork = fork
+    if fork:
+        for f in {path, *(rows or {}).values()}:
+            load_scenario(f)  # parsed once here: every child's load is then a lookup (topology._LOADED)
+        gc.freeze()  # the children's collections never touch (so never copy) the launcher's objects
     stopping = False
 
     def forward(sig: int, _frm: object) -> None:
@@ -279,6 +525,7 @@ def run_swarm(
             for k in failed:
                 assert k.proc is not None
                 code = k.proc.returncode
+                assert code is not None
                 k.exits.append(code)
                 log.warning("%s exited %s; restarting it (%d of %d)", k.name, code, len(k.exits), restarts)
                 k.start(env)

@@ -47,7 +47,7 @@ from tvf_mesh.transport import (
     open_session,
     undeclare,
 )
-from tvf_mesh.wire import Decoder, ObserverMsg, RecordMsg, Rejection, encode_observer, encode_record
+from tvf_mesh.wire import Decoder, ObserverEncoder, ObserverMsg, RecordMsg, Rejection, encode_record
 
 log = logging.getLogger(__name__)
 
@@ -177,8 +177,9 @@ class PlantStateFile:
                     self.saved = (int(head[1]), int(head[2]), vals)
             with open(path, "wb") as f:
                 f.truncate(nbytes)
-            self.head = np.memmap(path, dtype=np.int64, mode="r+", shape=(4,))
-            self.vals = np.memmap(path, dtype=np.float64, mode="r+", shape=(self.size,), offset=32)
+            # plain ndarray views of the mapping: np.memmap's subclass hooks cost ~15 us a store
+            self.head = np.asarray(np.memmap(path, dtype=np.int64, mode="r+", shape=(4,)))
+            self.vals = np.asarray(np.memmap(path, dtype=np.float64, mode="r+", shape=(self.size,), offset=32))
         except OSError as e:
             raise AgentError(f"--state-dir: expected a writable directory for {path.name}, got: {e}") from e
         self.head[0] = -1  # invalid until the first save
@@ -240,6 +241,18 @@ def host_steal_ms() -> float | None:
         return None
 
 
+def host_cpu_jiffies() -> list[int] | None:
+    """[busy, total] CPU jiffies of the host since boot (/proc/stat, all CPUs; busy = total - idle -
+    iowait): two statistics give the host's busy fraction between them, for the report."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    total = sum(v[:8])  # guest time is already in user
+    return [total - v[3] - v[4], total]
+
+
 def quiet_gc() -> None:
     """No full collections while the loop runs. A gen-2 pass over a process's objects holds the GIL
     for tens of ms; the agent's Zenoh callbacks wait, its sockets fill, and the reliable publishers
@@ -287,6 +300,8 @@ class _Agent:
         # and schedule below is on it, the kernel timer gets real times
         self.off_ns = int(round(settings.clock_offset * 1e9))
         self.inc = time.time_ns() // 1000
+        self.obs_enc = ObserverEncoder(self.id, view.scenario.dynamics.n, inc=self.inc)
+        self.put_max_ns = 0  # the longest publisher put (wall clock): a put must never wait on the network
         self.realtime = False  # set by run_agent once every subscription exists
         self.net_threads: NetThreads | None = None  # set with it (shared by a process's agents)
         self.ticks = TickStats(self.period_ns)
@@ -301,8 +316,8 @@ class _Agent:
         """The (w, v) this agent sends, for the time its state is at."""
         raise NotImplementedError
 
-    def step(self, k: int, t: float) -> dict[str, Any]:
-        """One period from t_k: returns the telemetry of t_k (before the step)."""
+    def step(self, k: int, t: float, tel: bool) -> dict[str, Any] | None:
+        """One period from t_k: returns the telemetry of t_k (before the step) when ``tel``."""
         raise NotImplementedError
 
     def now_ns(self) -> int:
@@ -313,6 +328,7 @@ class _Agent:
         """Pre-tick (initial sample), or one step; the observer sample goes out last, so the tick
         ends at once and Zenoh's sending thread gets the CPU. wake_ns is the host's clock."""
         assert self.epoch_ns is not None
+        cpu0 = time.thread_time_ns()  # the tick's own CPU: what it costs, whatever else runs
         start = time.time_ns()
         sched = self.epoch_ns - self.off_ns + self.phase_ns + k * self.period_ns  # on the host's clock
         if k == self.k0 - 1:  # pre-tick: send the initial sample for t_{k0}
@@ -321,15 +337,16 @@ class _Agent:
         if self.done(k):
             return False
         t = k * self.dt
-        tel = self.step(k, t)
-        if k % self.tel_every == 0:
+        want_tel = k % self.tel_every == 0
+        tel = self.step(k, t, want_tel)
+        if tel is not None:
             tel["late_ms"] = (wake_ns - sched) / 1e6
             self.put_record("tel", t, tel)
         if self.xp <= 0 or on_exchange_grid(k + 1, self.dt, self.xp):
             self.put_obs((k + 1) * self.dt, *self.sample())
         self.maybe_stats(t)
         self.k_last = k
-        self.ticks.record(sched, start, time.time_ns())
+        self.ticks.record(sched, start, time.time_ns(), time.thread_time_ns() - cpu0)
         return True
 
     def safe_tick(self, k: int, wake_ns: int) -> bool:
@@ -349,13 +366,20 @@ class _Agent:
 
     # -- publishing ----------------------------------------------------------------------------
     def put_obs(self, t: float, w: np.ndarray, v: np.ndarray) -> None:
-        self.pub_obs.put(encode_observer(self.id, self.seq["obs"], t, self.now_ns(), w, v, inc=self.inc))
+        self._put(self.pub_obs, self.obs_enc.encode(self.seq["obs"], t, self.now_ns(), w, v))
         self.seq["obs"] += 1
 
     def put_record(self, kind: str, t: float, body: dict[str, Any]) -> None:
-        pub = {"tel": self.pub_tel, "stats": self.pub_stats}[kind]
-        pub.put(encode_record(kind, self.id, self.seq[kind], t, self.now_ns(), body, inc=self.inc))
+        pub = self.pub_tel if kind == "tel" else self.pub_stats
+        self._put(pub, encode_record(kind, self.id, self.seq[kind], t, self.now_ns(), body, inc=self.inc))
         self.seq[kind] += 1
+
+    def _put(self, pub: Any, payload: bytes) -> None:
+        p0 = time.perf_counter_ns()
+        pub.put(payload)
+        took = time.perf_counter_ns() - p0
+        if took > self.put_max_ns:
+            self.put_max_ns = took
 
     def recent(self, final: bool) -> int | None:
         """Periodic reports summarise the last second (cheap); the final one the whole run."""
@@ -367,6 +391,7 @@ class _Agent:
             "zid": str(self.session.zid()), "epoch_ns": self.epoch_ns, "rate": self.s.rate,
             "window": "run" if final else "last 1 s",
             "tick": self.ticks.summary(self.recent(final)), "sent": dict(self.seq), "k_last": self.k_last,
+            "put_max_ms": self.put_max_ns / 1e6, "host_cpu": host_cpu_jiffies(),
             "cpu_s": time.process_time(), "realtime": self.realtime,
             "net_priority": self.net_threads.priority if self.net_threads else 0,
             "net_threads_raised": self.net_threads.raised if self.net_threads else 0,
@@ -589,29 +614,36 @@ class Follower(_Agent):
     def sample(self) -> tuple[np.ndarray, np.ndarray]:
         return self.core.w, self.core.v
 
-    def step(self, k: int, t: float) -> dict[str, Any]:
+    def step(self, k: int, t: float, want_tel: bool) -> dict[str, Any] | None:
         self._drain()
         ages_tick: list[float | None] = []
         ages_rx: list[float | None] = []
         now_ns = self.now_ns() if self.samplers is not None else None
+        n = self.core.n
         for e, j in enumerate(self.order):
             held = self.links[j].select(t, now_ns)
             if held is None:
-                ages_tick.append(None)
-                ages_rx.append(None)
+                if want_tel:
+                    ages_tick.append(None)
+                    ages_rx.append(None)
                 continue
             self.have[e] = True
-            self.msgs[e, : self.core.n] = held.msg.w
-            self.msgs[e, self.core.n :] = held.msg.v
-            self.t_samples[e] = held.msg.t
-            ages_tick.append((t - held.msg.t) * 1e3)
-            ages_rx.append((held.rx_ns - held.msg.sent_ns) / 1e6)
+            m = held.msg
+            self.msgs[e, :n] = m.w
+            self.msgs[e, n:] = m.v
+            self.t_samples[e] = m.t
+            if want_tel:
+                ages_tick.append((t - m.t) * 1e3)
+                ages_rx.append((held.rx_ns - m.sent_ns) / 1e6)
         h = self.h.at(k)
-        tel: dict[str, Any] = {
-            "role": "follower", "x": self.core.x.copy(), "h": h, "w": self.core.w.copy(),
-            "v": self.core.v.copy(), "c": self.core.c, "src": self.order, "age_tick_ms": ages_tick,
-            "age_rx_ms": ages_rx,
-        }
+        # telemetry of t_k, before the step; built only on the ticks that send it (every k-th)
+        tel: dict[str, Any] | None = None
+        if want_tel:
+            tel = {
+                "role": "follower", "x": self.core.x.tolist(), "h": h, "w": self.core.w.tolist(),
+                "v": self.core.v.tolist(), "c": self.core.c, "src": self.order, "age_tick_ms": ages_tick,
+                "age_rx_ms": ages_rx,
+            }
         refused = self.core.guard_rejects
         self.core.tick(h, self.msgs, self.have, k, self.t_samples)
         if self.core.guard_rejects != refused:
@@ -622,9 +654,9 @@ class Follower(_Agent):
             self.guard_trips += 1
             log.error("follower %s: non-finite observer/plant state at t = %.3f s; stopping, nothing published", self.id, t)
             raise AgentError(f"follower {self.id}: state diverged (non-finite) at t = {t:.3f} s")
-        tel["y"], tel["u"] = self.core.y, self.core.u
         self._track_degraded(t)
-        tel["degraded"] = int(self.degraded)
+        if tel is not None:
+            tel["y"], tel["u"], tel["degraded"] = self.core.y, self.core.u, int(self.degraded)
         if self.state_file is not None:
             assert self.epoch_ns is not None
             self.state_file.save(self.epoch_ns, k + 1, self.core.plant_state())
@@ -712,10 +744,11 @@ class Leader(_Agent):
     def sample(self) -> tuple[np.ndarray, np.ndarray]:
         return self.core.w, self.zero_v
 
-    def step(self, k: int, t: float) -> dict[str, Any]:
-        tel: dict[str, Any] = {"role": "leader", "x": self.core.x.copy(), "w": self.core.w.copy()}
+    def step(self, k: int, t: float, want_tel: bool) -> dict[str, Any] | None:
+        tel = {"role": "leader", "x": self.core.x.tolist(), "w": self.core.w.tolist()} if want_tel else None
         self.core.tick(self.u0.at(k))
-        tel["y"], tel["u"] = self.core.y, self.core.u
+        if tel is not None:
+            tel["y"], tel["u"] = self.core.y, self.core.u
         return tel
 
     async def run(self) -> None:

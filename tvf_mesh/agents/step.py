@@ -29,13 +29,12 @@ from tvf_mesh.protocols.predict import (
     ALIGN,
     DEFAULT_STALE,
     NONE,
-    compensate_edge,
+    compensate_edges,
     leader_model,
     leader_model_at,
     leader_prev,
     mode_code,
     predict_leader,
-    ring_push,
     ring_slots,
 )
 from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray
@@ -44,6 +43,16 @@ from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, z
 from tvf_mesh.wire import ObserverMsg
 
 DEFAULT_LEADER_TIMEOUT = 0.2  # s without a new leader sample before a follower predicts the leader
+
+
+def all_finite(*arrays: FloatArray) -> bool:
+    """Every value of these small float arrays finite. A nan or inf makes a sum non-finite; finite
+    values can only make it so by overflowing (|x| ~ 1e308), and then the exact check decides. For
+    a few dozen values the builtin sum of a list is ~4x cheaper than numpy's isfinite + all."""
+    for a in arrays:
+        if not math.isfinite(sum(a.ravel().tolist())) and not bool(np.isfinite(a).all()):
+            return False
+    return True
 
 
 class Prefetch:
@@ -218,7 +227,7 @@ class FollowerStep:
             self.P, self.MEAS, self.H, self.S, self.indptr, self.ea, self.emsg, self.erel, self.eleader,
             self.EC, self.ORACLE, self.dt, self.U, self.ws, self.stats, self.ERATE, self.MRATE,
         )
-        if not (np.isfinite(self.S).all() and np.isfinite(self.U).all() and np.isfinite(self.EC).all()):
+        if not all_finite(self.S, self.U, self.EC):
             # Numerical guard: finite but absurd neighbour data (or a diverging loop) made this tick's
             # observer step non-finite. Refuse the step: keep the observer as it was, hold the last
             # input, count it; the caller publishes nothing non-finite and says so.
@@ -282,23 +291,10 @@ class FollowerStep:
             self.MRATE[0] = 0.0
         self.meas_prev[:] = meas
         self.k_prev = k
-        for e in range(self.E):
-            if not have[e]:
-                continue
-            ts = float(t_samples[e])
-            last = self.RT[e, self.RP[e]]
-            if last != last or ts > last + 0.5 * self.dt:
-                ks = int(round(ts / self.dt))
-                rs = ks % self.ring_len
-                own_s = self.ring[rs] if self.ring_k[rs] == ks else self.own
-                ring_push(self.RT[e], self.RV[e], self.RO[e], self.RP[e : e + 1], ts, msgs[e], own_s)
-            if t - self.RT[e, self.RP[e]] > self.stale + 1e-9:
-                self.ea[e] = 0.0  # stale beyond the limit: treated as lost
-                self.stale_edges += 1
-                continue
-            compensate_edge(self.comp, self.n, bool(self.eleader[e]), t, self.RT[e], self.RV[e], self.RO[e],
-                            self.RP[e : e + 1], self.own, self.emsg[e], self.ERATE[e], self.dt, self.LE, self.LG,
-                            self.LGp, self.P.A, self.P.B)
+        self.stale_edges += compensate_edges(
+            self.comp, self.n, t, self.dt, self.stale, have, t_samples, msgs, self.eleader, self.RT, self.RV, self.RO,
+            self.RP, self.ring, self.ring_k, self.own, self.emsg, self.ERATE, self.ea, self.LE, self.LG, self.LGp,
+            self.P.A, self.P.B)
 
     def plant_state(self) -> FloatArray:
         """The plant's state as one vector (linear state, then the unicycle's q): what a controller
@@ -348,7 +344,7 @@ class FollowerStep:
         self.stale_edges = 0
 
     def finite(self) -> bool:
-        return bool(np.all(np.isfinite(self.S)) and np.all(np.isfinite(self.plant.x)))
+        return all_finite(self.S, self.plant.x)
 
 
 class LeaderStep:

@@ -233,6 +233,40 @@ def compensate_edge(
     return age
 
 
+@jit
+def compensate_edges(
+    mode: int, n: int, now: float, dt: float, stale: float, have: np.ndarray, t_samples: FloatArray,
+    msgs: FloatArray, eleader: np.ndarray, RT: FloatArray, RV: FloatArray, RO: FloatArray, RP: np.ndarray,
+    ring: FloatArray, ring_k: np.ndarray, own: FloatArray, emsg: FloatArray, ERATE: FloatArray, ea: FloatArray,
+    LE: FloatArray, LG: FloatArray, LGp: FloatArray, A: FloatArray, B: FloatArray,
+) -> int:
+    """One receiver's compensation of every in-edge at one tick (an agent's tick makes one compiled
+    call instead of two per edge: each call costs microseconds of argument checks). Per edge e with
+    data: a sample newer than the edge's ring (by half a period) is pushed with the receiver's own
+    message at its sample time (from ``ring``/``ring_k``, else the current one); an edge whose newest
+    sample is older than ``stale`` is left out (``ea[e] = 0``); the others are predicted to ``now``
+    by :func:`compensate_edge`. Returns how many edges were left out as stale."""
+    left_out = 0
+    ring_len = ring_k.shape[0]
+    for e in range(have.shape[0]):
+        if not have[e]:
+            continue
+        ts = t_samples[e]
+        last = RT[e, RP[e]]
+        if last != last or ts > last + 0.5 * dt:
+            ks = int(np.rint(ts / dt))  # half to even, as Python's round
+            rs = ks % ring_len
+            own_s = ring[rs] if ring_k[rs] == ks else own
+            ring_push(RT[e], RV[e], RO[e], RP[e : e + 1], ts, msgs[e], own_s)
+        if now - RT[e, RP[e]] > stale + 1e-9:
+            ea[e] = 0.0  # stale beyond the limit: treated as lost
+            left_out += 1
+            continue
+        compensate_edge(mode, n, eleader[e], now, RT[e], RV[e], RO[e], RP[e : e + 1], own, emsg[e], ERATE[e], dt,
+                        LE, LG, LGp, A, B)
+    return left_out
+
+
 def ring_slots(stale: float, dt: float) -> int:
     """Ring length: a span of up to one staleness limit behind a sample that is itself that old."""
     return int(np.ceil(2.0 * stale / dt)) + 3
@@ -254,6 +288,6 @@ def predict_np(mode: int, n: int, leader: bool, age: float, span: float, mj: Flo
     return out
 
 
-__all__ = ["ALIGN", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "leader_model",
+__all__ = ["ALIGN", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "compensate_edges", "leader_model",
            "leader_model_at", "leader_prev", "mode_code", "predict", "predict_leader", "predict_np", "ring_prev",
            "ring_push", "ring_slots"]
