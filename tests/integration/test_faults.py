@@ -283,10 +283,12 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
     # 1. the follower restart
     tel3 = run.agents[3]
     assert np.unique(tel3.get("inc")).size == 2  # two incarnations of follower 3
-    d = np.diff(tel3.t)
-    down_from, down_to = float(tel3.t[np.argmax(d)]), float(tel3.t[np.argmax(d) + 1])
+    # the outage is where the incarnation changes (a fast restart need not be the longest gap)
+    k = int(np.flatnonzero(np.diff(np.asarray(tel3.get("inc"), dtype=np.float64)) != 0)[0])
+    down_from, down_to = float(tel3.t[k]), float(tel3.t[k + 1])
     downtime = down_to - down_from
-    assert 5.0 < down_from < 12.0 and 0.5 < downtime < 8.0, (down_from, downtime)
+    # a forked restart is back in ~0.5 s (an exec'd one took 2-5 s); 0.2 s is 10 telemetry periods
+    assert 5.0 < down_from < 12.0 and 0.2 < downtime < 8.0, (down_from, downtime)
     gaps = {a: float(np.max(np.diff(run.agents[a].t))) for a in (1, 2, 4, 5, 6)}
     assert max(gaps.values()) < 0.05, gaps  # the others never stopped ticking, in either fault
     net = network_metrics(run)

@@ -15,7 +15,7 @@ DRAIN_BUDGET_S before it blocks, and the file is flushed every FLUSH_INTERVAL_S 
 holds the run's worst lag and totals. When it cannot keep up it says so (a warning at once, then at
 most every WARN_INTERVAL_S) and bounds its memory: at most QUEUE_CAP samples wait, telemetry is
 dropped first, then observer samples (also while the backlog is older than TELEMETRY_DROP_AGE_S,
-OBS_DROP_AGE_S: a cap in seconds that keeps the lag bound), statistics and the epoch never; every
+OBS_DROP_AGE_S: a cap in seconds), statistics and the epoch never; every
 drop is counted by kind.
 SIGINT/SIGTERM finish the file.
 """
@@ -72,12 +72,14 @@ WARN_INTERVAL_S = 5.0
 # at worst); telemetry is dropped from half of it (transport.BoundedInbox).
 QUEUE_CAP = 20_000
 # ... and while the oldest waiting sample is older than these, telemetry, then observer samples
-# are dropped (a cap in seconds' worth, below the lag bound by a flush interval and a drain): the
-# lag holds its bound and what does not fit is counted and reported instead of held. Telemetry is a
-# fifth of the messages and over a third of the cost (its bodies), so a recorder that falls behind
-# (a 2-core host kept busy by real-time agents, Example 2) sheds it first.
-TELEMETRY_DROP_AGE_S = 0.3 * RECORDER_LAG_BOUND_S
-OBS_DROP_AGE_S = 0.6 * RECORDER_LAG_BOUND_S
+# are dropped (a cap in seconds' worth): a recorder that falls behind sheds telemetry once the lag
+# bound is already broken (telemetry is a fifth of the messages and over a third of the cost, its
+# bodies), observer samples only at three times it, and says so. Shedding earlier (0.3 and 0.6 of
+# the bound were tried) kept the lag within the bound on a busy day but lost telemetry in runs whose
+# lag would have recovered by itself: a sample dropped is lost for good, a lag over the bound costs
+# only if the recorder dies at that moment, and both are reported.
+TELEMETRY_DROP_AGE_S = RECORDER_LAG_BOUND_S
+OBS_DROP_AGE_S = 3.0 * RECORDER_LAG_BOUND_S
 LINGER_S = 0.5
 # ... and up to this long while an agent it heard from has not sent its final statistics yet: over a
 # lossy link (the lab) a retransmitted last segment can take 0.3-0.7 s.
