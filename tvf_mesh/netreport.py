@@ -231,6 +231,12 @@ def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> 
     lo, hi = w["lo"] - 1.0, w["hi"]
     stall_ms = sum(min(hi, x["to_t"]) - max(lo, x["from_t"]) for x in (stalls or [])
                    if x["to_t"] > lo and x["from_t"] < hi) * 1e3
+    rec_lag = None
+    e0 = epoch_ns(run)
+    if e0 is not None:  # the recorder's statistics are stamped on the wall clock
+        lags = [float(r["lag_max_s"]) for r in run.recorder if isinstance(r.get("lag_max_s"), int | float)
+                and isinstance(r.get("log_time_ns"), int) and lo <= (r["log_time_ns"] - e0) / 1e9 <= hi + 1.0]
+        rec_lag = max(lags) if lags else None
     busy = None
     for rows in _host_cpu(run).values():
         inside = [r for r in rows if lo <= r[0] <= hi]
@@ -239,6 +245,7 @@ def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> 
             busy = b if busy is None else max(busy, b)
     return {"from_t": lo, "to_t": hi, "late_max_ms": w["late"], "deadline_misses": int(w["misses"]),
             "host_steal_ms": w["steal"], "common_stall_ms": stall_ms, "host_busy_fraction": busy,
+            "recorder_lag_max_s": rec_lag,
             "host_explains": bool(w["steal"] > STEAL_EXPLAINS_MS or stall_ms > 0.0)}
 
 
@@ -426,19 +433,27 @@ def startup_seconds(run: RunData) -> float | None:
     """Command -> t = 0 in s: the leader's epoch (metadata tvf.epoch, epoch_ns) minus the wall-clock
     time of the command that launched the run (manifest recorder.launched_ns, given by `tvf swarm`).
     None when the run has either (a recorder started by hand, no epoch recorded)."""
-    import json
-
     rec = run.manifest.get("recorder")
     launched = rec.get("launched_ns") if isinstance(rec, dict) else None
+    epoch = epoch_ns(run)
+    if not isinstance(launched, int) or epoch is None:
+        return None
+    return (epoch - launched) / 1e9
+
+
+def epoch_ns(run: RunData) -> int | None:
+    """The run's t = 0 on the wall clock (metadata tvf.epoch, as the recorder received it), or None."""
+    import json
+
     # a restarted recorder's part names its records tvf.epoch@<part file>
     names = sorted(k for k in run.metadata if k == "tvf.epoch" or k.startswith("tvf.epoch@"))
-    if not isinstance(launched, int) or not names:
+    if not names:
         return None
     try:
         epoch = json.loads(run.metadata[names[0]]["json"]).get("epoch_ns")
     except (KeyError, ValueError, AttributeError):
         return None
-    return (int(epoch) - launched) / 1e9 if isinstance(epoch, int) else None
+    return int(epoch) if isinstance(epoch, int) else None
 
 
 __all__ += ["startup_seconds"]

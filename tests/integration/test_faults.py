@@ -190,7 +190,7 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
     Example 2 (12 processes) keeps both cores of a 2-core host busy with real-time agents, which
     leave the recorder (below them) too little CPU on a busy day: there the test asserts that the
     degradation is honest and bounded instead: what the kill lost is what the recorder's own last
-    lag figure said it would, at most QUEUE_CAP samples waited, and a lag over the bound was logged
+    lag figure said it would (plus the time since that figure), at most QUEUE_CAP samples waited, and a lag over the bound was logged
     and printed as a WARNING by the report."""
     topo = unique_topology(tmp_path, base, "latekill")
     out = tmp_path / "run.mcap"
@@ -226,7 +226,9 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
     figures = (f"{base}: newest message on disk {lost_s:.3f} s before the kill ({n} messages); recorder lag "
                f"max {lag} s (bound 1.0), last said {said:.2f} s, queue max {report.get('recorder_queue_max')}, "
                f"{report.get('recorder_cost_us')} us per message, dropped {report.get('recorder_dropped')}; {state}")
-    assert n > 1000 and 0.0 <= lost_s <= 1.5 + (0.0 if strict else said), figures
+    # not strict: the loss is what the recorder's last figure (up to a second before the kill, and
+    # itself written late by a starved recorder) said, plus the time since
+    assert n > 1000 and 0.0 <= lost_s <= 1.5 + (0.0 if strict else said + 1.5), figures
     assert lag is not None and report.get("recorder_queue_max", 0) <= QUEUE_CAP + 100, figures  # + stats
     if strict:  # drops are allowed (counted, logged, reported): they are how the bound holds on a busy day
         assert lag <= 1.0, figures

@@ -72,14 +72,14 @@ WARN_INTERVAL_S = 5.0
 # at worst); telemetry is dropped from half of it (transport.BoundedInbox).
 QUEUE_CAP = 20_000
 # ... and while the oldest waiting sample is older than these, telemetry, then observer samples
-# are dropped (a cap in seconds' worth): a recorder that falls behind sheds telemetry once the lag
-# bound is already broken (telemetry is a fifth of the messages and over a third of the cost, its
-# bodies), observer samples only at three times it, and says so. Shedding earlier (0.3 and 0.6 of
-# the bound were tried) kept the lag within the bound on a busy day but lost telemetry in runs whose
-# lag would have recovered by itself: a sample dropped is lost for good, a lag over the bound costs
-# only if the recorder dies at that moment, and both are reported.
-TELEMETRY_DROP_AGE_S = RECORDER_LAG_BOUND_S
-OBS_DROP_AGE_S = 3.0 * RECORDER_LAG_BOUND_S
+# are dropped (a cap in seconds' worth, for swarms that send more than the count allows for). A
+# sample dropped is lost for good; a lag over the bound costs only if the recorder dies at that
+# moment, and both are reported (a WARNING at once). So the recorder sheds only what it could not
+# catch up with: shedding telemetry once the backlog was 0.3 s (then 1 s) old kept the lag within
+# its bound on a busy day, but lost 9-17 % of the telemetry of lab runs whose lag peaked at 2.8 s
+# and recovered by itself, and with it the fault tests' view of the agents.
+TELEMETRY_DROP_AGE_S = 5.0 * RECORDER_LAG_BOUND_S
+OBS_DROP_AGE_S = 10.0 * RECORDER_LAG_BOUND_S
 LINGER_S = 0.5
 # ... and up to this long while an agent it heard from has not sent its final statistics yet: over a
 # lossy link (the lab) a retransmitted last segment can take 0.3-0.7 s.
