@@ -74,7 +74,20 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path) -> No
     sent = sum(c["packets"] for c in counts.values())
     dropped = sum(c["dropped"] for c in counts.values())
     assert sent > 20000 and 0.04 <= dropped / sent <= 0.06
-    assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999
+    assert m["observer_delivery_min"] >= 0.999
+    # every message is recorded or counted as shed: the queue process (SCHED_FIFO 20, Python per
+    # packet) and eight real-time processes leave the recorder (below them) too little CPU on a busy
+    # day; it then falls behind (reported), and past a 15 s backlog sheds telemetry, counted
+    # (seen: a 13 s lag, caught up after the agents stopped)
+    shed = m["recorder_dropped"] or {}
+    acc = m["accounting"]
+    tel_sent = sum(a["tel"]["sent"] for a in acc.values())
+    tel_rec = sum(a["tel"]["recorded"] for a in acc.values())
+    state = (f"recorded fraction {m['recorded_fraction']}, shed {shed}, recorder lag max {m['recorder_lag_max_s']} s, "
+             f"host busy {m['host_busy']}, worst second {m['worst_window']}")
+    assert all(a["obs"]["recorded"] >= 0.999 * a["obs"]["sent"] for a in acc.values()), state
+    assert tel_rec + int(shed.get("telemetry", 0)) >= 0.999 * tel_sent, state
+    assert m["recorder_lag_max_s"] is not None and (m["recorded_fraction"] >= 0.999 or shed), state
     assert max(ln["age_rx_ms"]["p99"] for ln in m["links"]) >= 20.0
     # converged and bounded (measured in two runs over [20, 30]: median 0.87 / 0.9, max 5.4 / 2.3, the
     # peaks during 0.45-0.67 s TCP retransmission stalls)

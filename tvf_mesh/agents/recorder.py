@@ -33,9 +33,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tvf_mesh.agents.runtime import RT_GUARD, RunSettings, install_signals, net_threads
+from tvf_mesh.agents.runtime import RT_GUARD, RunSettings, install_signals, make_realtime, net_threads
 from tvf_mesh.design import Gains
-from tvf_mesh.errors import AgentError, RecordingError
+from tvf_mesh.errors import RecordingError
 from tvf_mesh.keys import SwarmKeys
 from tvf_mesh.recording import RECORDER_LAG_BOUND_S, RunWriter, next_part_path, recorder_topic
 from tvf_mesh.scenario import Scenario
@@ -68,18 +68,21 @@ DRAIN_BUDGET_S = 0.05
 BEHIND_SLEEP_S = 0.001  # the block between budgets while a backlog remains
 STATS_INTERVAL_S = 1.0
 WARN_INTERVAL_S = 5.0
-# Samples waiting at most (Example 1 sends ~2750/s, Example 2 more: a few seconds' worth, tens of MB
-# at worst); telemetry is dropped from half of it (transport.BoundedInbox).
-QUEUE_CAP = 20_000
+# Samples waiting at most (Example 1 sends ~2750/s, Example 2 more: about half a minute's worth,
+# ~40 MB at worst); telemetry is dropped from half of it (transport.BoundedInbox). A recorder starved
+# by the real-time agents (the lab: eight of them and the queue process on two cores) lagged 13 s
+# and caught up once the agents stopped; at 20 000 it shed a quarter of that run, observer samples
+# among them.
+QUEUE_CAP = 100_000
 # ... and while the oldest waiting sample is older than these, telemetry, then observer samples
 # are dropped (a cap in seconds' worth, for swarms that send more than the count allows for). A
 # sample dropped is lost for good; a lag over the bound costs only if the recorder dies at that
 # moment, and both are reported (a WARNING at once). So the recorder sheds only what it could not
-# catch up with: shedding telemetry once the backlog was 0.3 s (then 1 s) old kept the lag within
+# catch up with: shedding telemetry once the backlog was 0.3 s (then 1 s, 5 s) old kept the lag within
 # its bound on a busy day, but lost 9-17 % of the telemetry of lab runs whose lag peaked at 2.8 s
 # and recovered by itself, and with it the fault tests' view of the agents.
-TELEMETRY_DROP_AGE_S = 5.0 * RECORDER_LAG_BOUND_S
-OBS_DROP_AGE_S = 10.0 * RECORDER_LAG_BOUND_S
+TELEMETRY_DROP_AGE_S = 15.0 * RECORDER_LAG_BOUND_S
+OBS_DROP_AGE_S = 30.0 * RECORDER_LAG_BOUND_S
 LINGER_S = 0.5
 # ... and up to this long while an agent it heard from has not sent its final statistics yet: over a
 # lossy link (the lab) a retransmitted last segment can take 0.3-0.7 s.
@@ -161,17 +164,7 @@ def recorder_realtime(mode: str) -> bool:
     """SCHED_FIFO RECORDER_PRIORITY for the calling (drain) thread, with the agents' RealtimeGuard
     armed first: a recorder thread that runs 1 s without blocking puts the process back at the
     normal policy (tvf_mesh.sched). ``mode`` as --realtime: off, auto (when permitted), on (or fail)."""
-    if mode == "off" or not hasattr(os, "sched_setscheduler"):
-        return False
-    RT_GUARD.arm()
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RECORDER_PRIORITY))
-    except OSError as e:
-        if mode == "on":
-            raise AgentError(f"--realtime on: expected permission for SCHED_FIFO (root or CAP_SYS_NICE), got: {e}") from e
-        log.info("recorder: SCHED_FIFO not permitted (%s); recording at the normal policy", e)
-        return False
-    return True
+    return make_realtime(mode, RECORDER_PRIORITY, "recorder: recording")
 
 
 class Recorder:

@@ -213,20 +213,21 @@ def phase_of(agent_id: int, phase: float | None) -> float:
 RT_GUARD = RealtimeGuard()
 
 
-def make_realtime(mode: str) -> bool:
-    """SCHED_FIFO for the calling (tick) thread only: called after the Zenoh session has started its
-    own threads (net_threads raises those). The tick then preempts ordinary work at once instead of
-    waiting for a CFS time slice; it sleeps in epoll between ticks, and RT_GUARD puts the process
-    back at the normal policy should one of its real-time threads spin."""
+def make_realtime(mode: str, priority: int = TICK_PRIORITY, what: str = "ticking") -> bool:
+    """SCHED_FIFO ``priority`` for the calling (tick) thread only: called after the Zenoh session has
+    started its own threads (net_threads raises those). The tick then preempts ordinary work at once
+    instead of waiting for a CFS time slice; it sleeps in epoll between ticks, and RT_GUARD puts the
+    process back at the normal policy should one of its real-time threads spin. ``mode`` as
+    --realtime: off, auto (when permitted), on (or fail); ``what`` names the thread in the log."""
     if mode == "off" or not hasattr(os, "sched_setscheduler"):
         return False
     RT_GUARD.arm()
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as e:
         if mode == "on":
             raise AgentError(f"--realtime on: expected permission for SCHED_FIFO (root or CAP_SYS_NICE), got: {e}") from e
-        log.info("SCHED_FIFO not permitted (%s); ticking with the normal scheduler", e)
+        log.info("SCHED_FIFO not permitted (%s); %s at the normal policy", e, what)
         return False
     return True
 
