@@ -18,7 +18,7 @@ from mcap.records import Channel, Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from tests.conftest import ROOT
-from tests.integration.test_swarm import tvf, unique_topology
+from tests.integration.test_swarm import _host_state, tvf, unique_topology
 from tvf_mesh.agents.recorder import QUEUE_CAP
 from tvf_mesh.netreport import common_stalls, network_metrics
 from tvf_mesh.recording import RunData, part_paths, read_run
@@ -145,16 +145,6 @@ def test_recorder_sigkill_keeps_everything_but_the_last_flush_interval(tmp_path:
           f"{sum(o.log_time_ns.size for o in first.observers.values())} observer samples in the first file; "
           f"recorder down {downtime:.2f} s ({lost} messages sent meanwhile, not recorded); "
           f"{sum(fixed.counts.values())} messages in the recovered file")
-
-
-def _host_state() -> str:
-    """Load average and the hypervisor's steal since boot: what a timing failure is read against."""
-    try:
-        load = Path("/proc/loadavg").read_text().split()[:3]
-        steal_ms = float(Path("/proc/stat").read_text().split("\n", 1)[0].split()[8]) * 10.0
-    except (OSError, IndexError, ValueError):
-        return "host state unknown"
-    return f"load average {' '.join(load)}, steal since boot {steal_ms:.0f} ms"
 
 
 def _newest_on_disk_ns(path: Path) -> tuple[int, int]:
