@@ -646,11 +646,11 @@ class Follower(_Agent):
                 "age_rx_ms": ages_rx,
             }
         refused = self.core.guard_rejects
-        self.core.tick(h, self.msgs, self.have, k, self.t_samples)
+        finite = self.core.tick(h, self.msgs, self.have, k, self.t_samples)
         if self.core.guard_rejects != refused:
             log.warning("follower %s: observer step at t = %.3f s came out non-finite; refused, state kept "
                         "(%d so far)", self.id, t, self.core.guard_rejects)
-        if not self.core.finite():
+        if not finite:
             # Divergence guard: never put non-finite numbers on the wire; stop this agent loudly.
             self.guard_trips += 1
             log.error("follower %s: non-finite observer/plant state at t = %.3f s; stopping, nothing published", self.id, t)

@@ -25,16 +25,23 @@ import numpy as np
 
 from tvf_mesh.local import LocalView
 from tvf_mesh.protocols import core
+from tvf_mesh.protocols.follower import (
+    CNT_SIZE,
+    DEGRADED,
+    FINITE,
+    GUARD,
+    K_PREV,
+    LOST,
+    NO_TICK,
+    STALE,
+    follower_tick,
+)
 from tvf_mesh.protocols.predict import (
-    ALIGN,
     DEFAULT_STALE,
     NONE,
-    compensate_edges,
     leader_model,
     leader_model_at,
-    leader_prev,
     mode_code,
-    predict_leader,
     ring_slots,
 )
 from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray
@@ -135,7 +142,6 @@ class FollowerStep:
         self.U = np.zeros((1, self.p))
         self.ws = np.zeros(core.workspace_size(n, self.p, max(E, 1)))
         self.stats = np.zeros(3, dtype=np.int64)
-        self.y = np.zeros(self.r)
         # delay compensation (tvf_mesh.protocols.predict), the simulator's per-edge state
         self.comp = mode_code(compensation) if self.P.proto >= core.DIRECTED_TRACKING else NONE
         self.compensation = compensation if self.comp != NONE else "none"
@@ -148,28 +154,29 @@ class FollowerStep:
         self.ERATE = np.zeros((E, 2 * n))
         self.MRATE = np.zeros((1, n))
         self.meas_prev = np.zeros(n)
-        self.k_prev: int | None = None
+        # counters and flags of the compiled tick (tvf_mesh.protocols.follower: K_PREV, STALE, ...)
+        self.cnt = np.zeros(CNT_SIZE, dtype=np.int64)
+        self.cnt[K_PREV] = NO_TICK
+        self._no_t = np.zeros(E)
         self.ring_len = int(math.ceil(self.stale / self.dt)) + 2
         self.ring = np.zeros((self.ring_len, 2 * n))
         self.ring_k = np.full(self.ring_len, -1, dtype=np.int64)
         self.own = np.zeros(2 * n)
-        self.stale_edges = 0  # edge-ticks left out because their sample was older than the limit
-        self.guard_rejects = 0  # ticks whose observer step came out non-finite and was refused
         self._saved_S = self.S.copy()
         self._saved_EC = self.EC.copy()
         self._last_u = np.zeros(self.p)
         # leader lost: a leader sample older than leader_timeout is replaced by the model's prediction
         # w_0(t) = e^{A (t - t_s)} w_0(t_s) + Γ(t - t_s) û_0, û_0 from its last two samples, v_0 = 0
         self.leader_timeout = float(leader_timeout)
-        self.leader_lost = False  # the last tick ran on a predicted leader
-        self.degraded_ticks = 0
         # the leader's model over the ages a leader edge is predicted by the compensation (up to the
         # staleness limit); longer outages compute theirs (one per tick)
         self.LE, self.LG, self.LGp = leader_model(
             self.P.A, self.P.B, self.dt, int(math.ceil(self.stale / self.dt)) + 1 if self.comp != NONE else 0,
         )
-        self._pred_age = -1.0
-        self._pred_exp = (np.eye(n), np.zeros((n, self.p)))
+        self.leader_idx = np.array(self.leader_edges, dtype=np.int64)
+        self._pred_age = np.full(E, -1.0)  # per edge: the age PE/PG hold
+        self.PE = np.zeros((E, n, n))
+        self.PG = np.zeros((E, n, self.p))
         self._pred_out = np.zeros(2 * n)
         self._pred_rate = np.zeros(2 * n)
 
@@ -198,103 +205,74 @@ class FollowerStep:
         x = self.plant.measure()
         if self.state_meas:
             self.MEAS[0, :] = x
-            self.y = x.copy()
         else:
-            self.y = self.P.Cm @ x
-            self.MEAS[0, : self.r] = self.y
+            self.MEAS[0, : self.r] = self.P.Cm @ x
         return self.y
 
     def tick(
         self, h: FloatArray, msgs: FloatArray, have: np.ndarray, k: int = 0, t_samples: FloatArray | None = None,
-    ) -> None:
-        """Measure at t_k, compute u_k, integrate the observer to t_{k+1}, advance the plant.
+    ) -> bool:
+        """Measure at t_k, compute u_k, integrate the observer to t_{k+1}, advance the plant; True
+        when observer and plant are finite afterwards.
 
         msgs (E, 2n): the latest [w_j, v_j] per in-edge; have (E,) bool: edges with any data yet
         (an edge that never delivered is left out rather than read as zeros); t_samples (E,): their
-        sample times, which the compensation predicts from to t_k = k dt (none: used as they are)."""
-        self.measure()
-        self.H[0] = h
-        np.multiply(self.weights, have, out=self.ea)
-        if self.comp == NONE or t_samples is None:
-            self.emsg[:] = msgs
-        else:
-            self._compensate(msgs, have, k, t_samples)
-        if t_samples is not None:
-            self._predict_lost_leader(msgs, have, k * self.dt, t_samples)
-        self._saved_S[:] = self.S
-        self._saved_EC[:] = self.EC
-        core.tick_batch(
-            self.P, self.MEAS, self.H, self.S, self.indptr, self.ea, self.emsg, self.erel, self.eleader,
-            self.EC, self.ORACLE, self.dt, self.U, self.ws, self.stats, self.ERATE, self.MRATE,
+        sample times, which the compensation predicts from to t_k = k dt (none: used as they are).
+        One compiled call (:func:`tvf_mesh.protocols.follower.follower_tick`)."""
+        use_t = t_samples is not None
+        ts = t_samples if t_samples is not None else self._no_t
+        if use_t and self.leader_edges:
+            self._leader_beyond_tables(k * self.dt, have, ts)
+        pl = self.plant
+        follower_tick(
+            self.P, self.MEAS, self.H, self.S, self.indptr, self.ea, self.emsg, self.erel, self.eleader, self.EC,
+            self.ORACLE, self.dt, self.U, self.ws, self.stats, self.ERATE, self.MRATE,
+            h, msgs, have, self.weights, k, ts, use_t, self.comp, self.stale, self.RT, self.RV, self.RO, self.RP,
+            self.ring, self.ring_k, self.own, self.meas_prev, self.LE, self.LG, self.LGp, self.leader_idx,
+            self.leader_timeout, self.PE, self.PG, self._pred_out, self._pred_rate, self._saved_S, self._saved_EC,
+            self._last_u, self.cnt, pl.x, pl.q, pl.Phi, pl.Gam, pl.unicycle, pl.um, pl.uJ, pl.uL, UNICYCLE_SUBSTEPS,
+            self.state_meas,
         )
-        if not all_finite(self.S, self.U, self.EC):
-            # Numerical guard: finite but absurd neighbour data (or a diverging loop) made this tick's
-            # observer step non-finite. Refuse the step: keep the observer as it was, hold the last
-            # input, count it; the caller publishes nothing non-finite and says so.
-            self.S[:] = self._saved_S
-            self.EC[:] = self._saved_EC
-            self.U[0] = self._last_u
-            self.guard_rejects += 1
-        self._last_u[:] = self.U[0]
-        self.plant.advance(self.U[0])
+        return bool(self.cnt[FINITE])
 
-    def _predict_lost_leader(self, msgs: FloatArray, have: np.ndarray, t: float, t_samples: FloatArray) -> None:
-        """Degraded mode: the leader's last sample is older than leader_timeout (the leader stopped,
-        or its link is cut). Keep tracking the leader's model from that sample, its input held at
-        the last estimate (:func:`predict_leader`; 0 in mode none, which keeps no sample history),
-        instead of leaving the edge out: the formation holds together, on a leader estimate that
-        drifts by how much u_0 changed since the sample."""
-        lost = False
-        n = self.n
+    def _leader_beyond_tables(self, t: float, have: np.ndarray, t_samples: FloatArray) -> None:
+        """e^{A a}, Γ(a) into PE[e], PG[e] for a lost leader edge whose age a is beyond the tables
+        (mode none keeps none; a long outage): computed here, once per new age."""
         steps = self.LE.shape[0] - 1
         for e in self.leader_edges:
             if not have[e]:
                 continue
             age = t - float(t_samples[e])
-            if age <= self.leader_timeout:
+            if age <= self.leader_timeout or int(round(age / self.dt)) <= steps:
                 continue
-            lost = True
-            a = int(round(age / self.dt))
-            if a <= steps:
-                Ea, Ga = self.LE[a], self.LG[a]
-            else:
-                if abs(age - self._pred_age) > 1e-12:
-                    self._pred_exp = leader_model_at(self.P.A, self.P.B, age)
-                    self._pred_age = age
-                Ea, Ga = self._pred_exp
-            q, sp = leader_prev(self.RT[e], self.RP[e : e + 1], self.dt, steps) if self.comp != NONE else (-1, 0)
-            prev = self.RV[e, q] if q >= 0 else msgs[e]
-            predict_leader(n, Ea, Ga, self.LE[sp], self.LGp[sp], self.P.A, self.P.B, msgs[e], prev, q >= 0,
-                           self._pred_out, self._pred_rate)
-            self.emsg[e, :n] = self._pred_out[:n]
-            self.emsg[e, n:] = 0.0
-            self.ea[e] = self.weights[e]  # not left out as stale: the prediction stands in
-            if self.comp != NONE:
-                self.ERATE[e] = self._pred_rate  # the hold over the tick follows the model
-        self.leader_lost = lost
-        self.degraded_ticks += lost
+            if abs(age - self._pred_age[e]) > 1e-12:
+                self.PE[e], self.PG[e] = leader_model_at(self.P.A, self.P.B, age)
+                self._pred_age[e] = age
 
-    def _compensate(self, msgs: FloatArray, have: np.ndarray, k: int, t_samples: FloatArray) -> None:
-        n2 = 2 * self.n
-        t = k * self.dt
-        self.own[:] = self.S[0, :n2]
-        if self.comp == ALIGN:  # only align needs the own message at each sample time
-            slot = k % self.ring_len
-            self.ring[slot] = self.own
-            self.ring_k[slot] = k
-        # own measurement's rate for the tick's first-order hold (backward difference, as the simulator)
-        meas = self.MEAS[0]
-        if self.k_prev is not None and k == self.k_prev + 1:
-            np.subtract(meas, self.meas_prev, out=self.MRATE[0])
-            self.MRATE[0] /= self.dt
-        else:
-            self.MRATE[0] = 0.0
-        self.meas_prev[:] = meas
-        self.k_prev = k
-        self.stale_edges += compensate_edges(
-            self.comp, self.n, t, self.dt, self.stale, have, t_samples, msgs, self.eleader, self.RT, self.RV, self.RO,
-            self.RP, self.ring, self.ring_k, self.own, self.emsg, self.ERATE, self.ea, self.LE, self.LG, self.LGp,
-            self.P.A, self.P.B)
+    @property
+    def stale_edges(self) -> int:
+        """Edge-ticks left out because their sample was older than the staleness limit."""
+        return int(self.cnt[STALE])
+
+    @property
+    def guard_rejects(self) -> int:
+        """Ticks whose observer step came out non-finite and was refused."""
+        return int(self.cnt[GUARD])
+
+    @property
+    def leader_lost(self) -> bool:
+        """The last tick ran on a predicted leader."""
+        return bool(self.cnt[LOST])
+
+    @property
+    def degraded_ticks(self) -> int:
+        return int(self.cnt[DEGRADED])
+
+    @property
+    def y(self) -> FloatArray:
+        """The measurement of the last tick (or :meth:`measure`)."""
+        out: FloatArray = self.MEAS[0, : self.MEAS.shape[1] if self.state_meas else self.r].copy()
+        return out
 
     def plant_state(self) -> FloatArray:
         """The plant's state as one vector (linear state, then the unicycle's q): what a controller
@@ -333,15 +311,15 @@ class FollowerStep:
             k = int(round(2.0 * self.leader_timeout / self.dt)) + 1
             self.tick(np.zeros(self.n), np.zeros((self.E, 2 * self.n)), np.ones(self.E, dtype=np.bool_), k,
                       np.zeros(self.E))
-            self.leader_lost, self.degraded_ticks, self._pred_age = False, 0, -1.0
+            self._pred_age[:] = -1.0
         self.S[:], self.EC[:], self.plant.x, self.plant.q, self.U[:], self.stats[:] = saved
         self.RT[:] = np.nan
         self.RP[:] = 0
         self.ring_k[:] = -1
-        self.k_prev = None
+        self.cnt[:] = 0
+        self.cnt[K_PREV] = NO_TICK
         self.MRATE[:] = 0.0
         self.ERATE[:] = 0.0
-        self.stale_edges = 0
 
     def finite(self) -> bool:
         return all_finite(self.S, self.plant.x)
