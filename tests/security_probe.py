@@ -51,17 +51,44 @@ def mtls(ca: str, cert: str, key: str) -> dict[str, Any]:
             "enable_mtls": True, "verify_name_on_connect": True}
 
 
+T0 = time.monotonic()
+WHEN: dict[str, float] = {}  # phase -> seconds since the probe started (printed on failure)
+
+
+def _mark(what: str) -> None:
+    WHEN[what] = round(time.monotonic() - T0, 3)
+
+
+def _ready_then_wait(a: argparse.Namespace) -> None:
+    """Set up before the swarm loads the host (imports and TLS at the normal policy crawl on a host
+    its real-time agents keep busy: 8 s in one run), say so, then wait for the test's go."""
+    if a.go is None:
+        return
+    Path(a.out + ".ready").write_text("ready")
+    _mark("ready")
+    end = time.monotonic() + 120
+    while not Path(a.go).exists():
+        if time.monotonic() > end:
+            raise SystemExit(f"no go file {a.go} within 120 s")
+        time.sleep(0.02)
+    _mark("go")
+
+
 def _watch(session: zenoh.Session, pattern: str, seen: list[str]) -> Any:
-    return session.liveliness().declare_subscriber(
-        pattern, lambda s: seen.append(f"{'PUT' if s.kind == zenoh.SampleKind.PUT else 'DELETE'}:{s.key_expr}"),
-        history=True)
+    def on(s: zenoh.Sample) -> None:
+        seen.append(f"{'PUT' if s.kind == zenoh.SampleKind.PUT else 'DELETE'}:{s.key_expr}")
+        _mark(seen[-1])
+
+    return session.liveliness().declare_subscriber(pattern, on, history=True)
 
 
 def rogue(a: argparse.Namespace) -> dict[str, Any]:
     """A session with a valid certificate of another agent: eavesdrops, impersonates, joins as an
     unknown agent, forges records and the epoch."""
     k = SwarmKeys(a.swarm)
+    _mark("start")
     s = zenoh.open(client_config(a.endpoint, mtls(a.ca, a.cert, a.key)))
+    _mark("open")
     # a second session listens: a session delivers its own puts and tokens to itself, not via the router
     spy = zenoh.open(client_config(a.endpoint, mtls(a.ca, a.cert, a.key)))
     heard: Counter[str] = Counter()
@@ -73,10 +100,12 @@ def rogue(a: argparse.Namespace) -> dict[str, Any]:
         forged = [s.liveliness().declare_token(k.alive(UNKNOWN)), s.liveliness().declare_token(k.alive(3))]
         pubs = {key: s.declare_publisher(key) for key in (k.obs(2), k.obs(3), k.obs(UNKNOWN), k.telemetry(3),
                                                           k.stats(3), k.epoch)}
+        _ready_then_wait(a)
         big = np.full(a.n, 1e3)
         zero = np.zeros(a.n)
         sent: Counter[str] = Counter()
         end = time.monotonic() + a.seconds
+        _mark("sending")
         r = 0
         while time.monotonic() < end:
             now = time.time_ns()
@@ -95,35 +124,44 @@ def rogue(a: argparse.Namespace) -> dict[str, Any]:
                     sent[key] += 1
             r += 1
             time.sleep(0.005)
+        _mark("sent")
         time.sleep(0.5)  # anything in flight
         out = {"connected": True, "rounds": r, "sent": dict(sent), "heard": dict(heard),
-               "tokens_seen": sorted(set(tokens))}
+               "tokens_seen": sorted(set(tokens)), "when": WHEN}
         for x in (*subs, watch, *forged, *pubs.values()):
             with contextlib.suppress(Exception):
                 x.undeclare()
+        _mark("undeclared")
         return out
     finally:
         s.close()
         spy.close()
+        _mark("closed")
 
 
 def observe(a: argparse.Namespace) -> dict[str, Any]:
     """A plain session with an agent's certificate, subscribed where that agent may: counts the
     swarm's messages and any rogue one."""
     k = SwarmKeys(a.swarm)
+    _mark("start")
     s = zenoh.open(client_config(a.endpoint, mtls(a.ca, a.cert, a.key)))
+    _mark("open")
     got: list[tuple[str, bytes]] = []
     tokens: list[str] = []
     try:
         subs = [s.declare_subscriber(f"tvf/{a.swarm}/{key}", lambda x: got.append((str(x.key_expr), x.payload.to_bytes())))
                 for key in a.sub]
         watch = _watch(s, k.alive_all, tokens)
+        _mark("listening")
+        _ready_then_wait(a)
         time.sleep(a.seconds)
+        _mark("listened")
         for x in (*subs, watch):
             with contextlib.suppress(Exception):
                 x.undeclare()
     finally:
         s.close()
+        _mark("closed")
     dec = Decoder(k, a.n)
     per_key: Counter[str] = Counter()
     rogue_n = 0
@@ -140,7 +178,7 @@ def observe(a: argparse.Namespace) -> dict[str, Any]:
                 isinstance(m, RecordMsg) and (m.body.get("epoch_ns") == 1 or "rogue" in m.body)):
             rogue_n += 1
     return {"connected": True, "received": dict(per_key), "rogue": rogue_n, "accepted": dec.accepted,
-            "rejected": dict(dec.rejected), "tokens_seen": sorted(set(tokens))}
+            "rejected": dict(dec.rejected), "tokens_seen": sorted(set(tokens)), "when": WHEN}
 
 
 def _attempt(endpoint: str, tls: dict[str, Any], swarm: str) -> str:
@@ -166,6 +204,10 @@ def intruders(a: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def _token_keys(probe: dict[str, Any]) -> set[str]:
+    return {t.split(":", 1)[1] for t in probe["tokens_seen"]}
+
+
 def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: dict[str, Any], run: Any) -> None:
     """The shared assertions: nothing a rogue sent reached anyone, and the swarm did not notice.
     `probes`: the JSON of each probe; `metrics`: `tvf report --compare-sim --json`; `run`: the
@@ -177,13 +219,15 @@ def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: 
     assert rg["connected"] and rg["rounds"] >= 200, rg  # (ii) a valid certificate of agent 5: it ran,
     assert sum(rg["sent"].values()) >= 7 * 200, rg
     assert rg["heard"] == {}, rg  # heard nothing of what it may not read (obs/2, obs/3, everything),
-    assert rg["tokens_seen"] == [f"PUT:{p}alive/4"], rg  # and saw only its in-neighbour's token
+    # and saw only its in-neighbour's token (its DELETE too when the swarm ended first: a slow host)
+    assert f"PUT:{p}alive/4" in rg["tokens_seen"] and _token_keys(rg) == {f"{p}alive/4"}, rg
     ob3, ob1 = probes["observer-3"], probes["observer-1"]
     for name, ob in (("observer-3", ob3), ("observer-1", ob1)):
         assert ob["rogue"] == 0 and ob["rejected"] == {}, (name, ob)  # no rogue message, nothing rejected
         assert ob["accepted"] >= 500, (name, ob)  # while the genuine stream flowed (200 Hz)
         assert not any(t.endswith(("/alive/99", "/alive/5")) for t in ob["tokens_seen"]), (name, ob)
-    assert set(ob3["received"]) <= {f"{p}obs/2", f"{p}epoch"} and ob3["tokens_seen"] == [f"PUT:{p}alive/2"], ob3
+    assert set(ob3["received"]) <= {f"{p}obs/2", f"{p}epoch"}, ob3
+    assert f"PUT:{p}alive/2" in ob3["tokens_seen"] and _token_keys(ob3) == {f"{p}alive/2"}, ob3
     assert set(ob1["received"]) == {f"{p}obs/3"}, ob1  # agent 3's key as its readers see it: genuine only
     assert metrics["rejected"] == {}, metrics["rejected"]  # every agent's decoder: zero rejections
     rec = json.loads(run.metadata["tvf.recorder"]["json"])
@@ -214,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--sub", nargs="*", default=[])
     ap.add_argument("--out", required=True)
+    ap.add_argument("--go", help="set up, write OUT.ready, then wait for this file before the window")
     a = ap.parse_args(argv)
     result = {"rogue": rogue, "observe": observe, "intruders": intruders}[a.what](a)
     Path(a.out).write_text(json.dumps(result, indent=1))

@@ -489,6 +489,10 @@ def recorder_metrics(run: RunData) -> dict[str, Any]:
         "recorder_cpu_share": float(np.median(cpu)) if cpu else None,
         "recorder_rss_mb_max": max((float(r["rss_mb"]) for r in rows if isinstance(r.get("rss_mb"), int | float)),
                                    default=None),
+        # the drain thread raised above Zenoh's threads while behind (agents.recorder): how often, how long
+        "recorder_boosted_s": max((float(r["boosted_s"]) for r in rows if isinstance(r.get("boosted_s"), int | float)),
+                                  default=None),
+        "recorder_boosts": max((int(r["boosts"]) for r in rows if isinstance(r.get("boosts"), int)), default=None),
     }
 
 

@@ -48,6 +48,12 @@ NET_PRIORITY = 5  # the measured choice for --net-priority
 # normal policy its lag grew to 23 s over a 30 s run); below NET_PRIORITY, so writing never delays
 # a sample on its way between agents. Its Zenoh threads run at --net-priority like an agent's.
 RECORDER_PRIORITY = 3
+# ... and while its lag is past half its bound, above Zenoh's threads (below the ticks): in the lab
+# (eight real-time agents, the router and the queue on two cores, 96 % busy) the drain thread at 3
+# got too little CPU and lagged 25 s, shedding telemetry; at 7 throughout it kept 0.39 s, but
+# preempting the agents' Zenoh threads raised Example 1's link age p99 from ~2 ms to ~6 ms. So it
+# is raised only while behind, and goes back to 3 once caught up.
+RECORDER_BOOST_PRIORITY = 7
 DEFAULT_NET_PRIORITY = NET_PRIORITY  # module docstring
 
 

@@ -309,9 +309,12 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
     lost_from = min(episodes[a]["longest"]["from_t"] for a in (1, 4))
     lost_to = max(episodes[a]["longest"]["to_t"] for a in (1, 4))
     assert down_to + 8.0 < lost_from < 30.0, (down_to, lost_from)
+    # follower 1's flag against its own episode (follower 4 may see the leader's return a tick or a
+    # late sample apart: one CI run failed on comparing it with the union of both)
+    own1 = episodes[1]["longest"]
     deg, tt = run.agents[1].get("degraded"), run.agents[1].t
-    assert deg is not None and deg[(tt > lost_from + 0.05) & (tt < lost_to - 0.05)].min() == 1
-    assert deg[(tt < lost_from - 0.05) | (tt > lost_to + 0.05)].mean() < 0.01  # at most short hiccups
+    assert deg is not None and deg[(tt > own1["from_t"] + 0.05) & (tt < own1["to_t"] - 0.05)].min() == 1, own1
+    assert deg[(tt < own1["from_t"] - 0.05) | (tt > own1["to_t"] + 0.05)].mean() < 0.01  # at most short hiccups
     # recovery from 1, before 2 starts
     before = float(mx[(t > down_from - 1.0) & (t < down_from)].max())
     above = (t > down_to) & (t < lost_from - 0.5) & (mx > 0.6)  # the freeze began 0.2 s before its detection

@@ -15,7 +15,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -248,25 +248,36 @@ def _wait_for(cond: Any, timeout: float, what: str) -> None:
         time.sleep(0.2)
 
 
-def run_probes(dep: Deployment, out: Path, forged: Path, seconds: float,
+def run_probes(dep: Deployment, out: Path, forged: Path, seconds: float, go_after: Callable[[], None],
                prefix: tuple[str, ...] = ()) -> dict[str, dict[str, Any]]:
     """Observers with agents 3's and 1's certificates, the rogue with agent 5's, then intruders
-    without a certificate of the CA; returns each probe's JSON."""
+    without a certificate of the CA; returns each probe's JSON. The observers and the rogue are
+    started at once and set up (imports, TLS, subscriptions) before ``go_after`` returns (the
+    caller's moment, e.g. t ~ 1 s of the swarm): at the normal policy on a host the swarm's
+    real-time agents keep busy, a probe started then took 8 s to begin its window."""
     n = ("--n", "6")
+    go = out / "probes.go"
+    go.unlink(missing_ok=True)
     procs = {
         "observer-3": dep.probe("observe", out / "observer-3.json", *dep.identity("follower-3"), *n, "--seconds",
-                                str(seconds + 2), "--sub", "obs/2", "epoch", prefix=prefix),
+                                str(seconds + 2), "--sub", "obs/2", "epoch", "--go", str(go), prefix=prefix),
         "observer-1": dep.probe("observe", out / "observer-1.json", *dep.identity("follower-1"), *n, "--seconds",
-                                str(seconds + 2), "--sub", "obs/3", prefix=prefix),
+                                str(seconds + 2), "--sub", "obs/3", "--go", str(go), prefix=prefix),
+        "rogue": dep.probe("rogue", out / "rogue.json", *dep.identity("follower-5"), *n, "--seconds", str(seconds),
+                           "--go", str(go), prefix=prefix),
     }
-    time.sleep(1.0)  # the observers subscribed first
-    procs["rogue"] = dep.probe("rogue", out / "rogue.json", *dep.identity("follower-5"), *n, "--seconds", str(seconds),
-                               prefix=prefix)
+    end = time.monotonic() + 90
+    for name, p in procs.items():
+        while not (out / f"{name}.json.ready").exists():
+            assert p.poll() is None and time.monotonic() < end, (name, p.communicate()[0].decode(errors="replace")[-2000:])
+            time.sleep(0.05)
+    go_after()
+    go.write_text("go")
     procs["intruders"] = dep.probe("intruders", out / "intruders.json", "--forged-cert", str(forged / "follower-5.pem"),
                                    "--forged-key", str(forged / "follower-5.key"), prefix=prefix)
     res: dict[str, dict[str, Any]] = {}
     for name, p in procs.items():
-        so, _ = p.communicate(timeout=seconds + 30)
+        so, _ = p.communicate(timeout=seconds + 60)
         assert p.returncode == 0, (name, so.decode(errors="replace")[-2000:])
         res[name] = json.loads((out / f"{name}.json").read_text())
     return res
@@ -295,10 +306,12 @@ def test_rogue_sessions_cannot_reach_the_secure_routed_swarm(tmp_path: Path) -> 
     swarm = load_scenario(topo).name
     forged = forged_identity(tmp_path, swarm)
     t0 = time.monotonic()
-    with loopback_deployment(tmp_path, topo, 14.0) as dep:
-        _wait_for(lambda: "epoch" in dep.log("leader"), 60, "the leader's epoch")
-        time.sleep(2.0)  # t ~ 1 s: converging
-        probes = run_probes(dep, tmp_path, forged, 4.0)
+    with loopback_deployment(tmp_path, topo, 18.0) as dep:
+        def at_t1() -> None:
+            _wait_for(lambda: "epoch" in dep.log("leader"), 60, "the leader's epoch")
+            time.sleep(2.0)  # t ~ 1 s: converging
+
+        probes = run_probes(dep, tmp_path, forged, 4.0, at_t1)
         _wait_for(lambda: all(dep.procs[s.name].poll() is not None for s in dep.plan.services
                               if s.role in ("leader", "follower")), 60, "the agents to finish")
     codes = {n: p.returncode for n, p in dep.procs.items()}

@@ -56,7 +56,7 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path) -> No
     r = tvf("lab", str(EX1), "--duration", "30", "--delay", "10ms", "--loss", "5%", "--out", str(out), "--json")
     wall = time.monotonic() - t0
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    assert wall < 90.0
+    assert wall < 90.0, (wall, r.stdout[-1500:])
     prefix = re.search(r"namespaces (tvflab-\d+)-\*", r.stdout)
     assert prefix is not None, r.stdout[:500]
     m: dict[str, Any] = json.loads(r.stdout[r.stdout.index("\n{") + 1 : r.stdout.rindex("}") + 1])

@@ -48,7 +48,7 @@ def intruder_commands(prefix: str) -> list[list[str]]:
 def test_rogue_sessions_cannot_reach_the_secure_lab(tmp_path: Path) -> None:
     out = tmp_path / "lab.mcap"
     t0 = time.monotonic()
-    lab = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "lab", str(EX1), "--duration", "12", "--out", str(out),
+    lab = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "lab", str(EX1), "--duration", "16", "--out", str(out),
                             "--compare-sim", "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
     prefix = f"tvflab-{lab.pid}"
@@ -57,8 +57,9 @@ def test_rogue_sessions_cannot_reach_the_secure_lab(tmp_path: Path) -> None:
     try:
         leader_log = tmp_path / "lab.logs" / "leader.log"
         end = time.monotonic() + 90
-        while time.monotonic() < end and lab.poll() is None and "epoch" not in (
-                leader_log.read_text() if leader_log.exists() else ""):
+        # the lab's hosts exist (its agents start in them next): the probes set up meanwhile
+        while time.monotonic() < end and lab.poll() is None and not (
+                leader_log.exists() and len(namespaces(prefix)) == 10):
             time.sleep(0.2)
         assert lab.poll() is None and len(namespaces(prefix)) == 10, lab.stderr.read() if lab.poll() else ""
         cmds = intruder_commands(prefix)
@@ -66,10 +67,17 @@ def test_rogue_sessions_cannot_reach_the_secure_lab(tmp_path: Path) -> None:
         for argv in cmds:
             subprocess.run(argv, check=True, capture_output=True)
             made = True
-        time.sleep(1.0)  # t ~ 0
         dep = Deployment(make_plan(load_scenario(EX1), EX1.name, secure=True), tmp_path / "lab.lab")
         assert dep.endpoint == "tls/10.213.0.2:7447" and (dep.certs / "follower-5.key").is_file()
-        probes = run_probes(dep, tmp_path, forged_identity(tmp_path, "example1"), 4.0,
+
+        def at_t1() -> None:
+            end = time.monotonic() + 90
+            while time.monotonic() < end and lab.poll() is None and "epoch" not in leader_log.read_text():
+                time.sleep(0.1)
+            assert lab.poll() is None, lab.stderr.read()
+            time.sleep(2.0)  # the epoch is fixed 1 s ahead: t ~ 1 s
+
+        probes = run_probes(dep, tmp_path, forged_identity(tmp_path, "example1"), 4.0, at_t1,
                             prefix=("ip", "netns", "exec", intruder))
         so, se = lab.communicate(timeout=120)
     finally:

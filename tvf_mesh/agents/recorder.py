@@ -39,7 +39,7 @@ from tvf_mesh.errors import RecordingError
 from tvf_mesh.keys import SwarmKeys
 from tvf_mesh.recording import RECORDER_LAG_BOUND_S, RunWriter, next_part_path, recorder_topic
 from tvf_mesh.scenario import Scenario
-from tvf_mesh.sched import RECORDER_PRIORITY
+from tvf_mesh.sched import RECORDER_BOOST_PRIORITY, RECORDER_PRIORITY
 from tvf_mesh.sim import manifest
 from tvf_mesh.transport import (
     DROPPABLE,
@@ -65,6 +65,12 @@ FLUSH_INTERVAL_S = 0.25
 # Work at most this long per drain before blocking (a short sleep): at SCHED_FIFO the loop must
 # block regularly, or RLIMIT_RTTIME demotes it, and the polling thread needs the GIL.
 DRAIN_BUDGET_S = 0.05
+# ... and raised above Zenoh's threads (sched.RECORDER_BOOST_PRIORITY) while the lag is past
+# BOOST_LAG_S, with a shorter budget so that it preempts them for a few ms at a time; back at
+# RECORDER_PRIORITY once the lag is under UNBOOST_LAG_S.
+BOOST_LAG_S = 0.4 * RECORDER_LAG_BOUND_S
+UNBOOST_LAG_S = 0.3
+BOOST_DRAIN_BUDGET_S = 0.005
 BEHIND_SLEEP_S = 0.001  # the block between budgets while a backlog remains
 STATS_INTERVAL_S = 1.0
 WARN_INTERVAL_S = 5.0
@@ -217,6 +223,10 @@ class Recorder:
         # real-time after the declarations (threads Zenoh starts for them would inherit the policy),
         # then Zenoh's threads at the agents' network priority
         self.realtime = recorder_realtime(settings.realtime)
+        self.boosted = False  # the drain thread at RECORDER_BOOST_PRIORITY (behind)
+        self.boosts = 0
+        self.boosted_s = 0.0
+        self._boost_t0 = 0.0
         self.net_threads: NetThreads | None = net_threads(self.realtime, settings)
         self.decoder = Decoder(self.keys, scenario.dynamics.n)
         self.sink = RecordSink(self.writer, self.decoder, self.swarm)
@@ -270,7 +280,10 @@ class Recorder:
         return 0.0 if oldest is None else max(0.0, (now - oldest) / 1e9)
 
     def drain(self, budget_s: float | None = DRAIN_BUDGET_S) -> int:
-        """Write waiting samples for at most ``budget_s`` (None: all of them); returns how many."""
+        """Write waiting samples for at most ``budget_s`` (None: all of them; shorter while raised);
+        returns how many."""
+        if budget_s is not None and self.boosted:
+            budget_s = BOOST_DRAIN_BUDGET_S
         if self.failure is not None:
             self.inbox.items.clear()
             return 0
@@ -309,6 +322,7 @@ class Recorder:
         """After a drain: the lag and queue figures, warnings, and once a second the statistics."""
         lag = self.lag_s()
         q = len(self.inbox.items)
+        self._boost(lag)
         sec = self._sec
         sec["lag_max_s"] = max(sec["lag_max_s"], lag)
         sec["queue_max"] = max(sec["queue_max"], q, self.inbox.queue_max)
@@ -328,6 +342,31 @@ class Recorder:
         if now - self._sec_start >= STATS_INTERVAL_S:
             self.write_stats(now, lag, q)
 
+    def _boost(self, lag: float) -> None:
+        """Raise the drain thread while it is behind, lower it once caught up (sched)."""
+        if not self.realtime or RT_GUARD.demotions:
+            return
+        want = lag > BOOST_LAG_S if not self.boosted else lag >= UNBOOST_LAG_S
+        if want == self.boosted:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RECORDER_BOOST_PRIORITY if want else RECORDER_PRIORITY))
+        except OSError as e:
+            log.warning("recorder: could not change the drain thread's priority: %s", e)
+            return
+        self.boosted = want
+        if want:
+            self.boosts += 1
+            self._boost_t0 = time.monotonic()
+            log.info("recorder: lag %.2f s: drain thread raised to SCHED_FIFO %d until caught up", lag,
+                     RECORDER_BOOST_PRIORITY)
+        else:
+            self.boosted_s += time.monotonic() - self._boost_t0
+            log.info("recorder: caught up (lag %.2f s): drain thread back at SCHED_FIFO %d", lag, RECORDER_PRIORITY)
+
+    def boosted_total_s(self) -> float:
+        return self.boosted_s + (time.monotonic() - self._boost_t0 if self.boosted else 0.0)
+
     def write_stats(self, now: float, lag: float, queue: int, final: bool = False) -> None:
         sec = self._sec
         wall = max(1e-9, now - self._sec_start)
@@ -345,6 +384,7 @@ class Recorder:
             "drain_cpu_share": (main_cpu - self._sec_main_cpu) / wall, "dropped": dropped, "dropped_total": sum(dropped.values()),
             "cpu_s": cpu, "cpu_share": (cpu - self._sec_cpu) / wall, "rss_mb": _rss_mb(),
             "flushes": self.writer.flush_count, "realtime": self.realtime and RT_GUARD.demotions == 0,
+            "boosted": self.boosted, "boosts": self.boosts, "boosted_s": self.boosted_total_s(),
         }
         self.stats_seq += 1
         self._sec = {"taken": 0, "busy_s": 0.0, "wall_s": 0.0, "lag_max_s": 0.0, "queue_max": 0}
@@ -402,6 +442,7 @@ class Recorder:
             "cost_us_median": costs[len(costs) // 2] if costs else None,
             "flushes": self.writer.flush_count, "flush_interval_s": self.writer._flush_interval_s,
             "cpu_s": time.process_time(), "rss_mb": _rss_mb(), "realtime": self.realtime,
+            "boosts": self.boosts, "boosted_s": self.boosted_total_s(),
             "rt_demotions": RT_GUARD.demotions,
             "receive_on_rx_thread": self.inbox.on_rx,
             "net_threads_raised": self.net_threads.raised if self.net_threads is not None else 0,
