@@ -177,8 +177,9 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
     normal policy it once fell 23 s behind over a 30 s run). The report of the whole run (both
     parts) says the recorder's worst lag stayed within 1 s.
 
-    Example 2 (12 processes) keeps both cores of a 2-core host busy with real-time agents, which
-    leave the recorder (below them) too little CPU on a busy day: there the test asserts that the
+    Example 2 (12 processes) keeps both cores of a 2-core host busy with real-time agents; even with
+    the recorder's drain thread raised above Zenoh's threads while behind, it lost 0.20 s in one run
+    and 1.68 s (worst lag 2.3 s, load average 11.6) in the next: there the test asserts that the
     degradation is honest and bounded instead: what the kill lost is what the recorder's own last
     lag figure said it would (plus the time since that figure), at most QUEUE_CAP samples waited, and a lag over the bound was logged
     and printed as a WARNING by the report."""

@@ -682,3 +682,24 @@ def test_the_observer_encoder_packs_what_encode_observer_packs_and_refuses_the_s
             enc.encode(seq, t, 1, bad_w, v)
     with pytest.raises(WireError):
         ObserverEncoder(-1, 2)
+
+
+def test_record_encoder_writes_encode_records_bytes_and_refuses_what_it_refuses() -> None:
+    from tvf_mesh.wire import RecordEncoder, WireError, decode, encode_record
+
+    enc = RecordEncoder(4, inc=77)
+    tel = {"role": "follower", "x": [0.1, -2.5, 3.0, 4.0], "c": 1.25, "src": [0, 6], "age_rx_ms": [0.3, 0.2],
+           "degraded": 0, "ok": True, "none": None}
+    fast = enc.encode("tel", 9, 0.045, 123, tel)
+    assert fast == encode_record("tel", 4, 9, 0.045, 123, tel, inc=77)  # the same bytes
+    m = decode(fast)
+    assert m.kind == "tel" and m.seq == 9 and m.inc == 77 and m.body == tel
+    # what the fast path does not take still encodes as before (numpy values, None in a list,
+    # nested maps, ints past its bounds) ...
+    other = {"x": np.array([1.0, 2.0]), "ages": [None, 1.0], "links": {"0": {"lost": 0}}, "epoch_ns": 1 << 60}
+    assert enc.encode("stats", 1, 0.5, 7, other) == encode_record("stats", 4, 1, 0.5, 7, other, inc=77)
+    # ... and what the decoder would reject is refused with the precise error
+    for bad, why in (({"x": [1.0, math.nan]}, "expected a finite float"), ({"x": [1e16]}, "1e\\+15"),
+                     ({"k" * 65: 1.0}, "64 chars")):
+        with pytest.raises(WireError, match=why):
+            enc.encode("tel", 2, 0.5, 7, bad)

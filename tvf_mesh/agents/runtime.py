@@ -47,7 +47,15 @@ from tvf_mesh.transport import (
     open_session,
     undeclare,
 )
-from tvf_mesh.wire import Decoder, ObserverEncoder, ObserverMsg, RecordMsg, Rejection, encode_record
+from tvf_mesh.wire import (
+    Decoder,
+    ObserverEncoder,
+    ObserverMsg,
+    RecordEncoder,
+    RecordMsg,
+    Rejection,
+    encode_record,
+)
 
 log = logging.getLogger(__name__)
 
@@ -302,6 +310,7 @@ class _Agent:
         self.off_ns = int(round(settings.clock_offset * 1e9))
         self.inc = time.time_ns() // 1000
         self.obs_enc = ObserverEncoder(self.id, view.scenario.dynamics.n, inc=self.inc)
+        self.rec_enc = RecordEncoder(self.id, inc=self.inc)
         self.put_max_ns = 0  # the longest publisher put (wall clock): a put must never wait on the network
         self.realtime = False  # set by run_agent once every subscription exists
         self.net_threads: NetThreads | None = None  # set with it (shared by a process's agents)
@@ -372,7 +381,7 @@ class _Agent:
 
     def put_record(self, kind: str, t: float, body: dict[str, Any]) -> None:
         pub = self.pub_tel if kind == "tel" else self.pub_stats
-        self._put(pub, encode_record(kind, self.id, self.seq[kind], t, self.now_ns(), body, inc=self.inc))
+        self._put(pub, self.rec_enc.encode(kind, self.seq[kind], t, self.now_ns(), body))
         self.seq[kind] += 1
 
     def _put(self, pub: Any, payload: bytes) -> None:
@@ -641,7 +650,7 @@ class Follower(_Agent):
         tel: dict[str, Any] | None = None
         if want_tel:
             tel = {
-                "role": "follower", "x": self.core.x.tolist(), "h": h, "w": self.core.w.tolist(),
+                "role": "follower", "x": self.core.x.tolist(), "h": h.tolist(), "w": self.core.w.tolist(),
                 "v": self.core.v.tolist(), "c": self.core.c, "src": self.order, "age_tick_ms": ages_tick,
                 "age_rx_ms": ages_rx,
             }
@@ -657,7 +666,8 @@ class Follower(_Agent):
             raise AgentError(f"follower {self.id}: state diverged (non-finite) at t = {t:.3f} s")
         self._track_degraded(t)
         if tel is not None:
-            tel["y"], tel["u"], tel["degraded"] = self.core.y, self.core.u, int(self.degraded)
+            # plain lists: the record encoder's fast path (wire.RecordEncoder)
+            tel["y"], tel["u"], tel["degraded"] = self.core.y.tolist(), self.core.u.tolist(), int(self.degraded)
         if self.state_file is not None:
             assert self.epoch_ns is not None
             self.state_file.save(self.epoch_ns, k + 1, self.core.plant_state())
@@ -749,7 +759,7 @@ class Leader(_Agent):
         tel = {"role": "leader", "x": self.core.x.tolist(), "w": self.core.w.tolist()} if want_tel else None
         self.core.tick(self.u0.at(k))
         if tel is not None:
-            tel["y"], tel["u"] = self.core.y, self.core.u
+            tel["y"], tel["u"] = self.core.y.tolist(), self.core.u.tolist()
         return tel
 
     async def run(self) -> None:
