@@ -64,6 +64,8 @@ async def follower_ticks(fid: int, ticks: int, scouting: bool, state_dir: str) -
     if scouting:
         await asyncio.sleep(2.0)  # the subscriber found, its routes declared
     f.epoch_ns, f.k0 = time.time_ns(), 0
+    if f.state_file is not None:  # as Follower.run binds it
+        f.core.store_plant_state(f.state_file.head, f.state_file.vals, f.epoch_ns, f.state_file.MAGIC)
     n = f.core.n
     keys = {j: f.keys.obs(j) for j in f.order}
     zeros = np.zeros(n)

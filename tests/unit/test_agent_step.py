@@ -289,6 +289,27 @@ def test_plant_state_file_survives_its_process(tmp_path: Path) -> None:
     assert PlantStateFile(tmp_path / "s" / "follower-3.state", 12).saved is None
 
 
+def test_the_compiled_tick_stores_the_plant_state_it_reaches(tmp_path: Path) -> None:
+    """The follower's tick writes the plant's state at t_{k+1} into the bound state file (the
+    same format PlantStateFile.save writes), and nothing once the state is no longer finite."""
+    from tvf_mesh.agents.runtime import PlantStateFile
+
+    sc, gains = scenario_and_gains("example1")
+    step = FollowerStep(local_view(sc, gains, 4), "continuous", DT, "derivative")
+    path = tmp_path / "follower-4.state"
+    f = PlantStateFile(path, step.plant_state().size)
+    step.store_plant_state(f.head, f.vals, 1234, PlantStateFile.MAGIC)
+    E, n = step.E, step.n
+    msgs, have = np.full((E, 2 * n), 0.1), np.ones(E, dtype=np.bool_)
+    for k in range(3):
+        assert step.tick(np.zeros(n), msgs, have, k, np.full(E, k * DT))
+    after = step.plant_state()
+    g = PlantStateFile(path, after.size)
+    assert g.saved is not None and g.saved[:2] == (1234, 3) and np.array_equal(g.saved[2], after)
+    with pytest.raises(ValueError, match="store_plant_state"):
+        step.store_plant_state(f.head, f.vals[:-1], 1, 2)
+
+
 def test_follower_step_refuses_the_leader_view() -> None:
     sc, gains = scenario_and_gains("example1")
     with pytest.raises(ValueError, match="follower"):

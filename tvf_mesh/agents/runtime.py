@@ -668,9 +668,7 @@ class Follower(_Agent):
         if tel is not None:
             # plain lists: the record encoder's fast path (wire.RecordEncoder)
             tel["y"], tel["u"], tel["degraded"] = self.core.y.tolist(), self.core.u.tolist(), int(self.degraded)
-        if self.state_file is not None:
-            assert self.epoch_ns is not None
-            self.state_file.save(self.epoch_ns, k + 1, self.core.plant_state())
+        # the plant-state file is written by the compiled tick itself (FollowerStep.store_plant_state)
         return tel
 
     def stats_body(self, final: bool) -> dict[str, Any]:
@@ -703,6 +701,10 @@ class Follower(_Agent):
         self.k0 = self.first_tick()
         log.info("follower %s: epoch %d, first tick %d, in-neighbours %s", self.id, self.epoch_ns, self.k0, self.order)
         self._maybe_rejoin()
+        if self.state_file is not None:
+            assert self.epoch_ns is not None
+            sf = self.state_file
+            self.core.store_plant_state(sf.head, sf.vals, self.epoch_ns, sf.MAGIC)
         await self.periodic()
 
     def _maybe_rejoin(self) -> None:

@@ -158,6 +158,11 @@ class FollowerStep:
         self.cnt = np.zeros(CNT_SIZE, dtype=np.int64)
         self.cnt[K_PREV] = NO_TICK
         self._no_t = np.zeros(E)
+        # where each tick stores the plant's state (store_plant_state): nothing until bound
+        self._store_head = np.zeros(4, dtype=np.int64)
+        self._store_vals = np.zeros(0)
+        self._store_epoch = 0
+        self._store_magic = 0
         self.ring_len = int(math.ceil(self.stale / self.dt)) + 2
         self.ring = np.zeros((self.ring_len, 2 * n))
         self.ring_k = np.full(self.ring_len, -1, dtype=np.int64)
@@ -231,7 +236,7 @@ class FollowerStep:
             self.ring, self.ring_k, self.own, self.meas_prev, self.LE, self.LG, self.LGp, self.leader_idx,
             self.leader_timeout, self.PE, self.PG, self._pred_out, self._pred_rate, self._saved_S, self._saved_EC,
             self._last_u, self.cnt, pl.x, pl.q, pl.Phi, pl.Gam, pl.unicycle, pl.um, pl.uJ, pl.uL, UNICYCLE_SUBSTEPS,
-            self.state_meas,
+            self.state_meas, self._store_head, self._store_vals, self._store_epoch, self._store_magic,
         )
         return bool(self.cnt[FINITE])
 
@@ -273,6 +278,15 @@ class FollowerStep:
         """The measurement of the last tick (or :meth:`measure`)."""
         out: FloatArray = self.MEAS[0, : self.MEAS.shape[1] if self.state_meas else self.r].copy()
         return out
+
+    def store_plant_state(self, head: np.ndarray, vals: FloatArray, epoch_ns: int, magic: int) -> None:
+        """From the next tick on, write the plant's state at t_{k+1} into ``vals`` ([x, q], e.g. a
+        memory-mapped file) and then ``head`` = [magic, epoch_ns, k + 1, ...] after each tick whose
+        state is finite."""
+        if vals.shape != (self.n + 5,) or head.shape != (4,):
+            raise ValueError(f"store_plant_state: expected head (4,) and vals ({self.n + 5},), got {head.shape}, {vals.shape}")
+        self._store_head, self._store_vals = head, vals
+        self._store_epoch, self._store_magic = int(epoch_ns), int(magic)
 
     def plant_state(self) -> FloatArray:
         """The plant's state as one vector (linear state, then the unicycle's q): what a controller
@@ -366,7 +380,7 @@ def _pcts(a: array[float], recent: int | None) -> dict[str, float | None]:
     return {"p50": float(p50), "p99": float(p99), "max": float(mx)}
 
 
-@dataclass
+@dataclass(slots=True)
 class _Held:
     msg: ObserverMsg
     rx_ns: int

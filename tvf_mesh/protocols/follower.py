@@ -54,13 +54,17 @@ def follower_tick(
     pred_out: FloatArray, pred_rate: FloatArray, saved_S: FloatArray, saved_EC: FloatArray, last_u: FloatArray,
     cnt: np.ndarray, x: FloatArray, q: FloatArray, Phi: FloatArray, Gam: FloatArray, unicycle: bool, um: float,
     uJ: float, uL: float, substeps: int, state_meas: bool,
+    store_head: np.ndarray, store_vals: FloatArray, store_epoch: int, store_magic: int,
 ) -> None:
     """Measure at t_k, compute u_k, integrate the observer to t_{k+1}, advance the plant.
 
     msgs (E, 2n) the latest [w_j, v_j] per in-edge, have (E,) edges with any data yet, t_samples
     (E,) their sample times (used when ``use_t``; the compensation predicts from them to t_k).
     A leader edge in ``leader_idx`` older than ``leader_timeout`` is replaced by the leader model's
-    prediction; for an age beyond the tables LE/LG the caller has put e^{A a}, Γ(a) in PE[e], PG[e]."""
+    prediction; for an age beyond the tables LE/LG the caller has put e^{A a}, Γ(a) in PE[e], PG[e].
+    A non-empty ``store_vals`` (a memory-mapped plant-state file: [x, q]) gets the plant's state
+    at t_{k+1} when it is finite, then its header (epoch, k + 1, magic): values before the tick
+    number, so a reader never pairs a new k with old values."""
     n = P.n
     n2 = 2 * n
     E = ea.shape[0]
@@ -167,3 +171,12 @@ def follower_tick(
             nxt[a] = acc
         x[:] = nxt
     cnt[FINITE] = 1 if (_finite(S) and _finite(x)) else 0
+    if store_vals.shape[0] > 0 and cnt[FINITE] == 1:
+        nx = x.shape[0]
+        for a in range(nx):
+            store_vals[a] = x[a]
+        for a in range(q.shape[0]):
+            store_vals[nx + a] = q[a]
+        store_head[1] = store_epoch
+        store_head[2] = k + 1
+        store_head[0] = store_magic
