@@ -311,7 +311,7 @@ def test_rogue_sessions_cannot_reach_the_secure_routed_swarm(tmp_path: Path) -> 
             _wait_for(lambda: "epoch" in dep.log("leader"), 60, "the leader's epoch")
             time.sleep(2.0)  # t ~ 1 s: converging
 
-        probes = run_probes(dep, tmp_path, forged, 4.0, at_t1)
+        probes = run_probes(dep, tmp_path, forged, 6.0, at_t1)
         _wait_for(lambda: all(dep.procs[s.name].poll() is not None for s in dep.plan.services
                               if s.role in ("leader", "follower")), 60, "the agents to finish")
     codes = {n: p.returncode for n, p in dep.procs.items()}

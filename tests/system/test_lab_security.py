@@ -77,7 +77,7 @@ def test_rogue_sessions_cannot_reach_the_secure_lab(tmp_path: Path) -> None:
             assert lab.poll() is None, lab.stderr.read()
             time.sleep(2.0)  # the epoch is fixed 1 s ahead: t ~ 1 s
 
-        probes = run_probes(dep, tmp_path, forged_identity(tmp_path, "example1"), 4.0, at_t1,
+        probes = run_probes(dep, tmp_path, forged_identity(tmp_path, "example1"), 6.0, at_t1,
                             prefix=("ip", "netns", "exec", intruder))
         so, se = lab.communicate(timeout=120)
     finally:
