@@ -70,7 +70,7 @@ DRAIN_BUDGET_S = 0.05
 # BOOST_LAG_S, with a shorter budget so that it preempts them for a few ms at a time; back at
 # RECORDER_PRIORITY once the lag is under UNBOOST_LAG_S.
 BOOST_LAG_S = 0.4 * RECORDER_LAG_BOUND_S
-UNBOOST_LAG_S = 0.3
+UNBOOST_LAG_S = 0.3 * RECORDER_LAG_BOUND_S
 BOOST_DRAIN_BUDGET_S = 0.005
 BEHIND_SLEEP_S = 0.001  # the block between budgets while a backlog remains
 STATS_INTERVAL_S = 1.0
