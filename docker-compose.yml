@@ -8,7 +8,7 @@ services:
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
-    command: ["router", "--zenoh-config", "zenoh-router.json5", "--listen", "tls/10.213.0.2:7447"]
+    command: ["router", "--zenoh-config", "zenoh-router.json5", "--listen", "quic/10.213.0.2:7447?mixed_rel=1"]
     working_dir: "/tvf"
     networks:
       tvf:
@@ -19,7 +19,7 @@ services:
     stop_signal: "SIGINT"
     stop_grace_period: "20s"
     healthcheck:
-      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('10.213.0.2', 7447), 1).close()"]
+      test: ["CMD", "python", "-c", "import sys; port = 7447; sys.exit(0 if any(l.split()[1].endswith(':%04X' % port) for l in list(open('/proc/net/udp'))[1:]) else 1)"]
       interval: "1s"
       timeout: "2s"
       retries: 30

@@ -196,11 +196,13 @@ def _attempt(endpoint: str, tls: dict[str, Any], swarm: str) -> str:
 
 def intruders(a: argparse.Namespace) -> dict[str, Any]:
     """Sessions without a certificate of the deployment's CA."""
-    host = a.endpoint.split("/", 1)[1]
+    host = a.endpoint.split("/", 1)[1].split("?", 1)[0]
     return {
         "no_certificate": _attempt(a.endpoint, {"root_ca_certificate": a.ca}, a.swarm),
         "forged_certificate": _attempt(a.endpoint, mtls(a.ca, a.forged_cert, a.forged_key), a.swarm),
         "plain_tcp": _attempt(f"tcp/{host}", {}, a.swarm),
+        # QUIC without TLS on the router's very port (the plain deployment's link)
+        "plain_udp": _attempt(f"udp/{host}?rel=1;mixed_rel=1", {}, a.swarm),
     }
 
 

@@ -233,7 +233,7 @@ def _net_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("zenoh transport")
     g.add_argument("--mode", choices=["peer", "client", "router"], default="peer",
                    help="Zenoh session mode (default peer: loopback, multicast scouting, no router)")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/10.0.0.1:7447")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="e.g. 'udp/10.0.0.1:7447?rel=1;mixed_rel=1' (QUIC, observer outputs as datagrams) or tcp/10.0.0.1:7447")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file (flags override it)")
     g.add_argument("--no-scouting", action="store_true", help="disable multicast scouting")

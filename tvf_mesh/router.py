@@ -38,7 +38,7 @@ def run_router(net: NetConfig, net_priority: int) -> int:
     old = signal.pthread_sigmask(signal.SIG_BLOCK, ends)
     try:
         setup_logging(name="router")
-        net = replace(net, mode="router", listen=net.listen or ("tcp/0.0.0.0:7447",))
+        net = replace(net, mode="router", listen=net.listen or (transport.data_endpoint("0.0.0.0", 7447, secure=False),))
         sess = transport.open_session(net)
         log.info("router %s listening on %s", sess.zid(), list(net.listen))
         threads = NetThreads(net_priority)

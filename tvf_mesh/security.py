@@ -5,10 +5,10 @@ by the deployment's CA, whose common name names it (:func:`common_name`)::
 
     tvf-<swarm>-router    tvf-<swarm>-recorder    tvf-<swarm>-agent-<id>   (the leader too: agent-<leader>)
 
-The router listens on TLS only and requires a client certificate from the CA (``enable_mtls``);
+The router listens on QUIC (TLS 1.3) only and requires a client certificate from the CA (``enable_mtls``);
 clients verify the router's certificate, whose subject alternative name is its address. Its
 ``access_control`` denies by default and allows, per principal (bound by ``cert_common_names`` and
-``link_protocols: ["tls"]``), exactly the :class:`Grant` computed here:
+``link_protocols: ["quic"]``), exactly the :class:`Grant` computed here:
 
 * an agent puts only on its own keys (obs, telemetry, stats; the leader also the epoch) and declares
   only its own liveliness token;
@@ -181,7 +181,7 @@ def acl(gs: Sequence[Grant]) -> dict[str, Any]:
             ids.append(rid)
             rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": [message],
                           "key_exprs": list(keys)})
-        subjects.append({"id": p.service, "cert_common_names": [p.common_name], "link_protocols": ["tls"]})
+        subjects.append({"id": p.service, "cert_common_names": [p.common_name], "link_protocols": ["quic"]})
         policies.append({"id": p.service, "rules": ids, "subjects": [p.service]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}

@@ -31,8 +31,27 @@ from tvf_mesh.errors import TransportError
 log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
+# The data plane: one QUIC connection per pair of Zenoh nodes that carries reliable traffic (epoch,
+# statistics, telemetry, liveliness, declarations) on a stream and best-effort traffic (observer
+# outputs) as QUIC datagrams, so a lost packet costs one sample and holds nothing else (zenoh's
+# "mixed reliability" links, 1.10). ``udp/...?rel=1`` is QUIC without TLS (the plain modes),
+# ``quic/...`` QUIC with TLS (the secure deployment). Measured on loopback with iptables dropping
+# 5 % of the packets to the receiver, 200 Hz: best-effort 95.0 % delivered, p99 1.0 ms; reliable
+# 100 %, p99 6.3 ms; over TCP both 100 % at p99 197 ms (docs/reliability.md).
+PLAIN_DATAGRAMS = "rel=1;mixed_rel=1"
+SECURE_DATAGRAMS = "mixed_rel=1"
+
+
+def data_endpoint(host: str, port: int, *, secure: bool) -> str:
+    """The mixed-reliability endpoint of ``host:port``: ``udp/...`` plain, ``quic/...`` with TLS."""
+    return f"quic/{host}:{port}?{SECURE_DATAGRAMS}" if secure else f"udp/{host}:{port}?{PLAIN_DATAGRAMS}"
+
+
+ZENOH_DEFAULT_DATA_QUEUE = 2
+DATA_QUEUE_BATCHES = 16
+
 # Default peer mode listens on loopback only; multicast scouting finds the other processes.
-DEFAULT_PEER_LISTEN = ("tcp/127.0.0.1:0",)
+DEFAULT_PEER_LISTEN = (data_endpoint("127.0.0.1", 0, secure=False),)
 # A client that loses its router reconnects on its own and its session declares its subscribers,
 # publishers and liveliness tokens again on the new link (zenoh 1.10.2, tested). Zenoh's default
 # retry schedule is 1, 2, 4, 4, ... s after the loss, so a router back after 3.5 s was found 3.5 s
@@ -91,6 +110,12 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
             cfg.insert_json5("connect/endpoints", json.dumps(list(net.connect)))
         if not net.scouting:
             cfg.insert_json5("scouting/multicast/enabled", "false")
+        # Deep send queues for data (16 batches, zenoh's maximum; 2 by default): with DROP, a put
+        # that finds no free batch for 1 ms is dropped, and on a busy host the sending thread can
+        # be away that long. Measured on loopback, Example 1 at 200 Hz: 2-9 samples of 4 000 lost
+        # per link with 2 (none at the kernel's sockets), none with 16.
+        if json.loads(cfg.get_json("transport/link/tx/queue/size/data")) == ZENOH_DEFAULT_DATA_QUEUE:
+            cfg.insert_json5("transport/link/tx/queue/size/data", str(DATA_QUEUE_BATCHES))
         if net.mode == "client" and json.loads(cfg.get_json("connect/retry")) is None:
             cfg.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
     except Exception as e:
@@ -324,4 +349,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "network_threads", "open_session", "raise_network_threads", "undeclare", "zenoh_config"]
+__all__ = ["CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "undeclare", "zenoh_config"]

@@ -42,6 +42,7 @@ from tvf_mesh.security import (
     tls_listen,
 )
 from tvf_mesh.topology import load_scenario
+from tvf_mesh.transport import data_endpoint
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -102,7 +103,7 @@ A2 = Principal("follower-2", "follower", 2, "tvf-s-agent-2")
 def _deliveries(certs: Path, g1: Grant, g2: Grant, sub: str | None = None, watch: str | None = None) -> list[str]:
     """Through a router whose ACL is acl([g1, g2]): agent 1 declares tokens alive/1 and alive/7 and
     puts 3 times on obs/1; agent 2 subscribes to `sub` or watches `watch`. What agent 2 got."""
-    ep = f"tls/127.0.0.1:{_free_port()}"
+    ep = data_endpoint("127.0.0.1", _free_port(), secure=True)
     router = zenoh.open(zenoh.Config.from_json5(zenoh_router_config(ep, tls_listen(ROUTER, str(certs)), acl([g1, g2]))))
     a1 = zenoh.open(zenoh.Config.from_json5(zenoh_client_config(ep, tls_connect(A1, str(certs)))))
     a2 = zenoh.open(zenoh.Config.from_json5(zenoh_client_config(ep, tls_connect(A2, str(certs)))))
@@ -182,7 +183,8 @@ class Deployment:
 
 
 def _free_port() -> int:
-    with socket.socket() as s:
+    """A free UDP port (the routers listen on QUIC)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 

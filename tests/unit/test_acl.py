@@ -101,7 +101,7 @@ def test_generated_acl_denies_by_default_and_allows_exactly_the_grants() -> None
     acl = access_control(SC)
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert all(r["permission"] == "allow" and set(r["messages"]) <= set(MESSAGES) for r in acl["rules"])
-    assert all(s["link_protocols"] == ["tls"] and len(s["cert_common_names"]) == 1 for s in acl["subjects"])
+    assert all(s["link_protocols"] == ["quic"] and len(s["cert_common_names"]) == 1 for s in acl["subjects"])
     assert "tvf-example1-router" not in {cn for s in acl["subjects"] for cn in s["cert_common_names"]}
     assert len(acl["subjects"]) == len(acl["policies"]) == 8 and len({r["id"] for r in acl["rules"]}) == len(acl["rules"])
     a5, a3, rec, lead = (f"tvf-example1-{x}" for x in ("agent-5", "agent-3", "recorder", "agent-0"))

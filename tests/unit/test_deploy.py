@@ -40,6 +40,9 @@ from tvf_mesh.topology import load_scenario
 pytestmark = pytest.mark.timeout(60)
 
 EX1 = TOPOLOGIES / "example1.toml"
+# the plan's router endpoints: QUIC with observer outputs as datagrams (transport.data_endpoint)
+UDP = "udp/10.213.0.2:7447?rel=1;mixed_rel=1"
+QUIC = "quic/10.213.0.2:7447?mixed_rel=1"
 
 
 def json5_body(text: str) -> Any:
@@ -58,7 +61,7 @@ def test_plan_of_example1_has_router_recorder_leader_and_one_service_per_followe
     assert [s.role for s in p.services] == ["router", "recorder", *["follower"] * 6, "leader"]
     addrs = [s.address for s in p.services]
     assert len(set(addrs)) == 9 and all(a.startswith("10.213.0.") for a in addrs)
-    assert p.router_endpoint == f"tcp/{p.service('router').address}:7447" == "tcp/10.213.0.2:7447"
+    assert p.router_endpoint == f"udp/{p.service('router').address}:7447?rel=1;mixed_rel=1" == UDP
     assert p.service("router").args == ("router", "--zenoh-config", ROUTER_CONFIG)
     for i in range(1, 7):
         assert p.service(f"follower-{i}").args == (
@@ -72,8 +75,8 @@ def test_plan_of_example1_has_router_recorder_leader_and_one_service_per_followe
     # every client's config connects to the router's address and nothing else; no scouting anywhere
     gen = dict(p.generated)
     client, router = json5_body(gen[CLIENT_CONFIG]), json5_body(gen[ROUTER_CONFIG])
-    assert client["mode"] == "client" and client["connect"]["endpoints"] == ["tcp/10.213.0.2:7447"]
-    assert router["mode"] == "router" and router["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"]
+    assert client["mode"] == "client" and client["connect"]["endpoints"] == [UDP]
+    assert router["mode"] == "router" and router["listen"]["endpoints"] == ["udp/0.0.0.0:7447?rel=1;mixed_rel=1"]
     assert not client["scouting"]["multicast"]["enabled"] and not router["scouting"]["multicast"]["enabled"]
     # start order: router healthy first, recorder before followers, leader last
     assert p.service("recorder").depends_on == (("router", "service_healthy"),)
@@ -190,7 +193,7 @@ def test_tvf_compose_writes_a_loadable_file_elsewhere(tmp_path: Path) -> None:
     assert (out.parent / Path(doc["configs"]["example1"]["file"])).resolve() == EX1.resolve()
     assert (out.parent / Path(doc["services"]["router"]["build"]["context"])).resolve() == ROOT.resolve()
     f1 = json5_body((out.parent / "deploy" / "zenoh-follower-1.json5").read_text())
-    assert f1["connect"]["endpoints"] == ["tls/10.213.0.2:7447"]
+    assert f1["connect"]["endpoints"] == [QUIC]
     assert "--duration" not in doc["services"]["leader"]["command"]
     # the certificates the compose file names were made beside it, a private key per service
     for secret in doc["secrets"].values():
@@ -307,15 +310,15 @@ def test_link_flag_parsing() -> None:
 def test_secure_plan_tls_only_router_with_acl_and_one_identity_per_service() -> None:
     sc = load_scenario(EX1)
     p = make_plan(sc, "example1.toml", duration=60.0, secure=True)
-    assert p.secure and p.router_endpoint == "tls/10.213.0.2:7447"
+    assert p.secure and p.router_endpoint == QUIC
     assert [pr.service for pr in p.principals] == [s.name for s in p.services]
     router = p.service("router")
-    # the command line's --listen replaces the default listener: TLS on the router's address only
-    assert router.args == ("router", "--zenoh-config", ROUTER_CONFIG, "--listen", "tls/10.213.0.2:7447")
-    assert router.healthcheck is not None and "('10.213.0.2', 7447)" in router.healthcheck
+    # the command line's --listen replaces the default listener: QUIC (TLS) on the router's address only
+    assert router.args == ("router", "--zenoh-config", ROUTER_CONFIG, "--listen", QUIC)
+    assert router.healthcheck is not None and "port = 7447;" in router.healthcheck
     gen = dict(p.generated)
     rcfg = json5_body(gen[ROUTER_CONFIG])
-    assert rcfg["listen"]["endpoints"] == ["tls/10.213.0.2:7447"]
+    assert rcfg["listen"]["endpoints"] == [QUIC]
     assert rcfg["transport"]["link"]["tls"] == {
         "root_ca_certificate": "certs/ca.pem", "listen_private_key": "certs/router.key",
         "listen_certificate": "certs/router.pem", "enable_mtls": True, "close_link_on_expiration": True}
@@ -327,7 +330,7 @@ def test_secure_plan_tls_only_router_with_acl_and_one_identity_per_service() -> 
         assert s.args[-4:] == ("--mode", "client", "--zenoh-config", cfg) and cfg in s.configs
         assert s.secrets == ("certs/ca.pem", f"certs/{s.name}.pem", f"certs/{s.name}.key")
         body = json5_body(gen[cfg])
-        assert body["connect"]["endpoints"] == ["tls/10.213.0.2:7447"]
+        assert body["connect"]["endpoints"] == [QUIC]
         assert body["transport"]["link"]["tls"] == {
             "root_ca_certificate": "certs/ca.pem", "connect_private_key": f"certs/{s.name}.key",
             "connect_certificate": f"certs/{s.name}.pem", "enable_mtls": True, "verify_name_on_connect": True,
@@ -336,7 +339,7 @@ def test_secure_plan_tls_only_router_with_acl_and_one_identity_per_service() -> 
     assert p.secrets[0] == "certs/ca.pem" and len(p.secrets) == 1 + 2 * 9
     # the same plan on loopback (the integration test): the port follows everywhere
     lo = make_plan(sc, "example1.toml", secure=True, subnet="127.213.0.0/24", port=17447)
-    assert lo.router_endpoint == "tls/127.213.0.2:17447" and "17447" in (lo.service("router").healthcheck or "")
+    assert lo.router_endpoint == "quic/127.213.0.2:17447?mixed_rel=1" and "17447" in (lo.service("router").healthcheck or "")
     with pytest.raises(DeployError, match="router port: expected 1-65535, got 0"):
         make_plan(sc, "example1.toml", secure=True, port=0)
 

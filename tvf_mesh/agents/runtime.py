@@ -298,10 +298,18 @@ class _Agent:
         self.session = open_session(settings.net) if session is None else session
         self.loop = asyncio.get_running_loop()
         self.token = self.session.liveliness().declare_token(self.keys.alive(self.id))
-        block = zenoh.CongestionControl.BLOCK  # reliable delivery: never drop on a full queue
-        self.pub_obs = self.session.declare_publisher(self.keys.obs(self.id), express=True, congestion_control=block)
-        self.pub_tel = self.session.declare_publisher(self.keys.telemetry(self.id), congestion_control=block)
-        self.pub_stats = self.session.declare_publisher(self.keys.stats(self.id), congestion_control=block)
+        # Nothing put from the loop thread (the ticks' thread) may wait on the network: every
+        # publisher drops on a full queue (after zenoh's wait_before_drop, 1 ms) rather than block.
+        # Observer outputs are latest-value data: best-effort, so they travel as datagrams on a
+        # mixed-reliability link (transport.data_endpoint) and a lost one is a sequence gap; the
+        # rest is reliable (retransmitted) unless the queue itself is full.
+        drop = zenoh.CongestionControl.DROP
+        self.pub_obs = self.session.declare_publisher(self.keys.obs(self.id), express=True, congestion_control=drop,
+                                                      reliability=zenoh.Reliability.BEST_EFFORT)
+        self.pub_tel = self.session.declare_publisher(self.keys.telemetry(self.id), congestion_control=drop,
+                                                      reliability=zenoh.Reliability.RELIABLE)
+        self.pub_stats = self.session.declare_publisher(self.keys.stats(self.id), congestion_control=drop,
+                                                        reliability=zenoh.Reliability.RELIABLE)
         self.seq = {"obs": 0, "tel": 0, "stats": 0}
         # incarnation: this process's start (us; exact in JSON and float64). A restarted agent sends
         # a larger one, so receivers take its seq restarting at 0 as a new sequence, not a replay.
@@ -435,8 +443,11 @@ class _Agent:
 
     def close(self, t: float) -> None:
         try:
-            self.pub_stats.put(
-                encode_record("stats", self.id, self.seq["stats"], t, self.now_ns(), self.stats_body(True), inc=self.inc)
+            # after the last tick: the final statistics may wait for room (they must arrive)
+            self.session.put(
+                self.keys.stats(self.id),
+                encode_record("stats", self.id, self.seq["stats"], t, self.now_ns(), self.stats_body(True), inc=self.inc),
+                congestion_control=zenoh.CongestionControl.BLOCK,  # session puts are reliable
             )
             self.seq["stats"] += 1
             # let the last samples leave before the session closes: a lossy link (the lab) can hold a
@@ -737,7 +748,10 @@ class Leader(_Agent):
         self.u0 = Prefetch(view.signal, self.dt)
         self.u0.at(0)
         self.zero_v = np.zeros(self.core.n)  # the leader runs no v observer
-        self.pub_epoch = self.session.declare_publisher(self.keys.epoch)
+        # reliable, and a beacon (repeated every second): dropping one on a full queue beats
+        # holding the leader's loop, and with it its ticks
+        self.pub_epoch = self.session.declare_publisher(self.keys.epoch, congestion_control=zenoh.CongestionControl.DROP,
+                                                        reliability=zenoh.Reliability.RELIABLE)
         self.alive = Liveliness(self.session, self.keys.alive_all, self.loop)
         self.epoch_seq = 0
         self.k0 = 1
