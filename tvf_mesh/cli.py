@@ -486,12 +486,15 @@ def cmd_swarm(
     return _report_run("swarm", res.out, compare, as_json, res.interrupted)
 
 
-def _report_run(what: str, out: Path, compare: bool, as_json: bool, interrupted: bool) -> int:
-    """Print and write `<out>.report.json` of a finished networked run (swarm or lab)."""
+def _report_run(what: str, out: Path, compare: bool, as_json: bool, interrupted: bool,
+                extra: dict[str, Any] | None = None) -> int:
+    """Print and write `<out>.report.json` of a finished networked run (swarm or lab); `extra`:
+    what only the launcher knows (the lab's packets on the wire)."""
     print(f"run: {out}   logs: {out.parent / (out.stem + '.logs')}")
     report = out.parent / f"{out.stem}.report.json"
     try:
         m = report_metrics(str(out), compare, None)
+        m.update(extra or {})
     except TvfError as e:
         if not interrupted:
             raise
@@ -557,9 +560,13 @@ def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
     if res.packets:
         sent = sum(c["packets"] for c in res.packets.values())
         lost = sum(c["dropped"] for c in res.packets.values())
-        print(f"lab: impaired links carried {sent} packets, dropped {lost} ({lost / max(sent, 1):.2%}); "
-              f"TCP resent them, so lost packets show as late messages")
-    return _report_run("lab", res.out, args.compare_sim, args.json, res.interrupted)
+        print(f"lab: impaired links carried {sent} packets, dropped {lost} ({lost / max(sent, 1):.2%})")
+    if res.protocols:
+        udp = sum(c["udp"] for c in res.protocols.values())
+        tcp = sum(c["tcp"] for c in res.protocols.values())
+        print(f"lab: on the wire {udp} UDP packets (QUIC: streams and datagrams), {tcp} TCP")
+    extra = {"lab_packets": res.packets, "lab_wire_packets": res.protocols}
+    return _report_run("lab", res.out, args.compare_sim, args.json, res.interrupted, extra)
 
 
 def report_metrics(path: str, compare: bool, plots: str | None) -> dict[str, Any]:
@@ -797,7 +804,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="docker-compose.yml", help="compose file (Zenoh configs go to deploy/ beside it)")
     p.add_argument("--duration", type=_positive("--duration"), help="agents' run time in s (default: until stopped)")
     p.add_argument("--insecure", action="store_true",
-                   help="plain TCP, no certificates, no access control (default: mutual TLS + an ACL from the topology)")
+                   help="QUIC without TLS, no certificates, no access control (default: QUIC with mutual TLS + an ACL "
+                        "from the topology)")
 
     p = sub.add_parser("experiment", help="grid of runs over delay x loss (x jitter x compensation), networked "
                                           "and simulated; CSV, plot, table; resumable")
@@ -837,7 +845,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tc netem, or NFQUEUE + tvf_mesh.netqueue where the kernel lacks netem (auto)")
     p.add_argument("--seed", type=_seed("--seed"), default=0, help="seed of the queue backend's jitter and loss")
     p.add_argument("--insecure", action="store_true",
-                   help="plain TCP, no certificates, no access control (default: mutual TLS + an ACL from the topology)")
+                   help="QUIC without TLS, no certificates, no access control (default: QUIC with mutual TLS + an ACL "
+                        "from the topology)")
     p.add_argument("--cut", type=_cut, action="append", default=[], metavar="HOST:T0:DURATION",
                    help="cut HOST's link at swarm time T0 for DURATION s (100%% loss on its egress; queue backend)")
     p.add_argument("--skew", type=_lab_skew, action="append", default=[], metavar="SERVICE:S",

@@ -220,7 +220,7 @@ def make_plan(
     if impairment is not None:
         rec_cfg += (IMPAIRMENT_CONFIG,)
         rec_args += ("--impairment-json", IMPAIRMENT_CONFIG)
-    if secure:  # TLS on the router's own address only: no plain-TCP listener anywhere
+    if secure:  # QUIC + TLS on the router's own address only: no plain listener anywhere
         router = Service("router", "router", None, addr["router"],
                          ("router", "--zenoh-config", ROUTER_CONFIG, "--listen", endpoint), (ROUTER_CONFIG,), (),
                          router_health(port), who["router"].files)

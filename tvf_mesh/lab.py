@@ -15,19 +15,23 @@ too). Two backends with the same semantics: ``tc netem`` on the host's eth0 wher
 sch_netem, otherwise ``queue``: iptables in the hub sends the host's packets to an NFQUEUE and
 tvf_mesh.netqueue holds their verdicts (this project's VMs have no sch_netem).
 
-Zenoh runs over TCP (the deployment's transport): a lost packet is retransmitted, so injected loss
-shows up as late messages (the retransmission timeout), not as missing sequence numbers.
+Zenoh runs over QUIC (the deployment's transport, tvf_mesh.transport.data_endpoint): reliable
+traffic on a QUIC stream, observer outputs as QUIC datagrams. A lost datagram is a lost sample (a
+sequence gap, counted in the receiver's delivery); a lost stream packet is retransmitted by QUIC
+(loss detection in about one round trip, not TCP's 200 ms timeout). The hub counts every host's
+packets per transport protocol (iptables count rules, whatever the backend: ``lab_wire_packets`` in
+the report), so what is on the wire is measured, not assumed.
 
 Links can be cut at run time (``cuts``: 100 % loss on one host's egress from swarm time T0 for a
 duration, then its own profile again). The lab learns the epoch from the leader's log and hands the
 timed changes to tvf_mesh.netqueue's schedule, so cuts need the queue backend (auto picks it). With
-every packet the host sends dropped, its TCP connection to the router stalls both ways (its ACKs
-are dropped too); after the restore the segments wait for the next retransmission timeout, which
-has backed off meanwhile (Linux: 0.2 s doubling), so a link comes back some time after its cut ends.
+every packet the host sends dropped, its datagrams are lost and its QUIC stream stalls (its
+acknowledgements are dropped too); every publisher drops rather than blocks on a full queue, so the
+cut host's ticks keep their schedule, and after the restore QUIC's next probe resumes the stream.
 
 Secure by default, like `tvf compose`: the plan's mutual TLS and access control (tvf_mesh.deploy,
 tvf_mesh.security), with a CA made for the run in ``<run>.lab/certs/`` whose key is deleted once the
-run's certificates are signed (``secure=False`` runs the plain-TCP plan).
+run's certificates are signed (``secure=False`` runs the plan over QUIC without TLS).
 """
 
 from __future__ import annotations
@@ -188,6 +192,41 @@ def setup_commands(lay: Layout) -> list[list[str]]:
     return cmds
 
 
+COUNTED = ("udp", "tcp")
+_COUNT_LINE = re.compile(r"^\[(\d+):\d+\] -A FORWARD (.*)$")
+
+
+def count_commands(lay: Layout) -> list[list[str]]:
+    """Count-only iptables rules (no target) in the hub: every host's sent packets per transport
+    protocol, whatever the impairment backend. They come before the queue's rules, which end a
+    packet's walk through the chain. Read back by :func:`parse_protocol_counts`: what is on the wire
+    (QUIC datagrams are UDP; a TCP packet would be a reliable link)."""
+    cmds = [["ip", "netns", "exec", lay.hub, "sysctl", "-qw", "net.bridge.bridge-nf-call-iptables=1"]]
+    for h in lay.hosts:
+        for proto in COUNTED:
+            cmds.append(["ip", "netns", "exec", lay.hub, "iptables", "-A", "FORWARD", "-m", "physdev",
+                         "--physdev-in", h.veth, "-p", proto])
+    return cmds
+
+
+def parse_protocol_counts(saved: str, lay: Layout) -> dict[str, dict[str, int]]:
+    """host -> {protocol: packets sent} from ``iptables-save -c`` of the hub (count_commands' rules)."""
+    by_veth = {h.veth: h.service.name for h in lay.hosts}
+    out: dict[str, dict[str, int]] = {}
+    for line in saved.splitlines():
+        m = _COUNT_LINE.match(line.strip())
+        if m is None:
+            continue
+        words = m.group(2).split()
+        if "-j" in words or "-p" not in words or "--physdev-in" not in words:
+            continue  # a rule with a target (the queue's), or not one of ours
+        proto = words[words.index("-p") + 1]
+        name = by_veth.get(words[words.index("--physdev-in") + 1])
+        if name is not None and proto in COUNTED:
+            out.setdefault(name, dict.fromkeys(COUNTED, 0))[proto] += int(m.group(1))
+    return out
+
+
 def impair_commands(lay: Layout, imp: Mapping[str, Netem], backend: str) -> list[list[str]]:
     """The commands that impair the hosts in `imp` with `backend` ('netem' or 'queue')."""
     if backend == "netem":
@@ -260,7 +299,7 @@ def impairment_profile(plan: Plan, imp: Mapping[str, Netem], default: Netem, bac
     """What the run's manifest records about the network (the recorder's --impairment-json)."""
     extra = {"cuts": [c.to_json() for c in cuts]} if cuts else {}
     return {
-        "kind": "lab", "backend": backend, "seed": seed, "transport": "tls" if plan.secure else "tcp",
+        "kind": "lab", "backend": backend, "seed": seed, "transport": "quic+tls" if plan.secure else "quic",
         "security": "mtls+acl" if plan.secure else "none", "subnet": plan.subnet,
         "router": plan.router_endpoint,
         "applies_to": "egress of each host's link; default on every host but the router",
@@ -357,6 +396,7 @@ class LabResult:
     logs: dict[str, str] = field(default_factory=dict)
     interrupted: bool = False
     packets: dict[str, dict[str, int]] = field(default_factory=dict)  # queue backend: host -> packets, dropped
+    protocols: dict[str, dict[str, int]] = field(default_factory=dict)  # host -> {udp, tcp: packets sent}
     epoch_ns: int | None = None  # t = 0 of the run (known to the lab when it scheduled cuts)
     # cuts: host -> the profile changes netqueue applied, each {"t": swarm s, "planned_t", "loss",
     # "first_packet_t": when the host's next packet came (None: none did)}
@@ -442,6 +482,7 @@ def run_lab(
     epoch_ns: int | None = None
     lay: Layout | None = None
     stats_path = sched_path = Path()
+    protocols: dict[str, dict[str, int]] = {}
     try:
         if cuts and backend not in ("auto", "queue"):
             raise LabError(f"lab cuts: expected the queue backend (netqueue changes profiles at run time), got "
@@ -477,7 +518,9 @@ def run_lab(
         sched_path = run_dir / f"{outp.stem}.schedule.json"
         sched_path.unlink(missing_ok=True)
         warm_compiled(sc, gains, RunSettings())  # compile once, before the processes race to
-        cmds = setup_commands(lay) + (impair_commands(lay, queued, backend) if backend != "none" else [])
+        counting = shutil.which("iptables") is not None and shutil.which("iptables-save") is not None
+        cmds = (setup_commands(lay) + (count_commands(lay) if counting else [])
+                + (impair_commands(lay, queued, backend) if backend != "none" else []))
         for argv in cmds:
             if stopping:
                 raise _Stop
@@ -526,13 +569,16 @@ def run_lab(
     finally:
         try:
             _stop_all(kids)
+            if lay is not None and lay.hub in made:
+                protocols = _protocol_counts(lay)
         finally:
             for ns in reversed(made):
                 delete_namespace(ns)
             for sig, handler in old.items():
                 signal.signal(sig, handler)
     res = LabResult(outp, run_dir, {k.name: k.code for k in kids}, time.monotonic() - t0, prefix, backend,
-                    profile, {k.name: str(k.log_path) for k in kids}, stopping, epoch_ns=epoch_ns)
+                    profile, {k.name: str(k.log_path) for k in kids}, stopping, epoch_ns=epoch_ns,
+                    protocols=protocols)
     if backend == "queue" and lay is not None:
         res.packets = _queue_counts(stats_path, lay)
         if epoch_ns is not None:
@@ -540,6 +586,20 @@ def run_lab(
     if not stopping and any(c != 0 for c in res.codes.values()):
         raise LabError("lab: expected every process to exit 0, got " + failure_tails(kids))
     return res
+
+
+def _protocol_counts(lay: Layout) -> dict[str, dict[str, int]]:
+    """The hub's per-protocol counters (count_commands); empty when they cannot be read."""
+    try:
+        r = subprocess.run(["ip", "netns", "exec", lay.hub, "iptables-save", "-c", "-t", "filter"],
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        log.warning("lab: per-protocol packet counts not read: %s", e)
+        return {}
+    if r.returncode != 0:
+        log.warning("lab: per-protocol packet counts not read: %s", r.stderr.strip()[-300:])
+        return {}
+    return parse_protocol_counts(r.stdout, lay)
 
 
 def _await_healthy(name: str, argv: list[str], k: Child, timeout: float, stopping: Any) -> None:

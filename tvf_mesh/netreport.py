@@ -3,8 +3,8 @@
 :func:`network_metrics` reads the agents' statistics and telemetry from a run file;
 :func:`compare_sim` re-runs the simulator with the run's topology, gains, initial conditions and tick
 rate, replaying each link as measured: the sample age a receiver used most often becomes the link's
-constant delay (whole ticks), and the fraction of ticks that used an older sample becomes its
-Bernoulli hold probability.
+constant delay (whole ticks), and the fraction of ticks that used an older sample (at least the
+link's measured loss, 1 - delivery) becomes its Bernoulli hold probability.
 """
 
 from __future__ import annotations
@@ -361,7 +361,9 @@ def measured_links(
 
     Every tick: the most frequent age is the delay, older ones are holds. With an exchange period
     of m ticks the ages cycle through d .. d + m - 1 by design: the delay is then the youngest age
-    seen at a grid share of the ticks, and the grid itself is replayed by the simulator."""
+    seen at a grid share of the ticks, and the grid itself is replayed by the simulator. A lost
+    sample (a sequence gap: 1 - delivery) is one the twin must lose too: the hold probability is
+    at least the link's measured loss (over datagrams a lost sample is gone, not late)."""
     m = max(1, int(round(exchange_period / period))) if exchange_period > 0 else 1
     out: list[tuple[int, int, float, float]] = []
     for dst, st in _final_stats(run).items():
@@ -377,6 +379,9 @@ def measured_links(
             else:
                 d = min(k for k, v in hist.items() if v >= 0.5 * total / m)
                 hold = 0.0
+            delivery = ln.get("delivery")
+            if isinstance(delivery, (int, float)) and math.isfinite(delivery):
+                hold = min(0.99, max(hold, 1.0 - float(delivery)))
             out.append((int(ln["src"]), int(dst), d * period, hold))
     return tuple(sorted(out))
 

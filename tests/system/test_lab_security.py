@@ -68,7 +68,7 @@ def test_rogue_sessions_cannot_reach_the_secure_lab(tmp_path: Path) -> None:
             subprocess.run(argv, check=True, capture_output=True)
             made = True
         dep = Deployment(make_plan(load_scenario(EX1), EX1.name, secure=True), tmp_path / "lab.lab")
-        assert dep.endpoint == "tls/10.213.0.2:7447" and (dep.certs / "follower-5.key").is_file()
+        assert dep.endpoint == "quic/10.213.0.2:7447?mixed_rel=1" and (dep.certs / "follower-5.key").is_file()
 
         def at_t1() -> None:
             end = time.monotonic() + 90
@@ -90,7 +90,7 @@ def test_rogue_sessions_cannot_reach_the_secure_lab(tmp_path: Path) -> None:
     assert lab.returncode == 0, so[-2000:] + se[-3000:]
     m: dict[str, Any] = json.loads(so[so.index("\n{") + 1 : so.rindex("}") + 1])
     prof = json.loads((tmp_path / "lab.impairment.json").read_text())
-    assert prof["transport"] == "tls" and prof["security"] == "mtls+acl"
+    assert prof["transport"] == "quic+tls" and prof["security"] == "mtls+acl"
     # the lab's CA signed the run's certificates and is gone: nothing more can be signed for this run
     assert not (tmp_path / "lab.lab" / "certs" / "ca.key").exists()
     check_rogue_outcome("example1", probes, m, read_run(out))

@@ -61,6 +61,18 @@ def test_hold_probability_is_capped() -> None:
     assert measured_links(run, PERIOD) == ((0, 1, 0.0, 0.99),)
 
 
+def test_measured_loss_is_replayed_at_least() -> None:
+    """A link that lost 10 % of its samples (sequence gaps) but whose histogram shows 5 % of ticks
+    on older samples is replayed with 10 %; with an exchange period (holds 0 by design) too."""
+    lossy = {**link(1, {"0": 95, "1": 5}), "delivery": 0.9}
+    assert measured_links(run_with({2: [final({"1": lossy})]}), PERIOD) == ((1, 2, 0.0, pytest.approx(0.1)),)
+    grid = {**link(1, {"0": 50, "1": 50}), "delivery": 0.8}
+    assert measured_links(run_with({2: [final({"1": grid})]}), PERIOD, 2 * PERIOD) == ((1, 2, 0.0, pytest.approx(0.2)),)
+    # more holds than losses (late samples): the histogram's figure stands
+    late = {**link(1, {"0": 70, "1": 30}), "delivery": 0.95}
+    assert measured_links(run_with({2: [final({"1": late})]}), PERIOD) == ((1, 2, 0.0, pytest.approx(0.3)),)
+
+
 def test_the_final_stats_message_is_used_and_empty_histograms_skipped() -> None:
     early = {"final": False, "seq": 1, "links": {"1": link(1, {"2": 5})}}
     last = final({"1": link(1, {"0": 8, "1": 2}), "3": link(3, {})})
