@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from tests.conftest import ROOT, TOPOLOGIES
@@ -49,61 +48,71 @@ def record_has_impairment_flag() -> bool:
     return "--impairment-json" in tvf("record", "--help").stdout
 
 
-def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path) -> None:
+@pytest.mark.parametrize("secure", [True, False], ids=["mtls", "insecure"])
+def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secure: bool) -> None:
+    """Datagrams: the 5 % the queue drops are lost samples (each link's delivery ~0.95), not
+    retransmission stalls; the error is the twin's that replays the measured links."""
     out = tmp_path / "lab.mcap"
     links_before = root_links()
     t0 = time.monotonic()
-    r = tvf("lab", str(EX1), "--duration", "30", "--delay", "10ms", "--loss", "5%", "--out", str(out), "--json")
+    r = tvf("lab", str(EX1), "--duration", "30", "--delay", "10ms", "--loss", "5%", "--out", str(out), "--json",
+            "--compare-sim", *(() if secure else ("--insecure",)))
     wall = time.monotonic() - t0
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    assert wall < 90.0, (wall, r.stdout[-1500:])
+    assert wall < 120.0, (wall, r.stdout[-1500:])
     prefix = re.search(r"namespaces (tvflab-\d+)-\*", r.stdout)
     assert prefix is not None, r.stdout[:500]
     m: dict[str, Any] = json.loads(r.stdout[r.stdout.index("\n{") + 1 : r.stdout.rindex("}") + 1])
     assert f"report: {tmp_path / 'lab.report.json'}" in r.stdout
+    host = (f"host busy {m['host_busy']}, worst second {m['worst_window']}, tick jitter p99 "
+            f"{m['tick_jitter_p99_ms']} ms, misses {m['deadline_miss_fraction']}, recorder lag {m['recorder_lag_max_s']} s")
     # 8 tvf processes report (recorder, leader, six followers; the router sends no statistics)
     assert m["processes"] == 8 and m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
-    # the injected delay is in the link ages: never below it, and not far above (measured: median
-    # 10.96 and 11.8 ms, every link's p50 10.7-13.1 ms; once 14.4 ms, links 18.5-20.9 ms, in a run
-    # where the whole machine was starved: tick jitter p99 4.8 ms, 2.9 % deadline misses)
-    assert 10.0 <= m["link_age_ms"]["median"] <= 20.0, (m["link_age_ms"], m["tick_jitter_p99_ms"])
-    assert all(10.0 <= ln["age_rx_ms"]["p50"] <= 25.0 for ln in m["links"]), m["links"]
-    # the injected loss: the queue dropped 5 % of the packets (measured 4131 of 81920 = 5.04 %); Zenoh's
-    # TCP resends them, so no message is lost and the loss shows as late messages (p99 31-473 ms)
+    # on the wire: UDP only (QUIC streams and datagrams), every host
+    wire = m["lab_wire_packets"]
+    assert set(wire) == {"router", "recorder", "leader", *(f"follower-{i}" for i in range(1, 7))}, wire
+    assert all(c["tcp"] == 0 and c["udp"] > 1000 for c in wire.values()), wire
+    # the injected loss: the queue dropped 5 % of the packets (seen 3767 of 74 560 = 5.05 %) ...
     counts = json.loads((tmp_path / "lab.netqueue.json").read_text())
     sent = sum(c["packets"] for c in counts.values())
     dropped = sum(c["dropped"] for c in counts.values())
     assert sent > 20000 and 0.04 <= dropped / sent <= 0.06
-    assert m["observer_delivery_min"] >= 0.999
-    # every message is recorded or counted as shed: the queue process (SCHED_FIFO 20, Python per
-    # packet) and eight real-time processes leave the recorder (below them) too little CPU on a busy
-    # day; it then falls behind (reported), and past a 15 s backlog sheds telemetry, counted
-    # (seen: a 13 s lag, caught up after the agents stopped)
+    # ... and each link lost that share of its samples (sequence gaps; seen 0.947-0.954)
+    deliv = {f"{ln['src']}->{ln['dst']}": round(ln["delivery"], 4) for ln in m["links"]}
+    assert len(deliv) == 9 and all(0.93 <= d <= 0.97 for d in deliv.values()), deliv
+    # the injected delay is in the link ages: never below it, and not far above (seen: median
+    # 11.0 ms). The p99 is the host's: 12-14 ms in a quiet second, 25-60 ms in the busiest, 26 ms
+    # over a run at 93 % busy, 85 ms at 96 %. Over TCP the retransmissions made it 101-266 ms,
+    # so the bound below (under TCP's 200 ms timeout) tells datagrams from a stream on any day
+    ages = {f"{ln['src']}->{ln['dst']}": (ln["age_rx_ms"]["p50"], ln["age_rx_ms"]["p99"]) for ln in m["links"]}
+    assert 10.0 <= m["link_age_ms"]["median"] <= 20.0, (m["link_age_ms"], host)
+    assert all(10.0 <= p50 <= 25.0 for p50, _ in ages.values()), (ages, host)
+    p99 = float(m["link_age_ms"]["p99"])
+    print(f"lab 10 ms / 5 % ({'mtls' if secure else 'insecure'}): delivery {min(deliv.values())}-"
+          f"{max(deliv.values())}, link age median {m['link_age_ms']['median']:.2f} ms, p99 {p99:.1f} ms; error "
+          f"{m['tracking_error_max_last_10s']:.3f}, twin {m['sim_tracking_error_max_last_10s']:.3f}, ratio "
+          f"{m['ratio_to_sim']:.3f}, c_max {m['c_max']:.2f}; {host}; wall {wall:.1f} s")
+    assert p99 <= 150.0, (p99, ages, host)
+    # every message is recorded or counted as shed (a lost datagram to the recorder is counted as
+    # not recorded: its observer samples cross an impaired link too)
     shed = m["recorder_dropped"] or {}
     acc = m["accounting"]
-    tel_sent = sum(a["tel"]["sent"] for a in acc.values())
-    tel_rec = sum(a["tel"]["recorded"] for a in acc.values())
-    state = (f"recorded fraction {m['recorded_fraction']}, shed {shed}, recorder lag max {m['recorder_lag_max_s']} s, "
-             f"host busy {m['host_busy']}, worst second {m['worst_window']}")
-    assert all(a["obs"]["recorded"] >= 0.999 * a["obs"]["sent"] for a in acc.values()), state
-    assert tel_rec + int(shed.get("telemetry", 0)) >= 0.999 * tel_sent, state
-    assert m["recorder_lag_max_s"] is not None and (m["recorded_fraction"] >= 0.999 or shed), state
-    assert max(ln["age_rx_ms"]["p99"] for ln in m["links"]) >= 20.0
-    # converged and bounded (measured in two runs over [20, 30]: median 0.87 / 0.9, max 5.4 / 2.3, the
-    # peaks during 0.45-0.67 s TCP retransmission stalls)
+    state = (f"recorded fraction {m['recorded_fraction']}, shed {shed}, {host}")
+    assert all(a["obs"]["recorded"] >= 0.9 * a["obs"]["sent"] for a in acc.values()), state
+    assert m["recorder_lag_max_s"] is not None and m["recorder_lag_max_s"] <= 2.0, state
+    # the error: the twin replays each link's measured delay and loss (seen: 0.52 against 0.42,
+    # ratio 1.22, c bounded); the bound carries a busy day's margin (a run at 96 % busy: 1.8)
+    assert m["c_bounded"] and m["c_max"] <= 10.0, (m["c_max"], host)
+    assert m["tracking_error_max_last_10s"] <= 0.8 * 2, (m["tracking_error_max_last_10s"], host)
+    assert m["ratio_to_sim"] is not None and 0.7 <= m["ratio_to_sim"] <= 1.3 * 1.5, (m["ratio_to_sim"], host)
     run = read_run(out)
-    t, _, err = tracking_errors(run)
-    last = (t >= 20.0) & (t <= 30.0)
+    t, _, _ = tracking_errors(run)
     assert float(t[-1]) == pytest.approx(30.0, abs=0.1)
-    assert float(np.median(err[last])) <= 2.0
-    assert float(err[last].max()) <= 12.0
-    # each stall's error excursion raises the adaptive c_i (measured 2.6-4.2 at 30 s, from 1-3 at t = 0), so
-    # the report's long-run c_bounded test (< 10 % growth over the second half) is not a 30 s criterion
-    assert m["c_max"] is not None and m["c_max"] <= 10.0
     # the profile is beside the run, and in its manifest once `tvf record` stores it
     prof = json.loads((tmp_path / "lab.impairment.json").read_text())
     assert prof["hosts"]["follower-1"] == {"delay_ms": 10.0, "jitter_ms": 0.0, "loss": 0.05}
     assert "router" not in prof["hosts"] and prof["backend"] in ("netem", "queue")
+    assert prof["transport"] == ("quic+tls" if secure else "quic")
     if record_has_impairment_flag():
         assert run.manifest["impairment"] == prof
     # nothing left behind: no namespace of this lab, no new link in the root namespace

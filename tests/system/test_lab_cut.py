@@ -1,5 +1,5 @@
-"""A link cut for 5 s in the netns lab (issue 5): Example 1 with every packet the leader's host
-sends dropped from t = 10 s to t = 15 s (tvf_mesh.netqueue's schedule, set by `tvf lab`'s cuts),
+"""A link cut for 5 s in the netns lab (issues 5, 14): Example 1 with every packet the leader's host
+sends dropped from t = 14 s to t = 19 s (tvf_mesh.netqueue's schedule, set by `tvf lab`'s cuts),
 then restored. Needs root."""
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ pytestmark = [
 ]
 
 EX1 = TOPOLOGIES / "example1.toml"
-CUT_FROM, CUT_S = 10.0, 5.0
+# the cut starts well after convergence (~6 s): at t = 8-10 s a busy lab was seen above the 0.6 bound
+CUT_FROM, CUT_S, RUN_S = 14.0, 5.0, 34.0
 
 
 def namespaces(prefix: str) -> list[str]:
@@ -34,14 +35,15 @@ def namespaces(prefix: str) -> list[str]:
 
 
 def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) -> None:
-    """Every packet the leader's host sends is dropped for t in [10, 15) s. Followers 1 and 4 (the
-    only ones hearing the leader) declare it lost 0.2 s in and track its model (degraded); the
-    others keep ticking on fresh data from their neighbours. TCP comes back only at its next
-    retransmission after the restore, so the leader's links return late (figures below); then
-    the error falls back under 0.6 and stays there."""
+    """Every packet the leader's host sends is dropped for t in [14, 19) s. The leader keeps its
+    schedule (no publisher blocks: its tick lateness during the cut is measured); followers 1 and 4
+    (the only ones hearing the leader) declare it lost 0.2 s in and track its model (degraded); the
+    other links lose nothing. QUIC resumes at its next probe after the restore (its probe timeout
+    backed off during the cut), so the leader's links return late (figures below); then the error
+    falls back under 0.6 and stays there."""
     out = tmp_path / "cut.mcap"
     t0 = time.monotonic()
-    res = run_lab(str(EX1), str(out), 30.0, cuts=[LinkCut("leader", CUT_FROM, CUT_S)])
+    res = run_lab(str(EX1), str(out), RUN_S, cuts=[LinkCut("leader", CUT_FROM, CUT_S)])
     wall = time.monotonic() - t0
     assert set(res.codes.values()) == {0}, res.codes
     assert namespaces(res.prefix) == [] and wall < 90.0
@@ -55,7 +57,9 @@ def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) ->
     cut_on, cut_off = float(cut["t"] or 0.0), float(restore["t"] or 0.0)
     dropped = res.packets["leader"]["dropped"]
     assert dropped > 0, res.packets
-    # the leader's host sent nothing more until TCP's retransmission timer fired (backed off during the cut)
+    # the leader's host sent nothing more until QUIC's probe timer fired (backed off during the cut;
+    # seen 1.86 s after the restore); every packet on the wire is UDP (QUIC), none TCP
+    assert res.protocols and all(c["tcp"] == 0 and c["udp"] > 0 for c in res.protocols.values()), res.protocols
     assert restore["first_packet_t"] is not None
     first_tx = float(restore["first_packet_t"]) - cut_off
     assert 0.0 < first_tx < 4.0, first_tx
@@ -65,15 +69,17 @@ def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) ->
     assert net["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     links = {(ln["src"], ln["dst"]): ln for ln in net["links"]}
     assert len(links) == 9
-    # the report's gap: the leader's two links are silent from the cut until TCP resumes; the others not
+    # the report's gap: the leader's two links are silent from the cut until QUIC resumes; the others
+    # not, and they lose nothing (seen: delivery 1.0 on all seven)
     back = {}
     for dst in (1, 4):
         ln = links[(0, dst)]
         assert abs(ln["link_gap_from_t"] - cut_on) < 0.05, ln
         assert CUT_S < ln["link_gap_max_s"] < CUT_S + 4.0, ln
         back[dst] = ln["link_gap_from_t"] + ln["link_gap_max_s"]
-    tcp_delay = max(back.values()) - cut_off
+    quic_delay = max(back.values()) - cut_off
     others = {k: ln["link_gap_max_s"] for k, ln in links.items() if k[0] != 0}
+    assert all(ln["delivery"] >= 0.999 for k, ln in links.items() if k[0] != 0), links
     # seen: 25-220 ms (the router's forwarding to the cut host can hold the others' data briefly)
     assert max(others.values()) < 1.0, others
     assert net["link_gap_max_s"] == max(ln["link_gap_max_s"] for ln in links.values())
@@ -99,22 +105,27 @@ def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) ->
         assert finals[a]["leader_lost"]["episodes"] == 0 and finals[a]["stale_edge_ticks"] == 0, finals[a]
     tel_gap = {a: float(np.max(np.diff(run.agents[a].t))) for a in range(1, 7)}
     assert max(tel_gap.values()) < 0.05, tel_gap
-    # the leader's reliable (congestion control BLOCK) publishers filled its queue during the cut: its
-    # tick waited in put() until zenoh closed the session (wait_before_close, 5 s); what it published
-    # before the client reconnected was lost: counted by the followers as lost, not hidden
+    # the leader kept its schedule through the cut: no put waits on the network (every publisher
+    # drops on a full queue; seen: lateness during the cut 4.5 ms, longest put 0.24 ms)
     lead = [m for m in run.stats[0] if m.get("final")][-1]["tick"]
+    lt = run.agents[0]
+    during = (lt.t >= cut_on) & (lt.t < cut_off)
+    late_cut = float(np.max(np.asarray(lt.get("late_ms"), dtype=np.float64)[during]))
+    timing = net["agent_timing"]["0"]
+    assert late_cut <= 20.0 and timing["put_max_ms"] < 5.0, (late_cut, timing, net["host_busy"], net["worst_window"])
     lost = {d: links[(0, d)]["lost"] for d in (1, 4)}
     # recovery: back under the steady-state bound (seen: 5.1-5.4 s after the restore), under it for the last 5 s
     before, peak, back_s, tail = recovered(run, cut_on, cut_off, 10.0)
     gap_txt = ", ".join(f"0->{d} {links[(0, d)]['link_gap_max_s']:.2f}" for d in (1, 4))
     print(f"lab link cut (leader's host, t = {cut_on:.3f} -> {cut_off:.3f} s): {dropped} packets dropped; the host's "
           f"first packet {first_tx:.2f} s after the restore; leader links back at t = "
-          f"{', '.join(f'{b:.2f}' for b in back.values())} s (TCP delay {tcp_delay:.2f} s), gap "
+          f"{', '.join(f'{b:.2f}' for b in back.values())} s (QUIC delay {quic_delay:.2f} s), gap "
           f"{gap_txt} s, other links' gap "
           f"max {max(others.values()) * 1e3:.0f} ms; followers 1, 4 degraded from t = "
           f"{finals[1]['leader_lost']['last']['from_t']:.2f} to {finals[1]['leader_lost']['last']['to_t']:.2f} s; "
-          f"leader tick late up to {lead['late_max_ms'] / 1e3:.2f} s ({lead['deadline_misses']} deadline misses), "
+          f"leader tick late up to {late_cut:.1f} ms during the cut, {lead['late_max_ms']:.1f} ms over the run "
+          f"({lead['deadline_misses']} deadline misses), longest put {timing['put_max_ms']:.2f} ms, "
           f"observer messages lost 0->1 {lost[1]}, 0->4 {lost[4]}; followers' telemetry gap max "
           f"{max(tel_gap.values()) * 1e3:.0f} ms; error before {before:.3f}, peak {peak:.1f}, back under {BOUND} "
-          f"{back_s:.2f} s after the restore ({back_s - tcp_delay:.2f} s after the links), last 5 s {tail:.3f}; "
+          f"{back_s:.2f} s after the restore ({back_s - quic_delay:.2f} s after the links), last 5 s {tail:.3f}; "
           f"wall {wall:.1f} s")
