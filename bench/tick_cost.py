@@ -41,12 +41,12 @@ from tvf_mesh.agents.runtime import Follower, RunSettings, quiet_gc  # noqa: E40
 from tvf_mesh.design import design  # noqa: E402
 from tvf_mesh.local import local_view  # noqa: E402
 from tvf_mesh.topology import load_scenario  # noqa: E402
-from tvf_mesh.transport import NetConfig  # noqa: E402
+from tvf_mesh.transport import DEFAULT_PEER_LISTEN, NetConfig  # noqa: E402
 from tvf_mesh.wire import encode_observer  # noqa: E402
 
 SUBSCRIBER = """
 import sys, time, zenoh
-c = zenoh.Config(); c.insert_json5("mode", '"peer"'); c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+c = zenoh.Config(); c.insert_json5("mode", '"peer"'); c.insert_json5("listen/endpoints", '["udp/127.0.0.1:0?rel=1;mixed_rel=1"]')
 s = zenoh.open(c); n = [0]
 sub = s.declare_subscriber("tvf/**", lambda _s: n.__setitem__(0, n[0] + 1))
 time.sleep(float(sys.argv[1])); print(n[0])
@@ -85,10 +85,12 @@ async def follower_ticks(fid: int, ticks: int, scouting: bool, state_dir: str) -
 def bare_put(ticks: int) -> dict[str, float]:
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
-    cfg.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    cfg.insert_json5("listen/endpoints", json.dumps(list(DEFAULT_PEER_LISTEN)))
     s = zenoh.open(cfg)
     time.sleep(2.0)
-    pub = s.declare_publisher("tvf/bench/obs/1", express=True)
+    # the agents' observer publisher (tvf_mesh.agents.runtime): best-effort datagrams, DROP
+    pub = s.declare_publisher("tvf/bench/obs/1", express=True, congestion_control=zenoh.CongestionControl.DROP,
+                              reliability=zenoh.Reliability.BEST_EFFORT)
     time.sleep(0.5)
     payload = b"x" * 166  # an Example 1 observer message
     cpu = np.zeros(ticks)

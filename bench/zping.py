@@ -38,7 +38,7 @@ def rescan() -> None:
 
 def session() -> zenoh.Session:
     cfg = zenoh.Config()
-    cfg.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    cfg.insert_json5("listen/endpoints", json.dumps(["udp/127.0.0.1:0?rel=1;mixed_rel=1"]))  # the agents' links
     return zenoh.open(cfg)
 
 
@@ -71,7 +71,9 @@ def pub(key: str, count: int, rate: float, size: int, nsubs: int = 1) -> None:
     while len(ready) < nsubs:
         time.sleep(0.01)
     time.sleep(1.0)
-    p = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    # as the agents' observer publisher: best-effort (a QUIC datagram), DROP
+    p = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP, express=True,
+                            reliability=zenoh.Reliability.BEST_EFFORT)
     rescan()
     if AGENT_SCHED:
         try:

@@ -173,12 +173,15 @@ def make_plan(
     secure: bool = False,
     port: int = ZENOH_PORT,
     skews: Mapping[str, float] | None = None,
+    max_clock_offset: float | None = None,
 ) -> Plan:
     """The deployment of `scenario`, whose topology file is called `topology` in the working
     directory. Options left None are not passed (the CLI's defaults apply); `impairment` is
     recorded in the run's manifest via the recorder's --impairment-json. `secure`: mutual TLS and
     the topology's access control (module docstring); `port`: the router's. `skews`: service name
-    (`leader`, `follower-<id>`) -> an injected clock offset in s (`--clock-offset`; testing the check)."""
+    (`leader`, `follower-<id>`) -> an injected clock offset in s (`--clock-offset`; testing the check).
+    `max_clock_offset`: the followers' `--max-clock-offset` (the lab widens it by the delay it
+    injects, which the beacon's receive - send includes)."""
     if not topology or "/" in topology:
         raise DeployError(f"topology: expected a file name in the working directory, got {topology!r}")
     if scenario.graph.leader is None:
@@ -230,13 +233,14 @@ def make_plan(
     services = [router, Service("recorder", "recorder", None, addr["recorder"], rec_args, rec_cfg, healthy,
                                 secrets=certs)]
     comp = ("--compensation", compensation) if compensation is not None else ()
+    offset = ("--max-clock-offset", _fmt(max_clock_offset)) if max_clock_offset is not None else ()
     # followers start after the recorder and the leader after everyone, so compose stops them in the
     # reverse order, like the lab and `tvf swarm`: leader, followers, recorder (final stats recorded)
     for i in fol:
         net, cfg, certs = client(f"follower-{i}")
         services.append(Service(
             f"follower-{i}", "follower", i, addr[f"follower-{i}"],
-            ("agent", topology, "--id", str(i), *timed, *comp, *skew(f"follower-{i}"), *net), (topology, cfg),
+            ("agent", topology, "--id", str(i), *timed, *comp, *skew(f"follower-{i}"), *offset, *net), (topology, cfg),
             (*healthy, ("recorder", "service_started")), secrets=certs))
     lead = ("--start-lead", _fmt(start_lead)) if start_lead is not None else ()
     members = ",".join([*(str(i) for i in fol), "recorder"])

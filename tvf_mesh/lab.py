@@ -294,6 +294,17 @@ def health_argv(lay: Layout, name: str, python: str) -> list[str] | None:
     return ["ip", "netns", "exec", h.netns, python, "-c", h.service.healthcheck]
 
 
+def clock_bound(imp: Mapping[str, Netem]) -> float | None:
+    """The followers' clock-offset bound in a lab that delays the epoch beacon: the default plus
+    the delay and jitter of the hosts it crosses (the leader's egress, the router's); None: the
+    default stands. The beacon's receive - send includes that delay: at 50 ms the unwidened check
+    refused every follower (measured offset +51.5-51.8 ms)."""
+    from tvf_mesh.agents.runtime import DEFAULT_MAX_CLOCK_OFFSET
+
+    extra = sum(imp[h].delay_s + imp[h].jitter_s for h in ("leader", "router") if h in imp)
+    return DEFAULT_MAX_CLOCK_OFFSET + extra if extra > 0 else None
+
+
 def impairment_profile(plan: Plan, imp: Mapping[str, Netem], default: Netem, backend: str,
                        seed: int, cuts: Sequence[LinkCut] = ()) -> dict[str, Any]:
     """What the run's manifest records about the network (the recorder's --impairment-json)."""
@@ -498,7 +509,7 @@ def run_lab(
         profile = impairment_profile(probe, imp, default, backend, seed, cuts)
         plan = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", compensation=compensation,
                          impairment=profile if record_impairment else None, wait=wait, start_lead=start_lead,
-                         secure=secure, skews=skews)
+                         secure=secure, skews=skews, max_clock_offset=clock_bound(imp))
         lay = layout(plan, prefix)
         run_dir.mkdir(parents=True, exist_ok=True)
         work = run_dir / f"{outp.stem}.lab"

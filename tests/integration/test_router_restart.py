@@ -22,6 +22,7 @@ from tests.integration.test_swarm import unique_topology
 from tvf_mesh.netreport import network_metrics
 from tvf_mesh.recording import RunData, read_run
 from tvf_mesh.report import tracking_errors
+from tvf_mesh.transport import data_endpoint
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -50,21 +51,25 @@ def recovered(run: RunData, fault_t: float, back_t: float, within_s: float) -> t
     return before, peak, back_s, tail
 
 
+def _udp_bound(port: int) -> bool:
+    """Whether some socket of this host holds UDP `port` (the router's QUIC listener)."""
+    with open("/proc/net/udp") as f:
+        return any(ln.split()[1].endswith(f":{port:04X}") for ln in list(f)[1:])
+
+
 def _router(ep: str, log: Path) -> tuple[subprocess.Popen[bytes], int]:
-    """`tvf router` on `ep`; returns it and the wall time (ns) it accepts connections from."""
-    host, port = ep.removeprefix("tcp/").rsplit(":", 1)
+    """`tvf router` on `ep`; returns it and the wall time (ns) its listener is up from."""
+    port = int(ep.split("?", 1)[0].rsplit(":", 1)[1])
     with open(log, "ab") as fh:
         p = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "router", "--listen", ep], cwd=ROOT,
                              stdout=fh, stderr=subprocess.STDOUT)
     end = time.monotonic() + 30
     while time.monotonic() < end and p.poll() is None:
-        try:
-            socket.create_connection((host, int(port)), 0.2).close()
+        if _udp_bound(port):
             return p, time.time_ns()
-        except OSError:
-            time.sleep(0.01)
+        time.sleep(0.01)
     p.kill()
-    raise AssertionError(f"router on {ep} not accepting: {log.read_text()[-1000:]}")
+    raise AssertionError(f"router on {ep} not listening: {log.read_text()[-1000:]}")
 
 
 def test_router_sigkill_restart_clients_reconnect_and_the_run_continues(tmp_path: Path) -> None:
@@ -74,10 +79,10 @@ def test_router_sigkill_restart_clients_reconnect_and_the_run_continues(tmp_path
     samples again, the followers hearing the leader ran degraded on its model meanwhile (and the
     others too: the leader's token went with the router), the error is back under 0.6 and stays
     there, every agent exits 0 with its final statistics recorded."""
-    with socket.socket() as s:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    ep = f"tcp/127.0.0.1:{port}"
+    ep = data_endpoint("127.0.0.1", port, secure=False)  # the product's links (QUIC, datagrams)
     rlog = tmp_path / "router.log"
     router, _ = _router(ep, rlog)
     topo = unique_topology(tmp_path, "example1", "rtr")

@@ -89,7 +89,12 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     assert max(c["median"] for c in cpu.values()) <= 1200.0, (
         f"tick CPU medians {({a: round(c['median']) for a, c in cpu.items()})} us; worst second "
         f"{m['worst_window']}; host busy {m['host_busy']}; {_host_state()}")
-    assert all(t["put_max_ms"] is not None and t["tick_lateness_max_ms"] is not None for t in timing.values())
+    # no put waits on the network (every publisher drops on a full queue after zenoh's 1 ms
+    # wait_before_drop; seen 0.2-3.9 ms on a busy host, which a preempted put includes); with
+    # BLOCK a stalled link could hold one for 5 s
+    puts = {a: t["put_max_ms"] for a, t in timing.items()}
+    assert all(p is not None and 0.0 < p <= 50.0 for p in puts.values()), (puts, m["worst_window"], _host_state())
+    assert all(t["tick_lateness_max_ms"] is not None for t in timing.values())
     ww = m["worst_window"]  # named, with the host's share of it
     assert isinstance(ww, dict) and ww["to_t"] > ww["from_t"] and isinstance(ww["host_explains"], bool), ww
     busy = m["host_busy"]
