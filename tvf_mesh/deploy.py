@@ -30,7 +30,7 @@ from typing import Any, Literal
 from tvf_mesh import security
 from tvf_mesh.errors import DeployError
 from tvf_mesh.scenario import Scenario
-from tvf_mesh.transport import CLIENT_RETRY, data_endpoint
+from tvf_mesh.transport import CLIENT_CONNECT_TIMEOUT_MS, CLIENT_RETRY, data_endpoint
 
 SUBNET = "10.213.0.0/24"
 ZENOH_PORT = 7447
@@ -126,10 +126,12 @@ def zenoh_router_config(listen: str = data_endpoint("0.0.0.0", ZENOH_PORT, secur
 
 
 def zenoh_client_config(router_endpoint: str, tls: Mapping[str, Any] | None = None) -> str:
-    """Every other service's Zenoh config (JSON5): client of the one router, reconnecting to it
-    within 0.5 s of its return should it restart (transport.CLIENT_RETRY), no scouting; a secure
+    """Every other service's Zenoh config (JSON5): client of the one router, retrying its first
+    connection for 20 s and reconnecting within 0.5 s of the router's return should it restart
+    (transport.CLIENT_RETRY, CLIENT_CONNECT_TIMEOUT_MS), no scouting; a secure
     plan adds the service's own certificate."""
-    body: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [router_endpoint], "retry": dict(CLIENT_RETRY)},
+    body: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [router_endpoint], "retry": dict(CLIENT_RETRY),
+                                                          "timeout_ms": CLIENT_CONNECT_TIMEOUT_MS},
                             "scouting": _NO_SCOUTING}
     if tls is not None:
         body["transport"] = {"link": {"tls": dict(tls)}}

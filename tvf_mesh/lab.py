@@ -296,12 +296,15 @@ def health_argv(lay: Layout, name: str, python: str) -> list[str] | None:
 
 def clock_bound(imp: Mapping[str, Netem]) -> float | None:
     """The followers' clock-offset bound in a lab that delays the epoch beacon: the default plus
-    the delay and jitter of the hosts it crosses (the leader's egress, the router's); None: the
-    default stands. The beacon's receive - send includes that delay: at 50 ms the unwidened check
-    refused every follower (measured offset +51.5-51.8 ms)."""
+    the delay and jitter of the hosts it crosses (the leader's egress, the router's), four times
+    that on a lossy host (a lost beacon packet is resent by QUIC after its probe timeout, about
+    three round trips early in a connection); None: the default stands. The lab's hosts share one
+    clock, so only the delay can look like skew. Measured: at 50 ms the default refused every
+    follower (+51.5-51.8 ms); at 50 ms and 30 % loss a follower's best of three beacons was +134 ms."""
     from tvf_mesh.agents.runtime import DEFAULT_MAX_CLOCK_OFFSET
 
-    extra = sum(imp[h].delay_s + imp[h].jitter_s for h in ("leader", "router") if h in imp)
+    extra = sum((imp[h].delay_s + imp[h].jitter_s) * (4.0 if imp[h].loss > 0 else 1.0)
+                for h in ("leader", "router") if h in imp)
     return DEFAULT_MAX_CLOCK_OFFSET + extra if extra > 0 else None
 
 

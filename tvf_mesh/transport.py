@@ -58,6 +58,10 @@ DEFAULT_PEER_LISTEN = (data_endpoint("127.0.0.1", 0, secure=False),)
 # late; clients retry every 0.1-0.5 s instead (reconnected within 0.5 s of the router's return).
 # Applied to every client session whose config does not set connect/retry itself.
 CLIENT_RETRY: dict[str, float] = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
+# ... and a client's first connection is retried on that schedule for this long (zenoh's default
+# for clients: one attempt). On a lossy link a QUIC handshake can take seconds: in the lab at 50 ms
+# and 30 % loss two of six followers failed their single attempt.
+CLIENT_CONNECT_TIMEOUT_MS = 20000
 
 
 @dataclass(frozen=True)
@@ -118,6 +122,8 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
             cfg.insert_json5("transport/link/tx/queue/size/data", str(DATA_QUEUE_BATCHES))
         if net.mode == "client" and json.loads(cfg.get_json("connect/retry")) is None:
             cfg.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
+        if net.mode == "client" and json.loads(cfg.get_json("connect/timeout_ms")) is None:
+            cfg.insert_json5("connect/timeout_ms", str(CLIENT_CONNECT_TIMEOUT_MS))
     except Exception as e:
         raise TransportError(f"zenoh config: expected valid endpoints, got {net.to_json()}: {e}") from e
     return cfg
@@ -349,4 +355,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "undeclare", "zenoh_config"]
+__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "undeclare", "zenoh_config"]

@@ -42,6 +42,8 @@ def test_the_clock_bound_widens_by_the_delay_the_beacon_crosses() -> None:
     assert clock_bound({"follower-1": Netem(0.05)}) is None  # a follower's egress: not on the beacon's path
     assert clock_bound({"leader": Netem(0.05, 0.002)}) == DEFAULT_MAX_CLOCK_OFFSET + 0.052
     assert clock_bound({"leader": Netem(0.02), "router": Netem(0.01)}) == DEFAULT_MAX_CLOCK_OFFSET + 0.03
+    # a lossy host: a beacon may wait for QUIC's retransmission
+    assert clock_bound({"leader": Netem(0.05, 0.0, 0.3)}) == DEFAULT_MAX_CLOCK_OFFSET + 4 * 0.05
     plan = make_plan(load_scenario(EX1), "example1.toml", max_clock_offset=0.1)
     assert plan.service("follower-2").args[-6:-4] == ("--max-clock-offset", "0.1")
     assert "--max-clock-offset" not in plan.service("leader").args
