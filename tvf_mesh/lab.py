@@ -294,17 +294,22 @@ def health_argv(lay: Layout, name: str, python: str) -> list[str] | None:
     return ["ip", "netns", "exec", h.netns, python, "-c", h.service.healthcheck]
 
 
+# what a lost packet can add to the epoch beacon's delay on a lossy host: the beacon is reliable,
+# and early in a connection QUIC's probe timeout (its first round-trip estimate) is ~1 s. Measured:
+# at 50 ms and 30 % loss a follower's best of three beacons came +134 ms and, in another run, +921 ms
+LOSSY_BEACON_S = 1.0
+
+
 def clock_bound(imp: Mapping[str, Netem]) -> float | None:
     """The followers' clock-offset bound in a lab that delays the epoch beacon: the default plus
-    the delay and jitter of the hosts it crosses (the leader's egress, the router's), four times
-    that on a lossy host (a lost beacon packet is resent by QUIC after its probe timeout, about
-    three round trips early in a connection); None: the default stands. The lab's hosts share one
-    clock, so only the delay can look like skew. Measured: at 50 ms the default refused every
-    follower (+51.5-51.8 ms); at 50 ms and 30 % loss a follower's best of three beacons was +134 ms."""
+    the delay and jitter of the hosts it crosses (the leader's egress, the router's), plus
+    LOSSY_BEACON_S when one of them loses packets; None: the default stands. The lab's hosts share
+    one clock, so only the network can look like skew here. Measured: at 50 ms the default
+    refused every follower (+51.5-51.8 ms)."""
     from tvf_mesh.agents.runtime import DEFAULT_MAX_CLOCK_OFFSET
 
-    extra = sum((imp[h].delay_s + imp[h].jitter_s) * (4.0 if imp[h].loss > 0 else 1.0)
-                for h in ("leader", "router") if h in imp)
+    path = [imp[h] for h in ("leader", "router") if h in imp]
+    extra = sum(v.delay_s + v.jitter_s for v in path) + (LOSSY_BEACON_S if any(v.loss > 0 for v in path) else 0.0)
     return DEFAULT_MAX_CLOCK_OFFSET + extra if extra > 0 else None
 
 

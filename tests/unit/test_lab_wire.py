@@ -6,7 +6,15 @@ from __future__ import annotations
 from tests.conftest import TOPOLOGIES
 from tvf_mesh.agents.runtime import DEFAULT_MAX_CLOCK_OFFSET
 from tvf_mesh.deploy import make_plan
-from tvf_mesh.lab import Layout, Netem, clock_bound, count_commands, layout, parse_protocol_counts
+from tvf_mesh.lab import (
+    LOSSY_BEACON_S,
+    Layout,
+    Netem,
+    clock_bound,
+    count_commands,
+    layout,
+    parse_protocol_counts,
+)
 from tvf_mesh.topology import load_scenario
 
 EX1 = TOPOLOGIES / "example1.toml"
@@ -43,7 +51,7 @@ def test_the_clock_bound_widens_by_the_delay_the_beacon_crosses() -> None:
     assert clock_bound({"leader": Netem(0.05, 0.002)}) == DEFAULT_MAX_CLOCK_OFFSET + 0.052
     assert clock_bound({"leader": Netem(0.02), "router": Netem(0.01)}) == DEFAULT_MAX_CLOCK_OFFSET + 0.03
     # a lossy host: a beacon may wait for QUIC's retransmission
-    assert clock_bound({"leader": Netem(0.05, 0.0, 0.3)}) == DEFAULT_MAX_CLOCK_OFFSET + 4 * 0.05
+    assert clock_bound({"leader": Netem(0.05, 0.0, 0.3)}) == DEFAULT_MAX_CLOCK_OFFSET + 0.05 + LOSSY_BEACON_S
     plan = make_plan(load_scenario(EX1), "example1.toml", max_clock_offset=0.1)
     assert plan.service("follower-2").args[-6:-4] == ("--max-clock-offset", "0.1")
     assert "--max-clock-offset" not in plan.service("leader").args
