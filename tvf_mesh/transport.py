@@ -48,6 +48,8 @@ def data_endpoint(host: str, port: int, *, secure: bool) -> str:
 
 
 ZENOH_DEFAULT_DATA_QUEUE = 2
+ZENOH_DEFAULT_LEASE_MS = 10000
+LINK_LEASE_MS = 2000
 DATA_QUEUE_BATCHES = 16
 
 # Default peer mode listens on loopback only; multicast scouting finds the other processes.
@@ -120,6 +122,11 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
         # per link with 2 (none at the kernel's sockets), none with 16.
         if json.loads(cfg.get_json("transport/link/tx/queue/size/data")) == ZENOH_DEFAULT_DATA_QUEUE:
             cfg.insert_json5("transport/link/tx/queue/size/data", str(DATA_QUEUE_BATCHES))
+        # A short link lease: over UDP (QUIC) a dead peer sends no reset, so a link is found dead
+        # only when its lease expires (zenoh's 10 s: clients of a SIGKILLed router reconnected 10 s
+        # late, where TCP's reset told them at once). Keep-alives every 0.5 s; any data refreshes it.
+        if json.loads(cfg.get_json("transport/link/tx/lease")) == ZENOH_DEFAULT_LEASE_MS:
+            cfg.insert_json5("transport/link/tx/lease", str(LINK_LEASE_MS))
         if net.mode == "client" and json.loads(cfg.get_json("connect/retry")) is None:
             cfg.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
         if net.mode == "client" and json.loads(cfg.get_json("connect/timeout_ms")) is None:

@@ -22,7 +22,7 @@ from tests.integration.test_swarm import unique_topology
 from tvf_mesh.netreport import network_metrics
 from tvf_mesh.recording import RunData, read_run
 from tvf_mesh.report import tracking_errors
-from tvf_mesh.transport import data_endpoint
+from tvf_mesh.transport import LINK_LEASE_MS, data_endpoint
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -130,9 +130,11 @@ def test_router_sigkill_restart_clients_reconnect_and_the_run_continues(tmp_path
         gap, gap_from = ln["link_gap_max_s"], ln["link_gap_from_t"]
         assert abs(gap_from - t_kill) < 0.1, (src, dst, gap_from, t_kill)
         assert downtime - 0.05 < gap < downtime + 1.0, (src, dst, gap, downtime)
-    # the last link back had its first new sample within a second of the router's return (seen: 0.37 s)
+    # the last link back had its first new sample soon after the router's return (seen: 0.37 s over
+    # TCP; 0.77 s over QUIC, where a client finds its link dead only when the 2 s lease expires,
+    # then retries every 0.1-0.5 s)
     reconnect = max(ln["link_gap_from_t"] + ln["link_gap_max_s"] for ln in links.values()) - t_up
-    assert 0.0 < reconnect < 1.0, reconnect
+    assert 0.0 < reconnect < 1.5, reconnect
     # the recorder reconnected too: every sender's observer stream in the file resumes
     for aid, obs in run.observers.items():
         rec = (obs.log_time_ns - epoch_ns) / 1e9
@@ -146,7 +148,11 @@ def test_router_sigkill_restart_clients_reconnect_and_the_run_continues(tmp_path
         ep_ = finals[a]["leader_lost"]
         assert ep_["episodes"] >= 1 and not ep_["degraded_now"], (a, ep_)  # a late sample can add a short one
         last = ep_["longest"]
-        assert abs(last["from_t"] - t_kill) < 0.25 and 0 < last["to_t"] - t_up < 1.0, (a, last)
+        # 1 and 4 miss the leader's samples (0.2 s timeout); the others learn it from its token, which
+        # goes when their link's lease expires: over QUIC a dead router sends no reset (TCP's did),
+        # so within the 2 s lease (transport.LINK_LEASE_MS; seen 1.94 s)
+        detect = 0.25 if a in (1, 4) else LINK_LEASE_MS / 1e3 + 0.5
+        assert -0.05 < last["from_t"] - t_kill < detect and 0 < last["to_t"] - t_up < 1.0, (a, last)
         spans.append((last["from_t"], last["to_t"]))
         deg, tt = run.agents[a]["degraded"], run.agents[a].t
         # at most short hiccups after the reconnect (a late sample under load: one of 0.26 s seen in
