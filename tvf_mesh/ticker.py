@@ -219,7 +219,16 @@ class TickStats:
             "cpu_p99_us": pct(cpu, 99, 1.0),
             "cpu_max_us": pct(cpu, 100, 1.0),
             "period_ms": self.period_ns / 1e6,
+            **({} if recent else {"late_max_ms_per_s": self.late_max_per_s()}),
         }
+
+    def late_max_per_s(self) -> list[float]:
+        """The largest lateness (ms) of each second of ticks, in tick order from the first (the
+        final statistics carry it: a window whose periodic reports were lost, e.g. a cut link, is
+        still accounted for)."""
+        per_s = max(1, round(1e9 / self.period_ns))
+        v = np.frombuffer(self.late_us, dtype=np.float64) if len(self.late_us) else np.zeros(0)
+        return [round(float(v[i:i + per_s].max()) / 1e3, 3) for i in range(0, v.size, per_s)]
 
 
 __all__ = ["PeriodicTimer", "TickStats", "run_periodic", "timerfd_available"]

@@ -50,6 +50,8 @@ def data_endpoint(host: str, port: int, *, secure: bool) -> str:
 ZENOH_DEFAULT_DATA_QUEUE = 2
 ZENOH_DEFAULT_LEASE_MS = 10000
 LINK_LEASE_MS = 2000
+ZENOH_DEFAULT_OPEN_TIMEOUT_MS = 10000
+OPEN_TIMEOUT_MS = 1000
 DATA_QUEUE_BATCHES = 16
 
 # Default peer mode listens on loopback only; multicast scouting finds the other processes.
@@ -119,14 +121,22 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
         # Deep send queues for data (16 batches, zenoh's maximum; 2 by default): with DROP, a put
         # that finds no free batch for 1 ms is dropped, and on a busy host the sending thread can
         # be away that long. Measured on loopback, Example 1 at 200 Hz: 2-9 samples of 4 000 lost
-        # per link with 2 (none at the kernel's sockets), none with 16.
-        if json.loads(cfg.get_json("transport/link/tx/queue/size/data")) == ZENOH_DEFAULT_DATA_QUEUE:
-            cfg.insert_json5("transport/link/tx/queue/size/data", str(DATA_QUEUE_BATCHES))
+        # per link with 2 (none at the kernel's sockets), none with 16. Observer outputs have a
+        # queue of their own (priority DATA_HIGH): each express sample takes a batch, and sharing
+        # one with telemetry, 16 batches were 63 ms of a host stall (18 samples lost in a 110 ms one).
+        for prio in ("data_high", "data"):  # observer outputs (DATA_HIGH), the rest (DATA)
+            if json.loads(cfg.get_json(f"transport/link/tx/queue/size/{prio}")) == ZENOH_DEFAULT_DATA_QUEUE:
+                cfg.insert_json5(f"transport/link/tx/queue/size/{prio}", str(DATA_QUEUE_BATCHES))
         # A short link lease: over UDP (QUIC) a dead peer sends no reset, so a link is found dead
         # only when its lease expires (zenoh's 10 s: clients of a SIGKILLed router reconnected 10 s
         # late, where TCP's reset told them at once). Keep-alives every 0.5 s; any data refreshes it.
         if json.loads(cfg.get_json("transport/link/tx/lease")) == ZENOH_DEFAULT_LEASE_MS:
             cfg.insert_json5("transport/link/tx/lease", str(LINK_LEASE_MS))
+        # ... and a link that expired during an outage is reopened by fresh attempts, each given
+        # OPEN_TIMEOUT_MS (zenoh's 10 s): one attempt begun during the outage waits out QUIC's
+        # handshake back-off (1, 2, 4 s) and came back 4 s after a 5 s cut ended
+        if json.loads(cfg.get_json("transport/unicast/open_timeout")) == ZENOH_DEFAULT_OPEN_TIMEOUT_MS:
+            cfg.insert_json5("transport/unicast/open_timeout", str(OPEN_TIMEOUT_MS))
         if net.mode == "client" and json.loads(cfg.get_json("connect/retry")) is None:
             cfg.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
         if net.mode == "client" and json.loads(cfg.get_json("connect/timeout_ms")) is None:

@@ -41,8 +41,11 @@ def test_tick_stats_summary_of_synthetic_ticks() -> None:
     assert set(s) == {
         "ticks", "deadline_misses", "deadline_miss_fraction", "late_p50_ms", "late_p99_ms", "late_max_ms",
         "jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "busy_p50_ms", "busy_p99_ms", "period_ms",
-        "cpu_p50_us", "cpu_p99_us", "cpu_max_us",
+        "cpu_p50_us", "cpu_p99_us", "cpu_max_us", "late_max_ms_per_s",
     }
+    # one second = 100 ticks at 10 ms: the five ticks are one (partial) second
+    assert s["late_max_ms_per_s"] == [5.0]
+    assert "late_max_ms_per_s" not in st.summary(recent=3)  # periodic reports stay small
     assert s["cpu_p50_us"] == pytest.approx(150.0) and s["cpu_max_us"] == pytest.approx(400.0)
     assert list(st.cpu_us) == [150.0, 100.0, 400.0, 200.0, 120.0]
     assert s["ticks"] == 5
@@ -69,7 +72,7 @@ def test_tick_stats_empty_and_single() -> None:
         "ticks": 0, "deadline_misses": 0, "deadline_miss_fraction": 0.0, "late_p50_ms": 0.0,
         "late_p99_ms": 0.0, "late_max_ms": 0.0, "jitter_p50_ms": 0.0, "jitter_p99_ms": 0.0,
         "jitter_max_ms": 0.0, "busy_p50_ms": 0.0, "busy_p99_ms": 0.0, "period_ms": 5.0,
-        "cpu_p50_us": 0.0, "cpu_p99_us": 0.0, "cpu_max_us": 0.0,
+        "cpu_p50_us": 0.0, "cpu_p99_us": 0.0, "cpu_max_us": 0.0, "late_max_ms_per_s": [],
     }
     assert st.record(1_000 * MS, 1_000 * MS + 20 * MS, 1_000 * MS + 21 * MS) is True  # started after its deadline
     s = st.summary()
@@ -78,6 +81,14 @@ def test_tick_stats_empty_and_single() -> None:
     assert s["busy_p50_ms"] == 1.0
     assert s["jitter_max_ms"] == 0.0  # no period yet
     assert len(st.period_us) == 0
+    # per second: 200 ticks at 5 ms each; the 201st opens the second second
+    for k in range(1, 201):
+        st.record(1_000 * MS + k * 5 * MS, 1_000 * MS + k * 5 * MS + (7 * MS if k == 150 else 0), 1_000 * MS + k * 5 * MS + MS)
+    assert st.summary()["late_max_ms_per_s"] == [20.0, 0.0]
+    st2 = TickStats(5 * MS)
+    for k in range(400):
+        st2.record(k * 5 * MS, k * 5 * MS + (3 * MS if k == 250 else 0), k * 5 * MS + MS)
+    assert st2.summary()["late_max_ms_per_s"] == [0.0, 3.0]
 
 
 def test_tick_stats_all_ticks_miss_fraction() -> None:

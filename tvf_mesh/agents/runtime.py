@@ -305,7 +305,8 @@ class _Agent:
         # rest is reliable (retransmitted) unless the queue itself is full.
         drop = zenoh.CongestionControl.DROP
         self.pub_obs = self.session.declare_publisher(self.keys.obs(self.id), express=True, congestion_control=drop,
-                                                      reliability=zenoh.Reliability.BEST_EFFORT)
+                                                      reliability=zenoh.Reliability.BEST_EFFORT,
+                                                      priority=zenoh.Priority.DATA_HIGH)
         self.pub_tel = self.session.declare_publisher(self.keys.telemetry(self.id), congestion_control=drop,
                                                       reliability=zenoh.Reliability.RELIABLE)
         self.pub_stats = self.session.declare_publisher(self.keys.stats(self.id), congestion_control=drop,
@@ -409,6 +410,7 @@ class _Agent:
             "zid": str(self.session.zid()), "epoch_ns": self.epoch_ns, "rate": self.s.rate,
             "window": "run" if final else "last 1 s",
             "tick": self.ticks.summary(self.recent(final)), "sent": dict(self.seq), "k_last": self.k_last,
+            "k0": self.k0,
             "put_max_ms": self.put_max_ns / 1e6, "host_cpu": host_cpu_jiffies(),
             "cpu_s": time.process_time(), "realtime": self.realtime,
             "net_priority": self.net_threads.priority if self.net_threads else 0,
