@@ -190,7 +190,7 @@ class TickStats:
             self.misses += 1
         return miss
 
-    def summary(self, recent: int | None = None) -> dict[str, float | int]:
+    def summary(self, recent: int | None = None) -> dict[str, float | int | list[float]]:
         """Percentiles in ms: lateness, |period - nominal| (jitter), busy time; miss count/fraction.
         ``recent``: percentiles over the last that many ticks only (cheap periodic reports); counts
         always cover the whole run."""
