@@ -49,7 +49,7 @@ def data_endpoint(host: str, port: int, *, secure: bool) -> str:
 
 ZENOH_DEFAULT_DATA_QUEUE = 2
 ZENOH_DEFAULT_LEASE_MS = 10000
-LINK_LEASE_MS = 2000
+LINK_LEASE_MS = 4000
 ZENOH_DEFAULT_OPEN_TIMEOUT_MS = 10000
 OPEN_TIMEOUT_MS = 1000
 DATA_QUEUE_BATCHES = 16
@@ -127,9 +127,11 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
         for prio in ("data_high", "data"):  # observer outputs (DATA_HIGH), the rest (DATA)
             if json.loads(cfg.get_json(f"transport/link/tx/queue/size/{prio}")) == ZENOH_DEFAULT_DATA_QUEUE:
                 cfg.insert_json5(f"transport/link/tx/queue/size/{prio}", str(DATA_QUEUE_BATCHES))
-        # A short link lease: over UDP (QUIC) a dead peer sends no reset, so a link is found dead
+        # A shorter link lease: over UDP (QUIC) a dead peer sends no reset, so a link is found dead
         # only when its lease expires (zenoh's 10 s: clients of a SIGKILLed router reconnected 10 s
-        # late, where TCP's reset told them at once). Keep-alives every 0.5 s; any data refreshes it.
+        # late, where TCP's reset told them at once). 4 s, keep-alives every second, any data
+        # refreshes it: a process frozen for 3 s keeps its session (2 s made the frozen leader's
+        # peers drop it, and its catch-up lost 1 055 samples instead of ~410).
         if json.loads(cfg.get_json("transport/link/tx/lease")) == ZENOH_DEFAULT_LEASE_MS:
             cfg.insert_json5("transport/link/tx/lease", str(LINK_LEASE_MS))
         # ... and a link that expired during an outage is reopened by fresh attempts, each given

@@ -129,30 +129,37 @@ def test_router_sigkill_restart_clients_reconnect_and_the_run_continues(tmp_path
         assert fresh[(src, dst)] > 0.9 * 50 * (float(tel.t[-1]) - t_up - 1.0), (src, dst, fresh[(src, dst)])
         gap, gap_from = ln["link_gap_max_s"], ln["link_gap_from_t"]
         assert abs(gap_from - t_kill) < 0.1, (src, dst, gap_from, t_kill)
-        assert downtime - 0.05 < gap < downtime + 1.0, (src, dst, gap, downtime)
-    # the last link back had its first new sample soon after the router's return (seen: 0.37 s over
-    # TCP; 0.77 s over QUIC, where a client finds its link dead only when the 2 s lease expires,
-    # then retries every 0.1-0.5 s)
+        # a client finds the dead router when its link's lease expires (no reset over UDP), then
+        # reconnects within its retry period once the router is back
+        lease = LINK_LEASE_MS / 1e3
+        assert downtime - 0.05 < gap < max(downtime, lease) + 1.0, (src, dst, gap, downtime)
+    # the last link back had its first new sample soon after the router's return, or after the
+    # lease when that ends later (seen: 0.37 s over TCP; over QUIC 0.77 and 1.08 s with a 2 s lease)
     reconnect = max(ln["link_gap_from_t"] + ln["link_gap_max_s"] for ln in links.values()) - t_up
-    assert 0.0 < reconnect < 1.5, reconnect
+    assert 0.0 < reconnect < max(0.0, LINK_LEASE_MS / 1e3 - downtime) + 1.5, (reconnect, downtime)
     # the recorder reconnected too: every sender's observer stream in the file resumes
     for aid, obs in run.observers.items():
         rec = (obs.log_time_ns - epoch_ns) / 1e9
         assert ((rec > t_kill + 0.05) & (rec < t_up)).sum() == 0, aid  # nothing recorded while the router was down
         assert (rec > t_up).sum() > 0.9 * 200 * (28.0 - t_up - 1.0), aid
-    # degraded meanwhile: 1 and 4 lost the leader's samples (after the 0.2 s timeout) and every
-    # follower lost the leader's token with the router; one episode each, over by the end
+    # degraded meanwhile: 1 and 4 lost the leader's samples (after the 0.2 s timeout); the others
+    # may have lost its token with the router (over TCP they always did: the reset ended their link
+    # at once; over QUIC their link ends when its lease expires, and when the router is back by then
+    # the token's removal and return can fall together: seen 0-4 of them); over by the end
     finals = {a: [m for m in v if m.get("final")][-1] for a, v in run.stats.items() if a != 0}
     spans: list[tuple[float, float]] = []
     for a in range(1, 7):
         ep_ = finals[a]["leader_lost"]
-        assert ep_["episodes"] >= 1 and not ep_["degraded_now"], (a, ep_)  # a late sample can add a short one
+        assert ep_["episodes"] >= (1 if a in (1, 4) else 0) and not ep_["degraded_now"], (a, ep_)
+        if not ep_["episodes"]:
+            continue
         last = ep_["longest"]
         # 1 and 4 miss the leader's samples (0.2 s timeout); the others learn it from its token, which
         # goes when their link's lease expires: over QUIC a dead router sends no reset (TCP's did),
-        # so within the 2 s lease (transport.LINK_LEASE_MS; seen 1.94 s)
+        # so within the lease (transport.LINK_LEASE_MS; seen 1.94 s with 2 s)
         detect = 0.25 if a in (1, 4) else LINK_LEASE_MS / 1e3 + 0.5
-        assert -0.05 < last["from_t"] - t_kill < detect and 0 < last["to_t"] - t_up < 1.0, (a, last)
+        back = max(0.0, LINK_LEASE_MS / 1e3 - downtime) + 1.0  # over when the links are back (above)
+        assert -0.05 < last["from_t"] - t_kill < detect and 0 < last["to_t"] - t_up < back, (a, last)
         spans.append((last["from_t"], last["to_t"]))
         deg, tt = run.agents[a]["degraded"], run.agents[a].t
         # at most short hiccups after the reconnect (a late sample under load: one of 0.26 s seen in

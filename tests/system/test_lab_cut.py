@@ -93,7 +93,7 @@ def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) ->
         # the first fresh sample ends it, or the leader's token when zenoh's replacing of the leader's
         # session takes the old token away after that (seen: gone 0.11 s, back 0.32 s after the samples)
         ends = max(back[a], last.get("token_back_t", 0.0))
-        assert -0.01 < last["to_t"] - ends < 0.3, (last, back[a])
+        assert -0.03 < last["to_t"] - ends < 0.3, (last, back[a])  # telemetry: 20 ms apart
         if "token_gone_t" in last:
             assert "token_back_t" in last and last["token_gone_t"] <= last["token_back_t"] <= last["to_t"], last
         tel = run.agents[a]
