@@ -47,12 +47,30 @@ def data_endpoint(host: str, port: int, *, secure: bool) -> str:
     return f"quic/{host}:{port}?{SECURE_DATAGRAMS}" if secure else f"udp/{host}:{port}?{PLAIN_DATAGRAMS}"
 
 
-ZENOH_DEFAULT_DATA_QUEUE = 2
-ZENOH_DEFAULT_LEASE_MS = 10000
-LINK_LEASE_MS = 4000
-ZENOH_DEFAULT_OPEN_TIMEOUT_MS = 10000
-OPEN_TIMEOUT_MS = 1000
 DATA_QUEUE_BATCHES = 16
+LINK_LEASE_MS = 4000
+OPEN_TIMEOUT_MS = 1000
+# (config path, zenoh's default, ours): applied to every session whose config keeps zenoh's value.
+# - Deep send queues for data (16 batches, zenoh's maximum; 2 by default): with DROP, a put that
+#   finds no free batch for 1 ms is dropped, and on a busy host the sending thread can be away that
+#   long. Measured on loopback, Example 1 at 200 Hz: 2-9 samples of 4 000 lost per link with 2 (none
+#   at the kernel's sockets), none with 16. Observer outputs have a queue of their own (priority
+#   DATA_HIGH): each express sample takes a batch, and sharing one with telemetry, 16 batches were
+#   63 ms of a host stall (18 samples lost in a 110 ms one).
+# - A shorter link lease: over UDP (QUIC) a dead peer sends no reset, so a link is found dead only
+#   when its lease expires (zenoh's 10 s: clients of a SIGKILLed router reconnected 10 s late, where
+#   TCP's reset told them at once). 4 s, keep-alives every second, any data refreshes it: a process
+#   frozen for 3 s keeps its session (2 s made the frozen leader's peers drop it, and its catch-up
+#   lost 1 055 samples instead of ~410).
+# - A link that expired during an outage is reopened by fresh attempts of 1 s each (zenoh's 10 s):
+#   one attempt begun during the outage waits out QUIC's handshake back-off (1, 2, 4 s) and came
+#   back 4 s after a 5 s cut ended.
+LINK_SETTINGS: tuple[tuple[str, int, int], ...] = (
+    ("transport/link/tx/queue/size/data_high", 2, DATA_QUEUE_BATCHES),
+    ("transport/link/tx/queue/size/data", 2, DATA_QUEUE_BATCHES),
+    ("transport/link/tx/lease", 10000, LINK_LEASE_MS),
+    ("transport/unicast/open_timeout", 10000, OPEN_TIMEOUT_MS),
+)
 
 # Default peer mode listens on loopback only; multicast scouting finds the other processes.
 DEFAULT_PEER_LISTEN = (data_endpoint("127.0.0.1", 0, secure=False),)
@@ -118,27 +136,9 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
             cfg.insert_json5("connect/endpoints", json.dumps(list(net.connect)))
         if not net.scouting:
             cfg.insert_json5("scouting/multicast/enabled", "false")
-        # Deep send queues for data (16 batches, zenoh's maximum; 2 by default): with DROP, a put
-        # that finds no free batch for 1 ms is dropped, and on a busy host the sending thread can
-        # be away that long. Measured on loopback, Example 1 at 200 Hz: 2-9 samples of 4 000 lost
-        # per link with 2 (none at the kernel's sockets), none with 16. Observer outputs have a
-        # queue of their own (priority DATA_HIGH): each express sample takes a batch, and sharing
-        # one with telemetry, 16 batches were 63 ms of a host stall (18 samples lost in a 110 ms one).
-        for prio in ("data_high", "data"):  # observer outputs (DATA_HIGH), the rest (DATA)
-            if json.loads(cfg.get_json(f"transport/link/tx/queue/size/{prio}")) == ZENOH_DEFAULT_DATA_QUEUE:
-                cfg.insert_json5(f"transport/link/tx/queue/size/{prio}", str(DATA_QUEUE_BATCHES))
-        # A shorter link lease: over UDP (QUIC) a dead peer sends no reset, so a link is found dead
-        # only when its lease expires (zenoh's 10 s: clients of a SIGKILLed router reconnected 10 s
-        # late, where TCP's reset told them at once). 4 s, keep-alives every second, any data
-        # refreshes it: a process frozen for 3 s keeps its session (2 s made the frozen leader's
-        # peers drop it, and its catch-up lost 1 055 samples instead of ~410).
-        if json.loads(cfg.get_json("transport/link/tx/lease")) == ZENOH_DEFAULT_LEASE_MS:
-            cfg.insert_json5("transport/link/tx/lease", str(LINK_LEASE_MS))
-        # ... and a link that expired during an outage is reopened by fresh attempts, each given
-        # OPEN_TIMEOUT_MS (zenoh's 10 s): one attempt begun during the outage waits out QUIC's
-        # handshake back-off (1, 2, 4 s) and came back 4 s after a 5 s cut ended
-        if json.loads(cfg.get_json("transport/unicast/open_timeout")) == ZENOH_DEFAULT_OPEN_TIMEOUT_MS:
-            cfg.insert_json5("transport/unicast/open_timeout", str(OPEN_TIMEOUT_MS))
+        for path, zenoh_default, ours in LINK_SETTINGS:  # ours where the config keeps zenoh's
+            if json.loads(cfg.get_json(path)) == zenoh_default:
+                cfg.insert_json5(path, str(ours))
         if net.mode == "client" and json.loads(cfg.get_json("connect/retry")) is None:
             cfg.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
         if net.mode == "client" and json.loads(cfg.get_json("connect/timeout_ms")) is None:

@@ -19,6 +19,7 @@ import pytest
 from tests.conftest import ROOT
 from tests.integration.test_faults import _recovery, _swarm, excused
 from tests.integration.test_swarm import unique_topology
+from tvf_mesh.deploy import router_health
 from tvf_mesh.netreport import network_metrics
 from tvf_mesh.recording import RunData, read_run
 from tvf_mesh.report import tracking_errors
@@ -51,12 +52,6 @@ def recovered(run: RunData, fault_t: float, back_t: float, within_s: float) -> t
     return before, peak, back_s, tail
 
 
-def _udp_bound(port: int) -> bool:
-    """Whether some socket of this host holds UDP `port` (the router's QUIC listener)."""
-    with open("/proc/net/udp") as f:
-        return any(ln.split()[1].endswith(f":{port:04X}") for ln in list(f)[1:])
-
-
 def _router(ep: str, log: Path) -> tuple[subprocess.Popen[bytes], int]:
     """`tvf router` on `ep`; returns it and the wall time (ns) its listener is up from."""
     port = int(ep.split("?", 1)[0].rsplit(":", 1)[1])
@@ -65,7 +60,7 @@ def _router(ep: str, log: Path) -> tuple[subprocess.Popen[bytes], int]:
                              stdout=fh, stderr=subprocess.STDOUT)
     end = time.monotonic() + 30
     while time.monotonic() < end and p.poll() is None:
-        if _udp_bound(port):
+        if subprocess.run([sys.executable, "-c", router_health(port)]).returncode == 0:  # the deployment's probe
             return p, time.time_ns()
         time.sleep(0.01)
     p.kill()
