@@ -480,9 +480,12 @@ def cmd_swarm(
             rows[i] = str(f)
     res = run_swarm(path, out, settings, rows=rows, per_process=per_process, restarts=restarts, gains_file=gains_path,
                     skews=skews, launched_ns=launched_ns)
-    print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s")
+    # with --json, standard output carries the report alone
+    say = sys.stderr if as_json else sys.stdout
+    print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s",
+          file=say)
     for name, codes in res.restarted.items():
-        print(f"swarm: {name} died {len(codes)} time(s) (exit {', '.join(map(str, codes))}) and was restarted")
+        print(f"swarm: {name} died {len(codes)} time(s) (exit {', '.join(map(str, codes))}) and was restarted", file=say)
     return _report_run("swarm", res.out, compare, as_json, res.interrupted)
 
 
@@ -490,7 +493,8 @@ def _report_run(what: str, out: Path, compare: bool, as_json: bool, interrupted:
                 extra: dict[str, Any] | None = None) -> int:
     """Print and write `<out>.report.json` of a finished networked run (swarm or lab); `extra`:
     what only the launcher knows (the lab's packets on the wire)."""
-    print(f"run: {out}   logs: {out.parent / (out.stem + '.logs')}")
+    say = sys.stderr if as_json else sys.stdout  # with --json, standard output carries the report alone
+    print(f"run: {out}   logs: {out.parent / (out.stem + '.logs')}", file=say)
     report = out.parent / f"{out.stem}.report.json"
     try:
         m = report_metrics(str(out), compare, None)
@@ -506,7 +510,7 @@ def _report_run(what: str, out: Path, compare: bool, as_json: bool, interrupted:
     else:
         _print_metrics(m)
         _print_network(m)
-    print(f"report: {report}")
+    print(f"report: {report}", file=say)
     if interrupted:
         print(f"{what}: interrupted (SIGINT/SIGTERM); every process stopped cleanly", file=sys.stderr)
         return 130
@@ -554,17 +558,18 @@ def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
                   links=links, compensation=args.compensation, backend=args.backend, seed=args.seed,
                   record_impairment=_accepts(ap, "record", "--impairment-json"), secure=not args.insecure,
                   cuts=args.cut, skews=dict(args.skew))
+    say = sys.stderr if args.json else sys.stdout  # with --json, standard output carries the report alone
     print(f"lab: {len(res.codes)} processes in namespaces {res.prefix}-* exited "
           f"{sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s; impairment ({res.backend}): "
-          f"{json.dumps(res.impairment['hosts'])}")
+          f"{json.dumps(res.impairment['hosts'])}", file=say)
     if res.packets:
         sent = sum(c["packets"] for c in res.packets.values())
         lost = sum(c["dropped"] for c in res.packets.values())
-        print(f"lab: impaired links carried {sent} packets, dropped {lost} ({lost / max(sent, 1):.2%})")
+        print(f"lab: impaired links carried {sent} packets, dropped {lost} ({lost / max(sent, 1):.2%})", file=say)
     if res.protocols:
         udp = sum(c["udp"] for c in res.protocols.values())
         tcp = sum(c["tcp"] for c in res.protocols.values())
-        print(f"lab: on the wire {udp} UDP packets (QUIC: streams and datagrams), {tcp} TCP")
+        print(f"lab: on the wire {udp} UDP packets (QUIC: streams and datagrams), {tcp} TCP", file=say)
     extra = {"lab_packets": res.packets, "lab_wire_packets": res.protocols}
     return _report_run("lab", res.out, args.compare_sim, args.json, res.interrupted, extra)
 

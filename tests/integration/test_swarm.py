@@ -51,9 +51,9 @@ def tvf(*args: str, timeout: float = 200.0) -> subprocess.CompletedProcess[str]:
 def swarm(topo: Path, out: Path, duration: float, *extra: str) -> dict[str, object]:
     r = tvf("swarm", str(topo), "--duration", str(duration), "--out", str(out), "--compare-sim", "--json", *extra)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    text = r.stdout
-    m = json.loads(text[text.index("{"): text.rindex("}") + 1])
+    m = json.loads(r.stdout)  # with --json, standard output is the report alone
     assert isinstance(m, dict)
+    assert "swarm: " in r.stderr and "report: " in r.stderr, r.stderr[-1000:]
     return m
 
 

@@ -61,10 +61,10 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
     wall = time.monotonic() - t0
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     assert wall < 120.0, (wall, r.stdout[-1500:])
-    prefix = re.search(r"namespaces (tvflab-\d+)-\*", r.stdout)
-    assert prefix is not None, r.stdout[:500]
-    m: dict[str, Any] = json.loads(r.stdout[r.stdout.index("\n{") + 1 : r.stdout.rindex("}") + 1])
-    assert f"report: {tmp_path / 'lab.report.json'}" in r.stdout
+    prefix = re.search(r"namespaces (tvflab-\d+)-\*", r.stderr)
+    assert prefix is not None, r.stderr[:500]
+    m: dict[str, Any] = json.loads(r.stdout)  # with --json, standard output is the report alone
+    assert f"report: {tmp_path / 'lab.report.json'}" in r.stderr
     host = (f"host busy {m['host_busy']}, worst second {m['worst_window']}, tick jitter p99 "
             f"{m['tick_jitter_p99_ms']} ms, misses {m['deadline_miss_fraction']}, recorder lag {m['recorder_lag_max_s']} s")
     # 8 tvf processes report (recorder, leader, six followers; the router sends no statistics)

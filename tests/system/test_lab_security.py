@@ -88,7 +88,7 @@ def test_rogue_sessions_cannot_reach_the_secure_lab(tmp_path: Path) -> None:
             subprocess.run(["ip", "netns", "del", intruder], capture_output=True)
     wall = time.monotonic() - t0
     assert lab.returncode == 0, so[-2000:] + se[-3000:]
-    m: dict[str, Any] = json.loads(so[so.index("\n{") + 1 : so.rindex("}") + 1])
+    m: dict[str, Any] = json.loads(so)  # with --json, standard output is the report alone
     prof = json.loads((tmp_path / "lab.impairment.json").read_text())
     assert prof["transport"] == "quic+tls" and prof["security"] == "mtls+acl"
     # the lab's CA signed the run's certificates and is gone: nothing more can be signed for this run

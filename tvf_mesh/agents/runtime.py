@@ -330,6 +330,7 @@ class _Agent:
         self.k0 = 1
         self.failure: BaseException | None = None
         self._last_stats = time.monotonic()
+        self.closed = False
 
     def sample(self) -> tuple[np.ndarray, np.ndarray]:
         """The (w, v) this agent sends, for the time its state is at."""
@@ -428,6 +429,8 @@ class _Agent:
             self.loop.call_soon(self._periodic_stats, t)
 
     def _periodic_stats(self, t: float) -> None:
+        if self.closed:  # scheduled by the last tick, run after close(): its publisher is gone
+            return
         if self.net_threads is not None:
             self.net_threads.scan()
         self.put_record("stats", t, self.stats_body(False))
@@ -444,6 +447,7 @@ class _Agent:
         return self.s.duration is not None and k * self.dt > self.s.duration + 1e-9
 
     def close(self, t: float) -> None:
+        self.closed = True
         try:
             # after the last tick: the final statistics may wait for room (they must arrive)
             self.session.put(
