@@ -3,11 +3,11 @@
 This is the code a researcher would write first (DESIGN.md §2, discontinuous z): per step, every
 follower sums its in-neighbours' (w_j, v_j), computes u_i (held over the step), integrates its
 observer (w_i, v_i, c_i) over the step with explicit Euler or classical RK4 with the neighbours' data
-and its own measurement held; plants advance by the exact ZOH (Phi, Gam) of `tvf_mesh.systems.zoh`;
+and its own measurement held; plants advance by the exact ZOH (Phi, Gam) of `tvf_mesh.model.systems.zoh`;
 the leader's observer ẇ_0 = A w_0 + B u_0 + F (C w_0 − y_0) by its ZOH as well.
 
-It shares nothing with the compiled kernel except the initial state (`tvf_mesh.sim.initial_state`,
-so both runs start from the same point), `zoh` and the gains, so it cross-validates `tvf_mesh.sim`.
+It shares nothing with the compiled kernel except the initial state (`tvf_mesh.sim.simulator.initial_state`,
+so both runs start from the same point), `zoh` and the gains, so it cross-validates `tvf_mesh.sim.simulator`.
 h_i(t) and u_0(t) are evaluated once for the whole horizon (vectorised, inside the timed region).
 """
 
@@ -19,10 +19,10 @@ from typing import Literal
 
 import numpy as np
 
-from tvf_mesh.design import Gains
-from tvf_mesh.scenario import FloatArray, Scenario
-from tvf_mesh.sim import initial_state
-from tvf_mesh.systems import zoh
+from tvf_mesh.model.design import Gains
+from tvf_mesh.model.scenario import FloatArray, Scenario
+from tvf_mesh.model.systems import zoh
+from tvf_mesh.sim.simulator import initial_state
 
 
 @dataclass

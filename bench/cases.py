@@ -33,9 +33,9 @@ import scenarios
 from baseline_numpy import simulate_numpy
 from instrument import TIMERS, gather_shape_seconds, instrumented, kernel_tick_probe
 
-from tvf_mesh.design import Gains, design
-from tvf_mesh.scenario import Scenario
-from tvf_mesh.sim import SimResult, simulate
+from tvf_mesh.model.design import Gains, design
+from tvf_mesh.model.scenario import Scenario
+from tvf_mesh.sim.simulator import SimResult, simulate
 
 
 def rss_mib() -> float:

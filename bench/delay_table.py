@@ -19,11 +19,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tvf_mesh.design import design  # noqa: E402
 from tvf_mesh.errors import SimulationError  # noqa: E402
-from tvf_mesh.impair import Impairment  # noqa: E402
-from tvf_mesh.sim import simulate  # noqa: E402
-from tvf_mesh.topology import load_scenario  # noqa: E402
+from tvf_mesh.model.design import design  # noqa: E402
+from tvf_mesh.model.topology import load_scenario  # noqa: E402
+from tvf_mesh.protocols.impair import Impairment  # noqa: E402
+from tvf_mesh.sim.simulator import simulate  # noqa: E402
 
 ROWS = [
     ("nothing", Impairment()),

@@ -1,8 +1,8 @@
-"""Where `tvf_mesh.sim.simulate` spends its time, without editing it.
+"""Where `tvf_mesh.sim.simulator.simulate` spends its time, without editing it.
 
 `instrumented(scenario)` yields a copy of the scenario whose shape / leader input time their
 `evaluate` calls, and while active wraps the module attributes `simulate` looks up at call time
-(`tvf_mesh.sim._kernel`, `tvf_mesh.sim._resample`, `tvf_mesh.report.series_metrics`) with timers.
+(`tvf_mesh.sim.simulator._kernel`, `tvf_mesh.sim.simulator._resample`, `tvf_mesh.reports.report.series_metrics`) with timers.
 The wrappers cost one `perf_counter` pair per call (a few per 20 000-step chunk), so an instrumented
 run is also the timed run. `kernel_tick_probe` times `core.tick_batch` alone (the protocol step of
 every follower) on a frozen state, to split the kernel into protocol ticks vs the rest of the loop.
@@ -19,11 +19,11 @@ from typing import Any
 import numba
 import numpy as np
 
-import tvf_mesh.report as report_mod
-import tvf_mesh.sim as sim_mod
-from tvf_mesh.design import Gains
+import tvf_mesh.reports.report as report_mod
+import tvf_mesh.sim.simulator as sim_mod
+from tvf_mesh.model.design import Gains
+from tvf_mesh.model.scenario import FloatArray, LeaderInput, Scenario, Shape
 from tvf_mesh.protocols import core
-from tvf_mesh.scenario import FloatArray, LeaderInput, Scenario, Shape
 
 
 @dataclass

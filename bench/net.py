@@ -37,10 +37,10 @@ sys.path.insert(0, str(ROOT))
 
 from tvf_mesh.agents.launch import run_swarm  # noqa: E402
 from tvf_mesh.agents.runtime import RunSettings, host_steal_ms  # noqa: E402
-from tvf_mesh.netreport import network_metrics  # noqa: E402
-from tvf_mesh.recording import read_run  # noqa: E402
-from tvf_mesh.report import run_metrics  # noqa: E402
-from tvf_mesh.sched import DEFAULT_NET_PRIORITY, NET_PRIORITY  # noqa: E402
+from tvf_mesh.net.sched import DEFAULT_NET_PRIORITY, NET_PRIORITY  # noqa: E402
+from tvf_mesh.reports.netreport import network_metrics  # noqa: E402
+from tvf_mesh.reports.report import run_metrics  # noqa: E402
+from tvf_mesh.runfile.recording import read_run  # noqa: E402
 
 OBS_BYTES = 166  # an encoded observer message of Example 1 (n = 6)
 

@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/recorder_cost.py [--seconds 10] [--profile]
 
-Feeds real wire messages (tvf_mesh.wire.encode_observer / encode_record, Example 1's mix: 7 agents,
+Feeds real wire messages (tvf_mesh.net.wire.encode_observer / encode_record, Example 1's mix: 7 agents,
 observer samples at 200 Hz, telemetry at 50 Hz, statistics with link records at 1 Hz) through the
 recorder's decode-and-write path (tvf_mesh.agents.recorder.RecordSink) into a real RunWriter on a
 temporary file, closes it and reads it back. Prints µs per message (the recorder's target: <= 20),
@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from tvf_mesh.keys import SwarmKeys
-from tvf_mesh.recording import RunWriter, read_run
-from tvf_mesh.wire import Decoder, encode_observer, encode_record
+from tvf_mesh.net.keys import SwarmKeys
+from tvf_mesh.net.wire import Decoder, encode_observer, encode_record
+from tvf_mesh.runfile.recording import RunWriter, read_run
 
 SWARM = "example1"
 AGENTS = 7

@@ -3,7 +3,7 @@
     .venv/bin/python bench/recorder_lag_probe.py RUN.mcap [--seconds 40]
 
 Reads the growing file with mcap's plain stream reader (every complete chunk), independent of
-tvf_mesh.recording, and prints ``t  newest-on-disk age``: the recorder's lag as a kill -9 would see it.
+tvf_mesh.runfile.recording, and prints ``t  newest-on-disk age``: the recorder's lag as a kill -9 would see it.
 """
 
 from __future__ import annotations

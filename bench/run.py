@@ -36,7 +36,7 @@ def provenance() -> str:
         p = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=False)
         return p.stdout.strip() if p.returncode == 0 else "?"
 
-    files = ("tvf_mesh/sim.py", "tvf_mesh/scenario.py", "tvf_mesh/protocols/core.py")
+    files = ("tvf_mesh/sim/simulator.py", "tvf_mesh/model/scenario.py", "tvf_mesh/protocols/core.py")
     h = hashlib.sha256()
     for f in files:
         h.update((root / f).read_bytes())

@@ -1,6 +1,6 @@
 """Scenarios the benchmarks run: paper Example 1 and a 1000-follower sparse digraph.
 
-Example 1 is loaded from ``topologies/example1.toml`` when `tvf_mesh.topology` and the file exist,
+Example 1 is loaded from ``topologies/example1.toml`` when `tvf_mesh.model.topology` and the file exist,
 otherwise built from the scenario dataclasses (same numbers as the file). The large case is always
 built programmatically: Example 1 dynamics, N phase-shifted copies of the Example 1 base shape, one
 segment, a random directed spanning tree rooted at the leader plus random extra edges.
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tvf_mesh.scenario import (
+from tvf_mesh.model.scenario import (
     DesignSpec,
     Dynamics,
     Edge,
@@ -96,9 +96,9 @@ def example1_programmatic(duration: float = 200.0) -> Scenario:
 def example1() -> tuple[Scenario, str]:
     """(scenario, where it came from)."""
     try:
-        from tvf_mesh.topology import load_scenario
+        from tvf_mesh.model.topology import load_scenario
     except ImportError:
-        return example1_programmatic(), "programmatic (tvf_mesh.topology not importable)"
+        return example1_programmatic(), "programmatic (tvf_mesh.model.topology not importable)"
     if not EXAMPLE1_TOML.exists():
         return example1_programmatic(), "programmatic (topologies/example1.toml missing)"
     return load_scenario(EXAMPLE1_TOML), "topologies/example1.toml"

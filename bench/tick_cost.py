@@ -38,11 +38,11 @@ sys.path.insert(0, str(ROOT))
 import zenoh  # noqa: E402
 
 from tvf_mesh.agents.runtime import Follower, RunSettings, quiet_gc  # noqa: E402
-from tvf_mesh.design import design  # noqa: E402
-from tvf_mesh.local import local_view  # noqa: E402
-from tvf_mesh.topology import load_scenario  # noqa: E402
-from tvf_mesh.transport import DEFAULT_PEER_LISTEN, NetConfig  # noqa: E402
-from tvf_mesh.wire import encode_observer  # noqa: E402
+from tvf_mesh.model.design import design  # noqa: E402
+from tvf_mesh.model.local import local_view  # noqa: E402
+from tvf_mesh.model.topology import load_scenario  # noqa: E402
+from tvf_mesh.net.transport import DEFAULT_PEER_LISTEN, NetConfig  # noqa: E402
+from tvf_mesh.net.wire import encode_observer  # noqa: E402
 
 SUBSCRIBER = """
 import sys, time, zenoh

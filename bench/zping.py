@@ -5,9 +5,9 @@ held against (bench/net.py runs both in one invocation).
     zping.py pub KEY COUNT RATE SIZE [NSUBS]   # COUNT puts of SIZE bytes at RATE Hz, send stamp inside,
                                                # once NSUBS subscribers are ready (fan-out)
 Same session settings as the agents: peer mode, loopback listener, multicast scouting, BLOCK.
-With ZPING_SCHED=agent both ends also get the agents' scheduling with --net-priority (tvf_mesh.sched):
+With ZPING_SCHED=agent both ends also get the agents' scheduling with --net-priority (tvf_mesh.net.sched):
 Zenoh's threads at SCHED_FIFO NET_PRIORITY, the publishing thread at TICK_PRIORITY (like a tick),
-the subscriber's callback on Zenoh's receive thread (tvf_mesh.transport.on_receive_thread); the
+the subscriber's callback on Zenoh's receive thread (tvf_mesh.net.transport.on_receive_thread); the
 like-for-like control for a swarm on the same machine.
 """
 
@@ -25,8 +25,8 @@ import zenoh
 AGENT_SCHED = os.environ.get("ZPING_SCHED") == "agent"
 if AGENT_SCHED:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from tvf_mesh.sched import NET_PRIORITY, TICK_PRIORITY
-    from tvf_mesh.transport import NetThreads, on_receive_thread
+    from tvf_mesh.net.sched import NET_PRIORITY, TICK_PRIORITY
+    from tvf_mesh.net.transport import NetThreads, on_receive_thread
 
     THREADS = NetThreads(NET_PRIORITY)
 

@@ -8,7 +8,7 @@
 #
 # OUT_DIR defaults to deploy/certs (what docker-compose.yml mounts). Existing files are kept: the CA
 # signs only the certificates that are missing, so re-running after adding a follower keeps every
-# other identity. `tvf compose` runs the same code (tvf_mesh.security.make_certs); `tvf lab` makes a
+# other identity. `tvf compose` runs the same code (tvf_mesh.deploy.security.make_certs); `tvf lab` makes a
 # fresh CA per run. Keep OUT_DIR out of version control (.gitignore has deploy/certs/).
 set -eu
 if [ $# -lt 1 ]; then
@@ -27,4 +27,4 @@ python=${PYTHON:-}
 if [ -z "$python" ]; then
   if [ -x "$here/.venv/bin/python" ]; then python=$here/.venv/bin/python; else python=python3; fi
 fi
-exec "$python" -m tvf_mesh.security certs "$topology" --out "$out" "$@"
+exec "$python" -m tvf_mesh.deploy.certs certs "$topology" --out "$out" "$@"

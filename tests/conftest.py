@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from tvf_mesh.design import Gains, design
-from tvf_mesh.scenario import Scenario
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.model.design import Gains, design
+from tvf_mesh.model.scenario import Scenario
+from tvf_mesh.model.topology import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 TOPOLOGIES = ROOT / "topologies"

@@ -27,8 +27,8 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tvf_mesh.keys import SwarmKeys
-from tvf_mesh.wire import Decoder, ObserverMsg, RecordMsg, Rejection, encode_observer, encode_record
+from tvf_mesh.net.keys import SwarmKeys
+from tvf_mesh.net.wire import Decoder, ObserverMsg, RecordMsg, Rejection, encode_observer, encode_record
 
 ROGUE_T = 12345.5  # no run of these tests reaches this swarm time
 GARBAGE = b"\xc1rogue-garbage"
@@ -213,7 +213,7 @@ def _token_keys(probe: dict[str, Any]) -> set[str]:
 def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: dict[str, Any], run: Any) -> None:
     """The shared assertions: nothing a rogue sent reached anyone, and the swarm did not notice.
     `probes`: the JSON of each probe; `metrics`: `tvf report --compare-sim --json`; `run`: the
-    recording (tvf_mesh.recording.read_run)."""
+    recording (tvf_mesh.runfile.recording.read_run)."""
     p = f"tvf/{swarm}/"
     intr = probes["intruders"]
     assert all(v.startswith("refused") for v in intr.values()), intr  # (i) no session without our CA

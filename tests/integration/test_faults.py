@@ -20,9 +20,9 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from tests.conftest import ROOT
 from tests.integration.test_swarm import _host_state, tvf, unique_topology
 from tvf_mesh.agents.recorder import QUEUE_CAP
-from tvf_mesh.netreport import common_stalls, network_metrics
-from tvf_mesh.recording import RunData, part_paths, read_run
-from tvf_mesh.report import formation_states, tracking_errors
+from tvf_mesh.reports.netreport import common_stalls, network_metrics
+from tvf_mesh.reports.report import formation_states, tracking_errors
+from tvf_mesh.runfile.recording import RunData, part_paths, read_run
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -41,7 +41,7 @@ def _pid(pattern: str, deadline: float) -> int:
 # steal, docs/benchmarks.md) lifts Example 1's error for a moment whatever the fault under test:
 # every agent stopped 75, 120, 160 ms took it from 0.12 to 0.56, 0.82, 0.96, back under 0.6 within
 # 0.5 s. So the recovery criteria leave out STALL_EXCUSE_S after each common stall the report finds
-# (tvf_mesh.netreport.common_stalls), and fail if there are more than MAX_EXCUSED of them or one is
+# (tvf_mesh.reports.netreport.common_stalls), and fail if there are more than MAX_EXCUSED of them or one is
 # longer than MAX_EXCUSED_MS: that would be the swarm's own problem, not a passing pause.
 STALL_EXCUSE_S = 1.0
 MAX_EXCUSED = 3

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tests.integration.test_swarm import swarm, unique_topology
-from tvf_mesh.recording import read_run
+from tvf_mesh.runfile.recording import read_run
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -19,11 +19,11 @@ import pytest
 from tests.conftest import ROOT
 from tests.integration.test_faults import _recovery, _swarm, excused
 from tests.integration.test_swarm import unique_topology
-from tvf_mesh.deploy import router_health
-from tvf_mesh.netreport import network_metrics
-from tvf_mesh.recording import RunData, read_run
-from tvf_mesh.report import tracking_errors
-from tvf_mesh.transport import LINK_LEASE_MS, data_endpoint
+from tvf_mesh.deploy.plan import router_health
+from tvf_mesh.net.transport import LINK_LEASE_MS, data_endpoint
+from tvf_mesh.reports.netreport import network_metrics
+from tvf_mesh.reports.report import tracking_errors
+from tvf_mesh.runfile.recording import RunData, read_run
 
 pytestmark = pytest.mark.timeout(240)
 

@@ -27,10 +27,8 @@ import zenoh
 from tests.conftest import ROOT, TOPOLOGIES
 from tests.integration.test_swarm import unique_topology
 from tests.security_probe import check_rogue_outcome
-from tvf_mesh.deploy import Plan, make_plan, zenoh_client_config, zenoh_router_config
-from tvf_mesh.errors import SecurityError
-from tvf_mesh.recording import read_run
-from tvf_mesh.security import (
+from tvf_mesh.deploy.plan import Plan, make_plan, zenoh_client_config, zenoh_router_config
+from tvf_mesh.deploy.security import (
     CA_KEY,
     Grant,
     Principal,
@@ -41,8 +39,10 @@ from tvf_mesh.security import (
     tls_connect,
     tls_listen,
 )
-from tvf_mesh.topology import load_scenario
-from tvf_mesh.transport import data_endpoint
+from tvf_mesh.errors import SecurityError
+from tvf_mesh.model.topology import load_scenario
+from tvf_mesh.net.transport import data_endpoint
+from tvf_mesh.runfile.recording import read_run
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -128,7 +128,7 @@ def _deliveries(certs: Path, g1: Grant, g2: Grant, sub: str | None = None, watch
 
 
 def test_the_zenoh_acl_facts_the_grants_rely_on(tmp_path: Path) -> None:
-    """Pins what the generated ACL relies on in the installed zenoh (see tvf_mesh.security)."""
+    """Pins what the generated ACL relies on in the installed zenoh (see tvf_mesh.deploy.security)."""
     certs = tmp_path / "certs"
     make_certs(certs, [ROUTER, A1, A2], {"router": "127.0.0.1"}, "s", keep_ca_key=False)
     obs1, everything = ("tvf/s/obs/1",), ("tvf/s/**",)
@@ -195,7 +195,7 @@ def loopback_deployment(tmp: Path, topo: Path, duration: float) -> Iterator[Depl
     reaps every process on exit."""
     from tvf_mesh.agents.launch import warm_compiled
     from tvf_mesh.agents.runtime import RunSettings
-    from tvf_mesh.design import design
+    from tvf_mesh.model.design import design
 
     sc = load_scenario(topo)
     octet = 16 + os.getpid() % 200

@@ -22,11 +22,11 @@ import zenoh
 from tests.conftest import ROOT, TOPOLOGIES, scenario_and_gains
 from tvf_mesh.agents.launch import warm_compiled
 from tvf_mesh.agents.runtime import RunSettings
-from tvf_mesh.local import agent_initial
-from tvf_mesh.netreport import common_stalls
-from tvf_mesh.recording import read_run
-from tvf_mesh.report import tracking_errors
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.model.local import agent_initial
+from tvf_mesh.model.topology import load_scenario
+from tvf_mesh.reports.netreport import common_stalls
+from tvf_mesh.reports.report import tracking_errors
+from tvf_mesh.runfile.recording import read_run
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -129,7 +129,7 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
         fin = [s for s in rows if s.get("final")][-1]
         assert fin["realtime"] is root, aid
         assert fin["net_priority"] == (5 if root else 0) and (fin["net_threads_raised"] >= 3) is root, (aid, fin)
-        assert fin["rt_demotions"] == 0, (aid, fin)  # no real-time thread spun (tvf_mesh.sched)
+        assert fin["rt_demotions"] == 0, (aid, fin)  # no real-time thread spun (tvf_mesh.net.sched)
         steal = [s["host_steal_ms"] for s in rows]  # the host's steal counter: present, never decreasing
         assert all(v is not None and v >= 0 for v in steal) and steal == sorted(steal), (aid, steal)
     man = run.manifest
@@ -176,7 +176,7 @@ def _agent_pids(parent: int) -> list[int]:
 def test_sigint_stops_every_process_with_a_finished_mcap(tmp_path: Path) -> None:
     """Interrupted mid-run, every process finishes cleanly. Before that, every agent process is
     stopped (SIGSTOP) for 150 ms at once, as a pause of the host would: the report finds that one
-    common stall where it was (tvf_mesh.netreport.common_stalls)."""
+    common stall where it was (tvf_mesh.reports.netreport.common_stalls)."""
     topo = unique_topology(tmp_path, "example1", "int")
     out = tmp_path / "int.mcap"
     p = subprocess.Popen(
@@ -242,8 +242,8 @@ def test_recorder_refuses_an_unwritable_path_at_start(tmp_path: Path) -> None:
 def test_garbage_and_impostors_are_counted_and_the_swarm_keeps_converging(tmp_path: Path) -> None:
     """A rogue peer on the swarm's keys: garbage bytes, a wrong-sender message and a replay on
     follower 1's observer key. Receivers reject them (counted by reason) and keep their state."""
-    from tvf_mesh.keys import SwarmKeys
-    from tvf_mesh.wire import encode_observer
+    from tvf_mesh.net.keys import SwarmKeys
+    from tvf_mesh.net.wire import encode_observer
 
     topo = unique_topology(tmp_path, "example1", "rogue")
     sc = load_scenario(topo)

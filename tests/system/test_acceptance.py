@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import scenario_and_gains
-from tvf_mesh.sim import simulate
+from tvf_mesh.sim.simulator import simulate
 
 
 @pytest.mark.parametrize(("variant", "bound"), [("discontinuous", 0.10), ("continuous", 0.25)])

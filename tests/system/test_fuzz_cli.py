@@ -14,7 +14,7 @@ Nothing runs: the places where each command starts its work are replaced by a se
 the call, so a case that gets through validation is reported as "accepted" instead of starting
 anything. The agents (agent, agents, leader) are built for real on a stand-in Zenoh session (their
 settings, impairment samplers and state files are checked as at a real start; the session's config
-is built and checked by tvf_mesh.transport.zenoh_config) and stopped before their first tick; the
+is built and checked by tvf_mesh.net.transport.zenoh_config) and stopped before their first tick; the
 recorder and the router stop where they would open their session (after the config check); the swarm
 before it spawns processes; the simulator at its first link sampler; the experiment before its grid;
 the lab before it makes namespaces; compose before it makes certificates. Each base command line (no
@@ -47,12 +47,12 @@ import tvf_mesh.agents.launch as launch
 import tvf_mesh.agents.recorder as recorder
 import tvf_mesh.agents.runtime as runtime
 import tvf_mesh.cli as cli
-import tvf_mesh.design as design_mod
-import tvf_mesh.experiment as experiment
-import tvf_mesh.impair as impair
-import tvf_mesh.lab as lab
-import tvf_mesh.security as security
-import tvf_mesh.transport as transport
+import tvf_mesh.deploy.experiment as experiment
+import tvf_mesh.deploy.lab as lab
+import tvf_mesh.deploy.security as security
+import tvf_mesh.model.design as design_mod
+import tvf_mesh.net.transport as transport
+import tvf_mesh.protocols.impair as impair
 from tests.conftest import TOPOLOGIES
 from tests.unit.test_fuzz_topology import short_horizon_text
 

@@ -19,8 +19,8 @@ import pytest
 
 from tests.conftest import ROOT, TOPOLOGIES
 from tvf_mesh.errors import LabError
-from tvf_mesh.recording import read_run
-from tvf_mesh.report import tracking_errors
+from tvf_mesh.reports.report import tracking_errors
+from tvf_mesh.runfile.recording import read_run
 
 pytestmark = [
     pytest.mark.skipif(os.geteuid() != 0, reason="tvf lab needs root (network namespaces, veth, traffic control): "
@@ -126,7 +126,7 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
 
 
 def test_a_failure_mid_setup_deletes_what_the_lab_made_and_only_that(tmp_path: Path) -> None:
-    from tvf_mesh.lab import run_lab
+    from tvf_mesh.deploy.lab import run_lab
 
     prefix = f"tvflab-{os.getpid()}t"
     squatter = f"{prefix}-follower-3"  # someone else's namespace, in the way of the lab's fifth host

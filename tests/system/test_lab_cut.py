@@ -1,5 +1,5 @@
 """A link cut for 5 s in the netns lab (issues 5, 14): Example 1 with every packet the leader's host
-sends dropped from t = 14 s to t = 19 s (tvf_mesh.netqueue's schedule, set by `tvf lab`'s cuts),
+sends dropped from t = 14 s to t = 19 s (tvf_mesh.deploy.netqueue's schedule, set by `tvf lab`'s cuts),
 then restored. Needs root."""
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import pytest
 
 from tests.conftest import TOPOLOGIES
 from tests.integration.test_router_restart import BOUND, recovered
-from tvf_mesh.lab import LinkCut, run_lab
-from tvf_mesh.netreport import network_metrics
-from tvf_mesh.recording import read_run
+from tvf_mesh.deploy.lab import LinkCut, run_lab
+from tvf_mesh.reports.netreport import network_metrics
+from tvf_mesh.runfile.recording import read_run
 
 pytestmark = [
     pytest.mark.skipif(os.geteuid() != 0, reason="tvf lab needs root (network namespaces, veth, traffic control): "

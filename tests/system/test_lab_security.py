@@ -18,10 +18,10 @@ import pytest
 from tests.conftest import ROOT, TOPOLOGIES
 from tests.integration.test_security import Deployment, forged_identity, run_probes
 from tests.security_probe import check_rogue_outcome
-from tvf_mesh.deploy import Service, make_plan
-from tvf_mesh.lab import LabHost, Layout, setup_commands
-from tvf_mesh.recording import read_run
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.deploy.lab import LabHost, Layout, setup_commands
+from tvf_mesh.deploy.plan import Service, make_plan
+from tvf_mesh.model.topology import load_scenario
+from tvf_mesh.runfile.recording import read_run
 
 pytestmark = [
     pytest.mark.skipif(os.geteuid() != 0, reason="tvf lab needs root (network namespaces, veth, traffic control): "

@@ -1,4 +1,4 @@
-"""The access-control generator (tvf_mesh.security) on Example 1: the exact keys each principal may
+"""The access-control generator (tvf_mesh.deploy.security) on Example 1: the exact keys each principal may
 use, default deny, the recorder subscribe-only; and the generated ACL evaluated with zenoh's own
 key-expression inclusion (how the router matches a message against a rule)."""
 
@@ -11,8 +11,7 @@ import pytest
 import zenoh
 
 from tests.conftest import TOPOLOGIES
-from tvf_mesh.errors import SecurityError, TopologyError
-from tvf_mesh.security import (
+from tvf_mesh.deploy.security import (
     MESSAGES,
     access_control,
     common_name,
@@ -21,7 +20,8 @@ from tvf_mesh.security import (
     principals,
     subject_alt_names,
 )
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.errors import SecurityError, TopologyError
+from tvf_mesh.model.topology import load_scenario
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -16,10 +16,10 @@ import pytest
 
 from tests.conftest import scenario_and_gains
 from tvf_mesh.agents.step import FollowerStep, LeaderStep, LinkBuffer, Prefetch
-from tvf_mesh.local import local_view
-from tvf_mesh.scenario import FloatArray
-from tvf_mesh.sim import SimResult, simulate
-from tvf_mesh.wire import ObserverMsg
+from tvf_mesh.model.local import local_view
+from tvf_mesh.model.scenario import FloatArray
+from tvf_mesh.net.wire import ObserverMsg
+from tvf_mesh.sim.simulator import SimResult, simulate
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tvf_mesh.checks import (
+from tvf_mesh.errors import AssumptionError
+from tvf_mesh.model.checks import (
     SPANNING_TREE,
     check_assumptions,
     check_spanning_tree,
@@ -18,10 +19,9 @@ from tvf_mesh.checks import (
     stabilizable,
     strongly_connected_components,
 )
-from tvf_mesh.errors import AssumptionError
-from tvf_mesh.scenario import Edge, Graph, Scenario
-from tvf_mesh.shapes import fit_k1
-from tvf_mesh.topology import load_scenario, parse_scenario
+from tvf_mesh.model.scenario import Edge, Graph, Scenario
+from tvf_mesh.model.shapes import fit_k1
+from tvf_mesh.model.topology import load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 TOPOLOGIES = sorted((ROOT / "topologies").glob("*.toml"))

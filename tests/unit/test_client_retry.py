@@ -7,8 +7,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from tvf_mesh.deploy import zenoh_client_config
-from tvf_mesh.transport import CLIENT_RETRY, NetConfig, zenoh_config
+from tvf_mesh.deploy.plan import zenoh_client_config
+from tvf_mesh.net.transport import CLIENT_RETRY, NetConfig, zenoh_config
 
 
 def retry_of(net: NetConfig) -> object:

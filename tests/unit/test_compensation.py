@@ -11,8 +11,9 @@ import pytest
 from tests.conftest import scenario_and_gains
 from tvf_mesh.agents.step import FollowerStep, LeaderStep, Prefetch
 from tvf_mesh.errors import SimulationError
-from tvf_mesh.impair import Impairment
-from tvf_mesh.local import local_view
+from tvf_mesh.model.local import local_view
+from tvf_mesh.model.scenario import FloatArray
+from tvf_mesh.protocols.impair import Impairment
 from tvf_mesh.protocols.predict import (
     ALIGN,
     DERIVATIVE,
@@ -25,8 +26,7 @@ from tvf_mesh.protocols.predict import (
     predict_np,
     ring_push,
 )
-from tvf_mesh.scenario import FloatArray
-from tvf_mesh.sim import SimResult, simulate
+from tvf_mesh.sim.simulator import SimResult, simulate
 
 pytestmark = pytest.mark.timeout(180)
 

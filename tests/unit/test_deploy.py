@@ -12,7 +12,18 @@ import yaml
 
 from tests.conftest import ROOT, TOPOLOGIES
 from tvf_mesh import cli
-from tvf_mesh.deploy import (
+from tvf_mesh.deploy.lab import (
+    Netem,
+    impair_commands,
+    impairment_profile,
+    impairments,
+    layout,
+    queue_argv,
+    setup_commands,
+    spawn_argv,
+)
+from tvf_mesh.deploy.netqueue import QueueProfile
+from tvf_mesh.deploy.plan import (
     CLIENT_CONFIG,
     IMPAIRMENT_CONFIG,
     ROUTER_CONFIG,
@@ -24,18 +35,7 @@ from tvf_mesh.deploy import (
     to_yaml,
 )
 from tvf_mesh.errors import DeployError, LabError
-from tvf_mesh.lab import (
-    Netem,
-    impair_commands,
-    impairment_profile,
-    impairments,
-    layout,
-    queue_argv,
-    setup_commands,
-    spawn_argv,
-)
-from tvf_mesh.netqueue import QueueProfile
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.model.topology import load_scenario
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -279,7 +279,7 @@ def test_netem_and_queue_commands() -> None:
     assert [(c[c.index("--physdev-in") + 1], c[c.index("--queue-num") + 1]) for c in rules] == [
         (lay.host("follower-2").veth, str(lay.host("follower-2").queue)), (lay.host("leader").veth, str(lay.host("leader").queue))]
     argv = queue_argv(lay, imp, "/py", 5, "/s.json")
-    assert argv[:7] == ["ip", "netns", "exec", "tvflab-7-hub", "/py", "-m", "tvf_mesh.netqueue"]
+    assert argv[:7] == ["ip", "netns", "exec", "tvflab-7-hub", "/py", "-m", "tvf_mesh.deploy.netqueue"]
     profs = [QueueProfile.parse(a) for a in argv[-2:]]
     assert profs == [QueueProfile(lay.host("follower-2").queue, 10000, 0, 0.05), QueueProfile(lay.host("leader").queue, 20000, 0, 0.0)]
     assert QueueProfile.parse(profs[0].arg()) == profs[0]

@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 
 from tests.conftest import TOPOLOGIES, scenario_and_gains
-from tvf_mesh.design import (
+from tvf_mesh.errors import DesignError
+from tvf_mesh.model.design import (
     design,
     observer_lmi_lhs,
     place_k2,
     solve_observer_lmi,
     solve_s,
 )
-from tvf_mesh.errors import DesignError
-from tvf_mesh.scenario import K2Spec, ObserverSpec
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.model.scenario import K2Spec, ObserverSpec
+from tvf_mesh.model.topology import load_scenario
 
 EX1_POLES = (-1, -5, -10 + 10j, -10 - 10j, -20, -50)
 

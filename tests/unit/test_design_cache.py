@@ -1,4 +1,4 @@
-"""The design cache (tvf_mesh.design.design_cached): real files in a temporary cache directory."""
+"""The design cache (tvf_mesh.model.design.design_cached): real files in a temporary cache directory."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import TOPOLOGIES
-from tvf_mesh.design import Gains, design, design_cache_dir, design_cached, design_key, gains_to_json
-from tvf_mesh.scenario import Scenario, frozen_array
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.model.design import Gains, design, design_cache_dir, design_cached, design_key, gains_to_json
+from tvf_mesh.model.scenario import Scenario, frozen_array
+from tvf_mesh.model.topology import load_scenario
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_a_corrupt_entry_is_logged_ignored_and_designed_again(
     for bad in ("{not json", json.dumps({"key": "another", "gains": {}}), json.dumps({"key": entry.stem, "gains": 3})):
         entry.write_text(bad)
         caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="tvf_mesh.design"):
+        with caplog.at_level(logging.WARNING, logger="tvf_mesh.model.design"):
             g = design_cached(sc, tmp_path)
         assert _same(g, fresh)
         assert any("corrupt" in r.getMessage() and str(entry) in r.getMessage() for r in caplog.records), bad
@@ -81,7 +81,7 @@ def test_an_unwritable_cache_only_logs(tmp_path: Path, ex1: tuple[Scenario, Gain
     sc, fresh = ex1
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    with caplog.at_level(logging.WARNING, logger="tvf_mesh.design"):
+    with caplog.at_level(logging.WARNING, logger="tvf_mesh.model.design"):
         g = design_cached(sc, blocker / "gains")  # its parent is a file: no directory can be made
     assert _same(g, fresh)
     assert any("cannot write" in r.getMessage() for r in caplog.records)

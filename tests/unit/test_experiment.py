@@ -1,4 +1,4 @@
-"""tvf_mesh.experiment: the grid, durable rows, resuming, metrics, table and plot."""
+"""tvf_mesh.deploy.experiment: the grid, durable rows, resuming, metrics, table and plot."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tvf_mesh import experiment as ex
+from tvf_mesh.deploy import experiment as ex
 
 
 def _cells() -> list[ex.Cell]:

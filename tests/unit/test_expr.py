@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import tvf_mesh.expr as expr_mod
+import tvf_mesh.model.expr as expr_mod
 from tvf_mesh.errors import ExpressionError, TopologyError
-from tvf_mesh.expr import MAX_NODES, MAX_SOURCE_CHARS, compile_expr
+from tvf_mesh.model.expr import MAX_NODES, MAX_SOURCE_CHARS, compile_expr
 
 WHERE = "f.toml: [shape] components[0]"
 T = np.linspace(-2.0, 3.0, 11)

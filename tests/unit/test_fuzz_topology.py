@@ -39,11 +39,11 @@ import numpy as np
 import pytest
 import tomli_w
 
-from tvf_mesh.checks import check_assumptions
 from tvf_mesh.errors import DesignError, TopologyError
-from tvf_mesh.scenario import Scenario
-from tvf_mesh.shapes import fit_k1
-from tvf_mesh.topology import PRESETS, load_scenario, parse_scenario, validation_grid
+from tvf_mesh.model.checks import check_assumptions
+from tvf_mesh.model.scenario import Scenario
+from tvf_mesh.model.shapes import fit_k1
+from tvf_mesh.model.topology import PRESETS, load_scenario, parse_scenario, validation_grid
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -18,9 +18,9 @@ import pytest
 
 from tests.conftest import scenario_and_gains
 from tvf_mesh.agents.step import FollowerStep, LinkBuffer
-from tvf_mesh.keys import SwarmKeys
-from tvf_mesh.local import local_view
-from tvf_mesh.wire import MAX_MESSAGE_BYTES, REASONS, Decoder, ObserverMsg, Rejection
+from tvf_mesh.model.local import local_view
+from tvf_mesh.net.keys import SwarmKeys
+from tvf_mesh.net.wire import MAX_MESSAGE_BYTES, REASONS, Decoder, ObserverMsg, Rejection
 
 pytestmark = pytest.mark.timeout(300)
 

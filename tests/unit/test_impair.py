@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tvf_mesh.errors import SimulationError
-from tvf_mesh.impair import Impairment, on_exchange_grid
+from tvf_mesh.protocols.impair import Impairment, on_exchange_grid
 
 COUNT = 200_000
 

@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 
 from tvf_mesh.errors import TopologyError
-from tvf_mesh.keys import SEGMENT, SwarmKeys
+from tvf_mesh.net.keys import SEGMENT, SwarmKeys
 
 
 @pytest.fixture

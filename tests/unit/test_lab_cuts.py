@@ -10,9 +10,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import TOPOLOGIES
-from tvf_mesh.deploy import make_plan
-from tvf_mesh.errors import LabError
-from tvf_mesh.lab import (
+from tvf_mesh.deploy.lab import (
     LinkCut,
     Netem,
     cut_changes,
@@ -22,8 +20,10 @@ from tvf_mesh.lab import (
     parse_cut,
     queue_argv,
 )
-from tvf_mesh.netqueue import Change, QueueProfile, Schedule, write_schedule
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.deploy.netqueue import Change, QueueProfile, Schedule, write_schedule
+from tvf_mesh.deploy.plan import make_plan
+from tvf_mesh.errors import LabError
+from tvf_mesh.model.topology import load_scenario
 
 EX1 = TOPOLOGIES / "example1.toml"
 EPOCH = 1_797_000_000_000_000_000

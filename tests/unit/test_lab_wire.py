@@ -1,12 +1,11 @@
 """The lab's per-protocol packet counts (what is on the wire) and the followers' clock-offset bound
-in a lab that delays the epoch beacon: pure parts of tvf_mesh.lab."""
+in a lab that delays the epoch beacon: pure parts of tvf_mesh.deploy.lab."""
 
 from __future__ import annotations
 
 from tests.conftest import TOPOLOGIES
 from tvf_mesh.agents.runtime import DEFAULT_MAX_CLOCK_OFFSET
-from tvf_mesh.deploy import make_plan
-from tvf_mesh.lab import (
+from tvf_mesh.deploy.lab import (
     LOSSY_BEACON_S,
     Layout,
     Netem,
@@ -15,7 +14,8 @@ from tvf_mesh.lab import (
     layout,
     parse_protocol_counts,
 )
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.deploy.plan import make_plan
+from tvf_mesh.model.topology import load_scenario
 
 EX1 = TOPOLOGIES / "example1.toml"
 

@@ -18,8 +18,8 @@ import pytest
 
 from tests.conftest import ROOT, TOPOLOGIES, scenario_and_gains
 from tvf_mesh.agents.launch import fork_child
-from tvf_mesh.design import gains_to_json
 from tvf_mesh.errors import AgentError
+from tvf_mesh.model.design import gains_to_json
 
 DRIVER = """
 import json, sys
@@ -109,8 +109,8 @@ def test_command_time_is_when_the_process_started_not_when_asked() -> None:
 
 
 def test_startup_seconds_is_the_epoch_minus_the_command() -> None:
-    from tvf_mesh.netreport import startup_seconds
-    from tvf_mesh.recording import RunData
+    from tvf_mesh.reports.netreport import startup_seconds
+    from tvf_mesh.runfile.recording import RunData
 
     epoch = {"json": json.dumps({"epoch_ns": 5_500_000_000, "from": 0})}
     run = RunData(Path("r.mcap"), {"recorder": {"launched_ns": 1_000_000_000}}, {}, {}, metadata={"tvf.epoch": epoch})

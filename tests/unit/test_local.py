@@ -1,4 +1,4 @@
-"""tvf_mesh.local: per-agent seeded initial conditions, the agent's local view, and the single-agent
+"""tvf_mesh.model.local: per-agent seeded initial conditions, the agent's local view, and the single-agent
 (row) topology files a deployment hands each host."""
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ import pytest
 import tomli_w
 
 from tests.conftest import TOPOLOGIES, scenario_and_gains
-from tvf_mesh.checks import WHOLE_GRAPH, check_assumptions
-from tvf_mesh.design import design
 from tvf_mesh.errors import TopologyError
-from tvf_mesh.local import (
+from tvf_mesh.model.checks import WHOLE_GRAPH, check_assumptions
+from tvf_mesh.model.design import design
+from tvf_mesh.model.local import (
     NETWORKED_PROTOCOLS,
     AgentInitial,
     agent_initial,
@@ -25,9 +25,9 @@ from tvf_mesh.local import (
     row_document,
     row_toml,
 )
-from tvf_mesh.scenario import Scenario
-from tvf_mesh.sim import initial_state
-from tvf_mesh.topology import load_scenario, parse_scenario
+from tvf_mesh.model.scenario import Scenario
+from tvf_mesh.model.topology import load_scenario, parse_scenario
+from tvf_mesh.sim.simulator import initial_state
 
 pytestmark = pytest.mark.timeout(120)
 

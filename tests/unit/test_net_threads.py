@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[2]
 LINKED = r"""
 import json, os, socket, threading, time
 import zenoh
-from tvf_mesh.transport import network_threads, on_receive_thread, raise_network_threads
+from tvf_mesh.net.transport import network_threads, on_receive_thread, raise_network_threads
 with socket.socket() as k:
     k.bind(("127.0.0.1", 0))
     port = k.getsockname()[1]

@@ -1,4 +1,4 @@
-"""tvf_mesh.netreport.measured_links: the digital twin's per-link delay and hold probability from
+"""tvf_mesh.reports.netreport.measured_links: the digital twin's per-link delay and hold probability from
 the receivers' final age histograms; link_gaps: the longest interval without a new sample per link,
 from the receivers' telemetry (synthetic RunData)."""
 
@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tvf_mesh.netreport import common_stalls, link_gaps, measured_links, network_metrics
-from tvf_mesh.recording import AgentSeries, RunData
+from tvf_mesh.reports.netreport import common_stalls, link_gaps, measured_links, network_metrics
+from tvf_mesh.runfile.recording import AgentSeries, RunData
 
 PERIOD = 0.005
 
@@ -181,7 +181,7 @@ def _periodic(t: float, late_max: float, misses: int, steal: float, busy: int, t
 
 
 def test_agent_timing_host_busy_and_the_worst_window_from_periodic_statistics() -> None:
-    from tvf_mesh.netreport import agent_timing, host_busy, worst_window
+    from tvf_mesh.reports.netreport import agent_timing, host_busy, worst_window
 
     # two agents on one host, statistics every second; at t = 5 agent 1 is 40 ms late with 3 new
     # misses while the host lost 60 ms to steal: that window is the worst, and the host explains it

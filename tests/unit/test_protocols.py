@@ -10,12 +10,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tests.conftest import scenario_and_gains
-from tvf_mesh.checks import require_assumptions
-from tvf_mesh.design import design
 from tvf_mesh.errors import AssumptionError
+from tvf_mesh.model.checks import require_assumptions
+from tvf_mesh.model.design import design
+from tvf_mesh.model.scenario import Edge, Graph, Segment
 from tvf_mesh.protocols import core
-from tvf_mesh.scenario import Edge, Graph, Segment
-from tvf_mesh.sim import build_params, simulate
+from tvf_mesh.sim.simulator import build_params, simulate
 
 
 def test_zfun_both_variants():

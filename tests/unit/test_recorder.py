@@ -31,9 +31,12 @@ from mcap.writer import Writer
 
 from tvf_mesh.agents.recorder import Recorder, RecordSink
 from tvf_mesh.agents.runtime import RunSettings
-from tvf_mesh.design import Gains
-from tvf_mesh.keys import SwarmKeys
-from tvf_mesh.recording import (
+from tvf_mesh.model.design import Gains
+from tvf_mesh.model.scenario import Scenario
+from tvf_mesh.net.keys import SwarmKeys
+from tvf_mesh.net.transport import BoundedInbox, NetConfig, close_session, open_session
+from tvf_mesh.net.wire import Decoder, encode_observer, encode_record
+from tvf_mesh.runfile.recording import (
     MANIFEST_METADATA,
     RECORDER_LAG_BOUND_S,
     SCHEMAS,
@@ -44,9 +47,6 @@ from tvf_mesh.recording import (
     recorder_topic,
     telemetry_topic,
 )
-from tvf_mesh.scenario import Scenario
-from tvf_mesh.transport import BoundedInbox, NetConfig, close_session, open_session
-from tvf_mesh.wire import Decoder, encode_observer, encode_record
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -297,7 +297,7 @@ def test_recorder_fed_faster_than_its_cap_drops_counts_and_says_so(
 def test_recorder_metrics_over_a_run_with_a_restarted_recorder(tmp_path: Path) -> None:
     """netreport.recorder_metrics reads the 1 Hz statistics back from the file: worst lag against the
     bound, largest queue, median cost, drops added up over both recorders (each counts from 0)."""
-    from tvf_mesh.netreport import recorder_metrics
+    from tvf_mesh.reports.netreport import recorder_metrics
 
     p = tmp_path / "m.mcap"
     rows = [  # (seq, lag_max_s, queue_max, cost_us, dropped telemetry): a first recorder, then a second

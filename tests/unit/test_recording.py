@@ -14,7 +14,7 @@ import pytest
 from mcap.reader import make_reader
 
 from tvf_mesh.errors import RecordingError
-from tvf_mesh.recording import (
+from tvf_mesh.runfile.recording import (
     FORMAT,
     MANIFEST_ATTACHMENT,
     MANIFEST_METADATA,

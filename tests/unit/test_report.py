@@ -12,9 +12,9 @@ import pytest
 from numpy.typing import NDArray
 
 from tvf_mesh.errors import RecordingError, TvfError
-from tvf_mesh.progress import Progress
-from tvf_mesh.recording import FORMAT, RunWriter, read_run
-from tvf_mesh.report import make_plots, run_metrics, series_metrics, tracking_errors
+from tvf_mesh.reports.report import make_plots, run_metrics, series_metrics, tracking_errors
+from tvf_mesh.runfile.progress import Progress
+from tvf_mesh.runfile.recording import FORMAT, RunWriter, read_run
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -1,4 +1,4 @@
-"""The guard against a spinning real-time thread (tvf_mesh.sched.RealtimeGuard), for real: a child
+"""The guard against a spinning real-time thread (tvf_mesh.net.sched.RealtimeGuard), for real: a child
 process arms it with a 0.1 s budget, and a thread of it raised to SCHED_FIFO spins without blocking
 while the main thread waits in select on the signal wakeup fd (as an agent's event loop does).
 The kernel's RLIMIT_RTTIME signal must put it (and every other real-time thread of the process) back
@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 CHILD = r"""
 import json, os, select, signal, threading, time
-from tvf_mesh.sched import RealtimeGuard
+from tvf_mesh.net.sched import RealtimeGuard
 guard = RealtimeGuard(budget_s=0.1, kill_s=5.0)
 armed = guard.arm()
 hooked = []
@@ -64,8 +64,7 @@ def test_a_spinning_realtime_thread_is_put_back_at_the_normal_policy() -> None:
 def test_the_guard_is_refused_quietly_without_rlimit_rttime(monkeypatch: pytest.MonkeyPatch) -> None:
     import resource
 
-    from tvf_mesh import sched
-
+    from tvf_mesh.net import sched
     monkeypatch.delattr(resource, "RLIMIT_RTTIME", raising=False)
     g = sched.RealtimeGuard()
     assert g.arm() is False and g.armed is False

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from tvf_mesh.errors import DesignError
-from tvf_mesh.scenario import Scenario
-from tvf_mesh.shapes import (
+from tvf_mesh.model.scenario import Scenario
+from tvf_mesh.model.shapes import (
     DIFF_STEP,
     SHAPE_RESIDUAL_TOL,
     fit_k1,
@@ -17,7 +17,7 @@ from tvf_mesh.shapes import (
     shape_residual,
     shape_residual_report,
 )
-from tvf_mesh.topology import load_scenario, parse_scenario
+from tvf_mesh.model.topology import load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 TOPOLOGIES = sorted((ROOT / "topologies").glob("*.toml"))

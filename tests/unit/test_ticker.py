@@ -1,4 +1,4 @@
-"""tvf_mesh.ticker: tick statistics (exact, synthetic times) and the periodic scheduler (real event
+"""tvf_mesh.net.ticker: tick statistics (exact, synthetic times) and the periodic scheduler (real event
 loop; timing bounds are loose on purpose: this runs on loaded CI machines)."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import time
 
 import pytest
 
-from tvf_mesh import ticker
 from tvf_mesh.errors import TvfError
-from tvf_mesh.ticker import PeriodicTimer, TickStats, run_periodic, timerfd_available
+from tvf_mesh.net import ticker
+from tvf_mesh.net.ticker import PeriodicTimer, TickStats, run_periodic, timerfd_available
 
 pytestmark = pytest.mark.timeout(60)
 

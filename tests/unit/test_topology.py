@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from tvf_mesh.errors import ExpressionError, TopologyError
-from tvf_mesh.scenario import Edge
-from tvf_mesh.topology import PRESETS, load_scenario, parse_scenario
+from tvf_mesh.model.scenario import Edge
+from tvf_mesh.model.topology import PRESETS, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 TOPOLOGIES = sorted((ROOT / "topologies").glob("*.toml"))

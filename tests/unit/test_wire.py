@@ -15,10 +15,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tvf_mesh import wire
 from tvf_mesh.errors import TopologyError, WireError
-from tvf_mesh.keys import SwarmKeys
-from tvf_mesh.wire import (
+from tvf_mesh.net import wire
+from tvf_mesh.net.keys import SwarmKeys
+from tvf_mesh.net.wire import (
     KINDS,
     MAX_MESSAGE_BYTES,
     REASONS,
@@ -562,7 +562,7 @@ def test_decoder_rate_limits_warnings(monkeypatch: pytest.MonkeyPatch, caplog: p
     monkeypatch.setattr(wire, "time", SimpleNamespace(monotonic=lambda: clock.now))
     d = Decoder(KEYS, N)
     d.decode("tvf/ex/obs/3", obs_payload(seq=9))
-    caplog.set_level(logging.WARNING, logger="tvf_mesh.wire")
+    caplog.set_level(logging.WARNING, logger="tvf_mesh.net.wire")
     for now in (100.0, 101.0, 104.9, 105.0, 106.0):
         clock.now = now
         with pytest.raises(Rejection):
@@ -668,7 +668,7 @@ def test_fuzz_decoder_never_raises_anything_but_rejection(case: tuple[str, bytes
 
 
 def test_the_observer_encoder_packs_what_encode_observer_packs_and_refuses_the_same() -> None:
-    from tvf_mesh.wire import ObserverEncoder
+    from tvf_mesh.net.wire import ObserverEncoder
 
     enc = ObserverEncoder(3, 2, inc=77)
     w, v = np.array([0.5, -1.0]), np.array([2.0, 3.0])
@@ -685,7 +685,7 @@ def test_the_observer_encoder_packs_what_encode_observer_packs_and_refuses_the_s
 
 
 def test_record_encoder_writes_encode_records_bytes_and_refuses_what_it_refuses() -> None:
-    from tvf_mesh.wire import RecordEncoder, WireError, decode, encode_record
+    from tvf_mesh.net.wire import RecordEncoder, WireError, decode, encode_record
 
     enc = RecordEncoder(4, inc=77)
     tel = {"role": "follower", "x": [0.1, -2.5, 3.0, 4.0], "c": 1.25, "src": [0, 6], "age_rx_ms": [0.3, 0.2],

@@ -18,6 +18,7 @@ import asyncio
 import contextlib
 import ctypes
 import gc
+import importlib
 import io
 import json
 import logging
@@ -33,12 +34,12 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from tvf_mesh.agents.runtime import RunSettings, check_settings, members_of
-from tvf_mesh.design import Gains, design_cached, gains_from_json, gains_to_json
 from tvf_mesh.errors import AgentError, RecordingError
-from tvf_mesh.local import local_view
-from tvf_mesh.router import setup_logging
-from tvf_mesh.scenario import Scenario
-from tvf_mesh.topology import load_scenario
+from tvf_mesh.model.design import Gains, design_cached, gains_from_json, gains_to_json
+from tvf_mesh.model.local import local_view
+from tvf_mesh.model.scenario import Scenario
+from tvf_mesh.model.topology import load_scenario
+from tvf_mesh.net.router import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -293,9 +294,8 @@ def _child_main(argv: list[str], fd: int) -> NoReturn:
         for h in list(root.handlers):  # setup_logging's basicConfig must configure this process
             root.removeHandler(h)
         gc.enable()
-        from tvf_mesh.cli import main
-
-        code = main(argv[3:])
+        # what `python -m MODULE ARGS` would run (the module named in argv: the CLI, above this layer)
+        code = importlib.import_module(argv[2]).main(argv[3:])
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
         if not isinstance(e.code, int | None):
@@ -455,7 +455,7 @@ def run_swarm(
     restarts: a follower process or the recorder that dies is started again (same arguments) up
     to this many times each; a restarted follower takes its plant over from the run's state
     directory, a restarted recorder writes the next file of the run. 0: a failure stops the swarm."""
-    from tvf_mesh.checks import require_assumptions
+    from tvf_mesh.model.checks import require_assumptions
 
     if launched_ns is None:
         launched_ns = time.time_ns()

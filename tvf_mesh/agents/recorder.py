@@ -35,14 +35,12 @@ from pathlib import Path
 from typing import Any
 
 from tvf_mesh.agents.runtime import RT_GUARD, RunSettings, install_signals, make_realtime, net_threads
-from tvf_mesh.design import Gains
 from tvf_mesh.errors import RecordingError
-from tvf_mesh.keys import SwarmKeys
-from tvf_mesh.recording import RECORDER_LAG_BOUND_S, RunWriter, next_part_path, recorder_topic
-from tvf_mesh.scenario import Scenario
-from tvf_mesh.sched import RECORDER_BOOST_PRIORITY, RECORDER_PRIORITY
-from tvf_mesh.sim import manifest
-from tvf_mesh.transport import (
+from tvf_mesh.model.design import Gains
+from tvf_mesh.model.scenario import Scenario
+from tvf_mesh.net.keys import SwarmKeys
+from tvf_mesh.net.sched import RECORDER_BOOST_PRIORITY, RECORDER_PRIORITY
+from tvf_mesh.net.transport import (
     DROPPABLE,
     BoundedInbox,
     Liveliness,
@@ -51,7 +49,9 @@ from tvf_mesh.transport import (
     open_session,
     undeclare,
 )
-from tvf_mesh.wire import Decoder, ObserverMsg, Rejection
+from tvf_mesh.net.wire import Decoder, ObserverMsg, Rejection
+from tvf_mesh.runfile.manifest import manifest
+from tvf_mesh.runfile.recording import RECORDER_LAG_BOUND_S, RunWriter, next_part_path, recorder_topic
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +170,7 @@ def _rss_mb() -> float | None:
 def recorder_realtime(mode: str) -> bool:
     """SCHED_FIFO RECORDER_PRIORITY for the calling (drain) thread, with the agents' RealtimeGuard
     armed first: a recorder thread that runs 1 s without blocking puts the process back at the
-    normal policy (tvf_mesh.sched). ``mode`` as --realtime: off, auto (when permitted), on (or fail)."""
+    normal policy (tvf_mesh.net.sched). ``mode`` as --realtime: off, auto (when permitted), on (or fail)."""
     return make_realtime(mode, RECORDER_PRIORITY, "recorder: recording")
 
 

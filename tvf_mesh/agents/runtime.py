@@ -31,13 +31,11 @@ import zenoh
 
 from tvf_mesh.agents.step import DEFAULT_LEADER_TIMEOUT, FollowerStep, LeaderStep, LinkBuffer, Prefetch
 from tvf_mesh.errors import AgentError, TvfError
-from tvf_mesh.impair import Impairment, LinkSampler, on_exchange_grid
-from tvf_mesh.keys import SwarmKeys
-from tvf_mesh.local import LocalView
-from tvf_mesh.protocols.predict import DEFAULT_STALE, MODES
-from tvf_mesh.sched import DEFAULT_NET_PRIORITY, TICK_PRIORITY, RealtimeGuard, net_priority_problem
-from tvf_mesh.ticker import TickStats, run_periodic
-from tvf_mesh.transport import (
+from tvf_mesh.model.local import LocalView
+from tvf_mesh.net.keys import SwarmKeys
+from tvf_mesh.net.sched import DEFAULT_NET_PRIORITY, TICK_PRIORITY, RealtimeGuard, net_priority_problem
+from tvf_mesh.net.ticker import TickStats, run_periodic
+from tvf_mesh.net.transport import (
     Inbox,
     Liveliness,
     NetConfig,
@@ -47,7 +45,7 @@ from tvf_mesh.transport import (
     open_session,
     undeclare,
 )
-from tvf_mesh.wire import (
+from tvf_mesh.net.wire import (
     Decoder,
     ObserverEncoder,
     ObserverMsg,
@@ -56,12 +54,14 @@ from tvf_mesh.wire import (
     Rejection,
     encode_record,
 )
+from tvf_mesh.protocols.impair import Impairment, LinkSampler, on_exchange_grid
+from tvf_mesh.protocols.predict import DEFAULT_STALE, MODES
 
 log = logging.getLogger(__name__)
 
 STATS_INTERVAL_S = 1.0
 DEFAULT_COMPENSATION = "derivative"  # wins in every case measured (docs/delay.md); "none" is the paper's
-# the tick's and the network threads' SCHED_FIFO priorities: tvf_mesh.sched says why
+# the tick's and the network threads' SCHED_FIFO priorities: tvf_mesh.net.sched says why
 # GIL switch interval of an agent process: Python's 5 ms. A thread that waits longer than this
 # for the GIL makes its holder drop it, and the holder then sleeps until the waiter has run. The
 # waiters here (a callback stamping a sample, ~5 us of Python) need the GIL only briefly, and the
@@ -85,7 +85,7 @@ class RunSettings:
     telemetry_rate: float = 50.0  # Hz of telemetry samples (every k-th tick, k = round(rate / this))
     realtime: str = "auto"  # SCHED_FIFO for the tick thread: auto (when permitted), on, off
     # SCHED_FIFO priority of Zenoh's threads when the tick is real-time (0: the normal policy;
-    # tvf_mesh.sched.NET_PRIORITY is the measured choice, opt-in)
+    # tvf_mesh.net.sched.NET_PRIORITY is the measured choice, opt-in)
     net_priority: int = DEFAULT_NET_PRIORITY
     start_lead: float = 1.0  # s between fixing the epoch and t = 0 (leader)
     await_members: tuple[str, ...] = ()  # leader: members ("3", "recorder") whose tokens it awaits
@@ -98,7 +98,7 @@ class RunSettings:
     # delay compensation of received samples (tvf_mesh.protocols.predict) and its staleness limit
     compensation: str = DEFAULT_COMPENSATION
     stale: float = DEFAULT_STALE
-    # in-process, seeded impairment of every received sample (tvf_mesh.impair); exchange_period
+    # in-process, seeded impairment of every received sample (tvf_mesh.protocols.impair); exchange_period
     # thins what senders publish
     impairment: Impairment = field(default_factory=Impairment)
     # where each follower keeps its plant's state (a memory-mapped file per agent) so that a restarted
@@ -217,7 +217,7 @@ def phase_of(agent_id: int, phase: float | None) -> float:
     return ((agent_id * 0.6180339887498949) % 1.0) * PHASE_SPAN
 
 
-# one per process: RLIMIT_RTTIME and its SIGXCPU handler are the process's (tvf_mesh.sched)
+# one per process: RLIMIT_RTTIME and its SIGXCPU handler are the process's (tvf_mesh.net.sched)
 RT_GUARD = RealtimeGuard()
 
 

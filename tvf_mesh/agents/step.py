@@ -23,7 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tvf_mesh.local import LocalView
+from tvf_mesh.model.local import LocalView
+from tvf_mesh.model.scenario import STATE_PROTOCOLS, FloatArray
+from tvf_mesh.model.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
+from tvf_mesh.net.wire import ObserverMsg
 from tvf_mesh.protocols import core
 from tvf_mesh.protocols.follower import (
     CNT_SIZE,
@@ -36,6 +39,7 @@ from tvf_mesh.protocols.follower import (
     STALE,
     follower_tick,
 )
+from tvf_mesh.protocols.params import UNICYCLE_SUBSTEPS, build_params, leader_observer_zoh
 from tvf_mesh.protocols.predict import (
     DEFAULT_STALE,
     NONE,
@@ -44,10 +48,6 @@ from tvf_mesh.protocols.predict import (
     mode_code,
     ring_slots,
 )
-from tvf_mesh.scenario import STATE_PROTOCOLS, FloatArray
-from tvf_mesh.sim import UNICYCLE_SUBSTEPS, _leader_observer_zoh, build_params
-from tvf_mesh.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
-from tvf_mesh.wire import ObserverMsg
 
 DEFAULT_LEADER_TIMEOUT = 0.2  # s without a new leader sample before a follower predicts the leader
 
@@ -349,7 +349,7 @@ class LeaderStep:
         self.n = self.P.n
         joint = compensation != "none" and self.P.proto >= core.DIRECTED_TRACKING
         self.plant = _Plant(view, dt)
-        self.Pho, self.Gou, self.Gox = _leader_observer_zoh(self.P, dt, joint)
+        self.Pho, self.Gou, self.Gox = leader_observer_zoh(self.P, dt, joint)
         self.w = np.zeros(self.n)
         self.u = np.zeros(self.P.p)
         self.y = np.zeros(self.P.r)

@@ -27,33 +27,12 @@ observer ODE with classical RK4 in m sub-steps, m chosen from a bound on the sti
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import Any, NamedTuple, TypeVar, cast
+from typing import NamedTuple
 
-import numba
 import numpy as np
 
-from tvf_mesh.scenario import FloatArray
-
-_F = TypeVar("_F", bound=Callable[..., Any])
-
-
-# Reassociation and FMA contraction let LLVM vectorise the small dot products; no finite-math
-# assumptions (nnan/ninf stay off) so the divergence checks on NaN/Inf keep working.
-FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
-
-
-def jit(fn: _F) -> _F:
-    """numba.njit with an on-disk cache, typed for mypy."""
-    out = cast(_F, numba.njit(cache=True, nogil=True, fastmath=FASTMATH)(fn))
-    return out
-
-
-def jit_inline(fn: _F) -> _F:
-    """Small hot helpers: inlined at numba IR level so array reference counting is pruned."""
-    out = cast(_F, numba.njit(cache=True, nogil=True, inline="always")(fn))
-    return out
-
+from tvf_mesh.jit import jit, jit_inline
+from tvf_mesh.model.scenario import FloatArray
 
 # Protocol ids (order of scenario.PROTOCOLS).
 UNDIRECTED_TRACKING = 0

@@ -17,11 +17,11 @@ import math
 
 import numpy as np
 
+from tvf_mesh.jit import jit
+from tvf_mesh.model.scenario import FloatArray
+from tvf_mesh.model.systems import unicycle_hand, unicycle_step
 from tvf_mesh.protocols import core
-from tvf_mesh.protocols.core import jit
 from tvf_mesh.protocols.predict import ALIGN, NONE, compensate_edges, leader_prev, predict_leader
-from tvf_mesh.scenario import FloatArray
-from tvf_mesh.systems import unicycle_hand, unicycle_step
 
 # cnt slots
 K_PREV = 0  # the last tick compensated (NO_TICK: none yet)

@@ -38,8 +38,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm, pinv  # at import: a first use inside an agent's tick stalled it ~1 s
 
-from tvf_mesh.protocols.core import jit, jit_inline
-from tvf_mesh.scenario import FloatArray
+from tvf_mesh.jit import jit, jit_inline
+from tvf_mesh.model.scenario import FloatArray
 
 NONE = 0
 DERIVATIVE = 1

@@ -1,0 +1,504 @@
+"""Metrics of a networked run (message accounting, link ages, scheduling) and its digital twin.
+
+:func:`network_metrics` reads the agents' statistics and telemetry from a run file;
+:func:`compare_sim` re-runs the simulator with the run's topology, gains, initial conditions and tick
+rate, replaying each link as measured: the sample age a receiver used most often becomes the link's
+constant delay (whole ticks), and the fraction of ticks that used an older sample (at least the
+link's measured loss, 1 - delivery) becomes its Bernoulli hold probability.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from tvf_mesh.errors import RecordingError
+from tvf_mesh.runfile.recording import AgentSeries, RunData
+
+
+def _final_stats(run: RunData) -> dict[int, dict[str, Any]]:
+    out: dict[int, dict[str, Any]] = {}
+    for aid, msgs in run.stats.items():
+        finals = [m for m in msgs if m.get("final")]
+        if finals or msgs:
+            out[aid] = (finals or msgs)[-1]
+    return out
+
+
+def _pct(values: list[float] | np.ndarray, q: float) -> float | None:
+    a = np.asarray(values, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(np.percentile(a, q)) if a.size else None
+
+
+def _distinct(seq: np.ndarray) -> int:
+    return int(np.unique(seq[seq >= 0]).size)
+
+
+def _accounted(
+    seqs: np.ndarray | None, incs: np.ndarray | None, sent_final: int, inc_final: object,
+) -> tuple[int, int, int]:
+    """(sent, recorded, incarnations) of one stream. Each incarnation of the sender counts its own
+    sequence from 0: sent is its highest recorded seq + 1, or the count in the sender's final stats
+    for the incarnation that sent them (a killed incarnation never reports its count)."""
+    if seqs is None or np.asarray(seqs).size == 0:
+        return sent_final, 0, 0
+    s_arr = np.asarray(seqs, dtype=np.float64)
+    i_arr = np.zeros_like(s_arr) if incs is None else np.nan_to_num(np.asarray(incs, dtype=np.float64))
+    sent = got = 0
+    groups = np.unique(i_arr)
+    for inc in groups:
+        sel = s_arr[i_arr == inc]
+        n = int(np.nanmax(sel)) + 1
+        if groups.size == 1 or (isinstance(inc_final, int | float) and float(inc_final) == float(inc)):
+            n = max(n, sent_final)
+        sent += n
+        got += _distinct(sel.astype(np.int64))
+    return sent, got, int(groups.size)
+
+
+def link_gaps(run: RunData) -> dict[tuple[int, int], tuple[float, float]]:
+    """(src, dst) -> (longest interval without a new sample, swarm time it began), per link, from
+    the receivers' telemetry.
+
+    Each telemetry row holds, per in-link, the age of the sample in use (tick - sample time) and
+    its receive - send age; a new sample's arrival is its sample time plus the latter (within a
+    tick of the true swarm time: samples are stamped one period ahead; a constant clock offset
+    cancels). The gap is the longest interval between successive arrivals, or from the last one to
+    the receiver's last row (a link that never came back). Resolution: one telemetry period (a
+    row every 20 ms by default). A hole in the recorded telemetry (a recorder down) is
+    indistinguishable from a link gap and counts as one."""
+    out: dict[tuple[int, int], tuple[float, float]] = {}
+    for dst, series in run.agents.items():
+        src, tick, rx = series.get("src"), series.get("age_tick_ms"), series.get("age_rx_ms")
+        if series.role != "follower" or src is None or tick is None or rx is None or not len(series):
+            continue
+        if not (src.ndim == tick.ndim == rx.ndim == 2 and src.shape == tick.shape == rx.shape):
+            continue
+        t_end = float(np.nanmax(series.t))
+        for e in range(src.shape[1]):
+            ids = src[np.isfinite(src[:, e]), e]
+            u = series.t - tick[:, e] / 1e3  # sample time in use
+            ok = np.isfinite(u) & np.isfinite(rx[:, e])
+            if ids.size == 0 or not ok.any():
+                continue
+            u_ok = u[ok]
+            new = np.concatenate(([True], np.abs(np.diff(u_ok)) > 1e-9))
+            arrivals = np.sort((u_ok + rx[ok, e] / 1e3)[new])
+            ends = np.append(arrivals, max(t_end, float(arrivals[-1])))
+            d = np.diff(ends)
+            if d.size == 0:
+                continue
+            k = int(np.argmax(d))
+            out[(int(ids[0]), int(dst))] = (float(d[k]), float(ends[k]))
+    return out
+
+
+# A stall is counted when every agent's interval behind its tick grid overlaps for at least this long.
+# Telemetry (one row every 20 ms by default) starts an agent's interval at its first late row, so a
+# stall shows up to one telemetry period short: a pause of 60 ms or more is counted whatever the
+# agents' phases (a 75 ms one already lifts Example 1's error to its 0.6 bound, docs/benchmarks.md).
+COMMON_STALL_MIN_MS = 40.0
+
+
+def _behind(series: AgentSeries) -> list[tuple[float, float]]:
+    """Merged swarm-time intervals [t, t + late] over one agent's telemetry rows with late >= 5 ms."""
+    lt = np.asarray(series["late_ms"], dtype=np.float64).reshape(-1)
+    t = np.asarray(series.t, dtype=np.float64)
+    sel = np.isfinite(lt) & np.isfinite(t) & (lt >= 5.0)
+    out: list[tuple[float, float]] = []
+    for a, b in sorted(zip(t[sel], t[sel] + lt[sel] / 1e3, strict=True)):
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], float(b)))
+        else:
+            out.append((float(a), float(b)))
+    return out
+
+
+def common_stalls(run: RunData, min_ms: float = COMMON_STALL_MIN_MS) -> list[dict[str, float]]:
+    """Intervals (swarm time) in which every agent, the leader included, was behind its tick grid at
+    once for at least ``min_ms``: what a pause of the whole host does (every process stopped, the
+    ticks caught up afterwards). A stall of the swarm's own (one slow process) is not common to all.
+    Each: ``from_t``, ``to_t``, ``ms``."""
+    per = [_behind(s) for s in run.agents.values() if s.get("late_ms") is not None and len(s)]
+    if len(per) < 2:
+        return []
+    common = per[0]
+    for other in per[1:]:
+        both: list[tuple[float, float]] = []
+        i = j = 0
+        while i < len(common) and j < len(other):
+            a, b = max(common[i][0], other[j][0]), min(common[i][1], other[j][1])
+            if a < b:
+                both.append((a, b))
+            if common[i][1] < other[j][1]:
+                i += 1
+            else:
+                j += 1
+        common = both
+    return [{"from_t": a, "to_t": b, "ms": (b - a) * 1e3} for a, b in common if (b - a) * 1e3 >= min_ms]
+
+
+# steal is counted in 10 ms jiffies: more than two of them in a second is the hypervisor's doing
+STEAL_EXPLAINS_MS = 20.0
+
+
+def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per agent (ids as strings, the leader included), from its final statistics: the tick's own
+    CPU time (thread CPU over the tick: drain, decode, compensation, protocol step, plant, publish,
+    telemetry), its longest publisher put and its largest lateness. None where a sender did not
+    measure it (an older version)."""
+    out: dict[str, dict[str, Any]] = {}
+    for aid, st in sorted(finals.items()):
+        tick: dict[str, Any] = st["tick"] if isinstance(st.get("tick"), dict) else {}
+        cpu = None
+        if tick.get("cpu_p50_us") is not None:
+            cpu = {"median": float(tick["cpu_p50_us"]), "p99": float(tick["cpu_p99_us"]),
+                   "max": float(tick.get("cpu_max_us", float("nan")))}
+        put = st.get("put_max_ms")
+        late = tick.get("late_max_ms")
+        out[str(aid)] = {"tick_cpu_us": cpu, "put_max_ms": None if put is None else float(put),
+                         "tick_lateness_max_ms": None if late is None else float(late)}
+    return out
+
+
+def _host_cpu(run: RunData) -> dict[str, list[tuple[float, int, int]]]:
+    """Per host: (swarm time, busy jiffies, total jiffies) of every statistics message that has them."""
+    per: dict[str, dict[int, tuple[float, int, int]]] = {}
+    for msgs in run.stats.values():
+        for m in msgs:
+            hc, t = m.get("host_cpu"), m.get("t")
+            if isinstance(hc, list) and len(hc) == 2 and isinstance(t, int | float) and math.isfinite(t):
+                per.setdefault(str(m.get("host")), {})[int(hc[1])] = (float(t), int(hc[0]), int(hc[1]))
+    return {h: sorted(v.values(), key=lambda r: r[2]) for h, v in per.items()}
+
+
+def host_busy(run: RunData) -> dict[str, dict[str, float]]:
+    """Per host, the fraction of all its CPUs busy (/proc/stat: not idle, not iowait) over the run
+    (``mean``) and in its busiest 1-second stretch between two statistics (``max_1s``), from the
+    agents' statistics: how close the swarm brought its host to saturation."""
+    out: dict[str, dict[str, float]] = {}
+    for host, rows in _host_cpu(run).items():
+        if len(rows) < 2 or rows[-1][2] <= rows[0][2]:
+            continue
+        mean = (rows[-1][1] - rows[0][1]) / (rows[-1][2] - rows[0][2])
+        worst = 0.0
+        j = 0
+        for i in range(1, len(rows)):
+            while j < i and rows[i][0] - rows[j + 1][0] >= 1.0:  # the shortest stretch of >= 1 s
+                j += 1
+            dt = rows[i][2] - rows[j][2]
+            if rows[i][0] - rows[j][0] >= 0.9 and dt > 0:
+                worst = max(worst, (rows[i][1] - rows[j][1]) / dt)
+        out[host] = {"mean": mean, "max_1s": worst}
+    return out
+
+
+def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> dict[str, Any] | None:
+    """The run's worst 1-second window of swarm time, by the largest tick lateness of any agent (then
+    by deadline misses), with what else happened in it: misses, the hosts' steal time, a common stall
+    (every agent behind at once) and the recorder's lag. So a bad number can be told at once to come
+    from the host (steal, a pause of every process) or from the swarm itself. From the agents'
+    per-second statistics (each covers the last second's ticks); None without them."""
+    win: dict[int, dict[str, float]] = {}
+    for msgs in run.stats.values():
+        prev_miss: int | None = None
+        prev_steal: float | None = None
+        for m in sorted((x for x in msgs if not x.get("final")), key=lambda x: float(x.get("t") or 0.0)):
+            t, tick = m.get("t"), m.get("tick")
+            if not isinstance(t, int | float) or not math.isfinite(t) or not isinstance(tick, dict):
+                continue
+            w = win.setdefault(int(math.floor(t)), {"late": 0.0, "misses": 0.0, "steal": 0.0, "lo": t, "hi": t})
+            w["lo"], w["hi"] = min(w["lo"], t), max(w["hi"], t)
+            w["late"] = max(w["late"], float(tick.get("late_max_ms") or 0.0))
+            miss = int(tick.get("deadline_misses") or 0)
+            if prev_miss is not None:
+                w["misses"] += max(0, miss - prev_miss)
+            prev_miss = miss
+            steal = m.get("host_steal_ms")
+            if isinstance(steal, int | float):
+                if prev_steal is not None:
+                    w["steal"] = max(w["steal"], float(steal) - prev_steal)
+                prev_steal = float(steal)
+    if not win:
+        return None
+    k = max(win, key=lambda i: (win[i]["late"], win[i]["misses"]))
+    w = win[k]
+    # each agent's statistics cover the second before they were sent, on its own phase (before
+    # t = 0: the start-up, the first ticks catching up to the grid)
+    lo, hi = w["lo"] - 1.0, w["hi"]
+    stall_ms = sum(min(hi, x["to_t"]) - max(lo, x["from_t"]) for x in (stalls or [])
+                   if x["to_t"] > lo and x["from_t"] < hi) * 1e3
+    rec_lag = None
+    e0 = epoch_ns(run)
+    if e0 is not None:  # the recorder's statistics are stamped on the wall clock
+        lags = [float(r["lag_max_s"]) for r in run.recorder if isinstance(r.get("lag_max_s"), int | float)
+                and isinstance(r.get("log_time_ns"), int) and lo <= (r["log_time_ns"] - e0) / 1e9 <= hi + 1.0]
+        rec_lag = max(lags) if lags else None
+    busy = None
+    for rows in _host_cpu(run).values():
+        inside = [r for r in rows if lo <= r[0] <= hi]
+        if len(inside) >= 2 and inside[-1][2] > inside[0][2]:
+            b = (inside[-1][1] - inside[0][1]) / (inside[-1][2] - inside[0][2])
+            busy = b if busy is None else max(busy, b)
+    return {"from_t": lo, "to_t": hi, "late_max_ms": w["late"], "deadline_misses": int(w["misses"]),
+            "host_steal_ms": w["steal"], "common_stall_ms": stall_ms, "host_busy_fraction": busy,
+            "recorder_lag_max_s": rec_lag,
+            "host_explains": bool(w["steal"] > STEAL_EXPLAINS_MS or stall_ms > 0.0)}
+
+
+def network_metrics(run: RunData) -> dict[str, Any]:
+    """Accounting and timing figures of a networked run (see the issue's list of JSON fields)."""
+    finals = _final_stats(run)
+    members = sorted(set(run.agents) | set(run.stats) | set(run.observers))
+    if not members:
+        raise RecordingError(f"run file {run.path}: expected messages of at least one agent, found none")
+    procs = {(str(s.get("host")), int(s.get("pid", -1))) for s in finals.values() if s.get("pid") is not None}
+    rec = run.manifest.get("recorder") or {}
+    if rec.get("pid") is not None:
+        procs.add((str(rec.get("host")), int(rec["pid"])))
+    # delivery per link, from the receivers' final counters
+    links: list[dict[str, Any]] = []
+    for dst, st in finals.items():
+        for ln in (st.get("links") or {}).values():
+            links.append({"dst": dst, **{k: v for k, v in ln.items() if k != "age_steps"}})
+    gaps = link_gaps(run)
+    for ln in links:
+        g = gaps.get((int(ln.get("src", -1)), int(ln["dst"])))
+        ln["link_gap_max_s"], ln["link_gap_from_t"] = (g[0], g[1]) if g is not None else (None, None)
+    deliveries = [float(ln["delivery"]) for ln in links if ln.get("delivery") is not None]
+    # recorded / sent, per agent and stream, by sequence numbers
+    sent_total = 0
+    recorded_total = 0
+    per_agent: dict[str, Any] = {}
+    for aid in members:
+        st = finals.get(aid, {})
+        sent = dict(st.get("sent") or {})
+        if st.get("final"):
+            sent["stats"] = int(sent.get("stats", 0)) + 1  # the final message counts itself
+        obs = run.observers.get(aid)
+        tel = run.agents.get(aid)
+        stl = run.stats.get(aid, [])
+        streams = {  # (seq, incarnation) per recorded message
+            "obs": (obs.fields.get("seq"), obs.fields.get("inc")) if obs is not None else (None, None),
+            "tel": (tel.seq, tel.get("inc")) if tel is not None else (None, None),
+            "stats": (np.array([m.get("seq", -1) for m in stl], dtype=np.float64),
+                      np.array([m.get("inc", 0) for m in stl], dtype=np.float64)),
+        }
+        row: dict[str, Any] = {}
+        for kind, (seqs, incs) in streams.items():
+            n_sent, got, n_inc = _accounted(seqs, incs, int(sent.get(kind, 0)), st.get("inc"))
+            sent_total += n_sent
+            recorded_total += got
+            row[kind] = {"sent": n_sent, "recorded": got, "incarnations": n_inc}
+        per_agent[str(aid)] = row
+    # ages of the data used at each tick (followers' telemetry), pooled over links
+    age_rx: list[np.ndarray] = []
+    age_tick: list[np.ndarray] = []
+    for series in run.agents.values():
+        if series.role != "follower":
+            continue
+        for name, acc in (("age_rx_ms", age_rx), ("age_tick_ms", age_tick)):
+            a = series.get(name)
+            if a is not None:
+                acc.append(a.ravel())
+    rx = np.concatenate(age_rx) if age_rx else np.zeros(0)
+    tk = np.concatenate(age_tick) if age_tick else np.zeros(0)
+    obs_age: list[np.ndarray] = [
+        (o.log_time_ns - o.publish_time_ns) / 1e6 for o in run.observers.values() if len(o)
+    ]
+    rec_age = np.concatenate(obs_age) if obs_age else np.zeros(0)
+    # each sender's clock against the recorder's: receive - send = delay - offset, so the smallest
+    # value is the offset's best estimate (too small by the minimum one-way delay, ~0.1 ms on loopback)
+    clock = {str(a): float(-np.min((o.log_time_ns - o.publish_time_ns) / 1e6))
+             for a, o in sorted(run.observers.items()) if len(o)}
+    ticks = sum(int(s.get("tick", {}).get("ticks", 0)) for s in finals.values())
+    misses = sum(int(s.get("tick", {}).get("deadline_misses", 0)) for s in finals.values())
+    jit = [float(s["tick"]["jitter_p99_ms"]) for s in finals.values() if isinstance(s.get("tick"), dict)]
+    late = [float(s["tick"]["late_p99_ms"]) for s in finals.values() if isinstance(s.get("tick"), dict)]
+    rejected: dict[str, int] = {}
+    for s in finals.values():
+        for k, v in (s.get("rejected") or {}).items():
+            rejected[k] = rejected.get(k, 0) + int(v)
+    stalls = common_stalls(run)
+    return {
+        "processes": len(procs),
+        "agents_with_final_stats": sorted(a for a, s in finals.items() if s.get("final")),
+        "observer_delivery_min": min(deliveries) if deliveries else None,
+        "recorded_fraction": recorded_total / sent_total if sent_total else None,
+        "messages_sent": sent_total,
+        "messages_recorded": recorded_total,
+        "link_age_ms": {"median": _pct(rx, 50), "p99": _pct(rx, 99), "max": _pct(rx, 100)},
+        "sample_age_at_tick_ms": {"median": _pct(tk, 50), "p99": _pct(tk, 99), "max": _pct(tk, 100)},
+        "recorder_age_ms": {"median": _pct(rec_age, 50), "p99": _pct(rec_age, 99)},
+        "link_gap_max_s": max(g for g, _ in gaps.values()) if gaps else None,
+        "clock_offset_ms": clock,
+        "clock_offset_spread_ms": (max(clock.values()) - min(clock.values())) if clock else None,
+        "tick_jitter_p99_ms": max(jit) if jit else None,
+        "tick_lateness_p99_ms": max(late) if late else None,
+        "deadline_miss_fraction": misses / ticks if ticks else None,
+        "common_stalls": stalls,
+        "common_stall_max_ms": max((x["ms"] for x in stalls), default=0.0),
+        "startup_s": startup_seconds(run),
+        "agent_timing": agent_timing(finals),
+        "host_busy": host_busy(run),
+        "worst_window": worst_window(run, stalls),
+        "ticks": ticks,
+        "deadline_misses": misses,
+        "rejected": rejected,
+        "links": links,
+        "accounting": per_agent,
+        **recorder_metrics(run),  # the recorder's lag, queue, cost, drops (defined at the end)
+    }
+
+
+def measured_links(
+    run: RunData, period: float, exchange_period: float = 0.0,
+) -> tuple[tuple[int, int, float, float], ...]:
+    """(src, dst, delay s, hold probability) per link from the receivers' age histograms.
+
+    Every tick: the most frequent age is the delay, older ones are holds. With an exchange period
+    of m ticks the ages cycle through d .. d + m - 1 by design: the delay is then the youngest age
+    seen at a grid share of the ticks, and the grid itself is replayed by the simulator. A lost
+    sample (a sequence gap: 1 - delivery) is one the twin must lose too: the hold probability is
+    at least the link's measured loss (over datagrams a lost sample is gone, not late)."""
+    m = max(1, int(round(exchange_period / period))) if exchange_period > 0 else 1
+    out: list[tuple[int, int, float, float]] = []
+    for dst, st in _final_stats(run).items():
+        for ln in (st.get("links") or {}).values():
+            hist = {int(k): int(v) for k, v in (ln.get("age_steps") or {}).items()}
+            total = sum(hist.values())
+            if total == 0:
+                continue
+            if m == 1:
+                d = max(hist, key=lambda k: (hist[k], -k))
+                older = sum(v for k, v in hist.items() if k > d)
+                hold = min(0.99, older / total)
+            else:
+                d = min(k for k, v in hist.items() if v >= 0.5 * total / m)
+                hold = 0.0
+            delivery = ln.get("delivery")
+            if isinstance(delivery, (int, float)) and math.isfinite(delivery):
+                hold = min(0.99, max(hold, 1.0 - float(delivery)))
+            out.append((int(ln["src"]), int(dst), d * period, hold))
+    return tuple(sorted(out))
+
+
+def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Simulate the run's configuration with its measured links; both errors and their ratio."""
+    from tvf_mesh.model.design import gains_from_json
+    from tvf_mesh.model.topology import parse_scenario
+    from tvf_mesh.protocols.impair import Impairment
+    from tvf_mesh.protocols.predict import DEFAULT_STALE
+    from tvf_mesh.reports.report import run_metrics
+    from tvf_mesh.sim.simulator import simulate
+
+    man = run.manifest
+    scen = man.get("scenario") or {}
+    if not isinstance(scen, dict) or "toml" not in scen:
+        raise RecordingError(f"run file {run.path}: manifest.scenario.toml: expected the topology text, found none")
+    sc = parse_scenario(str(scen["toml"]), str(scen.get("path", "manifest")))
+    gains = gains_from_json(man.get("gains"), f"run file {run.path}: manifest.gains")
+    settings = man.get("settings") or {}
+    rate = float(settings.get("rate", 200.0))
+    dt = 1.0 / rate
+    m = measured if measured is not None else run_metrics(run)
+    leader = run.agents.get(run.leader) if run.leader is not None else None
+    t_end = float(np.nanmax(leader.t)) if leader is not None and len(leader) else float(m.get("t_end", 0.0))
+    if not (math.isfinite(t_end) and t_end > dt):
+        raise RecordingError(f"run file {run.path}: expected telemetry spanning more than one tick, got t_end {t_end}")
+    imp = settings.get("impairment") or {}
+    xp = float(imp.get("exchange_period", 0.0)) if isinstance(imp, dict) else 0.0
+    comp = str(settings.get("compensation", "none"))
+    stale = float(settings.get("stale", DEFAULT_STALE))
+    links = measured_links(run, dt, xp)
+    duration = round(t_end / dt) * dt + dt
+    res = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
+                   link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale)
+    sim_last = res.summary.get("tracking_error_max_last_10s")
+    net_last = m.get("tracking_error_max_last_10s")
+    ratio = (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None
+    return {
+        "sim_tracking_error_max_last_10s": sim_last,
+        "sim_tracking_error_final": res.summary.get("tracking_error_final"),
+        "sim_segments": res.summary.get("segments"),
+        "sim_c_bounded": res.summary.get("c_bounded"),
+        "ratio_to_sim": ratio,
+        "sim_settings": {"dt": dt, "duration": duration, "variant": settings.get("variant"),
+                         "compensation": comp, "exchange_period": xp, "links": [list(x) for x in links]},
+    }
+
+
+__all__ = ["compare_sim", "link_gaps", "measured_links", "network_metrics"]
+
+
+def startup_seconds(run: RunData) -> float | None:
+    """Command -> t = 0 in s: the leader's epoch (metadata tvf.epoch, epoch_ns) minus the wall-clock
+    time of the command that launched the run (manifest recorder.launched_ns, given by `tvf swarm`).
+    None when the run has either (a recorder started by hand, no epoch recorded)."""
+    rec = run.manifest.get("recorder")
+    launched = rec.get("launched_ns") if isinstance(rec, dict) else None
+    epoch = epoch_ns(run)
+    if not isinstance(launched, int) or epoch is None:
+        return None
+    return (epoch - launched) / 1e9
+
+
+def epoch_ns(run: RunData) -> int | None:
+    """The run's t = 0 on the wall clock (metadata tvf.epoch, as the recorder received it), or None."""
+    import json
+
+    # a restarted recorder's part names its records tvf.epoch@<part file>
+    names = sorted(k for k in run.metadata if k == "tvf.epoch" or k.startswith("tvf.epoch@"))
+    if not names:
+        return None
+    try:
+        epoch = json.loads(run.metadata[names[0]]["json"]).get("epoch_ns")
+    except (KeyError, ValueError, AttributeError):
+        return None
+    return int(epoch) if isinstance(epoch, int) else None
+
+
+__all__ += ["startup_seconds"]
+
+
+def recorder_metrics(run: RunData) -> dict[str, Any]:
+    """The recorder's own figures over the run, from its 1 Hz tvf.RecorderStats (every recorder of
+    the run: a restarted one counts its seq and drops from 0 again): worst lag (what a kill -9 would
+    have lost) against RECORDER_LAG_BOUND_S, largest queue, per-message cost (median of the
+    per-second means, us of drain-thread CPU), drops by kind, CPU share, RSS. None/empty for runs
+    whose recorder wrote no statistics (simulator runs, older files)."""
+    from tvf_mesh.runfile.recording import RECORDER_LAG_BOUND_S
+
+    rows = run.recorder
+    lags = [float(r["lag_max_s"]) for r in rows if isinstance(r.get("lag_max_s"), int | float)]
+    costs = [float(r["cost_us"]) for r in rows if isinstance(r.get("cost_us"), int | float)]
+    cpu = [float(r["cpu_share"]) for r in rows if isinstance(r.get("cpu_share"), int | float) and not r.get("final")]
+    dropped: dict[str, int] = {}
+    last: dict[str, Any] | None = None
+    for r in [*rows, None]:  # the drop counters are cumulative per recorder: add up each one's last
+        if last is not None and (r is None or int(r.get("seq", 0)) <= int(last.get("seq", 0))):
+            for k, v in (last.get("dropped") or {}).items():
+                dropped[k] = dropped.get(k, 0) + int(v)
+        last = r
+    lag_max = max(lags) if lags else None
+    return {
+        "recorder_lag_max_s": lag_max,
+        "recorder_lag_bound_s": RECORDER_LAG_BOUND_S,
+        "recorder_lag_exceeded": lag_max is not None and lag_max > RECORDER_LAG_BOUND_S,
+        "recorder_queue_max": max((int(r.get("queue_max", 0)) for r in rows), default=None),
+        "recorder_cost_us": float(np.median(costs)) if costs else None,
+        "recorder_dropped": dropped,
+        "recorder_cpu_share": float(np.median(cpu)) if cpu else None,
+        "recorder_rss_mb_max": max((float(r["rss_mb"]) for r in rows if isinstance(r.get("rss_mb"), int | float)),
+                                   default=None),
+        # the drain thread raised above Zenoh's threads while behind (agents.recorder): how often, how long
+        "recorder_boosted_s": max((float(r["boosted_s"]) for r in rows if isinstance(r.get("boosted_s"), int | float)),
+                                  default=None),
+        "recorder_boosts": max((int(r["boosts"]) for r in rows if isinstance(r.get("boosts"), int)), default=None),
+    }
+
+
+__all__ += ["recorder_metrics"]
