@@ -1,6 +1,6 @@
 """Reference implementation: the Thm 5 protocol as a plain per-step numpy loop over agents.
 
-This is the code a researcher would write first (DESIGN.md §2, discontinuous z): per step, every
+This is the code a researcher would write first (docs/design.md §2, discontinuous z): per step, every
 follower sums its in-neighbours' (w_j, v_j), computes u_i (held over the step), integrates its
 observer (w_i, v_i, c_i) over the step with explicit Euler or classical RK4 with the neighbours' data
 and its own measurement held; plants advance by the exact ZOH (Phi, Gam) of `tvf_mesh.model.systems.zoh`;

@@ -1,4 +1,4 @@
-"""The delay/loss table of the design notes (DESIGN §4), re-measured with each compensation mode.
+"""The delay/loss table of docs/delay.md ("The held exchange against delay and loss"), re-measured with each compensation mode.
 
 Centralized simulator, continuous variant (delta = 0.01, eps = 1e-3 as in the topologies), dt = 1 ms,
 max tracking error over [190, 200] (Example 1: also over the last 10 s of each 50 s segment).

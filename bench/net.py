@@ -63,7 +63,9 @@ def ping_result(p: subprocess.Popen[bytes]) -> dict[str, Any]:
     p.wait(timeout=600)
     p.sub.wait(timeout=120)  # type: ignore[attr-defined]
     lat = np.array(json.loads(Path(p.out).read_text()), dtype=np.float64) / 1e6  # type: ignore[attr-defined]
-    return {"messages": int(lat.size), "median_ms": float(np.median(lat)), "p99_ms": float(np.percentile(lat, 99))}
+    # messages: received of those sent (best-effort: a sample lost on the way is not waited for)
+    return {"messages": int(lat.size), "sent": int(p.args[4]), "median_ms": float(np.median(lat)),
+            "p99_ms": float(np.percentile(lat, 99))}
 
 
 def ratio(age: dict[str, float], ping: dict[str, Any], q: str) -> float:

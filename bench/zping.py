@@ -54,9 +54,16 @@ def sub(key: str, count: int, out: str, idx: int = 0) -> None:
     sb = s.declare_subscriber(key, on_receive_thread(cb, True) if AGENT_SCHED else cb)
     tok = s.liveliness().declare_token(f"{key}/ready/{idx}")
     deadline = time.monotonic() + 60 + count / 50
+    seen, quiet_since = 0, time.monotonic()
+    # best-effort samples (the agents' observer publisher) can be lost: once samples stopped coming
+    # for 2 s after the first, the publisher is done and the lost ones are not coming
     while len(lat) < count and time.monotonic() < deadline:
         rescan()
         time.sleep(0.05)
+        if len(lat) != seen:
+            seen, quiet_since = len(lat), time.monotonic()
+        elif seen and time.monotonic() - quiet_since > 2.0:
+            break
     tok.undeclare()
     sb.undeclare()
     s.close()

@@ -57,7 +57,7 @@ def test_paper_preset_is_reported_against_its_conditions():
     poles = np.sort_complex(np.array([complex(z) for z in cert["eig_A_BK2"]]))
     assert np.abs(poles - np.sort_complex(np.array(EX1_POLES))).max() < 0.05
     assert cert["conditions_hold"] is True
-    # ... and the printed observer is the slow one DESIGN.md warns about
+    # ... and the printed observer is the slow one docs/design.md §3 warns about
     assert -0.1 < cert["max_re_eig_A_FC"] < 0
 
 

@@ -1,6 +1,6 @@
 """The package's layers, enforced by reading every module's imports (nested ones included).
 
-The order is written here and in docs/design.md ("Layers"), nowhere else. A package may import
+The order is written here and in docs/design.md §5, nowhere else. A package may import
 its own modules and any package of a lower level; packages on one level do not import each
 other; nothing imports upward; no private name (``_x``) is imported from another package; no
 import cycle among the modules; the agents never import the simulator.
@@ -121,7 +121,7 @@ def cycles(mods: dict[str, Path]) -> list[list[str]]:
 
 def test_every_import_points_down_the_declared_layers() -> None:
     bad = violations(modules())
-    assert not bad, "imports against the layers (docs/design.md, Layers):\n  " + "\n  ".join(bad)
+    assert not bad, "imports against the layers (docs/design.md §5):\n  " + "\n  ".join(bad)
 
 
 def test_no_import_cycle_among_the_modules() -> None:

@@ -4,5 +4,5 @@ agent's local view of the scenario, the assumption checks and the gain design (L
 certificates, the on-disk gains cache).
 
 May import: tvf_mesh (root), tvf_mesh.errors, tvf_mesh.jit. Level 1 of the layers
-(docs/design.md, "Layers"; tests/unit/test_layers.py).
+(docs/design.md §5; tests/unit/test_layers.py).
 """

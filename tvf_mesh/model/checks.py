@@ -1,4 +1,4 @@
-"""Assumption checks of the paper's theorems, per protocol (DESIGN.md §1).
+"""Assumption checks of the paper's theorems, per protocol (docs/design.md §1).
 
 `check_assumptions` returns one `Check` per assumption that applies to the scenario's protocol, each
 naming the offenders (agents, edges, modes, times) when it fails; `require_assumptions` raises an

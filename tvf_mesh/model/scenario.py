@@ -228,7 +228,7 @@ class ProtocolSpec:
     delta: float = 0.01  # continuous z(.) boundary layer
     epsilon: float = 1e-3  # continuous c_i leakage eps_i
     gamma: Literal["auto", "identity", "state"] = "auto"  # Gamma choice; auto = the theorem's
-    # rho_i for Thm 2 / Thm 3 whose paper form needs an unmeasured state (see README):
+    # rho_i for Thm 2 / Thm 3 whose paper form needs an unmeasured state (docs/design.md §3):
     rho: Literal["output", "oracle", "zero"] = "output"
     k_edge: float = 1.0  # k_ij, k_i of Thm 1 / Cor 1
     c0: Distribution = Distribution("uniform", 1.0, 3.0)  # c_i(0)
