@@ -118,7 +118,8 @@ def warm_compiled(scenario: Scenario, gains: Gains, settings: RunSettings) -> No
     views = [local_view(scenario, gains, f) for f in scenario.graph.followers]
     # one that hears the leader compiles the lost-leader prediction as well
     view = next((v for v in views if any(e.leader for e in v.in_edges)), views[0])
-    step = FollowerStep(view, settings.variant, 1.0 / settings.rate, settings.compensation, settings.stale)
+    step = FollowerStep(view, settings.variant, 1.0 / settings.rate, settings.compensation, settings.stale,
+                        adaptation=settings.adaptation_mode(), adaptation_tau=settings.adaptation_tau())
     step.warm()
 
 
@@ -375,6 +376,10 @@ def impair_args(settings: RunSettings) -> list[str]:
     """CLI flags reproducing the settings' compensation and impairment (children, compose, lab)."""
     imp = settings.impairment
     out = ["--compensation", settings.compensation, "--stale", repr(settings.stale)]
+    if settings.adaptation is not None:
+        out += ["--adaptation", settings.adaptation]
+    if settings.adaptation_delay is not None:
+        out += ["--adaptation-delay", repr(settings.adaptation_delay)]
     for flag, val, dflt in (("--delay", imp.delay, 0.0), ("--jitter", imp.jitter, 0.0), ("--loss", imp.loss, 0.0),
                             ("--burst", imp.burst, 1.0), ("--reorder", imp.reorder, 0.0),
                             ("--reorder-delay", imp.reorder_delay, 0.01),

@@ -54,7 +54,9 @@ from tvf_mesh.net.wire import (
     Rejection,
     encode_record,
 )
+from tvf_mesh.protocols.core import ADAPTATIONS
 from tvf_mesh.protocols.impair import Impairment, LinkSampler, on_exchange_grid
+from tvf_mesh.protocols.params import default_adaptation, exchange_age
 from tvf_mesh.protocols.predict import DEFAULT_STALE, MODES
 
 log = logging.getLogger(__name__)
@@ -112,6 +114,20 @@ class RunSettings:
     # before it closes the loop
     clock_offset: float = 0.0
     max_clock_offset: float = DEFAULT_MAX_CLOCK_OFFSET
+    # the adaptive law of c_i (None: protocols.params.default_adaptation for the compensation) and
+    # the age of neighbour data it is sized for (None: the in-process delay and jitter, and half a
+    # period of holding; on a real network pass the link's delay)
+    adaptation: str | None = None
+    adaptation_delay: float | None = None
+
+    def adaptation_mode(self) -> str:
+        return self.adaptation or default_adaptation(self.compensation)
+
+    def adaptation_tau(self) -> float:
+        if self.adaptation_delay is not None:
+            return self.adaptation_delay
+        imp = self.impairment
+        return exchange_age(imp.delay, imp.jitter, max(1.0 / self.rate, imp.exchange_period))
 
     @property
     def period_ns(self) -> int:
@@ -130,6 +146,7 @@ class RunSettings:
             "compensation": self.compensation, "stale": self.stale, "impairment": self.impairment.to_json(),
             "state_dir": self.state_dir, "leader_timeout": self.leader_timeout,
             "clock_offset": self.clock_offset, "max_clock_offset": self.max_clock_offset,
+            "adaptation": self.adaptation_mode(), "adaptation_delay": self.adaptation_tau(),
         }
 
 
@@ -156,6 +173,10 @@ def check_settings(s: RunSettings) -> None:
         raise AgentError(f"--clock-offset: expected seconds in [-3600, 3600], got {s.clock_offset}")
     if not (math.isfinite(s.max_clock_offset) and s.max_clock_offset > 0):
         raise AgentError(f"--max-clock-offset: expected a positive number of seconds, got {s.max_clock_offset}")
+    if s.adaptation is not None and s.adaptation not in ADAPTATIONS:
+        raise AgentError(f"--adaptation: expected one of {', '.join(ADAPTATIONS)}, got {s.adaptation!r}")
+    if s.adaptation_delay is not None and not (math.isfinite(s.adaptation_delay) and 0 <= s.adaptation_delay <= 10):
+        raise AgentError(f"--adaptation-delay: expected seconds in [0, 10], got {s.adaptation_delay}")
     if not (math.isfinite(s.leader_timeout) and s.leader_timeout > 0):
         raise AgentError(f"--leader-timeout: expected a positive number of seconds, got {s.leader_timeout}")
     xp = s.impairment.exchange_period
@@ -470,7 +491,8 @@ class Follower(_Agent):
     def __init__(self, view: LocalView, settings: RunSettings, session: zenoh.Session | None = None) -> None:
         # the compiled step is loaded before the token is declared: ready means ready to tick
         self.core = FollowerStep(view, settings.variant, 1.0 / settings.rate, settings.compensation, settings.stale,
-                                 settings.leader_timeout)
+                                 settings.leader_timeout, adaptation=settings.adaptation_mode(),
+                                 adaptation_tau=settings.adaptation_tau())
         self.core.warm()
         super().__init__(view, settings, session)
         self.h = Prefetch(view.signal, self.dt)

@@ -39,7 +39,7 @@ from tvf_mesh.protocols.follower import (
     STALE,
     follower_tick,
 )
-from tvf_mesh.protocols.params import UNICYCLE_SUBSTEPS, build_params, leader_observer_zoh
+from tvf_mesh.protocols.params import UNICYCLE_SUBSTEPS, adaptation_for, build_params, leader_observer_zoh
 from tvf_mesh.protocols.predict import (
     DEFAULT_STALE,
     NONE,
@@ -114,11 +114,16 @@ class FollowerStep:
     def __init__(
         self, view: LocalView, variant: str | None, dt: float, compensation: str = "none",
         stale: float = DEFAULT_STALE, leader_timeout: float = DEFAULT_LEADER_TIMEOUT,
+        adaptation: str = "paper", adaptation_tau: float = 0.0,
     ) -> None:
+        """``adaptation``: the adaptive law of c_i (tvf_mesh.protocols.core.ADAPTATIONS), sized for
+        neighbour data ``adaptation_tau`` seconds old (tvf_mesh.protocols.params.adaptation_for)."""
         if view.role != "follower":
             raise ValueError("FollowerStep needs a follower's view")
         sc = view.scenario
-        self.P = build_params(sc, view.gains, variant, dt=dt)
+        norm_fc = build_params(sc, view.gains, variant, dt=dt).norm_fc
+        self.adaptation = adaptation_for(adaptation, norm_fc, adaptation_tau)
+        self.P = build_params(sc, view.gains, variant, dt=dt, adaptation=self.adaptation)
         self.dt = float(dt)
         self.n, self.p, self.r = self.P.n, self.P.p, self.P.r
         self.state_meas = sc.protocol.name in STATE_PROTOCOLS

@@ -121,6 +121,11 @@ def _impair_args(p: argparse.ArgumentParser, compensation_default: str) -> None:
     g = p.add_argument_group("delay compensation and in-process link impairment (seeded, receive path)")
     g.add_argument("--compensation", choices=["none", "derivative", "align"], default=compensation_default,
                    help=f"predict late neighbour samples to the tick (default {compensation_default}; docs/delay.md)")
+    g.add_argument("--adaptation", choices=["paper", "leakage", "deadzone", "projection"], default=None,
+                   help="adaptive law of c_i (default: projection with compensation, the paper's without; "
+                        "docs/delay.md)")
+    g.add_argument("--adaptation-delay", type=_seconds("--adaptation-delay"), default=None, metavar="S",
+                   help="age of neighbour data the law is sized for (default: --delay + --jitter + half a period)")
     g.add_argument("--stale", type=_positive("--stale"), default=0.5, metavar="S",
                    help="samples older than this are left out, as lost (default 0.5 s)")
     g.add_argument("--delay", type=_seconds("--delay"), default=0.0, help="constant delay on every link, e.g. 20ms")
@@ -333,6 +338,7 @@ def _settings(args: argparse.Namespace) -> Any:
         start_lead=getattr(args, "start_lead", 1.0),
         await_members=members, net=net, phase=getattr(args, "phase", None),
         compensation=args.compensation, stale=args.stale, impairment=_impairment(args),
+        adaptation=args.adaptation, adaptation_delay=args.adaptation_delay,
         state_dir=getattr(args, "state_dir", None), leader_timeout=getattr(args, "leader_timeout", 0.2),
         clock_offset=getattr(args, "clock_offset", 0.0), max_clock_offset=getattr(args, "max_clock_offset", 0.05),
     )

@@ -12,6 +12,7 @@ from tvf_mesh.cli.reports import _print_metrics
 def simulate_cmd(
     path: str, duration: float | None, dt: float | None, variant: str | None, out: str | None,
     link: Any = None, record_rate: float | None = None, compensation: str = "none", stale: float = 0.5,
+    adaptation: str | None = None, adaptation_delay: float | None = None,
 ) -> dict[str, Any]:
     from tvf_mesh.model.checks import require_assumptions
     from tvf_mesh.model.design import design
@@ -21,15 +22,21 @@ def simulate_cmd(
     sc = load_scenario(path)
     g = design(sc)
     require_assumptions(sc, g.K1)
+    law: Any = adaptation
+    if adaptation_delay is not None:  # sized for the given age instead of the link's
+        from tvf_mesh.protocols.params import adaptation_for, build_params, default_adaptation
+
+        law = adaptation_for(adaptation or default_adaptation(compensation),
+                             build_params(sc, g, variant, dt=dt or sc.simulation.dt).norm_fc, adaptation_delay)
     res = simulate(sc, g, duration=duration, dt=dt, variant=variant, out=out, record_rate=record_rate,
-                   link=link, compensation=compensation, stale=stale)
+                   link=link, compensation=compensation, stale=stale, adaptation=law)
     return res.summary
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """`tvf simulate`: run the twin and print (or --json) its summary."""
     s = simulate_cmd(args.file, args.duration, args.dt, args.variant, args.out, _impairment(args),
-                     args.record_rate, args.compensation, args.stale)
+                     args.record_rate, args.compensation, args.stale, args.adaptation, args.adaptation_delay)
     if args.json:
         print(_dump(s))
     else:

@@ -56,6 +56,7 @@ from tvf_mesh.agents.launch import Child, failure_tails, stop_children
 from tvf_mesh.deploy import security
 from tvf_mesh.deploy.plan import Plan, Service, make_plan
 from tvf_mesh.errors import LabError
+from tvf_mesh.protocols.params import exchange_age
 
 if TYPE_CHECKING:
     from tvf_mesh.deploy.netqueue import Change, QueueProfile
@@ -161,6 +162,18 @@ def layout(plan: Plan, prefix: str) -> Layout:
         raise LabError(f"lab prefix: expected a name starting with {PREFIX!r}, got {prefix!r}")
     hosts = tuple(LabHost(s, f"{prefix}-{s.name}", f"v{k}", k + 1) for k, s in enumerate(plan.services))
     return Layout(prefix, f"{prefix}-hub", hosts, int(plan.subnet.rsplit("/", 1)[1]))
+
+
+def adaptation_age(imp: Mapping[str, Netem], rate: float = 200.0) -> float | None:
+    """The age of neighbour data a follower's adaptive law is sized for in this lab: a sample
+    crosses its sender's egress and the router's (tvf_mesh.protocols.params.exchange_age); None
+    without impairment (the agents' own default then holds)."""
+    if not imp:
+        return None
+    senders = [n for n in imp if n != "router"]
+    worst = max((imp[n].delay_s + imp[n].jitter_s for n in senders), default=0.0)
+    router = imp["router"].delay_s + imp["router"].jitter_s if "router" in imp else 0.0
+    return exchange_age(worst + router, 0.0, 1.0 / rate)
 
 
 def impairments(plan: Plan, default: Netem, links: Mapping[str, Netem]) -> dict[str, Netem]:
@@ -517,7 +530,8 @@ def run_lab(
         profile = impairment_profile(probe, imp, default, backend, seed, cuts)
         plan = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", compensation=compensation,
                          impairment=profile if record_impairment else None, wait=wait, start_lead=start_lead,
-                         secure=secure, skews=skews, max_clock_offset=clock_bound(imp))
+                         secure=secure, skews=skews, max_clock_offset=clock_bound(imp),
+                         adaptation_delay=adaptation_age(imp))
         lay = layout(plan, prefix)
         run_dir.mkdir(parents=True, exist_ok=True)
         work = run_dir / f"{outp.stem}.lab"

@@ -176,6 +176,7 @@ def make_plan(
     port: int = ZENOH_PORT,
     skews: Mapping[str, float] | None = None,
     max_clock_offset: float | None = None,
+    adaptation_delay: float | None = None,
 ) -> Plan:
     """The deployment of `scenario`, whose topology file is called `topology` in the working
     directory. Options left None are not passed (the CLI's defaults apply); `impairment` is
@@ -221,7 +222,10 @@ def make_plan(
     healthy = (("router", "service_healthy"),)
     net, cfg, certs = client("recorder")
     rec_cfg: tuple[str, ...] = (topology, cfg)
-    rec_args = ("record", topology, "--out", recording, *common, *net)
+    # the age of neighbour data the followers' adaptive law is sized for (the lab knows its links'
+    # delay, the agents do not); the recorder gets it too, to record the law they run
+    adapt = ("--adaptation-delay", _fmt(adaptation_delay)) if adaptation_delay is not None else ()
+    rec_args = ("record", topology, "--out", recording, *common, *adapt, *net)
     if impairment is not None:
         rec_cfg += (IMPAIRMENT_CONFIG,)
         rec_args += ("--impairment-json", IMPAIRMENT_CONFIG)
@@ -242,7 +246,8 @@ def make_plan(
         net, cfg, certs = client(f"follower-{i}")
         services.append(Service(
             f"follower-{i}", "follower", i, addr[f"follower-{i}"],
-            ("agent", topology, "--id", str(i), *timed, *comp, *skew(f"follower-{i}"), *offset, *net), (topology, cfg),
+            ("agent", topology, "--id", str(i), *timed, *comp, *adapt, *skew(f"follower-{i}"), *offset, *net),
+            (topology, cfg),
             (*healthy, ("recorder", "service_started")), secrets=certs))
     lead = ("--start-lead", _fmt(start_lead)) if start_lead is not None else ()
     members = ",".join([*(str(i) for i in fol), "recorder"])

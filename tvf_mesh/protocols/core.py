@@ -18,7 +18,7 @@ Conventions
   "Cm" is C for output protocols and I for state protocols; "Fm" is F, resp. B F~; so Cor 2/Cor 3
   run the same code as Thm 3/Thm 4 with (C, F, Gamma, Q) -> (I, B F~, Q~^-1 B B^T Q~^-1, Q~^-1).
 
-Time discretisation (DESIGN.md §4): over a tick the agent holds its measurement, h_i, the applied
+Time discretisation (docs/design.md §4): over a tick the agent holds its measurement, h_i, the applied
 input u_i (zero-order hold, what the plant really gets) and its neighbours' data, and integrates its
 observer ODE with classical RK4 in m sub-steps, m chosen from a bound on the stiffest rate so that
 |lambda| * dt/m <= RK4_STAB (inside RK4's real-axis stability interval, 2.78).
@@ -34,6 +34,15 @@ import numpy as np
 from tvf_mesh.jit import jit, jit_inline
 from tvf_mesh.model.scenario import FloatArray
 
+# Adaptive laws of c_i (tracking protocols): the paper's (Thm 5; the continuous variant adds its
+# -eps (c_i - 1)), and three robust remedies for a residual that a delayed or sampled exchange never
+# lets reach zero (docs/delay.md, "The adaptive gain over long runs"):
+ADAPT_PAPER = 0  # c' = rho^T Mc rho
+ADAPT_LEAKAGE = 1  # ... - sigma (c - 1): sigma-modification toward 1, the least c_i(0) Thm 5 admits
+ADAPT_DEADZONE = 2  # max(rho^T Mc rho - dz, 0): no adaptation on the residual the delay explains
+ADAPT_PROJECTION = 3  # c_i kept at most c_bar / deg_i: the paper's law inside, stopped at the bound
+ADAPTATIONS = ("paper", "leakage", "deadzone", "projection")
+
 # Protocol ids (order of scenario.PROTOCOLS).
 UNDIRECTED_TRACKING = 0
 UNDIRECTED_STABILIZATION = 1
@@ -44,7 +53,7 @@ DIRECTED_TRACKING = 5
 DIRECTED_TRACKING_STATE = 6
 BOUNDED_INPUT_TRACKING = 7
 
-RHO_OUTPUT = 0  # rho from the measured part only (Thm 2/3; see README "choices")
+RHO_OUTPUT = 0  # rho from the measured part only (Thm 2/3; docs/design.md §3)
 RHO_ORACLE = 1  # the paper's literal rho with the true state (simulator only)
 RHO_ZERO = 2
 
@@ -78,6 +87,10 @@ class Params(NamedTuple):
     delta: float
     eps: float
     continuous: bool
+    adapt: int  # ADAPT_* (tracking protocols)
+    sigma: float  # leakage rate [1/s] (ADAPT_LEAKAGE)
+    dz: float  # dead-zone on rho^T Mc rho [1/s] (ADAPT_DEADZONE)
+    c_bar: float  # upper bound of c_i (ADAPT_PROJECTION)
     rho_mode: int
     k_edge: float
     norm_fc: float  # ||Fm Cm||_2, for the stiffness bound
@@ -216,6 +229,40 @@ def control(P: Params, h: FloatArray, s: FloatArray, agg: FloatArray, u: FloatAr
             u[i] -= P.beta * z[i]
 
 
+@jit_inline
+def gain_bound(P: Params, deg: float) -> float:
+    """ADAPT_PROJECTION's upper bound of c_i for an agent of in-degree deg (the sum of its in-edge
+    weights, known locally): P.c_bar / deg, at least 1."""
+    b = P.c_bar / (deg if deg > 1.0 else 1.0)
+    return b if b > 1.0 else 1.0
+
+
+@jit_inline
+def adapt_rate(P: Params, c: float, dc: float, deg: float) -> float:
+    """dc_i/dt of the tracking protocols' adaptive gain under P.adapt, from the paper's rate
+    dc = rho^T Mc rho (>= 0) at gain c, for an agent of in-degree deg."""
+    if P.adapt == ADAPT_DEADZONE:
+        dc = dc - P.dz if dc > P.dz else 0.0
+    if P.continuous:
+        dc -= P.eps * (c - 1.0)
+    if P.adapt == ADAPT_LEAKAGE:
+        dc -= P.sigma * (c - 1.0)
+    elif P.adapt == ADAPT_PROJECTION and dc > 0.0 and c >= gain_bound(P, deg):
+        dc = 0.0
+    return dc
+
+
+@jit_inline
+def project_gain(P: Params, c: float, deg: float) -> float:
+    """c after a step: at most the bound under ADAPT_PROJECTION (a step may overshoot it by one
+    step's growth, and a c_i(0) above it starts at it), unchanged otherwise."""
+    if P.adapt == ADAPT_PROJECTION:
+        b = gain_bound(P, deg)
+        if c > b:
+            return b
+    return c
+
+
 @jit
 def rhs(
     P: Params,
@@ -275,10 +322,7 @@ def rhs(
                 for j in range(p):
                     acc += P.B[k, j] * z[j]
                 ds[n + k] -= P.beta * acc
-        dc = _quad(P.Mc, rho_vec)
-        if P.continuous:
-            dc -= P.eps * (c - 1.0)
-        ds[2 * n] = dc
+        ds[2 * n] = adapt_rate(P, c, _quad(P.Mc, rho_vec), deg)
         return float(gain)
 
     # Relative-output / relative-state protocols: v only.
@@ -548,6 +592,8 @@ def integrate(
             s[k] += hs / 6.0 * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k])
         for k in range(E):
             ec[k] += hs / 6.0 * (e1[k] + 2.0 * e2[k] + 2.0 * e3[k] + e4[k])
+        if P.proto >= DIRECTED_TRACKING:
+            s[2 * n] = project_gain(P, s[2 * n], agg[0])
     return m
 
 
@@ -662,8 +708,7 @@ def _tick_tracking_fast(
         for j in range(n):
             acc += P.Mc[a_, j] * ws[n2 + j]
         dc += ws[n2 + a_] * acc
-    if P.continuous:
-        dc -= P.eps * (c - 1.0)
+    dc = adapt_rate(P, c, dc, deg)
     # z+ = Ed z + Pd f; both are block lower-triangular ([[*, 0], [*, *]]).
     Ed = P.Ed
     Pd = P.Pd
@@ -679,7 +724,7 @@ def _tick_tracking_fast(
         ws[oZN + k] = acc
     for k in range(n2):
         S[i, k] = ws[oZN + k]
-    S[i, n2] = c + dt * dc
+    S[i, n2] = project_gain(P, c + dt * dc, deg)
     return True
 
 

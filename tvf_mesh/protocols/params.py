@@ -4,21 +4,94 @@ exact discretisation. Pure: arrays in, arrays out."""
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from tvf_mesh.errors import DesignError
 from tvf_mesh.model.design import Gains
 from tvf_mesh.model.scenario import PROTOCOLS, STATE_PROTOCOLS, FloatArray, Scenario
 from tvf_mesh.model.systems import zoh
 from tvf_mesh.protocols import core
-from tvf_mesh.protocols.core import Params
+from tvf_mesh.protocols.core import ADAPTATIONS, Params
 
 UNICYCLE_SUBSTEPS = 2
 
 
-def build_params(scenario: Scenario, gains: Gains, variant: str | None = None, dt: float = 1e-3) -> Params:
-    """Flatten scenario + gains into the constant tuple the compiled protocol step takes."""
+@dataclass(frozen=True)
+class Adaptation:
+    """The adaptive law of the tracking protocols' c_i and its constants (tvf_mesh.protocols.core,
+    ADAPT_*): ``mode`` one of ADAPTATIONS; ``sigma`` the leakage rate [1/s], ``dz`` the dead-zone
+    [1/s], ``c_bar`` the projection's bound for an agent of in-degree 1 (an agent divides it by its
+    own in-degree: tvf_mesh.protocols.core.gain_bound)."""
+
+    mode: str = "paper"
+    sigma: float = 0.0
+    dz: float = 0.0
+    c_bar: float = math.inf
+
+    def __post_init__(self) -> None:
+        if self.mode not in ADAPTATIONS:
+            raise DesignError(f"adaptation: expected one of {', '.join(ADAPTATIONS)}, got {self.mode!r}")
+        for name in ("sigma", "dz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise DesignError(f"adaptation {name}: expected a finite number >= 0, got {v}")
+        if not (self.c_bar >= 1.0):
+            raise DesignError(f"adaptation c_bar: expected >= 1 (c_i(0) >= 1), got {self.c_bar}")
+
+    def to_json(self) -> dict[str, Any]:
+        return {"mode": self.mode, "sigma": self.sigma, "dz": self.dz,
+                "c_bar": None if math.isinf(self.c_bar) else self.c_bar}
+
+
+# Sizing of the robust laws from the delay tau the exchange adds (docs/delay.md, "The adaptive gain
+# over long runs"). The projection's bound is a quarter of a delay margin: the coupling
+# F C (c_i + rho_i) rho_i acts on data tau old, and a loop of gain g through a delay tau keeps its
+# phase margin while g tau < pi / 2; with g = ||F C|| deg_i c_i, c_i <= pi / (8 ||F C|| deg_i tau)
+# (core.gain_bound divides by the agent's own in-degree). Leakage and dead-zone are sized like the
+# residual a delay leaves: sigma ~ tau, dz ~ tau^2 (their constants fitted on Example 1 at 20 ms).
+PROJECTION_MARGIN = 4.0  # the bound is the delay margin pi / (2 g tau) over this
+LEAKAGE_PER_S = 0.5  # sigma = LEAKAGE_PER_S * tau  [1/s]
+DEADZONE_PER_S2 = 50.0  # dz = DEADZONE_PER_S2 * tau^2  [1/s]
+
+
+def exchange_age(delay_s: float, jitter_s: float, period_s: float) -> float:
+    """The age of the neighbours' data a tick uses on average: the link's delay and jitter, and
+    half a period of holding (a sample is used until the next arrives)."""
+    return max(0.0, delay_s) + max(0.0, jitter_s) + 0.5 * max(0.0, period_s)
+
+
+def adaptation_for(mode: str, norm_fc: float, tau: float) -> Adaptation:
+    """The adaptive law ``mode`` sized for data tau seconds old, for a design whose ||F C||_2 is
+    norm_fc (tvf_mesh.protocols.core.Params.norm_fc)."""
+    if not (math.isfinite(tau) and tau >= 0.0):
+        raise DesignError(f"adaptation delay: expected a finite number of seconds >= 0, got {tau}")
+    if mode == "paper":
+        return Adaptation()
+    if mode == "leakage":
+        return Adaptation("leakage", sigma=LEAKAGE_PER_S * tau)
+    if mode == "deadzone":
+        return Adaptation("deadzone", dz=DEADZONE_PER_S2 * tau * tau)
+    if mode == "projection":
+        bound = math.inf if tau <= 0.0 or norm_fc <= 0.0 else math.pi / (2.0 * PROJECTION_MARGIN * norm_fc * tau)
+        return Adaptation("projection", c_bar=max(1.0, bound))
+    return Adaptation(mode)  # raises the DesignError naming the modes
+
+
+def default_adaptation(compensation: str) -> str:
+    """The paper's law with the paper's held exchange; the projection wherever the exchange is
+    compensated (the agents' default): the comparison in docs/delay.md."""
+    return "paper" if compensation == "none" else "projection"
+
+
+def build_params(scenario: Scenario, gains: Gains, variant: str | None = None, dt: float = 1e-3,
+                 adaptation: Adaptation | None = None) -> Params:
+    """Flatten scenario + gains into the constant tuple the compiled protocol step takes
+    (``adaptation``: the adaptive law of c_i; None: the paper's)."""
+    ad = adaptation or Adaptation()
     dyn = scenario.dynamics
     spec = scenario.protocol
     A, B, C = dyn.A, dyn.B, dyn.C
@@ -52,7 +125,8 @@ def build_params(scenario: Scenario, gains: Gains, variant: str | None = None, d
         BtQ=c(B.T @ Q), BtS=c(B.T @ gains.S), FC=c(FC), AFC=c(A + FC), Mc=c(Cm.T @ Gam @ Cm),
         Gam=c(Gam), Rq=c(0.5 * (Rq + Rq.T)),
         beta=float(spec.beta), delta=float(spec.delta), eps=float(spec.epsilon),
-        continuous=(var == "continuous"), rho_mode=rho_mode, k_edge=float(spec.k_edge),
+        continuous=(var == "continuous"), adapt=ADAPTATIONS.index(ad.mode), sigma=float(ad.sigma),
+        dz=float(ad.dz), c_bar=float(ad.c_bar), rho_mode=rho_mode, k_edge=float(spec.k_edge),
         norm_fc=float(np.linalg.norm(FC, 2)), norm_a=float(np.linalg.norm(A, 2)),
         norm_bbq=float(np.linalg.norm(B @ B.T @ Q, 2)),
         dt_exp=float(dt), Ed=c(Ed), Pd=c(Pd),
@@ -82,4 +156,5 @@ def leader_observer_zoh(P: Params, dt: float, joint: bool = False) -> tuple[Floa
             np.ascontiguousarray(Pa[n:, :n]))
 
 
-__all__ = ["UNICYCLE_SUBSTEPS", "build_params", "leader_observer_zoh"]
+__all__ = ["UNICYCLE_SUBSTEPS", "Adaptation", "adaptation_for", "build_params", "default_adaptation", "exchange_age",
+           "leader_observer_zoh"]

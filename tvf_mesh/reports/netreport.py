@@ -391,6 +391,7 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     from tvf_mesh.model.design import gains_from_json
     from tvf_mesh.model.topology import parse_scenario
     from tvf_mesh.protocols.impair import Impairment
+    from tvf_mesh.protocols.params import Adaptation
     from tvf_mesh.protocols.predict import DEFAULT_STALE
     from tvf_mesh.reports.report import run_metrics
     from tvf_mesh.sim.simulator import simulate
@@ -415,8 +416,14 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     stale = float(settings.get("stale", DEFAULT_STALE))
     links = measured_links(run, dt, xp)
     duration = round(t_end / dt) * dt + dt
+    # the adaptive law the followers ran (runs recorded before it was recorded ran the paper's)
+    law = man.get("adaptation")
+    ad = (Adaptation(str(law["mode"]), float(law["sigma"]), float(law["dz"]),
+                     math.inf if law.get("c_bar") is None else float(law["c_bar"]))
+          if isinstance(law, dict) else Adaptation())
     res = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
-                   link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale)
+                   link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale,
+                   adaptation=ad)
     sim_last = res.summary.get("tracking_error_max_last_10s")
     net_last = m.get("tracking_error_max_last_10s")
     ratio = (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None
@@ -427,7 +434,7 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
         "sim_c_bounded": res.summary.get("c_bounded"),
         "ratio_to_sim": ratio,
         "sim_settings": {"dt": dt, "duration": duration, "variant": settings.get("variant"),
-                         "compensation": comp, "exchange_period": xp, "links": [list(x) for x in links]},
+                         "compensation": comp, "adaptation": ad.to_json(), "exchange_period": xp, "links": [list(x) for x in links]},
     }
 
 

@@ -68,6 +68,9 @@ def series_metrics(
       of the run: max over t ∈ [t_end/2, t_end] ≤ 1.1 × max over t ∈ [0, t_end/2] + 1e-9 (True when
       N = 0: nothing to bound). An adaptive gain that keeps integrating a persistent error fails this;
       one that has settled (ċ_i → 0) passes;
+    * ``c_max_first_half``, ``c_max_second_half``: max_i c_i over t ≤ t_end/2 and t ≥ t_end/2, and
+      ``c_growth`` their ratio (None when N = 0): the drift of a long run, without a plot;
+    * ``tracking_error_max_last_10pct``: max of err over the last tenth of the run;
     * ``leader_estimation_error_final``: leader_est at the last sample (None without it).
     """
     t = np.asarray(t, dtype=np.float64)
@@ -115,8 +118,15 @@ def series_metrics(
         lo = max(start, end - WINDOW_S)
         segments.append({"start": start, "end": end, "max_last_10s": window_max(lo, end, last)})
 
+    # long horizons: the error over the last tenth of the run, and c's growth from one half to the
+    # other, so that a slow drift shows in the summary without a plot
+    last10pct = window_max(t[0] + 0.9 * (t_end - t[0]), t_end, True)
+    if last10pct is None:
+        last10pct = _last_or_none(err)
     n = c.shape[1]
     c_finite = bool(np.all(np.isfinite(c)))
+    c_first: float | None = None
+    c_second: float | None = None
     if n == 0:
         c_final: list[float] = []
         c_max: float | None = None
@@ -124,17 +134,17 @@ def series_metrics(
     else:
         c_final = [float(v) for v in c[-1]]
         c_max = float(np.max(c)) if c_finite else _max_or_none(c.ravel())
+        half = t_end / 2.0
+        cmax_t = np.max(c, axis=1)
+        first = cmax_t[t <= half + 1e-9]
+        second = cmax_t[t >= half - 1e-9]
+        c_first, c_second = _max_or_none(first), _max_or_none(second)
         if not c_finite:
             c_bounded = False
+        elif first.size == 0 or second.size == 0:
+            c_bounded = True  # not enough samples to see growth
         else:
-            cmax_t = np.max(c, axis=1)
-            half = t_end / 2.0
-            first = cmax_t[t <= half + 1e-9]
-            second = cmax_t[t >= half - 1e-9]
-            if first.size == 0 or second.size == 0:
-                c_bounded = True  # not enough samples to see growth
-            else:
-                c_bounded = bool(np.max(second) <= C_GROWTH * np.max(first) + 1e-9)
+            c_bounded = bool(np.max(second) <= C_GROWTH * np.max(first) + 1e-9)
 
     return {
         "tracking_error_final": _last_or_none(err),
@@ -143,6 +153,10 @@ def series_metrics(
         "c_final": c_final,
         "c_max": c_max,
         "c_bounded": c_bounded,
+        "c_max_first_half": c_first,
+        "c_max_second_half": c_second,
+        "c_growth": None if c_first is None or c_second is None or c_first <= 0 else c_second / c_first,
+        "tracking_error_max_last_10pct": last10pct,
         "leader_estimation_error_final": None if leader_est is None else _last_or_none(leader_est),
     }
 

@@ -29,7 +29,14 @@ from tvf_mesh.model.systems import unicycle_from_hand, unicycle_hand, unicycle_s
 from tvf_mesh.protocols import core
 from tvf_mesh.protocols.core import Params
 from tvf_mesh.protocols.impair import Impairment
-from tvf_mesh.protocols.params import build_params, leader_observer_zoh
+from tvf_mesh.protocols.params import (
+    Adaptation,
+    adaptation_for,
+    build_params,
+    default_adaptation,
+    exchange_age,
+    leader_observer_zoh,
+)
 from tvf_mesh.protocols.predict import (
     DEFAULT_STALE,
     compensate_edge,
@@ -362,8 +369,11 @@ def simulate(
     out: str | Path | None = None,
     record_rate: float | None = None,
     progress: bool | None = None,
+    adaptation: str | Adaptation | None = None,
 ) -> SimResult:
-    """Run the scenario; optionally write an MCAP with the recorder's channel layout."""
+    """Run the scenario; optionally write an MCAP with the recorder's channel layout.
+    ``adaptation``: the adaptive law of c_i, a mode (sized for the link's delay) or an explicit
+    Adaptation; None: the default for ``compensation`` (protocols.params.default_adaptation)."""
     from tvf_mesh.runfile.progress import Progress
     from tvf_mesh.sim.metrics import series_metrics
 
@@ -383,7 +393,13 @@ def simulate(
         raise SimulationError(f"--exchange-period: expected a whole number of steps (dt = {h:g} s), got {xp:g} s")
     if not (math.isfinite(stale) and stale > 0):
         raise SimulationError(f"--stale: expected a positive number of seconds, got {stale}")
-    P = build_params(scenario, gains, variant, dt=h)
+    if not isinstance(adaptation, Adaptation):
+        delay = max([link.delay, *(d for _, _, d, _ in link.per_edge)])
+        tau = exchange_age(delay, link.jitter, max(h, link.exchange_period))
+        norm_fc = build_params(scenario, gains, variant, dt=h).norm_fc
+        adaptation = adaptation_for(adaptation or default_adaptation(compensation), norm_fc, tau)
+    ad = adaptation
+    P = build_params(scenario, gains, variant, dt=h, adaptation=ad)
     dyn = scenario.dynamics
     N, n, p = scenario.graph.N, dyn.n, dyn.p
     steps = int(round(T / h))
@@ -526,6 +542,7 @@ def simulate(
             "steps": steps,
             "link": link.to_json(),
             "compensation": compensation if comp else "none",
+            "adaptation": ad.to_json(),
             "stale": stale,
             "rk4_substeps_mean": float(sub[0]) / max(1, steps * N),
             "rk4_substeps_max": int(sub[1]),
@@ -563,11 +580,12 @@ def _write_mcap(
     settings = {
         "dt": summary["dt"], "duration": summary["duration"], "variant": summary["variant"],
         "record_rate": 1.0 / max(1e-12, float(np.median(np.diff(data["t"])))) if data["t"].size > 1 else 0.0,
-        "link": summary["link"],
+        "link": summary["link"], "adaptation": summary["adaptation"]["mode"],
     }
     from tvf_mesh.runfile.manifest import manifest
 
     man = manifest(scenario, gains, settings, "simulator")
+    man["adaptation"] = summary["adaptation"]
     man["summary_at_write"] = json.loads(json.dumps(summary, default=float))
     swarm = scenario.name
     g = scenario.graph

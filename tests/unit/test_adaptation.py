@@ -1,0 +1,114 @@
+"""The adaptive law of c_i over long runs (tvf_mesh.protocols.core ADAPT_*, protocols.params):
+the paper's law drifts under a delayed exchange, the default projection holds c_i at its bound,
+every law is the paper's where it is not active, and the summary shows the drift."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tvf_mesh.errors import DesignError
+from tvf_mesh.model.design import design
+from tvf_mesh.model.topology import load_scenario
+from tvf_mesh.protocols.impair import Impairment
+from tvf_mesh.protocols.params import (
+    PROJECTION_MARGIN,
+    Adaptation,
+    adaptation_for,
+    build_params,
+    default_adaptation,
+    exchange_age,
+)
+from tvf_mesh.sim.simulator import simulate
+
+ROOT = Path(__file__).resolve().parents[2]
+EX1 = ROOT / "topologies" / "example1.toml"
+
+
+@pytest.fixture(scope="module")
+def ex1() -> tuple[object, object]:
+    sc = load_scenario(str(EX1))
+    return sc, design(sc)
+
+
+def test_sizing_rules_follow_the_delay_and_the_design(ex1: tuple[object, object]) -> None:
+    sc, g = ex1
+    norm_fc = build_params(sc, g, "continuous", dt=5e-3).norm_fc  # type: ignore[arg-type]
+    tau = exchange_age(0.02, 0.0, 5e-3)
+    assert tau == pytest.approx(0.0225)
+    proj = adaptation_for("projection", norm_fc, tau)
+    assert proj.c_bar == pytest.approx(math.pi / (2 * PROJECTION_MARGIN * norm_fc * tau))
+    assert adaptation_for("projection", norm_fc, 2 * tau).c_bar == pytest.approx(proj.c_bar / 2)
+    assert math.isinf(adaptation_for("projection", norm_fc, 0.0).c_bar)
+    assert adaptation_for("leakage", norm_fc, tau).sigma > 0 and adaptation_for("deadzone", norm_fc, tau).dz > 0
+    assert adaptation_for("paper", norm_fc, tau) == Adaptation()
+    assert default_adaptation("none") == "paper" and default_adaptation("derivative") == "projection"
+
+
+@pytest.mark.parametrize("bad", [dict(mode="sigma"), dict(mode="leakage", sigma=-1.0), dict(mode="projection", c_bar=0.5),
+                                 dict(mode="deadzone", dz=math.nan)])
+def test_bad_laws_are_refused_with_what_was_expected(bad: dict[str, object]) -> None:
+    with pytest.raises(DesignError, match="expected"):
+        Adaptation(**bad)  # type: ignore[arg-type]
+    with pytest.raises(DesignError, match="expected"):
+        adaptation_for("projection", 1.0, -0.1)
+
+
+def test_without_delay_the_default_law_is_the_papers(ex1: tuple[object, object]) -> None:
+    """No delay, the agents' compensation: the projection's bound is far above any c_i reached, so
+    the run is the paper's law's to the last digit."""
+    sc, g = ex1
+    paper = simulate(sc, g, duration=40.0, dt=1e-3, compensation="derivative", adaptation="paper",  # type: ignore[arg-type]
+                     progress=False)
+    proj = simulate(sc, g, duration=40.0, dt=1e-3, compensation="derivative", progress=False)  # type: ignore[arg-type]
+    assert proj.summary["adaptation"]["mode"] == "projection" and proj.summary["adaptation"]["c_bar"] > 100
+    np.testing.assert_array_equal(paper.c, proj.c)
+    assert proj.summary["tracking_error_max_last_10s"] == paper.summary["tracking_error_max_last_10s"]
+
+
+def test_an_hour_at_20ms_the_papers_law_drifts_the_projection_holds(ex1: tuple[object, object]) -> None:
+    """Example 1, 20 ms on every link, derivative compensation, dt = 5 ms (the agents' tick; the
+    discontinuous variant, which the paper's law drives to divergence at t ~ 800 s): the paper's c
+    keeps growing over 600 s, the default law holds it flat for an hour with the error bounded."""
+    sc, g = ex1
+    link = Impairment(delay=0.02)
+    paper = simulate(sc, g, duration=600.0, dt=5e-3, variant="discontinuous", link=link,  # type: ignore[arg-type]
+                     compensation="derivative", adaptation="paper", progress=False).summary
+    hour = simulate(sc, g, duration=3600.0, dt=5e-3, variant="discontinuous", link=link,  # type: ignore[arg-type]
+                    compensation="derivative", progress=False).summary
+    print(f"paper 600 s: c {paper['c_max_first_half']:.2f} -> {paper['c_max_second_half']:.2f}; default 3600 s: "
+          f"c {hour['c_max_first_half']:.2f} -> {hour['c_max_second_half']:.2f}, error over the last 10 s "
+          f"{hour['tracking_error_max_last_10s']:.3f}, last 10 % {hour['tracking_error_max_last_10pct']:.3f}")
+    assert paper["c_growth"] > 1.1 and not paper["c_bounded"], paper
+    assert hour["adaptation"]["mode"] == "projection"
+    assert hour["c_bounded"] and hour["c_growth"] <= 1.05, hour
+    assert hour["tracking_error_max_last_10s"] <= 0.7 and hour["tracking_error_max_last_10pct"] <= 0.7, hour
+
+
+def test_the_summary_shows_the_drift_of_a_long_run(ex1: tuple[object, object]) -> None:
+    sc, g = ex1
+    s = simulate(sc, g, duration=20.0, dt=5e-3, progress=False).summary  # type: ignore[arg-type]
+    assert s["c_max_first_half"] <= s["c_max"] and s["c_max_second_half"] <= s["c_max"]
+    assert s["c_growth"] == pytest.approx(s["c_max_second_half"] / s["c_max_first_half"])
+    assert s["tracking_error_max_last_10pct"] >= s["tracking_error_final"]
+
+
+def test_the_lab_sizes_the_law_for_its_links_and_the_recorder_records_it() -> None:
+    """The lab's agents are not told its netem delay: the plan passes it to every follower and to
+    the recorder (which writes the law they run into the manifest)."""
+    from tvf_mesh.deploy.lab import Netem, adaptation_age
+    from tvf_mesh.deploy.plan import make_plan
+
+    assert adaptation_age({}) is None
+    age = adaptation_age({"follower-1": Netem(0.010, 0.002), "leader": Netem(0.010, 0.002), "router": Netem(0.005)})
+    assert age == pytest.approx(0.012 + 0.005 + 0.0025)
+    plan = make_plan(load_scenario(str(EX1)), EX1.name, adaptation_delay=age)
+    for s in plan.services:
+        if s.role in ("follower", "recorder"):
+            i = s.args.index("--adaptation-delay")
+            assert float(s.args[i + 1]) == pytest.approx(age, rel=1e-6), s.args
+        else:
+            assert "--adaptation-delay" not in s.args, s
