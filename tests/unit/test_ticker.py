@@ -294,3 +294,24 @@ async def test_run_periodic_false_during_a_catch_up_burst(scheduler: str) -> Non
     await asyncio.sleep(0.03)
     assert rec.ks == [0, 1]
     assert rec.wakes[0] == rec.wakes[1]
+
+
+def test_series_is_bounded_exact_at_the_extremes_and_unbiased_in_between() -> None:
+    """An hour at 200 Hz must not grow (bench/soak.py): past RESERVOIR_KEEP samples a uniform
+    reservoir stands for the run; the newest RECENT_KEEP and the extremes stay exact."""
+    import numpy as np
+
+    from tvf_mesh.net.ticker import RECENT_KEEP, RESERVOIR_KEEP, Series
+
+    s = Series(7)
+    n = 3 * RESERVOIR_KEEP
+    rng = np.random.default_rng(1)
+    xs = rng.normal(size=n)
+    for x in xs:
+        s.append(float(x))
+    assert s.count == n and len(s) == RESERVOIR_KEEP
+    assert s.max == xs.max() and s.min == xs.min() and s[-1] == xs[-1]
+    np.testing.assert_array_equal(s.tail(RECENT_KEEP), xs[-RECENT_KEEP:])
+    assert len(s._recent) <= 2 * RECENT_KEEP
+    for q in (50, 99):
+        assert abs(np.percentile(s.values(), q) - np.percentile(xs, q)) < 0.02, q

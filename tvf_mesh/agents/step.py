@@ -17,7 +17,6 @@ counted as a one-period hold, which is how the digital twin replays a run.
 from __future__ import annotations
 
 import math
-from array import array
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -26,6 +25,7 @@ import numpy as np
 from tvf_mesh.model.local import LocalView
 from tvf_mesh.model.scenario import STATE_PROTOCOLS, FloatArray
 from tvf_mesh.model.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
+from tvf_mesh.net.ticker import Series
 from tvf_mesh.net.wire import ObserverMsg
 from tvf_mesh.protocols import core
 from tvf_mesh.protocols.follower import (
@@ -375,14 +375,12 @@ class LeaderStep:
         self.plant.advance(self.u)
 
 
-def _pcts(a: array[float], recent: int | None) -> dict[str, float | None]:
-    v = np.frombuffer(a, dtype=np.float64) if len(a) else np.zeros(0)
-    if recent:
-        v = v[-recent:]
+def _pcts(a: Series, recent: int | None) -> dict[str, float | None]:
+    v = a.tail(recent) if recent else a.values()
     if not v.size:
         return {"p50": None, "p99": None, "max": None}
     p50, p99, mx = np.percentile(v, (50, 99, 100))
-    return {"p50": float(p50), "p99": float(p99), "max": float(mx)}
+    return {"p50": float(p50), "p99": float(p99), "max": float(mx) if recent else a.max}
 
 
 @dataclass(slots=True)
@@ -415,8 +413,8 @@ class LinkBuffer:
         self.span_before = 0  # sequence span of the sender's earlier incarnations
         self.missing_ticks = 0  # ticks with no sample at all yet
         self.superseded = 0
-        self.age_rx_ms = array("d")  # receive - send of each received sample
-        self.age_tick_ms = array("d")  # tick time - sample time of the data used, per tick
+        self.age_rx_ms = Series(1)  # receive - send of each received sample (bounded: net.ticker.Series)
+        self.age_tick_ms = Series(2)  # tick time - sample time of the data used, per tick
         self.age_steps: dict[int, int] = {}
 
     def offer(self, msg: ObserverMsg, rx_ns: int) -> None:

@@ -17,10 +17,12 @@ import ctypes
 import ctypes.util
 import errno
 import logging
+import math
 import os
+import random
 import time
 from array import array
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -156,6 +158,66 @@ async def run_periodic(
         fire(int(behind) + 1)
 
 
+# Per-tick samples are kept bounded, so that an hour-long run does not grow (bench/soak.py): the
+# newest RECENT_KEEP exactly (the periodic reports' last second), and for the whole run a uniform
+# reservoir of RESERVOIR_KEEP (exact while the run is shorter: 11 min at 200 Hz), the extremes exact.
+RECENT_KEEP = 8192  # >= a second of ticks at the fastest --rate (5000 Hz)
+RESERVOIR_KEEP = 1 << 17
+
+
+class Series:
+    """One per-tick figure's samples, in bounded memory (see RESERVOIR_KEEP). Iterating, ``len``
+    and ``values()`` give the run's kept samples (all of them while fewer than RESERVOIR_KEEP),
+    ``tail(n)`` the newest n (n <= RECENT_KEEP), ``[-1]`` the newest; ``max``/``min`` are exact."""
+
+    __slots__ = ("_keep", "_recent", "_rng", "count", "max", "min")
+
+    def __init__(self, seed: int = 0) -> None:
+        self._keep = array("d")
+        self._recent = array("d")
+        self._rng = random.Random(seed)
+        self.count = 0
+        self.max = -math.inf
+        self.min = math.inf
+
+    def append(self, x: float) -> None:
+        self.count += 1
+        if x > self.max:
+            self.max = x
+        if x < self.min:
+            self.min = x
+        if self.count <= RESERVOIR_KEEP:
+            self._keep.append(x)
+        else:  # reservoir sampling: every sample of the run is kept with the same probability
+            j = self._rng.randrange(self.count)
+            if j < RESERVOIR_KEEP:
+                self._keep[j] = x
+        r = self._recent
+        r.append(x)
+        if len(r) > 2 * RECENT_KEEP:
+            del r[: len(r) - RECENT_KEEP]
+
+    def values(self) -> np.ndarray:
+        return np.frombuffer(self._keep, dtype=np.float64) if len(self._keep) else np.zeros(0)
+
+    def tail(self, n: int) -> np.ndarray:
+        v = np.frombuffer(self._recent, dtype=np.float64) if len(self._recent) else np.zeros(0)
+        return v[-n:]
+
+    def __len__(self) -> int:
+        return len(self._keep)
+
+    def __iter__(self) -> Iterator[float]:
+        return iter(self._keep)
+
+    def __getitem__(self, i: int) -> float:
+        if i != -1:
+            raise IndexError("Series: only [-1] (the newest sample) is indexable")
+        if not self._recent:
+            raise IndexError("Series: no samples")
+        return self._recent[-1]
+
+
 class TickStats:
     """Scheduling statistics of one agent. ``record`` is called once per tick.
 
@@ -167,20 +229,32 @@ class TickStats:
 
     def __init__(self, period_ns: int) -> None:
         self.period_ns = int(period_ns)
-        self.late_us = array("d")
-        self.period_us = array("d")
-        self.busy_us = array("d")
-        self.cpu_us = array("d")
+        self.late_us = Series(1)
+        self.period_us = Series(2)
+        self.busy_us = Series(3)
+        self.cpu_us = Series(4)
         self.misses = 0
         self.ticks = 0
         self._last_start: int | None = None
+        # the largest lateness of each second of ticks, kept as they complete (tiny: 1 value per s)
+        self._per_s = max(1, round(1e9 / self.period_ns))
+        self._late_max_s: list[float] = []
+        self._late_max_cur = -math.inf
+        self._late_n = 0
 
     def record(self, scheduled_ns: int, start_ns: int, end_ns: int, cpu_ns: int | None = None) -> bool:
         """Add one tick; returns True when it missed its deadline."""
         self.ticks += 1
         if cpu_ns is not None:
             self.cpu_us.append(cpu_ns / 1e3)
-        self.late_us.append((start_ns - scheduled_ns) / 1e3)
+        late = (start_ns - scheduled_ns) / 1e3
+        self.late_us.append(late)
+        if late > self._late_max_cur:
+            self._late_max_cur = late
+        self._late_n += 1
+        if self._late_n == self._per_s:
+            self._late_max_s.append(round(self._late_max_cur / 1e3, 3))
+            self._late_max_cur, self._late_n = -math.inf, 0
         self.busy_us.append((end_ns - start_ns) / 1e3)
         if self._last_start is not None:
             self.period_us.append((start_ns - self._last_start) / 1e3)
@@ -194,30 +268,36 @@ class TickStats:
         """Percentiles in ms: lateness, |period - nominal| (jitter), busy time; miss count/fraction.
         ``recent``: percentiles over the last that many ticks only (cheap periodic reports); counts
         always cover the whole run."""
-        def tail(a: array[float]) -> np.ndarray:
-            v = np.frombuffer(a, dtype=np.float64) if len(a) else np.zeros(0)
-            return v[-recent:] if recent else v
+        def tail(a: Series) -> np.ndarray:
+            return a.tail(recent) if recent else a.values()
 
         def pct(v: np.ndarray, q: float, scale: float = 1e-3) -> float:
             return float(np.percentile(v, q)) * scale if v.size else 0.0
 
+        def top(a: Series, v: np.ndarray, scale: float = 1e-3) -> float:
+            """The maximum: exact over the run (the reservoir may have dropped it), else of v."""
+            return (a.max * scale if a.count else 0.0) if not recent else pct(v, 100, scale)
+
         late, busy, cpu = tail(self.late_us), tail(self.busy_us), tail(self.cpu_us)
-        jit = np.abs(tail(self.period_us) - self.period_ns / 1e3)
+        nominal = self.period_ns / 1e3
+        jit = np.abs(tail(self.period_us) - nominal)
+        jit_max = (max(self.period_us.max - nominal, nominal - self.period_us.min) * 1e-3 if self.period_us.count
+                   else 0.0) if not recent else pct(jit, 100)
         return {
             "ticks": self.ticks,
             "deadline_misses": self.misses,
             "deadline_miss_fraction": self.misses / self.ticks if self.ticks else 0.0,
             "late_p50_ms": pct(late, 50),
             "late_p99_ms": pct(late, 99),
-            "late_max_ms": pct(late, 100),
+            "late_max_ms": top(self.late_us, late),
             "jitter_p50_ms": pct(jit, 50),
             "jitter_p99_ms": pct(jit, 99),
-            "jitter_max_ms": pct(jit, 100),
+            "jitter_max_ms": jit_max,
             "busy_p50_ms": pct(busy, 50),
             "busy_p99_ms": pct(busy, 99),
             "cpu_p50_us": pct(cpu, 50, 1.0),
             "cpu_p99_us": pct(cpu, 99, 1.0),
-            "cpu_max_us": pct(cpu, 100, 1.0),
+            "cpu_max_us": top(self.cpu_us, cpu, 1.0),
             "period_ms": self.period_ns / 1e6,
             **({} if recent else {"late_max_ms_per_s": self.late_max_per_s()}),
         }
@@ -226,9 +306,10 @@ class TickStats:
         """The largest lateness (ms) of each second of ticks, in tick order from the first (the
         final statistics carry it: a window whose periodic reports were lost, e.g. a cut link, is
         still accounted for)."""
-        per_s = max(1, round(1e9 / self.period_ns))
-        v = np.frombuffer(self.late_us, dtype=np.float64) if len(self.late_us) else np.zeros(0)
-        return [round(float(v[i:i + per_s].max()) / 1e3, 3) for i in range(0, v.size, per_s)]
+        out = list(self._late_max_s)
+        if self._late_n:  # the second in progress
+            out.append(round(self._late_max_cur / 1e3, 3))
+        return out
 
 
-__all__ = ["PeriodicTimer", "TickStats", "run_periodic", "timerfd_available"]
+__all__ = ["RECENT_KEEP", "RESERVOIR_KEEP", "PeriodicTimer", "Series", "TickStats", "run_periodic", "timerfd_available"]
