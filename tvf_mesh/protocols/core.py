@@ -90,7 +90,7 @@ class Params(NamedTuple):
     adapt: int  # ADAPT_* (tracking protocols)
     sigma: float  # leakage rate [1/s] (ADAPT_LEAKAGE)
     dz: float  # dead-zone on rho^T Mc rho [1/s] (ADAPT_DEADZONE)
-    c_bar: float  # upper bound of c_i (ADAPT_PROJECTION)
+    c_bar: float  # ADAPT_PROJECTION: the bound of c_i for in-degree 1 (gain_bound divides by deg_i)
     rho_mode: int
     k_edge: float
     norm_fc: float  # ||Fm Cm||_2, for the stiffness bound
