@@ -50,7 +50,7 @@ from tvf_mesh.net.transport import (
     undeclare,
 )
 from tvf_mesh.net.wire import Decoder, ObserverMsg, Rejection
-from tvf_mesh.protocols.params import adaptation_for, build_params
+from tvf_mesh.protocols.params import adaptation_for, coupling_norm
 from tvf_mesh.runfile.manifest import manifest
 from tvf_mesh.runfile.recording import RECORDER_LAG_BOUND_S, RunWriter, next_part_path, recorder_topic
 
@@ -187,7 +187,7 @@ class Recorder:
         self.settings = settings
         man = manifest(scenario, gains, {**settings.to_json(), "dt": 1.0 / settings.rate}, "network")
         # the adaptive law the followers run, resolved as they resolve it (the twin replays it)
-        norm_fc = build_params(scenario, gains, settings.variant, dt=1.0 / settings.rate).norm_fc
+        norm_fc = coupling_norm(scenario, gains)
         man["adaptation"] = adaptation_for(settings.adaptation_mode(), norm_fc, settings.adaptation_tau()).to_json()
         man["recorder"] = {"pid": os.getpid(), "host": socket.gethostname(), "flush_interval_s": flush_interval_s,
                            "queue_cap": queue_cap, "lag_bound_s": RECORDER_LAG_BOUND_S}

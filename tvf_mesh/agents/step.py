@@ -39,7 +39,13 @@ from tvf_mesh.protocols.follower import (
     STALE,
     follower_tick,
 )
-from tvf_mesh.protocols.params import UNICYCLE_SUBSTEPS, adaptation_for, build_params, leader_observer_zoh
+from tvf_mesh.protocols.params import (
+    UNICYCLE_SUBSTEPS,
+    adaptation_for,
+    build_params,
+    coupling_norm,
+    leader_observer_zoh,
+)
 from tvf_mesh.protocols.predict import (
     DEFAULT_STALE,
     NONE,
@@ -121,7 +127,7 @@ class FollowerStep:
         if view.role != "follower":
             raise ValueError("FollowerStep needs a follower's view")
         sc = view.scenario
-        norm_fc = build_params(sc, view.gains, variant, dt=dt).norm_fc
+        norm_fc = coupling_norm(sc, view.gains)
         self.adaptation = adaptation_for(adaptation, norm_fc, adaptation_tau)
         self.P = build_params(sc, view.gains, variant, dt=dt, adaptation=self.adaptation)
         self.dt = float(dt)

@@ -24,10 +24,10 @@ def simulate_cmd(
     require_assumptions(sc, g.K1)
     law: Any = adaptation
     if adaptation_delay is not None:  # sized for the given age instead of the link's
-        from tvf_mesh.protocols.params import adaptation_for, build_params, default_adaptation
+        from tvf_mesh.protocols.params import adaptation_for, coupling_norm, default_adaptation
 
         law = adaptation_for(adaptation or default_adaptation(compensation),
-                             build_params(sc, g, variant, dt=dt or sc.simulation.dt).norm_fc, adaptation_delay)
+                             coupling_norm(sc, g), adaptation_delay)
     res = simulate(sc, g, duration=duration, dt=dt, variant=variant, out=out, record_rate=record_rate,
                    link=link, compensation=compensation, stale=stale, adaptation=law)
     return res.summary

@@ -64,6 +64,14 @@ def exchange_age(delay_s: float, jitter_s: float, period_s: float) -> float:
     return max(0.0, delay_s) + max(0.0, jitter_s) + 0.5 * max(0.0, period_s)
 
 
+def coupling_norm(scenario: Scenario, gains: Gains) -> float:
+    """||F C||_2 (||B F~||_2 in the state protocols): Params.norm_fc without building the Params
+    (what the adaptive law's sizing needs, before the Params that carry it exist)."""
+    dyn = scenario.dynamics
+    Cm = np.eye(dyn.n) if scenario.protocol.name in STATE_PROTOCOLS else np.asarray(dyn.C, dtype=np.float64)
+    return float(np.linalg.norm(np.asarray(gains.F, dtype=np.float64) @ Cm, 2))
+
+
 def adaptation_for(mode: str, norm_fc: float, tau: float) -> Adaptation:
     """The adaptive law ``mode`` sized for data tau seconds old, for a design whose ||F C||_2 is
     norm_fc (tvf_mesh.protocols.core.Params.norm_fc)."""
@@ -156,5 +164,5 @@ def leader_observer_zoh(P: Params, dt: float, joint: bool = False) -> tuple[Floa
             np.ascontiguousarray(Pa[n:, :n]))
 
 
-__all__ = ["UNICYCLE_SUBSTEPS", "Adaptation", "adaptation_for", "build_params", "default_adaptation", "exchange_age",
+__all__ = ["UNICYCLE_SUBSTEPS", "Adaptation", "adaptation_for", "build_params", "coupling_norm", "default_adaptation", "exchange_age",
            "leader_observer_zoh"]

@@ -33,6 +33,7 @@ from tvf_mesh.protocols.params import (
     Adaptation,
     adaptation_for,
     build_params,
+    coupling_norm,
     default_adaptation,
     exchange_age,
     leader_observer_zoh,
@@ -396,7 +397,7 @@ def simulate(
     if not isinstance(adaptation, Adaptation):
         delay = max([link.delay, *(d for _, _, d, _ in link.per_edge)])
         tau = exchange_age(delay, link.jitter, max(h, link.exchange_period))
-        norm_fc = build_params(scenario, gains, variant, dt=h).norm_fc
+        norm_fc = coupling_norm(scenario, gains)
         adaptation = adaptation_for(adaptation or default_adaptation(compensation), norm_fc, tau)
     ad = adaptation
     P = build_params(scenario, gains, variant, dt=h, adaptation=ad)
