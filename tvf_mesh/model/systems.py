@@ -5,6 +5,12 @@ Unicycle state q = [r_x, r_y, theta, vbar, wbar]. The hand s = r + L (cos th, si
 s'' = u exactly when the linearising force/torque is recomputed continuously from the vehicle's own
 state (an inner loop that needs nothing but the vehicle's own sensors); `unicycle_step` integrates
 it with RK4 sub-steps over a tick with the commanded hand acceleration u held.
+
+The heading is the linearisation's internal dynamics: at forward speed v it settles onto the hand's
+direction of travel at the rate v / L, so it stiffens as the vehicle speeds up (Example 2's leader
+accelerates for ever: 0.64 m/s^2 on average, 2.3 km/s after an hour, v / L = 1.9e4 /s). A fixed
+number of sub-steps leaves RK4's stability region (h v / L < 2.8) at some speed (about 130 m/s at a
+5 ms tick with two), so the sub-step count grows with the speed: h (|v| + L |w|) / L <= 1/2.
 """
 
 from __future__ import annotations
@@ -50,8 +56,17 @@ def unicycle_rhs(q: FloatArray, u: FloatArray, m: float, J: float, L: float, dq:
     dq[4] = tau / J
 
 
+# h * (|vbar| + L |wbar|) / L per RK4 sub-step: well inside RK4's stability region (2.8), local error
+# of the heading's settling ~ 0.5^5 / 120 relative
+UNICYCLE_STEP_RATE = 0.5
+
+
 @jit
 def unicycle_step(q: FloatArray, u: FloatArray, m: float, J: float, L: float, dt: float, sub: int) -> None:
+    """Advance q by dt in at least `sub` RK4 sub-steps, more as the speed makes the heading stiff."""
+    need = dt * (abs(q[3]) + L * abs(q[4])) / (UNICYCLE_STEP_RATE * L)
+    if need > sub:
+        sub = int(math.ceil(need))
     k1 = np.empty(5)
     k2 = np.empty(5)
     k3 = np.empty(5)
