@@ -9,7 +9,7 @@ COPY tvf_mesh ./tvf_mesh
 COPY topologies ./topologies
 RUN pip install . \
  # compile the protocol step into numba's on-disk cache once, not in every container at start
- && python -c "from tvf_mesh.agents.launch import warm_compiled; from tvf_mesh.agents.runtime import RunSettings; from tvf_mesh.design import design; from tvf_mesh.topology import load_scenario; sc = load_scenario('topologies/example1.toml'); warm_compiled(sc, design(sc), RunSettings())"
+ && python -c "from tvf_mesh.agents.launch import warm_compiled; from tvf_mesh.agents.runtime import RunSettings; from tvf_mesh.model.design import design; from tvf_mesh.model.topology import load_scenario; sc = load_scenario('topologies/example1.toml'); warm_compiled(sc, design(sc), RunSettings())"
 
 # the plan's working directory: configs are mounted here, the recording volume at /tvf/data
 WORKDIR /tvf

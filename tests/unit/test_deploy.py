@@ -186,6 +186,24 @@ def test_committed_compose_and_configs_equal_the_generators_output() -> None:
     assert "FROM python:3.11-slim" in (ROOT / "deploy" / "Dockerfile").read_text()
 
 
+def test_the_dockerfiles_python_names_what_the_package_has() -> None:
+    """The image's build runs `python -c "..."` against the installed package: every name it imports
+    must exist (the layout of issue 15 moved tvf_mesh.design and tvf_mesh.topology under model/)."""
+    import ast
+    import importlib
+    import re
+
+    snippets = re.findall(r'python -c "([^"]+)"', (ROOT / "deploy" / "Dockerfile").read_text())
+    assert snippets
+    for code in snippets:
+        for node in ast.walk(ast.parse(code)):
+            if isinstance(node, ast.ImportFrom):
+                assert node.module is not None
+                mod = importlib.import_module(node.module)
+                for alias in node.names:
+                    assert hasattr(mod, alias.name), f"deploy/Dockerfile: {node.module} has no {alias.name}"
+
+
 def test_tvf_compose_writes_a_loadable_file_elsewhere(tmp_path: Path) -> None:
     out = tmp_path / "sub" / "compose.yml"
     assert cli.main(["compose", str(EX1), "--out", str(out)]) == 0
