@@ -112,3 +112,20 @@ def test_the_lab_sizes_the_law_for_its_links_and_the_recorder_records_it() -> No
             assert float(s.args[i + 1]) == pytest.approx(age, rel=1e-6), s.args
         else:
             assert "--adaptation-delay" not in s.args, s
+
+
+def test_example2_past_its_old_divergence_at_20ms() -> None:
+    """Example 2's leader accelerates for ever; at dt = 5 ms the unicycles' integration diverged at
+    t ~ 300 s (130 m/s) with every law. 900 s (570 m/s) at 20 ms: finite, c climbing to its bound
+    and no further (it reaches it at t ~ 450 s, so the halves differ here; over the hour they are
+    equal, c_growth 1.00), the error as over the hour (0.60 at 3600 s, docs/delay.md). The hour's
+    end speed, 2.3 km/s, is held by tests/unit/test_systems.py."""
+    sc = load_scenario(str(ROOT / "topologies" / "example2.toml"))
+    g = design(sc)
+    s = simulate(sc, g, duration=900.0, dt=5e-3, variant="discontinuous", link=Impairment(delay=0.02),
+                 compensation="derivative", progress=False).summary
+    print(f"Example 2, 900 s at 20 ms: error over the last 10 s {s['tracking_error_max_last_10s']:.3f}, "
+          f"c {s['c_max_first_half']:.2f} -> {s['c_max_second_half']:.2f}")
+    assert s["adaptation"]["mode"] == "projection"
+    assert np.isfinite(s["tracking_error_final"]) and s["c_max"] <= s["adaptation"]["c_bar"] + 1e-9, s
+    assert s["tracking_error_max_last_10s"] <= 0.7, s
