@@ -313,5 +313,9 @@ def test_series_is_bounded_exact_at_the_extremes_and_unbiased_in_between() -> No
     assert s.max == xs.max() and s.min == xs.min() and s[-1] == xs[-1]
     np.testing.assert_array_equal(s.tail(RECENT_KEEP), xs[-RECENT_KEEP:])
     assert len(s._recent) <= 2 * RECENT_KEEP
+    # the reservoir's percentile is the run's to within its sampling error: the run's rank of the
+    # estimate within 4 standard errors of q (for 16384 kept: 0.31 percentile points at p99)
     for q in (50, 99):
-        assert abs(np.percentile(s.values(), q) - np.percentile(xs, q)) < 0.02, q
+        p = q / 100.0
+        rank = float(np.mean(xs <= np.percentile(s.values(), q)))
+        assert abs(rank - p) < 4.0 * np.sqrt(p * (1.0 - p) / RESERVOIR_KEEP), (q, rank)

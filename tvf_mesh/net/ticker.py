@@ -160,9 +160,11 @@ async def run_periodic(
 
 # Per-tick samples are kept bounded, so that an hour-long run does not grow (bench/soak.py): the
 # newest RECENT_KEEP exactly (the periodic reports' last second), and for the whole run a uniform
-# reservoir of RESERVOIR_KEEP (exact while the run is shorter: 11 min at 200 Hz), the extremes exact.
+# reservoir of RESERVOIR_KEEP (exact while the run is shorter: 82 s at 200 Hz), the extremes exact.
+# 16384 samples put a p99 within 0.08 percentile points (one standard error); 131072 took 11 min at 200 Hz to fill, and
+# the soak's RSS (verdict against minute 1) grew 1.2 MB per follower-minute until it had.
 RECENT_KEEP = 8192  # >= a second of ticks at the fastest --rate (5000 Hz)
-RESERVOIR_KEEP = 1 << 17
+RESERVOIR_KEEP = 1 << 14
 
 
 class Series:
