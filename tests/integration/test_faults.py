@@ -20,7 +20,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from tests.conftest import ROOT
 from tests.integration.test_swarm import _host_state, tvf, unique_topology
 from tvf_mesh.agents.recorder import QUEUE_CAP
-from tvf_mesh.reports.netreport import common_stalls, network_metrics
+from tvf_mesh.reports.netreport import agent_stalls, common_stalls, network_metrics
 from tvf_mesh.reports.report import formation_states, tracking_errors
 from tvf_mesh.runfile.recording import RunData, part_paths, read_run
 
@@ -40,24 +40,35 @@ def _pid(pattern: str, deadline: float) -> int:
 # A pause of the whole host (every process stopped at once: 15-165 ms seen on this VM, unaccounted as
 # steal, docs/benchmarks.md) lifts Example 1's error for a moment whatever the fault under test:
 # every agent stopped 75, 120, 160 ms took it from 0.12 to 0.56, 0.82, 0.96, back under 0.6 within
-# 0.5 s. So the recovery criteria leave out STALL_EXCUSE_S after each common stall the report finds
-# (tvf_mesh.reports.netreport.common_stalls), and fail if there are more than MAX_EXCUSED of them or one is
-# longer than MAX_EXCUSED_MS: that would be the swarm's own problem, not a passing pause.
+# 0.5 s. One process not scheduled does the same: a follower SIGSTOPped 160 ms took it from 0.24 to
+# 0.78, back within 0.5 s (a CI run's lab cut failed on a tail of 0.622, followers 74-91 ms late).
+# So the recovery criteria leave out STALL_EXCUSE_S after each common stall and after each stall of a
+# single agent of AGENT_STALL_MS or more that the report finds (tvf_mesh.reports.netreport), and
+# fail if there are more than MAX_EXCUSED common or MAX_AGENT_EXCUSED single ones or one is longer
+# than MAX_EXCUSED_MS: that would be the swarm's own problem, not a passing pause.
 STALL_EXCUSE_S = 1.0
 MAX_EXCUSED = 3
+MAX_AGENT_EXCUSED = 6
+AGENT_STALL_MS = 60.0
 MAX_EXCUSED_MS = 250.0
 
 
 def excused(run: RunData, t: np.ndarray, since: float) -> np.ndarray:
-    """Samples of ``t`` within STALL_EXCUSE_S after a common stall that ended after ``since``."""
+    """Samples of ``t`` within STALL_EXCUSE_S after a common stall, or a single agent's stall of
+    AGENT_STALL_MS or more, that ended after ``since``."""
     stalls = [x for x in common_stalls(run) if x["to_t"] > since]
+    single = [x for x in agent_stalls(run, AGENT_STALL_MS) if x["to_t"] > since]
     assert len(stalls) <= MAX_EXCUSED and all(x["ms"] <= MAX_EXCUSED_MS for x in stalls), (since, stalls)
+    assert len(single) <= MAX_AGENT_EXCUSED and all(x["ms"] <= MAX_EXCUSED_MS for x in single), (since, single)
     skip = np.zeros(t.shape, dtype=bool)
-    for x in stalls:
+    for x in stalls + single:
         skip |= (t >= x["from_t"]) & (t <= x["to_t"] + STALL_EXCUSE_S)
-    if stalls:
+    if stalls or single:
         print(f"excused {STALL_EXCUSE_S:g} s after each common stall (every agent behind at once): "
-              + ", ".join(f"t = {x['from_t']:.2f} s, {x['ms']:.0f} ms" for x in stalls))
+              + (", ".join(f"t = {x['from_t']:.2f} s, {x['ms']:.0f} ms" for x in stalls) or "none")
+              + f"; and after each agent's own stall of {AGENT_STALL_MS:g} ms or more: "
+              + (", ".join(f"{int(x['id'])} at t = {x['from_t']:.2f} s, {x['ms']:.0f} ms" for x in single) or "none")
+              + f"; {skip.mean() * 100:.1f} % of the samples")
     return skip
 
 
@@ -68,7 +79,10 @@ def _recovery(
     leaving out the samples ``skip`` marks (see ``excused``)."""
     keep = np.ones(t.shape, dtype=bool) if skip is None else ~skip
     above = (t > since) & (err > bound) & keep
-    last = (t > t.max() - 5.0) & keep
+    window = t > t.max() - 5.0
+    last = window & keep
+    # excuses may not hide the tail: at least half of it is held to the bound
+    assert last.sum() >= 0.5 * window.sum(), (int(last.sum()), int(window.sum()))
     return (float(t[above].max() - since) if above.any() else 0.0), float(err[last].max())
 
 

@@ -14,6 +14,7 @@ import pytest
 
 from tests.conftest import TOPOLOGIES
 from tests.integration.test_router_restart import BOUND, recovered
+from tests.integration.test_swarm import _host_state
 from tvf_mesh.deploy.lab import LinkCut, run_lab
 from tvf_mesh.reports.netreport import network_metrics
 from tvf_mesh.runfile.recording import read_run
@@ -46,7 +47,7 @@ def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) ->
     res = run_lab(str(EX1), str(out), RUN_S, cuts=[LinkCut("leader", CUT_FROM, CUT_S)])
     wall = time.monotonic() - t0
     assert set(res.codes.values()) == {0}, res.codes
-    assert namespaces(res.prefix) == [] and wall < 90.0
+    assert namespaces(res.prefix) == [], namespaces(res.prefix)
     assert res.backend == "queue" and res.impairment["cuts"] == [
         {"host": "leader", "from_t": CUT_FROM, "duration_s": CUT_S, "loss": 1.0}]
     # netqueue applied the cut and the restore on time (seen: within 1 ms), and dropped what the leader sent
@@ -67,6 +68,8 @@ def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) ->
     run = read_run(out)
     net = network_metrics(run)
     assert net["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
+    # a hang, not a slow day: 47-52 s seen; 95 and 100 s twice on a host that had been idle for minutes
+    assert wall < 150.0, (wall, res.wall_s, net["startup_s"], net["host_busy"], _host_state())
     links = {(ln["src"], ln["dst"]): ln for ln in net["links"]}
     assert len(links) == 9
     # the report's gap: the leader's two links are silent from the cut until QUIC resumes; the others

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tvf_mesh.reports.netreport import common_stalls, link_gaps, measured_links, network_metrics
+from tvf_mesh.reports.netreport import agent_stalls, common_stalls, link_gaps, measured_links, network_metrics
 from tvf_mesh.runfile.recording import AgentSeries, RunData
 
 PERIOD = 0.005
@@ -173,6 +173,14 @@ def test_a_common_stall_is_where_every_agent_was_behind_at_once() -> None:
     m = network_metrics(RunData(path=Path("synthetic.mcap"), manifest={}, agents=agents, counts={},
                                 stats={1: [final({})]}))
     assert m["common_stalls"] == stalls and m["common_stall_max_ms"] == pytest.approx(137.0, abs=1e-6)
+    # every agent's own stalls of 50 ms or more, common or not: the 150 ms pause for all three, agent 2's
+    # 300 ms, agents 0 and 1's 80 ms (from their first late row); the 30 ms pause is under the floor
+    single = agent_stalls(run)
+    got = sorted((int(x["id"]), round(x["from_t"], 3), round(x["ms"])) for x in single)
+    assert got == [(0, 5.0, 150), (0, 11.0, 80), (1, 5.007, 143), (1, 11.007, 73), (2, 5.013, 137),
+                   (2, 8.013, 287)], got
+    assert m["agent_stall_count"] == 6 and m["agent_stall_max_ms"] == pytest.approx(287.0, abs=1e-6)
+    assert [x["ms"] for x in m["agent_stalls"]] == sorted((x["ms"] for x in single), reverse=True)
 
 
 def _periodic(t: float, late_max: float, misses: int, steal: float, busy: int, total: int, **tick: Any) -> dict[str, Any]:

@@ -202,6 +202,44 @@ def test_periodic_flush_puts_complete_chunks_on_disk(tmp_path: Path) -> None:
     assert not read_run(p).truncated
 
 
+def test_a_writer_flushed_for_hours_keeps_its_chunk_indexes_on_disk_not_in_memory(tmp_path: Path) -> None:
+    """The recorder finishes a chunk every flush (4 a second); mcap's Writer kept one ChunkIndex
+    object per chunk for the summary (~2.7 KB each with 35 channels: 0.6 MB a minute, the hour
+    soak's recorder grew 165 -> 189 MB). RunWriter keeps them in an anonymous file: traced memory
+    stays flat over 1500 flushes (6 min of a recorder), and the summary still indexes every chunk
+    (an indexed read finds every message, in order)."""
+    import tracemalloc
+
+    p = tmp_path / "long.mcap"
+    topics = [telemetry_topic(SWARM, 1 + i % 7) for i in range(7)] + [link_topic(SWARM, d, s) for d in range(1, 5)
+                                                                       for s in range(0, 7) if s != d]
+    tracemalloc.start()
+    try:
+        w = RunWriter(p, manifest(), flush_interval_s=1e9)
+        marks = []
+        for f in range(1500):
+            for j, tp in enumerate(topics):
+                w.write(tp, "tvf.Link" if "/link/" in tp else "tvf.Telemetry", {"seq": f, "x": [0.5] * 4},
+                        f * 10_000_000 + j, f * 10_000_000 + j)
+            w.flush()
+            if f in (100, 1499):
+                marks.append(tracemalloc.get_traced_memory()[0])
+        w.close()
+    finally:
+        tracemalloc.stop()
+    per_chunk = (marks[1] - marks[0]) / 1399
+    # seen: ~5 bytes a chunk (the record lengths); the writer's own list took ~2500 with these 31 channels
+    assert per_chunk < 100, f"{per_chunk:.0f} bytes of memory per flushed chunk"
+    with open(p, "rb") as fh:
+        r = make_reader(fh)
+        summary = r.get_summary()
+        assert summary is not None and len(summary.chunk_indexes) == 1500
+        assert [c.message_start_time for c in summary.chunk_indexes][:3] == [0, 10_000_000, 20_000_000]
+        logs = [m.log_time for _, _, m in r.iter_messages()]
+    assert len(logs) == 1500 * len(topics) and logs == sorted(logs)
+    assert w.message_count == len(logs)
+
+
 def test_truncated_file_recovers_complete_chunks(tmp_path: Path) -> None:
     p = tmp_path / "run.mcap"
     w = RunWriter(p, manifest(), flush_interval_s=1e6)

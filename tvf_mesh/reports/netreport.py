@@ -141,6 +141,24 @@ def common_stalls(run: RunData, min_ms: float = COMMON_STALL_MIN_MS) -> list[dic
     return [{"from_t": a, "to_t": b, "ms": (b - a) * 1e3} for a, b in common if (b - a) * 1e3 >= min_ms]
 
 
+AGENT_STALL_MIN_MS = 50.0
+AGENT_STALLS_LISTED = 20
+
+
+def agent_stalls(run: RunData, min_ms: float = AGENT_STALL_MIN_MS) -> list[dict[str, float]]:
+    """Intervals (swarm time) in which one agent was behind its tick grid for at least ``min_ms``,
+    whether or not the others were: a process not scheduled (a host stall) or a slow tick of its own.
+    A follower stopped 160 ms lifts Example 1's error from 0.24 to 0.78 for ~0.5 s. Each: ``id``,
+    ``from_t``, ``to_t``, ``ms``; ordered by ``from_t``."""
+    out: list[dict[str, float]] = []
+    for aid, s in run.agents.items():
+        if s.get("late_ms") is None or not len(s):
+            continue
+        out += [{"id": float(aid), "from_t": a, "to_t": b, "ms": (b - a) * 1e3}
+                for a, b in _behind(s) if (b - a) * 1e3 >= min_ms]
+    return sorted(out, key=lambda x: x["from_t"])
+
+
 # steal is counted in 10 ms jiffies: more than two of them in a second is the hypervisor's doing
 STEAL_EXPLAINS_MS = 20.0
 
@@ -323,6 +341,7 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         for k, v in (s.get("rejected") or {}).items():
             rejected[k] = rejected.get(k, 0) + int(v)
     stalls = common_stalls(run)
+    single = agent_stalls(run)
     return {
         "processes": len(procs),
         "agents_with_final_stats": sorted(a for a, s in finals.items() if s.get("final")),
@@ -341,6 +360,9 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "deadline_miss_fraction": misses / ticks if ticks else None,
         "common_stalls": stalls,
         "common_stall_max_ms": max((x["ms"] for x in stalls), default=0.0),
+        "agent_stall_count": len(single),
+        "agent_stall_max_ms": max((x["ms"] for x in single), default=0.0),
+        "agent_stalls": sorted(single, key=lambda x: -x["ms"])[:AGENT_STALLS_LISTED],
         "startup_s": startup_seconds(run),
         "agent_timing": agent_timing(finals),
         "host_busy": host_busy(run),

@@ -34,7 +34,9 @@ import math
 import os
 import re
 import struct
+import tempfile
 import time
+from array import array
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +45,7 @@ from typing import IO, Any, Literal, cast
 
 import numpy as np
 import orjson
+from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -397,6 +400,55 @@ class _ChunkAppender:
             self._finalize()
 
 
+class _RawRecord:
+    """One record already serialised: what the writer's summary loop needs (``write(builder)``)."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def write(self, builder: RecordBuilder) -> None:
+        builder.write(self.data)
+
+
+class _ChunkIndexSpill(list):  # type: ignore[type-arg]
+    """The writer's list of chunk indexes, kept in an anonymous file instead of memory.
+
+    ``mcap.writer.Writer`` keeps one ChunkIndex object per chunk for the summary it writes at
+    finish(): ~2.7 KB each with 35 channels (a dict of per-channel offsets). The recorder finishes a
+    chunk every flush (0.25 s), so that list grew 0.4-0.6 MB a minute, the recorder's only unbounded
+    memory (the hour soak: 165 -> 189 MB). Serialised on append (~400 bytes each, on disk) and read
+    back once by finish(); the file is the writer's own, so the summary's bytes are unchanged."""
+
+    def __init__(self, directory: Path) -> None:
+        super().__init__()
+        self._file = tempfile.TemporaryFile(dir=directory)  # noqa: SIM115 - closed in close()
+        self._sizes = array("I")  # record lengths, 4 bytes each (a list of ints: 36)
+
+    def append(self, index: Any) -> None:
+        b = RecordBuilder()
+        index.write(b)
+        data: bytes = b.end()  # type: ignore[no-untyped-call]
+        self._file.write(data)
+        self._sizes.append(len(data))
+
+    def __len__(self) -> int:
+        return len(self._sizes)
+
+    def __bool__(self) -> bool:
+        return bool(self._sizes)
+
+    def __iter__(self) -> Any:
+        self._file.flush()
+        self._file.seek(0)
+        for n in self._sizes:
+            yield _RawRecord(self._file.read(n))
+
+    def close(self) -> None:
+        self._file.close()
+
+
 class RunWriter:
     """Writes one run file. Use as a context manager; :meth:`close` finishes the file.
 
@@ -433,6 +485,14 @@ class RunWriter:
         self._writer: Any = cast(
             Any, Writer(self._file, chunk_size=chunk_size, compression=comp[compression])
         )
+        self._spill: _ChunkIndexSpill | None = None
+        if isinstance(getattr(self._writer, "_Writer__chunk_indices", None), list):
+            try:
+                self._spill = _ChunkIndexSpill(self.path.parent)
+            except OSError as e:
+                self._file.close()
+                raise RecordingError(f"cannot write run file {self.path}: its index file: {e}") from e
+            self._writer._Writer__chunk_indices = self._spill
         self._flush_interval_s = float(flush_interval_s)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -466,6 +526,8 @@ class RunWriter:
             self._writer.flush()
         except OSError as e:
             self._file.close()
+            if self._spill is not None:
+                self._spill.close()
             raise RecordingError(f"cannot write run file {self.path}: {e}") from e
         self._last_flush = time.monotonic()
 
@@ -639,6 +701,8 @@ class RunWriter:
         except OSError as e:
             raise RecordingError(f"cannot finish run file {self.path}: {e}") from e
         finally:
+            if self._spill is not None:
+                self._spill.close()
             try:
                 self._file.close()
             except OSError as e:  # the buffered tail could not be written either (disk full)
