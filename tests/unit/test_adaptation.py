@@ -15,6 +15,7 @@ from tvf_mesh.model.design import design
 from tvf_mesh.model.topology import load_scenario
 from tvf_mesh.protocols.impair import Impairment
 from tvf_mesh.protocols.params import (
+    FULL_LEAK_AGE_S,
     PROJECTION_MARGIN,
     Adaptation,
     adaptation_for,
@@ -45,7 +46,47 @@ def test_sizing_rules_follow_the_delay_and_the_design(ex1: tuple[object, object]
     assert math.isinf(adaptation_for("projection", norm_fc, 0.0).c_bar)
     assert adaptation_for("leakage", norm_fc, tau).sigma > 0 and adaptation_for("deadzone", norm_fc, tau).dz > 0
     assert adaptation_for("paper", norm_fc, tau) == Adaptation()
+    # the continuous variant's own leakage is scaled by the delay: the paper's up to 5 ms of data age,
+    # FULL_LEAK_AGE_S / tau beyond, where c_bar bounds c_i (no effect on the discontinuous variant)
+    assert proj.eps_scale == pytest.approx(FULL_LEAK_AGE_S / tau)
+    assert build_params(sc, g, "continuous", dt=5e-3, adaptation=proj).eps == pytest.approx(1e-3 * 5 / 22.5)  # type: ignore[arg-type]
+    small = adaptation_for("projection", norm_fc, exchange_age(0.0, 0.0, 5e-3))
+    assert small.eps_scale == 1.0 and build_params(sc, g, "continuous", dt=5e-3, adaptation=small).eps == 1e-3  # type: ignore[arg-type]
+    assert adaptation_for("projection", norm_fc, 0.0).eps_scale == 1.0
+    assert Adaptation.from_json(proj.to_json()) == proj and Adaptation.from_json(None) == Adaptation()
+    old = {k: v for k, v in proj.to_json().items() if k != "eps_scale"}  # a manifest from before eps_scale
+    assert Adaptation.from_json(old).eps_scale == 1.0
     assert default_adaptation("none") == "paper" and default_adaptation("derivative") == "projection"
+
+
+def test_under_the_projection_the_continuous_leakage_lets_c_settle_at_its_bound_within_the_half_hour() -> None:
+    """The law itself (protocols.core.adapt_rate, the compiled code both sides run), integrated for
+    a constant residual: ε = 1e-3 toward 1 gives a 1000 s time constant, so under a residual like
+    Example 2's at 20 ms (0.012 /s here; its c_i stood at 13 after 1800 s) c_i creeps toward
+    1 + r / ε = 13 for the whole hour (seen: 11.0 at 1800 s, 12.7 at 3600 s); scaled by 5 ms / τ it
+    is at the bound before 1800 s. With no link delay (τ = 2.5 ms) the scale is 1: the paper's
+    continuous variant."""
+    from tvf_mesh.protocols.core import adapt_rate
+
+    sc = load_scenario(str(ROOT / "topologies" / "example2.toml"))
+    g = design(sc)
+    norm_fc = build_params(sc, g, "continuous", dt=5e-3).norm_fc
+    tau = exchange_age(0.02, 0.0, 5e-3)
+    law = adaptation_for("projection", norm_fc, tau)
+
+    def c_at(ad: Adaptation, t_end: float, r: float = 0.012) -> float:
+        P = build_params(sc, g, "continuous", dt=5e-3, adaptation=ad)
+        c = 1.0
+        for _ in range(int(t_end)):  # 1 s Euler steps: the law's own time scale is minutes
+            c = min(c + adapt_rate(P, c, r, 1.0), ad.c_bar)
+        return c
+
+    unscaled = Adaptation("projection", c_bar=law.c_bar)
+    print(f"c_bar {law.c_bar:.2f}; at 1800 s: scaled {c_at(law, 1800):.2f}, unscaled {c_at(unscaled, 1800):.2f}")
+    assert c_at(law, 1800) == pytest.approx(law.c_bar)
+    assert c_at(unscaled, 1800) < law.c_bar / 1.05 and c_at(unscaled, 3600) > c_at(unscaled, 1800) * 1.05
+    ideal = adaptation_for("projection", norm_fc, exchange_age(0.0, 0.0, 5e-3))
+    assert ideal.eps_scale == 1.0 and c_at(ideal, 3600, r=0.002) == pytest.approx(c_at(unscaled, 3600, r=0.002))
 
 
 @pytest.mark.parametrize("bad", [dict(mode="sigma"), dict(mode="leakage", sigma=-1.0), dict(mode="projection", c_bar=0.5),

@@ -25,17 +25,19 @@ class Adaptation:
     """The adaptive law of the tracking protocols' c_i and its constants (tvf_mesh.protocols.core,
     ADAPT_*): ``mode`` one of ADAPTATIONS; ``sigma`` the leakage rate [1/s], ``dz`` the dead-zone
     [1/s], ``c_bar`` the projection's bound for an agent of in-degree 1 (an agent divides it by its
-    own in-degree: tvf_mesh.protocols.core.gain_bound)."""
+    own in-degree: tvf_mesh.protocols.core.gain_bound); ``eps_scale`` scales the continuous variant's
+    own leakage ε (the topology's; no effect on the discontinuous variant)."""
 
     mode: str = "paper"
     sigma: float = 0.0
     dz: float = 0.0
     c_bar: float = math.inf
+    eps_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.mode not in ADAPTATIONS:
             raise DesignError(f"adaptation: expected one of {', '.join(ADAPTATIONS)}, got {self.mode!r}")
-        for name in ("sigma", "dz"):
+        for name in ("sigma", "dz", "eps_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise DesignError(f"adaptation {name}: expected a finite number >= 0, got {v}")
@@ -44,7 +46,16 @@ class Adaptation:
 
     def to_json(self) -> dict[str, Any]:
         return {"mode": self.mode, "sigma": self.sigma, "dz": self.dz,
-                "c_bar": None if math.isinf(self.c_bar) else self.c_bar}
+                "c_bar": None if math.isinf(self.c_bar) else self.c_bar, "eps_scale": self.eps_scale}
+
+    @classmethod
+    def from_json(cls, law: Any) -> Adaptation:
+        """The law a manifest recorded (to_json); None or a non-dict: the paper's (runs recorded before
+        the law was); eps_scale absent: 1 (recorded before it existed)."""
+        if not isinstance(law, dict):
+            return cls()
+        return cls(str(law["mode"]), float(law["sigma"]), float(law["dz"]),
+                   math.inf if law.get("c_bar") is None else float(law["c_bar"]), float(law.get("eps_scale", 1.0)))
 
 
 # Sizing of the robust laws from the delay tau the exchange adds (docs/delay.md, "The adaptive gain
@@ -53,7 +64,15 @@ class Adaptation:
 # phase margin while g tau < pi / 2; with g = ||F C|| deg_i c_i, c_i <= pi / (8 ||F C|| deg_i tau)
 # (core.gain_bound divides by the agent's own in-degree). Leakage and dead-zone are sized like the
 # residual a delay leaves: sigma ~ tau, dz ~ tau^2 (their constants fitted on Example 1 at 20 ms).
+# Under the projection the continuous variant's own leakage ε (1e-3 in the paper's examples) is
+# scaled by min(1, FULL_LEAK_AGE_S / tau): the paper's for data up to that age, weaker beyond it,
+# where c_bar (~ 1 / tau) is what bounds c_i. Leakage toward 1 holds c_i at 1 + r / ε for a residual
+# r, reached over 1 / ε (1000 s): at 20 ms Example 2's c_i crept to c_bar over 40 min (c_growth
+# 1.34), and any ε that settles it sooner holds it where the error is larger (2.25e-3: 0.88 against
+# 0.63). With no link delay the leakage is what stops the boundary layer's residual creeping c_i up
+# (without it: 3.6 -> 4.3 over an hour). docs/delay.md, "The adaptive gain over long runs".
 PROJECTION_MARGIN = 4.0  # the bound is the delay margin pi / (2 g tau) over this
+FULL_LEAK_AGE_S = 5e-3  # eps_scale = min(1, FULL_LEAK_AGE_S / tau)  [s]
 LEAKAGE_PER_S = 0.5  # sigma = LEAKAGE_PER_S * tau  [1/s]
 DEADZONE_PER_S2 = 50.0  # dz = DEADZONE_PER_S2 * tau^2  [1/s]
 
@@ -85,7 +104,7 @@ def adaptation_for(mode: str, norm_fc: float, tau: float) -> Adaptation:
         return Adaptation("deadzone", dz=DEADZONE_PER_S2 * tau * tau)
     if mode == "projection":
         bound = math.inf if tau <= 0.0 or norm_fc <= 0.0 else math.pi / (2.0 * PROJECTION_MARGIN * norm_fc * tau)
-        return Adaptation("projection", c_bar=max(1.0, bound))
+        return Adaptation("projection", c_bar=max(1.0, bound), eps_scale=min(1.0, FULL_LEAK_AGE_S / tau) if tau > 0 else 1.0)
     return Adaptation(mode)  # raises the DesignError naming the modes
 
 
@@ -132,7 +151,7 @@ def build_params(scenario: Scenario, gains: Gains, variant: str | None = None, d
         A=c(A), B=c(B), Cm=c(Cm), Fm=c(Fm), K1=c(gains.K1), K2=c(gains.K2), Q=c(Q),
         BtQ=c(B.T @ Q), BtS=c(B.T @ gains.S), FC=c(FC), AFC=c(A + FC), Mc=c(Cm.T @ Gam @ Cm),
         Gam=c(Gam), Rq=c(0.5 * (Rq + Rq.T)),
-        beta=float(spec.beta), delta=float(spec.delta), eps=float(spec.epsilon),
+        beta=float(spec.beta), delta=float(spec.delta), eps=float(spec.epsilon) * ad.eps_scale,
         continuous=(var == "continuous"), adapt=ADAPTATIONS.index(ad.mode), sigma=float(ad.sigma),
         dz=float(ad.dz), c_bar=float(ad.c_bar), rho_mode=rho_mode, k_edge=float(spec.k_edge),
         norm_fc=float(np.linalg.norm(FC, 2)), norm_a=float(np.linalg.norm(A, 2)),

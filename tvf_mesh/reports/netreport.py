@@ -440,9 +440,7 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     duration = round(t_end / dt) * dt + dt
     # the adaptive law the followers ran (runs recorded before it was recorded ran the paper's)
     law = man.get("adaptation")
-    ad = (Adaptation(str(law["mode"]), float(law["sigma"]), float(law["dz"]),
-                     math.inf if law.get("c_bar") is None else float(law["c_bar"]))
-          if isinstance(law, dict) else Adaptation())
+    ad = Adaptation.from_json(law)
     res = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
                    link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale,
                    adaptation=ad)
