@@ -34,6 +34,10 @@ def test_delay_and_loss_show_in_the_link_ages_and_the_twin_follows(tmp_path: Pat
     imp = run.manifest["impairment"]
     assert imp["backend"] == "in-process" and imp["delay"] == 0.02 and imp["loss"] == 0.2 and imp["seed"] == 5
     assert run.manifest["settings"]["compensation"] == "derivative"
+    # the law the followers ran: the projection sized for 22.5 ms old data (20 ms + half a tick), the
+    # continuous variant's leakage scaled by 5 ms / 22.5 ms (docs/delay.md)
+    law = run.manifest["adaptation"]
+    assert law["mode"] == "projection" and law["eps_scale"] == pytest.approx(5.0 / 22.5), law
     # the twin replays the measured links (3-4 ticks of age, holds) with the same compensation
     assert m["sim_settings"]["compensation"] == "derivative"  # type: ignore[index]
     ratio = float(m["ratio_to_sim"])  # type: ignore[arg-type]
