@@ -160,7 +160,7 @@ def table(res: dict[str, Any]) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--minutes", type=float, default=60.0, help="the ideal-exchange run (default 60)")
+    ap.add_argument("--minutes", type=float, default=60.0, help="the ideal-exchange run (default 60; 0: skip)")
     ap.add_argument("--delay-minutes", type=float, default=30.0, help="the run at --delay (default 30; 0: skip)")
     ap.add_argument("--delay", default="20ms")
     ap.add_argument("--json")
@@ -173,7 +173,7 @@ def main() -> int:
     results: dict[str, Any] = {"loop_s": loop, "date": time.strftime("%Y-%m-%d %H:%M")}
     ok = True
     with tempfile.TemporaryDirectory() as d:
-        runs = [("ideal", args.minutes, [])]
+        runs = [("ideal", args.minutes, [])] if args.minutes > 0 else []
         if args.delay_minutes > 0:
             runs.append((f"delay {args.delay}", args.delay_minutes, ["--delay", args.delay]))
         for name, minutes, extra in runs:
