@@ -6,11 +6,13 @@ in-process delay; a table per minute of what must not grow.
 
 Each run is `tvf swarm topologies/example1.toml --duration T` (plus `--delay 20ms` for the second).
 While it runs, every minute: the RSS of every process of the swarm (from /proc) and the size of the
-growing MCAP. Afterwards, from the run file: per minute the tracking error (max), c_max, the
-recorder's worst lag, and the deadline misses of every agent. Verdicts: RSS flat within 10 % after
-the first minute (each process against its own minute-1 value), c bounded (c_max over the second
-half within 5 % of the first), the recorder's lag within its 1 s bound, MCAP growth linear (every
-minute's growth within 25 % of the median minute's). Exit 1 when a verdict fails.
+growing MCAP, and what the host's other processes used (CPU beyond the swarm's own). Afterwards,
+from the run file: per minute the tracking error (max), c_max, the recorder's worst lag, and the
+deadline misses of every agent. Verdicts: RSS flat within 10 % after the first minute (each
+process against its own minute-1 value), c bounded (never above the projection's bound from the
+manifest, and settled: the last quarter's c_max within 5 % of the quarter before), the recorder's
+lag within its 1 s bound, MCAP growth linear (every minute's growth within 25 % of the median
+minute's). Exit 1 when a verdict fails.
 """
 
 from __future__ import annotations
@@ -80,6 +82,27 @@ def rss_mb(pid: int) -> float | None:
     return None
 
 
+def cpu_s(pids: list[int]) -> float:
+    """CPU seconds (user + system) the processes have used so far."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in pids:
+        try:
+            f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        total += (int(f[11]) + int(f[12])) / tick
+    return total
+
+
+def host_cpu() -> tuple[float, float]:
+    """(busy, total) CPU seconds of the host since boot, from /proc/stat (steal counts as busy)."""
+    v = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:9]]
+    tick = os.sysconf("SC_CLK_TCK")
+    idle = v[3] + v[4]
+    return (sum(v) - idle) / tick, sum(v) / tick
+
+
 def soak(minutes: float, extra: list[str], out: Path) -> dict[str, Any]:
     argv = [sys.executable, "-m", "tvf_mesh.cli", "swarm", str(ROOT / "topologies" / "example1.toml"),
             "--duration", str(minutes * 60), "--out", str(out), "--json", *extra]
@@ -87,6 +110,8 @@ def soak(minutes: float, extra: list[str], out: Path) -> dict[str, Any]:
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     samples: list[dict[str, Any]] = []
     next_at = t0 + 60.0
+    busy0, total0 = host_cpu()
+    swarm0 = 0.0
     while proc.poll() is None:
         time.sleep(1.0)
         if time.monotonic() < next_at:
@@ -95,9 +120,19 @@ def soak(minutes: float, extra: list[str], out: Path) -> dict[str, Any]:
         pids = swarm_pids(out)
         rss = {f"{role}:{pid}": r for pid, role in pids.items() if (r := rss_mb(pid)) is not None}
         size = out.stat().st_size if out.exists() else 0
-        samples.append({"minute": len(samples) + 1, "rss_mb": rss, "mcap_mb": size / 2**20})
+        # what else the host did this minute: its busy CPU beyond the swarm's own (a neighbour's
+        # load, e.g. a pip install beside the run, shows here and explains misses and lag)
+        busy, total = host_cpu()
+        swarm = cpu_s(list(pids))
+        d_swarm, d_busy, d_total = max(0.0, swarm - swarm0), busy - busy0, total - total0
+        busy0, total0, swarm0 = busy, total, swarm
+        others = max(0.0, d_busy - d_swarm) / 60.0  # cores, on average over the minute
+        samples.append({"minute": len(samples) + 1, "rss_mb": rss, "mcap_mb": size / 2**20,
+                        "host_busy": d_busy / d_total if d_total > 0 else None,
+                        "swarm_cpu_cores": d_swarm / 60.0, "other_cpu_cores": others})
         print(f"  minute {len(samples)}: {len(rss)} processes, RSS total {sum(rss.values()):.0f} MB, "
-              f"MCAP {size / 2**20:.1f} MB", flush=True)
+              f"MCAP {size / 2**20:.1f} MB, host busy {100 * d_busy / max(d_total, 1e-9):.0f} %, "
+              f"other processes {others:.2f} cores", flush=True)
     so, se = proc.communicate()
     if proc.returncode != 0:
         raise SystemExit(f"soak: the swarm exited {proc.returncode}: {se[-2000:]}")
@@ -122,7 +157,9 @@ def soak(minutes: float, extra: list[str], out: Path) -> dict[str, Any]:
         misses = sum(missed_until(recs, hi) - missed_until(recs, lo) for recs in run.stats.values())
         rows.append({**s, "error_max": float(np.nanmax(err[m])) if m.any() else None,
                      "c_max": cmax, "recorder_lag_max_s": lag, "misses": misses})
-    return {"minutes": minutes, "argv": argv, "wall_s": time.monotonic() - t0, "rows": rows, "report": {
+    law = run.manifest.get("adaptation")
+    c_bar = law.get("c_bar") if isinstance(law, dict) else None
+    return {"minutes": minutes, "argv": argv, "wall_s": time.monotonic() - t0, "rows": rows, "c_bar": c_bar, "report": {
         k: report.get(k) for k in ("tracking_error_max_last_10s", "c_max", "c_bounded", "c_growth",
                                    "c_max_first_half", "c_max_second_half", "recorder_lag_max_s",
                                    "deadline_miss_fraction", "ratio_to_sim", "observer_delivery_min")}}
@@ -141,20 +178,33 @@ def verdicts(res: dict[str, Any]) -> dict[str, tuple[bool, str]]:
         out["mcap linear"] = (spread <= MCAP_SPREAD, f"growth {med:.1f} MB/min, largest deviation {100 * spread:.0f} %")
     rep = res["report"]
     g = rep.get("c_growth")
-    out["c bounded"] = (g is not None and g <= C_GROWTH, f"c_max {rep.get('c_max_first_half')} -> "
-                        f"{rep.get('c_max_second_half')} (x{g})")
+    # c bounded: never above the projection's bound (known before the run: the manifest's), and
+    # settled: the last quarter's c_max within 5 % of the quarter before. (Halves, the simulator's
+    # rule over an hour, also fail a c that takes 18 of 30 min to reach its bound and then sits there.)
+    cs = [float(r["c_max"]) for r in rows if r.get("c_max") is not None and np.isfinite(r["c_max"])]
+    q = max(1, len(cs) // 4)
+    c_bar = res.get("c_bar")
+    under = c_bar is None or max(cs, default=0.0) <= float(c_bar) + 1e-9
+    late, before = max(cs[-q:], default=np.nan), max(cs[-2 * q:-q], default=np.nan)
+    settled = len(cs) >= 4 and late <= C_GROWTH * before
+    out["c bounded"] = (under and settled, f"c_max {max(cs, default=np.nan):.3f} <= c_bar {c_bar}: {under}; last "
+                        f"quarter {late:.3f} against the quarter before {before:.3f} (x{late / before:.3f}, bound "
+                        f"{C_GROWTH}); halves {rep.get('c_max_first_half')} -> {rep.get('c_max_second_half')} (x{g})")
     lag = rep.get("recorder_lag_max_s")
     out["recorder lag"] = (lag is not None and lag <= RECORDER_LAG_BOUND_S, f"worst {lag} s (bound {RECORDER_LAG_BOUND_S} s)")
     return out
 
 
 def table(res: dict[str, Any]) -> str:
-    lines = ["| minute | error (max) | c_max | recorder lag max s | misses | RSS total MB | RSS max MB | MCAP MB |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| minute | error (max) | c_max | recorder lag max s | misses | RSS total MB | RSS max MB | MCAP MB "
+             "| other processes, cores |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         rss = r["rss_mb"].values()
-        lines.append(f"| {r['minute']} | {r['error_max']:.3f} | {r['c_max']:.3f} | {r['recorder_lag_max_s']} | "
-                     f"{r['misses']} | {sum(rss):.0f} | {max(rss, default=0):.0f} | {r['mcap_mb']:.1f} |")
+        oth = r.get("other_cpu_cores")
+        lines.append(f"| {r['minute']} | {r['error_max']:.3f} | {r['c_max']:.3f} | {r['recorder_lag_max_s']:.2f} | "
+                     f"{r['misses']} | {sum(rss):.0f} | {max(rss, default=0):.0f} | {r['mcap_mb']:.1f} | "
+                     f"{'-' if oth is None else f'{oth:.2f}'} |")
     return "\n".join(lines)
 
 
