@@ -202,7 +202,8 @@ def table(res: dict[str, Any]) -> str:
     for r in res["rows"]:
         rss = r["rss_mb"].values()
         oth = r.get("other_cpu_cores")
-        lines.append(f"| {r['minute']} | {r['error_max']:.3f} | {r['c_max']:.3f} | {r['recorder_lag_max_s']:.2f} | "
+        lag = r["recorder_lag_max_s"]
+        lines.append(f"| {r['minute']} | {r['error_max']:.3f} | {r['c_max']:.3f} | {'-' if lag is None else f'{lag:.2f}'} | "
                      f"{r['misses']} | {sum(rss):.0f} | {max(rss, default=0):.0f} | {r['mcap_mb']:.1f} | "
                      f"{'-' if oth is None else f'{oth:.2f}'} |")
     return "\n".join(lines)
