@@ -14,6 +14,7 @@ from tvf_mesh.errors import SimulationError
 from tvf_mesh.model.local import local_view
 from tvf_mesh.model.scenario import FloatArray
 from tvf_mesh.protocols.impair import Impairment
+from tvf_mesh.protocols.params import default_adaptation, exchange_age
 from tvf_mesh.protocols.predict import (
     ALIGN,
     DERIVATIVE,
@@ -154,7 +155,11 @@ def _lockstep(name: str, mode: str, delay_ticks: int = DELAY_TICKS) -> tuple[Flo
     leader = LeaderStep(lview, "continuous", DT, mode)
     u0 = Prefetch(lview.signal, DT)
     views = {i: local_view(sc, gains, i) for i in g.followers}
-    steps = {i: FollowerStep(views[i], "continuous", DT, mode) for i in g.followers}
+    # the law the simulator runs for this delay (the default with compensation: the projection sized
+    # for the data's age; its scaled leakage acts from the first tick, so both sides must run it)
+    tau = exchange_age(delay_ticks * DT, 0.0, DT)
+    steps = {i: FollowerStep(views[i], "continuous", DT, mode, adaptation=default_adaptation(mode),
+                             adaptation_tau=tau) for i in g.followers}
     hs = {i: Prefetch(views[i].signal, DT) for i in g.followers}
     # history[k]: the messages stamped t_k (published at the end of tick k - 1; t_0: initial states)
     history: list[dict[int, FloatArray]] = [{a: np.zeros(2 * n) for a in (g.leader, *g.followers)}]
