@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.integration.test_swarm import swarm, unique_topology
+from tests.integration.test_swarm import _host_state, swarm, unique_topology
 from tvf_mesh.runfile.recording import read_run
 
 pytestmark = pytest.mark.timeout(300)
@@ -27,8 +27,12 @@ def test_delay_and_loss_show_in_the_link_ages_and_the_twin_follows(tmp_path: Pat
     assert isinstance(links, list) and len(links) == 9
     for ln in links:
         assert 0.76 <= float(ln["delivery"]) <= 0.84, ln
-        # every gap is an injected drop (a drop among the last samples is not a gap yet)
-        assert 0 <= ln["impaired_lost"] - ln["lost"] <= 2, ln
+        # the gaps are the injected drops (one among the last samples is not a gap yet: up to 2
+        # more injected than seen) and the host's own: loopback datagrams dropped on a full queue
+        # while the host stalls (7 of ~2800 seen once); more than 0.5 % is no longer the host
+        own = ln["lost"] - ln["impaired_lost"]
+        sent = int(ln["received"]) + int(ln["lost"])
+        assert -2 <= own <= max(3, 0.005 * sent), (ln, m.get("common_stalls"), m.get("agent_stall_max_ms"), _host_state())
     assert m["recorded_fraction"] is not None and float(m["recorded_fraction"]) >= 0.999  # type: ignore[arg-type]
     run = read_run(out)
     imp = run.manifest["impairment"]
