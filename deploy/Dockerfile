@@ -1,15 +1,33 @@
 # One image for every service of a tvf_mesh deployment (router, recorder, leader, followers); the
 # service's command line picks the role. Build context: the project root (docker-compose.yml sets it).
-FROM python:3.11-slim
+#
+# BASE: any image with python3 (3.11) and its venv module. The default is the official one, for a
+# machine that reaches a registry; behind a firewall, build one from Debian packages first
+# (deploy/base-image.sh, tag tvf-base:bookworm) and pass --build-arg BASE=tvf-base:bookworm.
+# Packages come from the index unless deploy/wheels/ holds a wheelhouse (`pip wheel --wheel-dir
+# deploy/wheels .` on a host that reaches the index; ./dev compose-check makes it): then nothing is
+# fetched at build time. Written for the classic builder as well as BuildKit (Debian's docker.io).
+ARG BASE=python:3.11-slim
 
-ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-WORKDIR /src
-COPY pyproject.toml README.md ./
-COPY tvf_mesh ./tvf_mesh
-COPY topologies ./topologies
-RUN pip install . \
- # compile the protocol step into numba's on-disk cache once, not in every container at start
- && python -c "from tvf_mesh.agents.launch import warm_compiled; from tvf_mesh.agents.runtime import RunSettings; from tvf_mesh.model.design import design; from tvf_mesh.model.topology import load_scenario; sc = load_scenario('topologies/example1.toml'); warm_compiled(sc, design(sc), RunSettings())"
+FROM ${BASE} AS install
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python3 -m venv /opt/tvf
+COPY deploy/wheels/ /wheels/
+COPY pyproject.toml README.md /src/
+COPY tvf_mesh /src/tvf_mesh
+RUN if ls /wheels/*.whl >/dev/null 2>&1; then \
+        /opt/tvf/bin/pip install --no-index --find-links /wheels /src; \
+    else \
+        /opt/tvf/bin/pip install /src; \
+    fi
+
+FROM ${BASE}
+COPY --from=install /opt/tvf /opt/tvf
+# `python` and `tvf` on every base (a Debian base has only python3); the healthchecks call python
+ENV PATH=/opt/tvf/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin PYTHONUNBUFFERED=1
+COPY topologies /src/topologies
+# compile the protocol steps into numba's on-disk cache once, not in every container at start
+RUN python -c "from tvf_mesh.agents.launch import warm_compiled; from tvf_mesh.agents.runtime import RunSettings; from tvf_mesh.model.design import design; from tvf_mesh.model.topology import load_scenario; sc = load_scenario('/src/topologies/example1.toml'); warm_compiled(sc, design(sc), RunSettings())"
 
 # the plan's working directory: configs are mounted here, the recording volume at /tvf/data
 WORKDIR /tvf

@@ -183,7 +183,8 @@ def test_committed_compose_and_configs_equal_the_generators_output() -> None:
     for cfg in doc["configs"].values():
         assert (ROOT / cfg["file"]).is_file()
     assert (ROOT / "deploy" / "Dockerfile").read_text().startswith("#")
-    assert "FROM python:3.11-slim" in (ROOT / "deploy" / "Dockerfile").read_text()
+    # the base image is a build argument: the official one by default, a local one behind a firewall
+    assert "ARG BASE=python:3.11-slim" in (ROOT / "deploy" / "Dockerfile").read_text()
 
 
 def test_the_dockerfiles_python_names_what_the_package_has() -> None:
