@@ -4,10 +4,12 @@
 name: "tvf-example1"
 services:
   router:
-    image: "tvf-mesh:latest"
+    image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
+      args:
+        BASE: "${TVF_BASE:-python:3.11-slim}"
     command: ["router", "--zenoh-config", "zenoh-router.json5", "--listen", "quic/10.213.0.2:7447?mixed_rel=1"]
     working_dir: "/tvf"
     networks:
@@ -32,11 +34,13 @@ services:
       - source: "router-key"
         target: "/tvf/certs/router.key"
   recorder:
-    image: "tvf-mesh:latest"
+    image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
-    command: ["record", "example1.toml", "--out", "data/run.mcap", "--mode", "client", "--zenoh-config", "zenoh-recorder.json5"]
+      args:
+        BASE: "${TVF_BASE:-python:3.11-slim}"
+    command: ["record", "example1.toml", "--out", "data/run.mcap", "--wait", "300.0", "--mode", "client", "--zenoh-config", "zenoh-recorder.json5"]
     working_dir: "/tvf"
     networks:
       tvf:
@@ -60,11 +64,13 @@ services:
         target: "/tvf/certs/recorder.key"
     volumes: ["recording:/tvf/data"]
   follower-1:
-    image: "tvf-mesh:latest"
+    image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
-    command: ["agent", "example1.toml", "--id", "1", "--duration", "60.0", "--mode", "client", "--zenoh-config", "zenoh-follower-1.json5"]
+      args:
+        BASE: "${TVF_BASE:-python:3.11-slim}"
+    command: ["agent", "example1.toml", "--id", "1", "--wait", "300.0", "--duration", "60.0", "--state-dir", "state", "--mode", "client", "--zenoh-config", "zenoh-follower-1.json5"]
     working_dir: "/tvf"
     networks:
       tvf:
@@ -89,12 +95,18 @@ services:
       - source: "follower-1-key"
         target: "/tvf/certs/follower-1.key"
     cap_add: ["SYS_NICE"]
+    cpu_rt_runtime: 120000
+    cpu_rt_period: 1000000
+    restart: "on-failure"
+    volumes: ["state-follower-1:/tvf/state"]
   follower-2:
-    image: "tvf-mesh:latest"
+    image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
-    command: ["agent", "example1.toml", "--id", "2", "--duration", "60.0", "--mode", "client", "--zenoh-config", "zenoh-follower-2.json5"]
+      args:
+        BASE: "${TVF_BASE:-python:3.11-slim}"
+    command: ["agent", "example1.toml", "--id", "2", "--wait", "300.0", "--duration", "60.0", "--state-dir", "state", "--mode", "client", "--zenoh-config", "zenoh-follower-2.json5"]
     working_dir: "/tvf"
     networks:
       tvf:
@@ -119,12 +131,18 @@ services:
       - source: "follower-2-key"
         target: "/tvf/certs/follower-2.key"
     cap_add: ["SYS_NICE"]
+    cpu_rt_runtime: 120000
+    cpu_rt_period: 1000000
+    restart: "on-failure"
+    volumes: ["state-follower-2:/tvf/state"]
   follower-3:
-    image: "tvf-mesh:latest"
+    image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
-    command: ["agent", "example1.toml", "--id", "3", "--duration", "60.0", "--mode", "client", "--zenoh-config", "zenoh-follower-3.json5"]
+      args:
+        BASE: "${TVF_BASE:-python:3.11-slim}"
+    command: ["agent", "example1.toml", "--id", "3", "--wait", "300.0", "--duration", "60.0", "--state-dir", "state", "--mode", "client", "--zenoh-config", "zenoh-follower-3.json5"]
     working_dir: "/tvf"
     networks:
       tvf:
@@ -149,12 +167,18 @@ services:
       - source: "follower-3-key"
         target: "/tvf/certs/follower-3.key"
     cap_add: ["SYS_NICE"]
+    cpu_rt_runtime: 120000
+    cpu_rt_period: 1000000
+    restart: "on-failure"
+    volumes: ["state-follower-3:/tvf/state"]
   follower-4:
-    image: "tvf-mesh:latest"
+    image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
-    command: ["agent", "example1.toml", "--id", "4", "--duration", "60.0", "--mode", "client", "--zenoh-config", "zenoh-follower-4.json5"]
+      args:
+        BASE: "${TVF_BASE:-python:3.11-slim}"
+    command: ["agent", "example1.toml", "--id", "4", "--wait", "300.0", "--duration", "60.0", "--state-dir", "state", "--mode", "client", "--zenoh-config", "zenoh-follower-4.json5"]
     working_dir: "/tvf"
     networks:
       tvf:
@@ -179,12 +203,18 @@ services:
       - source: "follower-4-key"
         target: "/tvf/certs/follower-4.key"
     cap_add: ["SYS_NICE"]
+    cpu_rt_runtime: 120000
+    cpu_rt_period: 1000000
+    restart: "on-failure"
+    volumes: ["state-follower-4:/tvf/state"]
   follower-5:
-    image: "tvf-mesh:latest"
+    image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
-    command: ["agent", "example1.toml", "--id", "5", "--duration", "60.0", "--mode", "client", "--zenoh-config", "zenoh-follower-5.json5"]
+      args:
+        BASE: "${TVF_BASE:-python:3.11-slim}"
+    command: ["agent", "example1.toml", "--id", "5", "--wait", "300.0", "--duration", "60.0", "--state-dir", "state", "--mode", "client", "--zenoh-config", "zenoh-follower-5.json5"]
     working_dir: "/tvf"
     networks:
       tvf:
@@ -209,12 +239,18 @@ services:
       - source: "follower-5-key"
         target: "/tvf/certs/follower-5.key"
     cap_add: ["SYS_NICE"]
+    cpu_rt_runtime: 120000
+    cpu_rt_period: 1000000
+    restart: "on-failure"
+    volumes: ["state-follower-5:/tvf/state"]
   follower-6:
-    image: "tvf-mesh:latest"
+    image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
-    command: ["agent", "example1.toml", "--id", "6", "--duration", "60.0", "--mode", "client", "--zenoh-config", "zenoh-follower-6.json5"]
+      args:
+        BASE: "${TVF_BASE:-python:3.11-slim}"
+    command: ["agent", "example1.toml", "--id", "6", "--wait", "300.0", "--duration", "60.0", "--state-dir", "state", "--mode", "client", "--zenoh-config", "zenoh-follower-6.json5"]
     working_dir: "/tvf"
     networks:
       tvf:
@@ -239,12 +275,18 @@ services:
       - source: "follower-6-key"
         target: "/tvf/certs/follower-6.key"
     cap_add: ["SYS_NICE"]
+    cpu_rt_runtime: 120000
+    cpu_rt_period: 1000000
+    restart: "on-failure"
+    volumes: ["state-follower-6:/tvf/state"]
   leader:
-    image: "tvf-mesh:latest"
+    image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
       context: "."
       dockerfile: "deploy/Dockerfile"
-    command: ["leader", "example1.toml", "--duration", "60.0", "--await", "1,2,3,4,5,6,recorder", "--mode", "client", "--zenoh-config", "zenoh-leader.json5"]
+      args:
+        BASE: "${TVF_BASE:-python:3.11-slim}"
+    command: ["leader", "example1.toml", "--wait", "300.0", "--duration", "60.0", "--await", "1,2,3,4,5,6,recorder", "--mode", "client", "--zenoh-config", "zenoh-leader.json5"]
     working_dir: "/tvf"
     networks:
       tvf:
@@ -281,6 +323,8 @@ services:
       - source: "leader-key"
         target: "/tvf/certs/leader.key"
     cap_add: ["SYS_NICE"]
+    cpu_rt_runtime: 120000
+    cpu_rt_period: 1000000
 networks:
   tvf:
     ipam:
@@ -288,6 +332,12 @@ networks:
         - subnet: "10.213.0.0/24"
 volumes:
   recording: {}
+  state-follower-1: {}
+  state-follower-2: {}
+  state-follower-3: {}
+  state-follower-4: {}
+  state-follower-5: {}
+  state-follower-6: {}
 configs:
   zenoh-router:
     file: "./deploy/zenoh-router.json5"

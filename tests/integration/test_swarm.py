@@ -84,6 +84,8 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     # the 1.1-1.75 ms of the code before
     timing = m["agent_timing"]
     assert isinstance(timing, dict) and sorted(timing) == [str(i) for i in range(7)], timing
+    # the report says whether every tick ran real-time (as root here it does)
+    assert m["realtime_all"] is (os.geteuid() == 0) and all(t["realtime"] is m["realtime_all"] for t in timing.values()), timing
     cpu = {a: t["tick_cpu_us"] for a, t in timing.items()}
     assert all(c is not None and 0.0 < c["median"] <= c["p99"] for c in cpu.values()), cpu
     assert max(c["median"] for c in cpu.values()) <= 1200.0, (

@@ -24,7 +24,11 @@ from tvf_mesh.deploy.lab import (
 )
 from tvf_mesh.deploy.netqueue import QueueProfile
 from tvf_mesh.deploy.plan import (
+    AGENT_RT_PERIOD_US,
+    AGENT_RT_RUNTIME_US,
+    BASE_IMAGE,
     CLIENT_CONFIG,
+    IMAGE,
     IMPAIRMENT_CONFIG,
     ROUTER_CONFIG,
     WORKDIR,
@@ -146,18 +150,27 @@ def test_compose_round_trip_against_the_topology(ex1_plan: Any) -> None:
         assert c["command"] == list(s.args)
         assert c["networks"]["tvf"]["ipv4_address"] == s.address
         assert c["working_dir"] == WORKDIR and c["stop_signal"] == "SIGINT"
-        assert c["build"] == {"context": ".", "dockerfile": "deploy/Dockerfile"}
+        assert c["build"] == {"context": ".", "dockerfile": "deploy/Dockerfile", "args": {"BASE": BASE_IMAGE}}
+        assert c["image"] == IMAGE == "${TVF_IMAGE:-tvf-mesh:latest}"
         assert [m["target"] for m in c["configs"]] == [f"{WORKDIR}/{n}" for n in s.configs]
         assert c.get("depends_on", {}) == {d: {"condition": cond} for d, cond in s.depends_on}
         # the agents may tick SCHED_FIFO; nothing else asks for it (least privilege)
         assert c.get("cap_add") == (["SYS_NICE"] if s.role in ("leader", "follower") else None), s.name
+        # ... and only they get a real-time budget (cgroup v1 grants a container none by default)
+        agent = s.role in ("leader", "follower")
+        assert c.get("cpu_rt_runtime") == (AGENT_RT_RUNTIME_US if agent else None), s.name
+        assert c.get("cpu_rt_period") == (AGENT_RT_PERIOD_US if agent else None), s.name
+        # a follower that dies is started again, with its plant state on a volume of its own
+        assert c.get("restart") == ("on-failure" if s.role == "follower" else None), s.name
+        if s.role == "follower":
+            assert c["volumes"] == [f"state-{s.name}:{WORKDIR}/state"]
     # followers' ids and their in-neighbours all come from the topology
     ids = {int(c["command"][c["command"].index("--id") + 1]) for n, c in svcs.items() if n.startswith("follower-")}
     assert ids == set(sc.graph.followers)
     assert svcs["router"]["healthcheck"]["test"][:3] == ["CMD", "python", "-c"]
     assert svcs["recorder"]["volumes"] == [f"recording:{WORKDIR}/data"]
     assert svcs["recorder"]["command"][svcs["recorder"]["command"].index("--out") + 1].startswith("data/")
-    assert doc["volumes"] == {"recording": {}}
+    assert doc["volumes"] == {"recording": {}, **{f"state-follower-{i}": {} for i in sc.graph.followers}}
     assert doc["networks"]["tvf"]["ipam"]["config"] == [{"subnet": "10.213.0.0/24"}]
     assert doc["configs"] == {"zenoh-router": {"file": "./cfg/zenoh-router.json5"},
                               "example1": {"file": "./cfg/example1.toml"},

@@ -39,7 +39,18 @@ DATA_DIR = "data"  # the recording's folder under WORKDIR (compose: the named vo
 ROUTER_CONFIG = "zenoh-router.json5"
 CLIENT_CONFIG = "zenoh-client.json5"
 IMPAIRMENT_CONFIG = "impairment.json"
-IMAGE = "tvf-mesh:latest"
+# compose interpolates these: ./dev compose-check runs the image it built (tagged by content) on
+# the base it found or made; `docker compose up --build` alone builds tvf-mesh:latest on the official base
+IMAGE = "${TVF_IMAGE:-tvf-mesh:latest}"
+BASE_IMAGE = "${TVF_BASE:-python:3.11-slim}"
+# how long members wait for each other in a container deployment: containers start at the engine's
+# pace, not together (the leader waits for every member this long, bounded and logged, then runs)
+COMPOSE_WAIT_S = 300.0
+# a real-time budget per agent container (cgroup v1 gives a container none): 120 ms of SCHED_FIFO
+# per second per CPU; seven agents fit the engine's 900 ms (tvf_mesh.deploy.engine.RT_BUDGET_US)
+AGENT_RT_RUNTIME_US = 120_000
+AGENT_RT_PERIOD_US = 1_000_000
+STATE_DIR = "state"  # a follower's plant state across restarts (compose: a volume per follower)
 
 Role = Literal["router", "recorder", "leader", "follower"]
 
@@ -177,6 +188,7 @@ def make_plan(
     skews: Mapping[str, float] | None = None,
     max_clock_offset: float | None = None,
     adaptation_delay: float | None = None,
+    state_dir: str | None = None,
 ) -> Plan:
     """The deployment of `scenario`, whose topology file is called `topology` in the working
     directory. Options left None are not passed (the CLI's defaults apply); `impairment` is
@@ -184,7 +196,8 @@ def make_plan(
     the topology's access control (module docstring); `port`: the router's. `skews`: service name
     (`leader`, `follower-<id>`) -> an injected clock offset in s (`--clock-offset`; testing the check).
     `max_clock_offset`: the followers' `--max-clock-offset` (the lab widens it by the delay it
-    injects, which the beacon's receive - send includes)."""
+    injects, which the beacon's receive - send includes). `state_dir`: the followers' --state-dir
+    (relative to the working directory), so a restarted follower takes its plant from where it was."""
     if not topology or "/" in topology:
         raise DeployError(f"topology: expected a file name in the working directory, got {topology!r}")
     if scenario.graph.leader is None:
@@ -246,7 +259,8 @@ def make_plan(
         net, cfg, certs = client(f"follower-{i}")
         services.append(Service(
             f"follower-{i}", "follower", i, addr[f"follower-{i}"],
-            ("agent", topology, "--id", str(i), *timed, *comp, *adapt, *skew(f"follower-{i}"), *offset, *net),
+            ("agent", topology, "--id", str(i), *timed, *comp, *adapt, *skew(f"follower-{i}"), *offset,
+             *(("--state-dir", state_dir) if state_dir is not None else ()), *net),
             (topology, cfg),
             (*healthy, ("recorder", "service_started")), secrets=certs))
     lead = ("--start-lead", _fmt(start_lead)) if start_lead is not None else ()
@@ -298,7 +312,7 @@ def compose_document(plan: Plan, *, context: str, config_sources: Mapping[str, s
         if missing:
             raise DeployError(f"compose {what}: expected a source file for {', '.join(missing)}, got "
                               f"{sorted(sources)}")
-    build = {"context": context, "dockerfile": "deploy/Dockerfile"}
+    build = {"context": context, "dockerfile": "deploy/Dockerfile", "args": {"BASE": BASE_IMAGE}}
     services: dict[str, Any] = {}
     for s in plan.services:
         svc: dict[str, Any] = {
@@ -323,15 +337,23 @@ def compose_document(plan: Plan, *, context: str, config_sources: Mapping[str, s
             svc["volumes"] = [f"recording:{WORKDIR}/{DATA_DIR}"]
         if s.role in ("leader", "follower"):
             # SCHED_FIFO for the tick (--realtime auto) and, when asked, the network threads; a
-            # container without the capability is refused it and runs at the normal policy. The
-            # router's command does not raise its threads, so it is not granted the capability.
+            # container without the capability or a real-time budget is refused it and runs at the
+            # normal policy (its statistics say so). The router's command does not raise its
+            # threads, so it is granted neither.
             svc["cap_add"] = ["SYS_NICE"]
+            svc["cpu_rt_runtime"] = AGENT_RT_RUNTIME_US
+            svc["cpu_rt_period"] = AGENT_RT_PERIOD_US
+        if s.role == "follower":
+            # a follower that dies (not one stopped by compose or `docker kill`, which the engine
+            # counts as stopped by hand) is started again and rejoins with its plant state
+            svc["restart"] = "on-failure"
+            svc["volumes"] = [f"state-{s.name}:{WORKDIR}/{STATE_DIR}"]
         services[s.name] = svc
     doc = {
         "name": f"tvf-{plan.swarm}".lower().replace(".", "-").replace("_", "-"),
         "services": services,
         "networks": {"tvf": {"ipam": {"config": [{"subnet": plan.subnet}]}}},
-        "volumes": {"recording": {}},
+        "volumes": {"recording": {}, **{f"state-{s.name}": {} for s in plan.services if s.role == "follower"}},
         "configs": {_config_key(c): {"file": config_sources[c]} for c in plan.configs},
     }
     if plan.secrets:
@@ -424,7 +446,7 @@ def compose_files(scenario: Scenario, topology: Path, out: Path, duration: float
     it mounts (under deploy/ beside it), paths in the compose file relative to its folder. Secure
     by default; the certificates it names are under deploy/certs/ (:func:`write_compose`)."""
     base = out.parent
-    plan = make_plan(scenario, topology.name, duration=duration, secure=secure)
+    plan = make_plan(scenario, topology.name, duration=duration, secure=secure, wait=COMPOSE_WAIT_S, state_dir=STATE_DIR)
     sources = {plan.topology: _rel(topology, base)}
     files: dict[Path, str] = {}
     for name, text in plan.generated:
@@ -456,6 +478,29 @@ def write_compose(topology: str, out: str, duration: float | None, secure: bool 
     return written
 
 
-__all__ = ["CLIENT_CONFIG", "IMPAIRMENT_CONFIG", "ROUTER_CONFIG", "SUBNET", "WORKDIR", "ZENOH_PORT", "Plan", "Service",
-           "client_config_name", "compose_document", "compose_files", "compose_yaml", "make_plan", "router_health",
-           "to_yaml", "write_compose", "zenoh_client_config", "zenoh_router_config"]
+__all__ = [
+    "AGENT_RT_PERIOD_US",
+    "AGENT_RT_RUNTIME_US",
+    "BASE_IMAGE",
+    "CLIENT_CONFIG",
+    "COMPOSE_WAIT_S",
+    "IMAGE",
+    "IMPAIRMENT_CONFIG",
+    "ROUTER_CONFIG",
+    "STATE_DIR",
+    "SUBNET",
+    "WORKDIR",
+    "ZENOH_PORT",
+    "Plan",
+    "Service",
+    "client_config_name",
+    "compose_document",
+    "compose_files",
+    "compose_yaml",
+    "make_plan",
+    "router_health",
+    "to_yaml",
+    "write_compose",
+    "zenoh_client_config",
+    "zenoh_router_config",
+]

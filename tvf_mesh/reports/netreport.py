@@ -166,8 +166,10 @@ STEAL_EXPLAINS_MS = 20.0
 def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per agent (ids as strings, the leader included), from its final statistics: the tick's own
     CPU time (thread CPU over the tick: drain, decode, compensation, protocol step, plant, publish,
-    telemetry), its longest publisher put and its largest lateness. None where a sender did not
-    measure it (an older version)."""
+    telemetry), its longest publisher put, its largest lateness and whether its tick ran at
+    SCHED_FIFO (``realtime``: a container or user without the privilege or a real-time budget
+    ticks at the normal policy, and the report says so). None where a sender did not measure it
+    (an older version)."""
     out: dict[str, dict[str, Any]] = {}
     for aid, st in sorted(finals.items()):
         tick: dict[str, Any] = st["tick"] if isinstance(st.get("tick"), dict) else {}
@@ -177,8 +179,10 @@ def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]
                    "max": float(tick.get("cpu_max_us", float("nan")))}
         put = st.get("put_max_ms")
         late = tick.get("late_max_ms")
+        rt = st.get("realtime")
         out[str(aid)] = {"tick_cpu_us": cpu, "put_max_ms": None if put is None else float(put),
-                         "tick_lateness_max_ms": None if late is None else float(late)}
+                         "tick_lateness_max_ms": None if late is None else float(late),
+                         "realtime": None if rt is None else bool(rt)}
     return out
 
 
@@ -365,6 +369,9 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "agent_stalls": sorted(single, key=lambda x: -x["ms"])[:AGENT_STALLS_LISTED],
         "startup_s": startup_seconds(run),
         "agent_timing": agent_timing(finals),
+        # every agent's tick at SCHED_FIFO (False: at least one ran at the normal policy; None: not reported)
+        "realtime_all": (all(bool(f.get("realtime")) for f in finals.values())
+                         if finals and all("realtime" in f for f in finals.values()) else None),
         "host_busy": host_busy(run),
         "worst_window": worst_window(run, stalls),
         "ticks": ticks,

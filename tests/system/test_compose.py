@@ -1,0 +1,85 @@
+"""The compose deployment under a real container engine (Debian's docker.io, Compose v2): what
+`./dev compose-check` runs, twice: a clean 30 s run of Example 1 with mutual TLS and the ACL, and
+one where a follower's process dies mid-run and its restart policy brings it back.
+
+Skipped only where no engine can be installed or started (not root, no apt): the reason is printed.
+The images are built once and reused (tagged by a hash of what goes into them), so after the first
+suite on a machine each run costs its 30 s plus start and stop."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT
+from tvf_mesh.deploy.engine import CheckResult, ensure_engine, mcap_finished, run_check
+from tvf_mesh.errors import DeployError
+from tvf_mesh.reports.report import tracking_errors
+from tvf_mesh.runfile.recording import read_run
+
+pytestmark = [pytest.mark.timeout(1200)]
+
+
+@pytest.fixture(scope="module")
+def engine() -> str:
+    try:
+        return ensure_engine()
+    except DeployError as e:
+        pytest.skip(f"no container engine could be installed or started here: {e}")
+
+
+def _host() -> str:
+    cpu = Path("/proc/stat").read_text().splitlines()[0].split()
+    steal_s = int(cpu[8]) / os.sysconf("SC_CLK_TCK")
+    return f"load average {Path('/proc/loadavg').read_text().split()[:3]}, steal {steal_s:.1f} s since boot"
+
+
+def _figures(res: CheckResult) -> str:
+    r: dict[str, Any] = res.report
+    return (f"image {res.image} on {res.base}; {res.services_up} services up; exits {res.exit_codes}; "
+            f"error over the last 10 s {r.get('tracking_error_max_last_10s')}, twin "
+            f"{r.get('sim_tracking_error_max_last_10s')}, ratio {r.get('ratio_to_sim')}; delivery min "
+            f"{r.get('observer_delivery_min')}; misses {r.get('deadline_miss_fraction')}; real-time "
+            f"{r.get('realtime_all')}; recorder lag {r.get('recorder_lag_max_s')} s; start-up {r.get('startup_s')} s; "
+            f"host busy {r.get('host_busy')}; {_host()}; timings {res.timings}")
+
+
+def test_compose_up_example1_30s_mtls(engine: str, tmp_path: Path) -> None:
+    out = ROOT / "runs" / "compose"
+    res = run_check(ROOT, out, duration=30.0)
+    fig = _figures(res)
+    print(f"compose check: {fig}")
+    r = res.report
+    assert res.services_up == 9 and set(res.exit_codes.values()) == {0}, fig
+    assert mcap_finished(out / "run.mcap") and (out / "run.report.json").is_file(), fig
+    assert r["agents_with_final_stats"] == 7 and r["truncated"] is False, fig
+    err, twin = float(r["tracking_error_max_last_10s"]), float(r["sim_tracking_error_max_last_10s"])
+    assert err <= 0.6 and err <= 1.5 * twin, fig
+    assert float(r["observer_delivery_min"]) >= 0.999, fig
+    # the engine grants the agents a real-time budget; the report says whether they got it
+    assert r["realtime_all"] is True, fig
+
+
+def test_compose_follower_dies_and_is_restarted_by_its_policy(engine: str, tmp_path: Path) -> None:
+    """SIGKILL to follower 3's process (as a crash would; `docker kill` counts as stopped by hand
+    and the engine would not restart it): the restart policy starts it again, it rejoins at the
+    running epoch with its plant state, and the formation recovers, as in the process tests."""
+    out = tmp_path / "crash"
+    res = run_check(ROOT, out, duration=40.0, crash="follower-3", crash_at=12.0, project="tvf-check-crash")
+    fig = _figures(res)
+    print(f"compose crash check: {fig}")
+    assert res.timings["restarts"] == 1.0 and set(res.exit_codes.values()) == {0}, fig
+    run = read_run(out / "run.mcap")
+    f3 = run.agents[3]
+    gaps = np.diff(f3.t)
+    down = float(gaps.max())
+    t_back = float(f3.t[int(np.argmax(gaps)) + 1])
+    # down for the restart: the engine's restart, an interpreter's start-up and the rejoin (seen: TBD)
+    assert 0.5 < down <= 20.0, (down, fig)
+    t, _, e = tracking_errors(run)
+    tail = float(np.max(e[t >= t.max() - 5.0]))
+    assert tail <= 0.6, (tail, t_back, fig)
