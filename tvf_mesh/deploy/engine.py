@@ -150,9 +150,10 @@ def ensure_wheels(root: Path, python: str) -> Path:
 
 
 def image_key(root: Path, base_id: str) -> str:
-    """A hash of what goes into the image: Dockerfile, package sources, topologies, wheel names, base."""
+    """A hash of what goes into the image: Dockerfile, package sources, topologies, wheel names, base.
+    (The README goes in too, as the package's long description only: editing it rebuilds nothing.)"""
     h = hashlib.sha256(base_id.encode())
-    files = [root / "deploy" / "Dockerfile", root / "pyproject.toml", root / "README.md"]
+    files = [root / "deploy" / "Dockerfile", root / "pyproject.toml"]
     files += sorted((root / "tvf_mesh").rglob("*.py")) + sorted((root / "topologies").glob("*"))
     for f in files:
         h.update(str(f.relative_to(root)).encode())
