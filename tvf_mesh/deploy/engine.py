@@ -175,6 +175,12 @@ def ensure_image(docker: str, root: Path, base: str) -> str:
     run([docker, "build", "--build-arg", f"BASE={base}", "-f", str(root / "deploy" / "Dockerfile"), "-t", tag, str(root)],
         env={"DOCKER_BUILDKIT": "0"})
     log(f"built {tag} in {time.monotonic() - t0:.0f} s")
+    # keep one image of this project (each is ~1 GB): older tags and the build's leftovers go
+    old = [t for t in run([docker, "image", "ls", IMAGE_REPO, "--format", "{{.Repository}}:{{.Tag}}"],
+                          capture=True).stdout.split() if t != tag]
+    if old:
+        run([docker, "image", "rm", *old], check=False, capture=True)
+    run([docker, "image", "prune", "-f"], check=False, capture=True)
     return tag
 
 
