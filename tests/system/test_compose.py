@@ -56,7 +56,7 @@ def test_compose_up_example1_30s_mtls(engine: str, tmp_path: Path) -> None:
     r = res.report
     assert res.services_up == 9 and set(res.exit_codes.values()) == {0}, fig
     assert mcap_finished(out / "run.mcap") and (out / "run.report.json").is_file(), fig
-    assert r["agents_with_final_stats"] == 7 and r["truncated"] is False, fig
+    assert len(r["agents_with_final_stats"]) == 7 and r["truncated"] is False, fig
     err, twin = float(r["tracking_error_max_last_10s"]), float(r["sim_tracking_error_max_last_10s"])
     assert err <= 0.6 and err <= 1.5 * twin, fig
     assert float(r["observer_delivery_min"]) >= 0.999, fig
@@ -78,7 +78,7 @@ def test_compose_follower_dies_and_is_restarted_by_its_policy(engine: str, tmp_p
     gaps = np.diff(f3.t)
     down = float(gaps.max())
     t_back = float(f3.t[int(np.argmax(gaps)) + 1])
-    # down for the restart: the engine's restart, an interpreter's start-up and the rejoin (seen: TBD)
+    # down for the restart: the engine's restart, an interpreter's start-up and the rejoin
     assert 0.5 < down <= 20.0, (down, fig)
     t, _, e = tracking_errors(run)
     tail = float(np.max(e[t >= t.max() - 5.0]))
