@@ -20,13 +20,16 @@ import pytest
 import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES, scenario_and_gains
+from tests.foxglove_check import channel_topics, check_schema, decoded
 from tvf_mesh.agents.launch import warm_compiled
 from tvf_mesh.agents.runtime import RunSettings
 from tvf_mesh.model.local import agent_initial
 from tvf_mesh.model.topology import load_scenario
 from tvf_mesh.reports.netreport import common_stalls
 from tvf_mesh.reports.report import tracking_errors
-from tvf_mesh.runfile.recording import read_run
+from tvf_mesh.runfile.layout import layout_for_scenario, layout_topics
+from tvf_mesh.runfile.recording import RunData, read_run
+from tvf_mesh.runfile.scene import SCENE_PERIOD_S, scene_topic, transform_topic
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -138,6 +141,38 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     assert man["source"] == "network" and man["settings"]["rate"] == 200.0
     assert man["settings"]["variant"] == "continuous"
     assert "K2" in man["gains"] and "toml" in man["scenario"]
+    _check_foxglove(topo, out, run)
+
+
+def _check_foxglove(topo: Path, out: Path, run: RunData) -> None:
+    """The scene the recorder wrote: every message decodes with mcap's protobuf decoder against
+    Foxglove's published schemas, at 10 Hz, with every agent where its telemetry put it; the
+    layout names only topics the file has."""
+    sc = load_scenario(topo)
+    s = sc.name
+    got = decoded(out, [scene_topic(s), transform_topic(s)])
+    scenes, tfs = got[scene_topic(s)], got[transform_topic(s)]
+    for schema, channel, _ in scenes[:1] + tfs[:1]:
+        check_schema(schema)
+        assert channel.message_encoding == "protobuf"
+    span = (run.agents[1].log_time_ns[-1] - run.agents[1].log_time_ns[0]) / 1e9
+    assert 0.8 * span / SCENE_PERIOD_S <= len(scenes) <= span / SCENE_PERIOD_S + 5, (len(scenes), span)
+    assert len(tfs) == len(scenes)
+    i, j = sc.report.position
+    for _, _, upd in scenes:  # every message decoded, each follower drawn where its telemetry said
+        ents = {e.id: e for e in upd.entities}
+        assert set(ents) == {"agents", "targets", "edges"}
+        assert len(ents["agents"].spheres) == len(sc.graph.followers) and len(ents["agents"].cubes) == 1
+    # each sphere of a scene is exactly one of that follower's recorded samples received around then
+    for _, _, upd in scenes[:: max(1, len(scenes) // 10)]:
+        ents = {e.id: e for e in upd.entities}
+        stamp = ents["agents"].timestamp.seconds * 10**9 + ents["agents"].timestamp.nanos
+        for a, p in zip(sc.graph.followers, ents["agents"].spheres, strict=True):
+            ag = run.agents[a]
+            near = np.abs(ag.log_time_ns - stamp) <= 500_000_000
+            xs = ag["x"][near]
+            assert np.any((xs[:, i] == p.pose.position.x) & (xs[:, j] == p.pose.position.y)), (a, stamp)
+    assert layout_topics(layout_for_scenario(sc)) <= channel_topics(out)
 
 
 def test_row_only_agent_behaves_like_the_full_file_agent(tmp_path: Path) -> None:

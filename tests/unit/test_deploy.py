@@ -26,6 +26,9 @@ from tvf_mesh.deploy.netqueue import QueueProfile
 from tvf_mesh.deploy.plan import (
     AGENT_RT_PERIOD_US,
     AGENT_RT_RUNTIME_US,
+    ENGINE_RT_BUDGET_US,
+    ROUTER_RT_RUNTIME_US,
+    agent_rt_runtime,
     BASE_IMAGE,
     CLIENT_CONFIG,
     IMAGE,
@@ -154,12 +157,16 @@ def test_compose_round_trip_against_the_topology(ex1_plan: Any) -> None:
         assert c["image"] == IMAGE == "${TVF_IMAGE:-tvf-mesh:latest}"
         assert [m["target"] for m in c["configs"]] == [f"{WORKDIR}/{n}" for n in s.configs]
         assert c.get("depends_on", {}) == {d: {"condition": cond} for d, cond in s.depends_on}
-        # the agents may tick SCHED_FIFO; nothing else asks for it (least privilege)
-        assert c.get("cap_add") == (["SYS_NICE"] if s.role in ("leader", "follower") else None), s.name
+        # the agents tick SCHED_FIFO and the router raises its Zenoh threads; nothing else asks for
+        # it (least privilege) ...
+        rt = s.role in ("leader", "follower", "router")
+        assert c.get("cap_add") == (["SYS_NICE"] if rt else None), s.name
         # ... and only they get a real-time budget (cgroup v1 grants a container none by default)
-        agent = s.role in ("leader", "follower")
-        assert c.get("cpu_rt_runtime") == (AGENT_RT_RUNTIME_US if agent else None), s.name
-        assert c.get("cpu_rt_period") == (AGENT_RT_PERIOD_US if agent else None), s.name
+        want = ROUTER_RT_RUNTIME_US if s.role == "router" else agent_rt_runtime(7) if rt else None
+        assert c.get("cpu_rt_runtime") == want, s.name
+        assert c.get("cpu_rt_period") == (AGENT_RT_PERIOD_US if rt else None), s.name
+        # the recorder takes the launcher's clock from the environment (startup_s)
+        assert c.get("environment") == ({"TVF_LAUNCHED_NS": "${TVF_LAUNCHED_NS:-}"} if s.role == "recorder" else None)
         # a follower that dies is started again, with its plant state on a volume of its own
         assert c.get("restart") == ("on-failure" if s.role == "follower" else None), s.name
         if s.role == "follower":
@@ -394,3 +401,13 @@ def test_secure_compose_and_lab_run_the_same_plan() -> None:
     assert set(doc["secrets"]) == {Path(n).name.replace(".", "-") for n in plan.secrets}
     with pytest.raises(DeployError, match=r"compose secrets: expected a source file for certs/ca.pem"):
         compose_document(plan, context=".", config_sources={c: c for c in plan.configs})
+
+
+def test_real_time_budgets_fit_the_engines_for_any_swarm_size() -> None:
+    """The router's budget plus every agent's never exceeds what the engine holds (a container asking
+    for more than is left is refused by the engine), and no agent gets more than AGENT_RT_RUNTIME_US."""
+    for n in (1, 2, 7, 12, 40):
+        each = agent_rt_runtime(n)
+        assert 0 < each <= AGENT_RT_RUNTIME_US, n
+        assert ROUTER_RT_RUNTIME_US + n * each <= ENGINE_RT_BUDGET_US, n
+    assert agent_rt_runtime(7) == 114_000

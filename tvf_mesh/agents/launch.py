@@ -422,7 +422,8 @@ def swarm_children(
     def skew(i: int) -> list[str]:
         return ["--clock-offset", repr(skews[i])] if skews and i in skews else []
 
-    kids = [Child("recorder", _tvf("record", path, "--out", str(out), *common), log_dir / "recorder.log")]
+    live = ["--live", settings.live] if settings.live is not None else []
+    kids = [Child("recorder", _tvf("record", path, "--out", str(out), *common, *live), log_dir / "recorder.log")]
     fol = list(scenario.graph.followers)
     if per_process <= 1:
         for i in fol:

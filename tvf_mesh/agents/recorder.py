@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tvf_mesh.agents.live import LiveServer
 from tvf_mesh.agents.runtime import RT_GUARD, RunSettings, install_signals, make_realtime, net_threads
 from tvf_mesh.errors import RecordingError
 from tvf_mesh.model.design import Gains
@@ -53,6 +54,7 @@ from tvf_mesh.net.wire import Decoder, ObserverMsg, Rejection
 from tvf_mesh.protocols.params import adaptation_for, coupling_norm
 from tvf_mesh.runfile.manifest import manifest
 from tvf_mesh.runfile.recording import RECORDER_LAG_BOUND_S, RunWriter, next_part_path, recorder_topic
+from tvf_mesh.runfile.scene import SceneBuilder, builder_for
 
 log = logging.getLogger(__name__)
 
@@ -117,10 +119,11 @@ class RecordSink:
     has checked the key against the sender, so the key is the topic. ``cost_s`` and ``written`` add up
     the time spent in :meth:`write` and the samples taken (accepted or not)."""
 
-    def __init__(self, writer: RunWriter, decoder: Decoder, swarm: str) -> None:
+    def __init__(self, writer: RunWriter, decoder: Decoder, swarm: str, scene: SceneBuilder | None = None) -> None:
         self.writer = writer
         self.decoder = decoder
         self.swarm = swarm
+        self.scene = scene  # Foxglove's view of the formation, from the telemetry, decimated
         self.epoch: dict[str, Any] | None = None
         self.final_seen: set[int] = set()
         self.heard: set[int] = set()  # agents that sent telemetry or statistics
@@ -144,6 +147,11 @@ class RecordSink:
         if m.kind == "tel":
             if m.body.get("role") in ("leader", "follower"):
                 w.write(key, "tvf.Telemetry", {**head, **m.body}, rx, m.sent_ns)
+                sc = self.scene
+                if sc is not None and sc.update(m.sender, m.t, m.body.get("x"), m.body.get("h")):
+                    for s in sc.build(m.t, rx):
+                        w.write_encoded(s.topic, s.schema_name, s.schema_encoding, s.schema_data,
+                                        s.message_encoding, s.data, rx, rx)
             else:  # what RunWriter.write_telemetry refuses: one more rejection, not a failed recording
                 self.decoder.rejected["role"] += 1
         elif m.kind == "stats":
@@ -213,6 +221,12 @@ class Recorder:
         gc.collect()
         gc.freeze()
         gc.set_threshold(700, 10, 1_000_000)
+        # --live: the same channels over Foxglove's WebSocket protocol, from this process; started
+        # before anything here is real-time, so the SDK's threads keep the normal policy
+        self.live: LiveServer | None = None
+        if settings.live is not None:
+            self.live = LiveServer(settings.live, f"tvf_mesh {self.swarm}")
+            self.writer.tee = self.live.log
         self.session = open_session(settings.net)
         self.loop = asyncio.get_running_loop()
         # stamped and queued on Zenoh's receive thread (raised to --net-priority below, above the
@@ -234,7 +248,9 @@ class Recorder:
         self._boost_t0 = 0.0
         self.net_threads: NetThreads | None = net_threads(self.realtime, settings)
         self.decoder = Decoder(self.keys, scenario.dynamics.n)
-        self.sink = RecordSink(self.writer, self.decoder, self.swarm)
+        g = scenario.graph
+        self.sink = RecordSink(self.writer, self.decoder, self.swarm,
+                               builder_for(self.swarm, g.followers, g.leader, g.edges, scenario.report.position))
         self.stop = asyncio.Event()
         self.started_ns = time.time_ns()
         self.drain_max_s = 0.0
@@ -451,9 +467,15 @@ class Recorder:
             "rt_demotions": RT_GUARD.demotions,
             "receive_on_rx_thread": self.inbox.on_rx,
             "net_threads_raised": self.net_threads.raised if self.net_threads is not None else 0,
+            "scenes": self.sink.scene.emitted if self.sink.scene is not None else 0,
+            "live": ({"url": f"ws://{self.live.host}:{self.live.port}", "logged": self.live.logged}
+                     if self.live is not None else None),
         }
 
     def close(self) -> None:
+        if self.live is not None:
+            self.writer.tee = None
+            self.live.close()
         self.alive.close()
         self.inbox.close()
         undeclare(self.token)

@@ -119,6 +119,8 @@ class RunSettings:
     # period of holding; on a real network pass the link's delay)
     adaptation: str | None = None
     adaptation_delay: float | None = None
+    # the recorder's Foxglove WebSocket server, HOST:PORT (None: off; tvf_mesh.agents.live)
+    live: str | None = None
 
     def adaptation_mode(self) -> str:
         return self.adaptation or default_adaptation(self.compensation)
@@ -146,7 +148,7 @@ class RunSettings:
             "compensation": self.compensation, "stale": self.stale, "impairment": self.impairment.to_json(),
             "state_dir": self.state_dir, "leader_timeout": self.leader_timeout,
             "clock_offset": self.clock_offset, "max_clock_offset": self.max_clock_offset,
-            "adaptation": self.adaptation_mode(), "adaptation_delay": self.adaptation_tau(),
+            "adaptation": self.adaptation_mode(), "adaptation_delay": self.adaptation_tau(), "live": self.live,
         }
 
 
@@ -173,6 +175,10 @@ def check_settings(s: RunSettings) -> None:
         raise AgentError(f"--clock-offset: expected seconds in [-3600, 3600], got {s.clock_offset}")
     if not (math.isfinite(s.max_clock_offset) and s.max_clock_offset > 0):
         raise AgentError(f"--max-clock-offset: expected a positive number of seconds, got {s.max_clock_offset}")
+    if s.live is not None:
+        from tvf_mesh.agents.live import parse_live
+
+        parse_live(s.live)
     if s.adaptation is not None and s.adaptation not in ADAPTATIONS:
         raise AgentError(f"--adaptation: expected one of {', '.join(ADAPTATIONS)}, got {s.adaptation!r}")
     if s.adaptation_delay is not None and not (math.isfinite(s.adaptation_delay) and 0 <= s.adaptation_delay <= 10):
@@ -783,6 +789,12 @@ class Leader(_Agent):
         self.alive = Liveliness(self.session, self.keys.alive_all, self.loop)
         self.epoch_seq = 0
         self.k0 = 1
+        # the members it awaited before fixing the epoch, those it started without, and how long it
+        # waited (the report says so: a deployment whose followers came too late ran without them)
+        self.awaited: dict[str, Any] = {"members": list(settings.await_members), "missing": [], "waited_s": 0.0}
+
+    def stats_body(self, final: bool) -> dict[str, Any]:
+        return {**super().stats_body(final), "awaited": self.awaited}
 
     def put_epoch(self) -> None:
         assert self.epoch_ns is not None
@@ -809,7 +821,10 @@ class Leader(_Agent):
     async def run(self) -> None:
         want = [self.keys.alive(int(m) if m.isdigit() else m) for m in self.s.await_members]
         if want:
+            t0 = time.monotonic()
             missing = await self.alive.wait_for(want, self.s.wait)
+            self.awaited["waited_s"] = time.monotonic() - t0
+            self.awaited["missing"] = sorted(missing)
             if missing:
                 log.warning("leader %s: after %g s still missing %s; starting without them", self.id, self.s.wait, sorted(missing))
         # t = 0 a little ahead, on a whole millisecond, so every member has the epoch before it

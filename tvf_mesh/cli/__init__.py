@@ -16,7 +16,7 @@ from tvf_mesh.cli import demo, deploy, model, reports, run, sim
 from tvf_mesh.cli.demo import cmd_demo
 from tvf_mesh.cli.deploy import cmd_compose, cmd_experiment, cmd_lab
 from tvf_mesh.cli.model import cmd_check, cmd_design, cmd_export_row
-from tvf_mesh.cli.reports import cmd_recover, cmd_report, report_metrics
+from tvf_mesh.cli.reports import cmd_layout, cmd_recover, cmd_report, report_metrics
 from tvf_mesh.cli.run import cmd_agents, cmd_process, cmd_router, cmd_swarm, cmd_swarm_args
 from tvf_mesh.cli.sim import cmd_simulate
 from tvf_mesh.errors import TvfError
@@ -49,6 +49,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_report(args.file, args.json, args.plots, args.compare_sim)
         if args.cmd == "recover":
             return cmd_recover(args)
+        if args.cmd == "layout":
+            return cmd_layout(args.file, args.out)
         if args.cmd == "agents":
             return cmd_agents(args)
         if args.cmd == "router":

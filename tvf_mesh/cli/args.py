@@ -341,6 +341,7 @@ def _settings(args: argparse.Namespace) -> Any:
         adaptation=args.adaptation, adaptation_delay=args.adaptation_delay,
         state_dir=getattr(args, "state_dir", None), leader_timeout=getattr(args, "leader_timeout", 0.2),
         clock_offset=getattr(args, "clock_offset", 0.0), max_clock_offset=getattr(args, "max_clock_offset", 0.05),
+        live=getattr(args, "live", None),
     )
 
 

@@ -1,4 +1,4 @@
-"""`tvf report`, `tvf recover`, and the report every networked command prints at its end."""
+"""`tvf report`, `tvf recover`, `tvf layout`, and the report every networked command prints at its end."""
 
 from __future__ import annotations
 
@@ -164,8 +164,33 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_layout(path: str, out: str | None) -> int:
+    """`tvf layout`: the Foxglove layout of a scenario's run (tvf_mesh.runfile.layout)."""
+    from tvf_mesh.cli.args import _out_file
+    from tvf_mesh.model.topology import load_scenario
+    from tvf_mesh.runfile.layout import layout_for_scenario
+
+    text = layout_json(layout_for_scenario(load_scenario(path)))
+    if out:
+        o = _out_file("--out", out)
+        try:
+            o.write_text(text)
+        except OSError as e:
+            raise TvfError(f"--out {o}: expected a writable file, got: {e.strerror or e}") from e
+        print(f"layout: {o} (Foxglove: Layouts, Import from file)")
+    else:
+        print(text, end="")
+    return 0
+
+
+def layout_json(layout: dict[str, Any]) -> str:
+    import json
+
+    return json.dumps(layout, indent=2) + "\n"
+
+
 def add_parsers(sub: Any) -> None:
-    """report, recover"""
+    """report, recover, layout"""
     p = sub.add_parser("report", help="metrics and the paper's figures from a run MCAP")
     p.add_argument("file")
     p.add_argument("--json", action="store_true")
@@ -177,3 +202,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("file")
     p.add_argument("--out", default=None, help="the finished file (default <stem>.recovered.mcap beside it)")
     p.add_argument("--json", action="store_true")
+    p = sub.add_parser("layout", help="a Foxglove layout (3D formation, tracking errors, c_i, link ages) for the "
+                                      "scenario's run files and live server")
+    p.add_argument("file")
+    p.add_argument("--out", default=None, help="default: stdout")

@@ -70,7 +70,21 @@ def cmd_process(args: argparse.Namespace) -> int:
         return launch.cmd_agent(args.file, args.agent_id, args.gains, st)
     if args.cmd == "leader":
         return launch.cmd_leader(args.file, args.gains, st)
-    return launch.cmd_record(args.file, args.out, args.gains, st, args.impairment_json, args.launched_ns)
+    return launch.cmd_record(args.file, args.out, args.gains, st, args.impairment_json,
+                             args.launched_ns if args.launched_ns is not None else _launched_from_env())
+
+
+def _launched_from_env() -> int | None:
+    """TVF_LAUNCHED_NS (a deployment's launcher sets it: the compose check before `up`), empty = unset."""
+    import os
+
+    v = os.environ.get("TVF_LAUNCHED_NS", "").strip()
+    if not v:
+        return None
+    try:
+        return int(v)
+    except ValueError:
+        raise TvfError(f"TVF_LAUNCHED_NS: expected wall-clock nanoseconds (an integer), got {v!r}") from None
 
 
 def cmd_swarm_args(args: argparse.Namespace) -> int:
@@ -126,6 +140,14 @@ def cmd_swarm(
     return _report_run("swarm", res.out, compare, as_json, res.interrupted)
 
 
+def _live_arg(p: Any) -> None:
+    from tvf_mesh.agents.live import DEFAULT_LIVE
+
+    p.add_argument("--live", nargs="?", const=DEFAULT_LIVE, default=None, metavar="HOST:PORT",
+                   help=f"serve the recorded channels to Foxglove over its WebSocket protocol, from the recorder "
+                        f"(default {DEFAULT_LIVE}; Foxglove: Open connection, Foxglove WebSocket)")
+
+
 def add_parsers(sub: Any) -> None:
     """agent, agents, leader, record, router, swarm"""
     p = sub.add_parser("agent", help="run one follower (or the leader) as this process")
@@ -149,8 +171,10 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--impairment-json", metavar="PATH",
                    help="a JSON object stored as the manifest's 'impairment' (e.g. the lab's netem profile)")
     p.add_argument("--launched-ns", type=int, metavar="NS",
-                   help="wall-clock ns of the command that launched the run (tvf swarm passes it: startup_s)")
+                   help="wall-clock ns of the command that launched the run (tvf swarm passes it: startup_s; "
+                        "default: $TVF_LAUNCHED_NS)")
     _run_args(p, timed=False)
+    _live_arg(p)
     p = sub.add_parser("router", help="run a Zenoh router (for deployments without zenohd)")
     p.add_argument("--log-level", type=_log_level, default="INFO", help="DEBUG, INFO, WARNING, ERROR or CRITICAL")
     _net_priority_arg(p, "when permitted")
@@ -171,4 +195,5 @@ def add_parsers(sub: Any) -> None:
                    help="restart a follower process or the recorder that dies, up to N times each (a follower "
                         "takes its plant over, a recorder writes the run's next part); default 0: a death stops "
                         "the swarm")
+    _live_arg(p)
     _run_args(p)

@@ -32,11 +32,12 @@ from pathlib import Path
 from typing import Any
 
 from tvf_mesh.errors import DeployError
+from tvf_mesh.deploy.plan import ENGINE_RT_BUDGET_US
 
 OFFICIAL_BASE = "python:3.11-slim"
 LOCAL_BASE = "tvf-base:bookworm"
 IMAGE_REPO = "tvf-mesh"
-RT_BUDGET_US = 900_000  # of the host's 950 000 us per second: what the engine may hand its containers
+RT_BUDGET_US = ENGINE_RT_BUDGET_US  # what the engine may hand its containers (the compose file's sum)
 
 
 def log(msg: str) -> None:
@@ -237,6 +238,7 @@ def run_check(root: Path, out_dir: Path, *, duration: float = 30.0, crash: str |
     env = {"TVF_IMAGE": image, "TVF_BASE": base}
     run([*cli, "down", "-v", "-t", "5"], check=False, capture=True, env=env)
     t_up = time.monotonic()
+    env["TVF_LAUNCHED_NS"] = str(time.time_ns())  # the report's startup_s: `up` -> t = 0
     run([*cli, "up", "-d", "--no-build"], env=env)
     up = _containers(docker, project)
     running = sum(1 for c in up.values() if c["status"] == "running")

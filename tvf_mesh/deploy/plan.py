@@ -46,10 +46,23 @@ BASE_IMAGE = "${TVF_BASE:-python:3.11-slim}"
 # how long members wait for each other in a container deployment: containers start at the engine's
 # pace, not together (the leader waits for every member this long, bounded and logged, then runs)
 COMPOSE_WAIT_S = 300.0
-# a real-time budget per agent container (cgroup v1 gives a container none): 120 ms of SCHED_FIFO
-# per second per CPU; seven agents fit the engine's 900 ms (tvf_mesh.deploy.engine.RT_BUDGET_US)
+# Real-time budgets (cgroup v1 gives a container none). The engine holds ENGINE_RT_BUDGET_US of the
+# host's 950 ms of SCHED_FIFO per second (dockerd --cpu-rt-runtime; tvf_mesh.deploy.engine) and the
+# compose file hands it out per container, per second per CPU: the router ROUTER_RT_RUNTIME_US
+# (every sample crosses it: at the normal policy on a busy host it stalled ~100 ms and its clients'
+# queues dropped 18-20 samples of three links at once), each agent an equal share of the rest, at
+# most AGENT_RT_RUNTIME_US (a follower's tick takes ~0.5 ms of 5). The recorder gets none: its lag
+# at the normal policy stayed ~0.5 s, inside its bound, and it says it ran without.
+ENGINE_RT_BUDGET_US = 950_000
+ROUTER_RT_RUNTIME_US = 150_000
 AGENT_RT_RUNTIME_US = 120_000
 AGENT_RT_PERIOD_US = 1_000_000
+
+
+def agent_rt_runtime(n_agents: int) -> int:
+    """Each agent container's real-time budget (us per period) when n_agents share the engine's."""
+    share = (ENGINE_RT_BUDGET_US - ROUTER_RT_RUNTIME_US) // max(1, n_agents)
+    return min(AGENT_RT_RUNTIME_US, share // 1000 * 1000)
 STATE_DIR = "state"  # a follower's plant state across restarts (compose: a volume per follower)
 
 Role = Literal["router", "recorder", "leader", "follower"]
@@ -336,13 +349,20 @@ def compose_document(plan: Plan, *, context: str, config_sources: Mapping[str, s
         if s.role == "recorder":
             svc["volumes"] = [f"recording:{WORKDIR}/{DATA_DIR}"]
         if s.role in ("leader", "follower"):
-            # SCHED_FIFO for the tick (--realtime auto) and, when asked, the network threads; a
-            # container without the capability or a real-time budget is refused it and runs at the
-            # normal policy (its statistics say so). The router's command does not raise its
-            # threads, so it is granted neither.
+            # SCHED_FIFO for the tick (--realtime auto) and the network threads; a container
+            # without the capability or a real-time budget is refused it and runs at the normal
+            # policy (its statistics say so)
             svc["cap_add"] = ["SYS_NICE"]
-            svc["cpu_rt_runtime"] = AGENT_RT_RUNTIME_US
+            svc["cpu_rt_runtime"] = agent_rt_runtime(sum(1 for x in plan.services if x.role in ("leader", "follower")))
             svc["cpu_rt_period"] = AGENT_RT_PERIOD_US
+        if s.role == "router":
+            # `tvf router` raises its Zenoh threads to the agents' network priority when permitted
+            svc["cap_add"] = ["SYS_NICE"]
+            svc["cpu_rt_runtime"] = ROUTER_RT_RUNTIME_US
+            svc["cpu_rt_period"] = AGENT_RT_PERIOD_US
+        if s.role == "recorder":
+            # `tvf swarm` passes the command's wall clock; compose-check sets it before `up` (startup_s)
+            svc["environment"] = {"TVF_LAUNCHED_NS": "${TVF_LAUNCHED_NS:-}"}
         if s.role == "follower":
             # a follower that dies (not one stopped by compose or `docker kill`, which the engine
             # counts as stopped by hand) is started again and rejoins with its plant state
@@ -481,6 +501,9 @@ def write_compose(topology: str, out: str, duration: float | None, secure: bool 
 __all__ = [
     "AGENT_RT_PERIOD_US",
     "AGENT_RT_RUNTIME_US",
+    "ENGINE_RT_BUDGET_US",
+    "ROUTER_RT_RUNTIME_US",
+    "agent_rt_runtime",
     "BASE_IMAGE",
     "CLIENT_CONFIG",
     "COMPOSE_WAIT_S",

@@ -368,6 +368,7 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "agent_stall_max_ms": max((x["ms"] for x in single), default=0.0),
         "agent_stalls": sorted(single, key=lambda x: -x["ms"])[:AGENT_STALLS_LISTED],
         "startup_s": startup_seconds(run),
+        **leader_awaited(finals, run.leader),
         "agent_timing": agent_timing(finals),
         # every agent's tick at SCHED_FIFO (False: at least one ran at the normal policy; None: not reported)
         "realtime_all": (all(bool(f.get("realtime")) for f in finals.values())
@@ -381,6 +382,17 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "accounting": per_agent,
         **recorder_metrics(run),  # the recorder's lag, queue, cost, drops (defined at the end)
     }
+
+
+def leader_awaited(finals: dict[int, dict[str, Any]], leader: int | None) -> dict[str, Any]:
+    """What the leader waited for before fixing the epoch: ``leader_awaited`` (the members it was
+    told to await), ``leader_started_without`` (those still absent when its wait ran out: the run went
+    on without them) and ``leader_waited_s``; None where the leader said nothing (older runs)."""
+    aw = finals.get(leader).get("awaited") if leader is not None and leader in finals else None
+    if not isinstance(aw, dict):
+        return {"leader_awaited": None, "leader_started_without": None, "leader_waited_s": None}
+    return {"leader_awaited": aw.get("members"), "leader_started_without": aw.get("missing"),
+            "leader_waited_s": aw.get("waited_s")}
 
 
 def measured_links(

@@ -37,7 +37,7 @@ import struct
 import tempfile
 import time
 from array import array
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -449,6 +449,9 @@ class _ChunkIndexSpill(list):  # type: ignore[type-arg]
         self._file.close()
 
 
+Tee = Callable[[str, str, str, bytes, str, bytes, int], None]
+
+
 class RunWriter:
     """Writes one run file. Use as a context manager; :meth:`close` finishes the file.
 
@@ -508,6 +511,10 @@ class RunWriter:
         self.unflushed_oldest_log_ns: int | None = None
         """The oldest log time written since the last flush (not on disk yet); None when none is."""
         self._newest_log_ns: int | None = None
+        self.tee: Tee | None = None
+        """Called with every message written (topic, schema name, schema encoding, schema data, message
+        encoding, data, log time): the recorder's live server (``--live``)."""
+        self._schema_data: dict[str, bytes] = {}
         appender = _ChunkAppender.of(self._writer)
         self.fast_path = appender is not None
         """Messages go straight into the open chunk (see _ChunkAppender), not via Writer.add_message."""
@@ -614,8 +621,48 @@ class RunWriter:
         u = self._newest_log_ns
         if u is None or log_ns > u:
             self._newest_log_ns = log_ns
+        if self.tee is not None:
+            sd = self._schema_data.get(schema_name)
+            if sd is None:
+                sd = self._schema_data[schema_name] = json.dumps(SCHEMAS[schema_name]).encode()
+            self.tee(topic, schema_name, SCHEMA_ENCODING, sd, MESSAGE_ENCODING, data, log_ns)
         if time.monotonic() - self._last_flush >= self._flush_interval_s:
             self.flush()
+
+    def write_encoded(
+        self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes, message_encoding: str,
+        data: bytes, log_time_ns: int, publish_time_ns: int,
+    ) -> None:
+        """Write one message already encoded (the Foxglove scene: protobuf against Foxglove's own
+        schemas); channel and schema registered on first use, like :meth:`write`. Readers of the run
+        (:func:`read_run`) skip encodings other than JSON."""
+        if self._closed:
+            raise RecordingError(f"run file {self.path}: expected an open writer, got write_encoded() after close()")
+        log_ns, pub_ns = int(log_time_ns), int(publish_time_ns)
+        if log_ns < 0 or pub_ns < 0:
+            raise RecordingError(f"{topic}: expected non-negative log/publish times (ns), got {log_ns}, {pub_ns}")
+        cid = self._channels.get(topic)
+        if cid is None:
+            key = f"{schema_encoding}:{schema_name}"
+            sid = self._schemas.get(key)
+            if sid is None:
+                sid = self._schemas[key] = int(
+                    self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data))
+            cid = self._channels[topic] = int(
+                self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid))
+        n = self.counts.get(topic, 0)
+        try:
+            self._add(cid, log_ns, data, pub_ns, n & 0xFFFFFFFF)
+        except OSError as e:
+            raise RecordingError(f"cannot write run file {self.path}: {e}") from e
+        self.counts[topic] = n + 1
+        self.message_count += 1
+        if self.unflushed_oldest_log_ns is None or log_ns < self.unflushed_oldest_log_ns:
+            self.unflushed_oldest_log_ns = log_ns
+        if self._newest_log_ns is None or log_ns > self._newest_log_ns:
+            self._newest_log_ns = log_ns
+        if self.tee is not None:
+            self.tee(topic, schema_name, schema_encoding, schema_data, message_encoding, data, log_ns)
 
     def _add_message(self, cid: int, log: int, data: bytes, pub: int, seq: int) -> None:
         self._writer.add_message(channel_id=cid, log_time=log, data=data, publish_time=pub, sequence=seq)
@@ -899,6 +946,11 @@ class _FileRead:
     attachments: dict[str, bytes]
     problems: list[str]
     complete: bool
+    # messages of other encodings (the Foxglove scene): (log, publish, topic, data), and every
+    # channel's (schema name, schema encoding, schema data, message encoding) by topic: what recover
+    # needs to write them again
+    other: list[tuple[int, int, str, bytes]] = field(default_factory=list)
+    channel_info: dict[str, tuple[str, str, bytes, str]] = field(default_factory=dict)
 
 
 def _parts(p: Path) -> list[tuple[int, Path]]:
@@ -938,6 +990,8 @@ def _read_file(p: Path, progress: bool | None) -> _FileRead:
     metadata: dict[str, dict[str, str]] = {}
     attachments: dict[str, bytes] = {}
     raw: dict[str, _Raw] = {}
+    other: list[tuple[int, int, str, bytes]] = []
+    channel_info: dict[str, tuple[str, str, bytes, str]] = {}
     problems: list[str] = []
     header_seen = False
     complete = False
@@ -955,7 +1009,12 @@ def _read_file(p: Path, progress: bool | None) -> _FileRead:
                 raise RecordingError(
                     f"run file {p}: message on channel {rec.channel_id}, which has no channel record"
                 )
+            if ch.topic not in channel_info:
+                sc = schemas.get(ch.schema_id)
+                channel_info[ch.topic] = (sc.name, sc.encoding, sc.data, ch.message_encoding) if sc else (
+                    "", "", b"", ch.message_encoding)
             if ch.message_encoding != MESSAGE_ENCODING:
+                other.append((rec.log_time, rec.publish_time, ch.topic, rec.data))
                 return
             try:
                 msg = orjson.loads(rec.data)  # orjson.JSONDecodeError is a ValueError
@@ -1004,7 +1063,7 @@ def _read_file(p: Path, progress: bool | None) -> _FileRead:
             )
             complete = False
 
-    return _FileRead(raw, metadata, attachments, problems, complete)
+    return _FileRead(raw, metadata, attachments, problems, complete, other, channel_info)
 
 
 def _manifest_of(p: Path, fr: _FileRead) -> dict[str, Any]:
@@ -1109,25 +1168,31 @@ def recover(path: str | Path, out: str | Path) -> dict[str, Any]:
     files = [p, *part_paths(p)]
     reads = [_read_file(q, None) for q in files]
     man = _manifest_of(p, reads[0])
-    rows: list[tuple[int, int, str, dict[str, Any]]] = []
+    rows: list[tuple[int, int, str, dict[str, Any] | bytes]] = []
+    info_of: dict[str, tuple[str, str, bytes, str]] = {}
     for fr in reads:
         for topic, r in fr.raw.items():
             rows.extend(zip(r.log, r.pub, [topic] * len(r.msgs), r.msgs, strict=True))
+        rows.extend(fr.other)
+        info_of.update(fr.channel_info)
     rows.sort(key=lambda x: x[0])
     written = 0
     with RunWriter(o, {**man, "recovered_from": [q.name for q in files]}) as w:
         for log_ns, pub_ns, topic, msg in rows:
             info = parse_topic(topic)
-            if info is None:
-                continue
-            w.write(topic, _SCHEMA_OF_KIND[info.kind], msg, log_ns, pub_ns)
+            if info is not None and isinstance(msg, dict):
+                w.write(topic, _SCHEMA_OF_KIND[info.kind], msg, log_ns, pub_ns)
+            else:  # the scene's channels (protobuf, and the formation's JSON) as they were
+                name, enc, sdata, menc = info_of[topic]
+                data = msg if isinstance(msg, bytes) else encode_message(msg, topic)[0]
+                w.write_encoded(topic, name, enc, sdata, menc, data, log_ns, pub_ns)
             written += 1
         for q, fr in zip(files, reads, strict=True):
             for name, md in fr.metadata.items():
                 if name != MANIFEST_METADATA and "json" in md:
                     w.write_metadata(name if q == p else f"{name}@{q.name}", json.loads(md["json"]))
     return {"out": str(o), "messages": written, "files": [
-        {"file": str(q), "messages": sum(len(r.msgs) for r in fr.raw.values()), "complete": fr.complete,
+        {"file": str(q), "messages": sum(len(r.msgs) for r in fr.raw.values()) + len(fr.other), "complete": fr.complete,
          "problems": fr.problems} for q, fr in zip(files, reads, strict=True)]}
 
 
