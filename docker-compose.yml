@@ -33,6 +33,9 @@ services:
         target: "/tvf/certs/router.pem"
       - source: "router-key"
         target: "/tvf/certs/router.key"
+    cap_add: ["SYS_NICE"]
+    cpu_rt_runtime: 150000
+    cpu_rt_period: 1000000
   recorder:
     image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
@@ -63,6 +66,8 @@ services:
       - source: "recorder-key"
         target: "/tvf/certs/recorder.key"
     volumes: ["recording:/tvf/data"]
+    environment:
+      TVF_LAUNCHED_NS: "${TVF_LAUNCHED_NS:-}"
   follower-1:
     image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
@@ -95,7 +100,7 @@ services:
       - source: "follower-1-key"
         target: "/tvf/certs/follower-1.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 120000
+    cpu_rt_runtime: 114000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-1:/tvf/state"]
@@ -131,7 +136,7 @@ services:
       - source: "follower-2-key"
         target: "/tvf/certs/follower-2.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 120000
+    cpu_rt_runtime: 114000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-2:/tvf/state"]
@@ -167,7 +172,7 @@ services:
       - source: "follower-3-key"
         target: "/tvf/certs/follower-3.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 120000
+    cpu_rt_runtime: 114000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-3:/tvf/state"]
@@ -203,7 +208,7 @@ services:
       - source: "follower-4-key"
         target: "/tvf/certs/follower-4.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 120000
+    cpu_rt_runtime: 114000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-4:/tvf/state"]
@@ -239,7 +244,7 @@ services:
       - source: "follower-5-key"
         target: "/tvf/certs/follower-5.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 120000
+    cpu_rt_runtime: 114000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-5:/tvf/state"]
@@ -275,7 +280,7 @@ services:
       - source: "follower-6-key"
         target: "/tvf/certs/follower-6.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 120000
+    cpu_rt_runtime: 114000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-6:/tvf/state"]
@@ -323,7 +328,7 @@ services:
       - source: "leader-key"
         target: "/tvf/certs/leader.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 120000
+    cpu_rt_runtime: 114000
     cpu_rt_period: 1000000
 networks:
   tvf:

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import websockets
-
 from google.protobuf.descriptor_pb2 import FileDescriptorProto, FileDescriptorSet
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory

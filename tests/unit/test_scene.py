@@ -4,6 +4,7 @@ published schemas."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -18,6 +19,10 @@ from tvf_mesh.runfile.recording import RunWriter, link_topic, read_run, telemetr
 from tvf_mesh.runfile.scene import SCENE_PERIOD_S, SceneBuilder, formation_topic, scene_topic, transform_topic
 
 H = {1: (1.0, 0.0), 2: (0.0, 2.0), 3: (-3.0, 0.0)}
+
+
+def _flat(points: list[tuple[float, float]]) -> list[float]:
+    return [c for p in points for c in p]
 
 
 def _builder() -> SceneBuilder:
@@ -42,7 +47,7 @@ def test_the_scene_is_due_at_its_rate_of_swarm_time_and_names_each_error() -> No
             msgs = b.build(t, 1_000_000_000 + k * 10_000_000)
             emitted.append((t, msgs))
     assert len(emitted) == pytest.approx(5.0 / SCENE_PERIOD_S + 1, abs=1)
-    gaps = [b2[0] - b1[0] for b1, b2 in zip(emitted, emitted[1:], strict=False)]
+    gaps = [b2[0] - b1[0] for b1, b2 in itertools.pairwise(emitted)]
     assert all(g == pytest.approx(SCENE_PERIOD_S, abs=0.011) for g in gaps), gaps
     topics = [m.topic for m in emitted[-1][1]]
     assert topics == [scene_topic("sc"), transform_topic("sc"), formation_topic("sc")]
@@ -76,9 +81,9 @@ def test_a_written_scene_decodes_with_mcaps_protobuf_decoder_against_foxgloves_s
     assert set(ents) == {"agents", "targets", "edges"} and all(e.frame_id == "world" for e in ents.values())
     x0 = (4.0, -2.0)  # t = 2
     spheres = [(s.pose.position.x, s.pose.position.y) for s in ents["agents"].spheres]
-    assert spheres == pytest.approx([(x0[0] + h[0], x0[1] + h[1]) for h in H.values()])
+    assert _flat(spheres) == pytest.approx(_flat([(x0[0] + h[0], x0[1] + h[1]) for h in H.values()]))
     goals = [(s.pose.position.x, s.pose.position.y) for s in ents["targets"].spheres]
-    assert goals == pytest.approx(spheres)  # every follower on its target
+    assert _flat(goals) == pytest.approx(_flat(spheres))  # every follower on its target
     (cube,) = ents["agents"].cubes
     assert (cube.pose.position.x, cube.pose.position.y) == pytest.approx(x0)
     assert [t.text for t in ents["agents"].texts] == ["1", "2", "3", "leader"]

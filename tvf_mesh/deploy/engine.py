@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tvf_mesh.errors import DeployError
 from tvf_mesh.deploy.plan import ENGINE_RT_BUDGET_US
+from tvf_mesh.errors import DeployError
 
 OFFICIAL_BASE = "python:3.11-slim"
 LOCAL_BASE = "tvf-base:bookworm"

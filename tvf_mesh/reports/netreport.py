@@ -388,7 +388,7 @@ def leader_awaited(finals: dict[int, dict[str, Any]], leader: int | None) -> dic
     """What the leader waited for before fixing the epoch: ``leader_awaited`` (the members it was
     told to await), ``leader_started_without`` (those still absent when its wait ran out: the run went
     on without them) and ``leader_waited_s``; None where the leader said nothing (older runs)."""
-    aw = finals.get(leader).get("awaited") if leader is not None and leader in finals else None
+    aw = finals[leader].get("awaited") if leader is not None and leader in finals else None
     if not isinstance(aw, dict):
         return {"leader_awaited": None, "leader_started_without": None, "leader_waited_s": None}
     return {"leader_awaited": aw.get("members"), "leader_started_without": aw.get("missing"),

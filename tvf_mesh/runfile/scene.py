@@ -52,7 +52,7 @@ def _pb() -> Any:
 
 def file_descriptor_set(message_cls: Any) -> bytes:
     """The FileDescriptorSet of a protobuf message class, dependencies first: an MCAP protobuf schema."""
-    from google.protobuf.descriptor_pb2 import FileDescriptorProto, FileDescriptorSet
+    from google.protobuf.descriptor_pb2 import FileDescriptorProto, FileDescriptorSet  # type: ignore[import-untyped]
 
     fds = FileDescriptorSet()
     seen: set[str] = set()
@@ -106,7 +106,8 @@ class SceneBuilder:
     period_s: float = SCENE_PERIOD_S
     _pos: dict[int, tuple[float, float]] = field(default_factory=dict)
     _offset: dict[int, tuple[float, float]] = field(default_factory=dict)  # h_i on the plane
-    _next_t: float | None = None
+    _t0: float | None = None  # swarm time of the first scene; the n-th is due at t0 + n * period
+    _n: int = 0
     emitted: int = 0
 
     def __post_init__(self) -> None:
@@ -137,9 +138,10 @@ class SceneBuilder:
     def due(self, t: float) -> bool:
         if not math.isfinite(t):
             return False
-        if self._next_t is None:
-            self._next_t = t
-        return t >= self._next_t
+        if self._t0 is None:
+            self._t0 = t
+        # on the grid t0 + n * period, with a tolerance: sums of float periods drift past it
+        return t >= self._t0 + self._n * self.period_s - 1e-9
 
     def _reference(self) -> tuple[float, float] | None:
         """x_0 on the plane; leaderless: the followers' mean of x_i - h_i."""
@@ -256,8 +258,9 @@ class SceneBuilder:
             out.append(SceneMessage(formation_topic(self.swarm), FORMATION_SCHEMA, "jsonschema",
                                     self._formation_schema, "json", orjson.dumps(body)))
         self.emitted += 1
-        assert self._next_t is not None
-        self._next_t += self.period_s * max(1, math.floor((t - self._next_t) / self.period_s) + 1)
+        t0 = t if self._t0 is None else self._t0
+        self._t0 = t0
+        self._n = max(self._n + 1, math.floor((t - t0) / self.period_s + 1e-9) + 1)
         return out
 
     def _schema(self, key: str, cls: Any) -> bytes:
