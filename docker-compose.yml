@@ -34,8 +34,6 @@ services:
       - source: "router-key"
         target: "/tvf/certs/router.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 150000
-    cpu_rt_period: 1000000
   recorder:
     image: "${TVF_IMAGE:-tvf-mesh:latest}"
     build:
@@ -100,7 +98,7 @@ services:
       - source: "follower-1-key"
         target: "/tvf/certs/follower-1.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 114000
+    cpu_rt_runtime: 120000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-1:/tvf/state"]
@@ -136,7 +134,7 @@ services:
       - source: "follower-2-key"
         target: "/tvf/certs/follower-2.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 114000
+    cpu_rt_runtime: 120000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-2:/tvf/state"]
@@ -172,7 +170,7 @@ services:
       - source: "follower-3-key"
         target: "/tvf/certs/follower-3.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 114000
+    cpu_rt_runtime: 120000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-3:/tvf/state"]
@@ -208,7 +206,7 @@ services:
       - source: "follower-4-key"
         target: "/tvf/certs/follower-4.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 114000
+    cpu_rt_runtime: 120000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-4:/tvf/state"]
@@ -244,7 +242,7 @@ services:
       - source: "follower-5-key"
         target: "/tvf/certs/follower-5.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 114000
+    cpu_rt_runtime: 120000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-5:/tvf/state"]
@@ -280,7 +278,7 @@ services:
       - source: "follower-6-key"
         target: "/tvf/certs/follower-6.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 114000
+    cpu_rt_runtime: 120000
     cpu_rt_period: 1000000
     restart: "on-failure"
     volumes: ["state-follower-6:/tvf/state"]
@@ -328,7 +326,7 @@ services:
       - source: "leader-key"
         target: "/tvf/certs/leader.key"
     cap_add: ["SYS_NICE"]
-    cpu_rt_runtime: 114000
+    cpu_rt_runtime: 120000
     cpu_rt_period: 1000000
 networks:
   tvf:

@@ -157,13 +157,12 @@ def test_compose_round_trip_against_the_topology(ex1_plan: Any) -> None:
         assert c["image"] == IMAGE == "${TVF_IMAGE:-tvf-mesh:latest}"
         assert [m["target"] for m in c["configs"]] == [f"{WORKDIR}/{n}" for n in s.configs]
         assert c.get("depends_on", {}) == {d: {"condition": cond} for d, cond in s.depends_on}
-        # the agents tick SCHED_FIFO and the router raises its Zenoh threads; nothing else asks for
-        # it (least privilege) ...
-        rt = s.role in ("leader", "follower", "router")
-        assert c.get("cap_add") == (["SYS_NICE"] if rt else None), s.name
-        # ... and only they get a real-time budget (cgroup v1 grants a container none by default)
-        want = ROUTER_RT_RUNTIME_US if s.role == "router" else agent_rt_runtime(7) if rt else None
-        assert c.get("cpu_rt_runtime") == want, s.name
+        # the agents tick SCHED_FIFO and the router raises its niceness; nothing else asks for it
+        # (least privilege) ...
+        assert c.get("cap_add") == (["SYS_NICE"] if s.role in ("leader", "follower", "router") else None), s.name
+        # ... and only the agents get a real-time budget (cgroup v1 grants a container none by default)
+        rt = s.role in ("leader", "follower")
+        assert c.get("cpu_rt_runtime") == (agent_rt_runtime(7) if rt else None), s.name
         assert c.get("cpu_rt_period") == (AGENT_RT_PERIOD_US if rt else None), s.name
         # the recorder takes the launcher's clock from the environment (startup_s)
         assert c.get("environment") == ({"TVF_LAUNCHED_NS": "${TVF_LAUNCHED_NS:-}"} if s.role == "recorder" else None)
@@ -410,4 +409,4 @@ def test_real_time_budgets_fit_the_engines_for_any_swarm_size() -> None:
         each = agent_rt_runtime(n)
         assert 0 < each <= AGENT_RT_RUNTIME_US, n
         assert ROUTER_RT_RUNTIME_US + n * each <= ENGINE_RT_BUDGET_US, n
-    assert agent_rt_runtime(7) == 114_000
+    assert agent_rt_runtime(7) == AGENT_RT_RUNTIME_US

@@ -48,13 +48,15 @@ BASE_IMAGE = "${TVF_BASE:-python:3.11-slim}"
 COMPOSE_WAIT_S = 300.0
 # Real-time budgets (cgroup v1 gives a container none). The engine holds ENGINE_RT_BUDGET_US of the
 # host's 950 ms of SCHED_FIFO per second (dockerd --cpu-rt-runtime; tvf_mesh.deploy.engine) and the
-# compose file hands it out per container, per second per CPU: the router ROUTER_RT_RUNTIME_US
-# (every sample crosses it: at the normal policy on a busy host it stalled ~100 ms and its clients'
-# queues dropped 18-20 samples of three links at once), each agent an equal share of the rest, at
-# most AGENT_RT_RUNTIME_US (a follower's tick takes ~0.5 ms of 5). The recorder gets none: its lag
-# at the normal policy stayed ~0.5 s, inside its bound, and it says it ran without.
+# compose file hands it out per container, per second per CPU: each agent an equal share, at most
+# AGENT_RT_RUNTIME_US (a follower's tick takes ~0.5 ms of 5). The router gets none: with 150 ms its
+# threads (every routed sample, TLS included) ran out of it every second and were throttled until
+# the next period (the leader's samples stopped ~0.2 s each second, every link lost 13.5 %); at the
+# normal policy with nice -10 (tvf_mesh.net.router.ROUTER_NICE; SYS_NICE permits it) it forwards
+# ahead of everything but the agents' real-time threads. The recorder gets none either: its lag at
+# the normal policy stays inside its bound, and its statistics say it ran without.
 ENGINE_RT_BUDGET_US = 950_000
-ROUTER_RT_RUNTIME_US = 150_000
+ROUTER_RT_RUNTIME_US = 0
 AGENT_RT_RUNTIME_US = 120_000
 AGENT_RT_PERIOD_US = 1_000_000
 
@@ -356,10 +358,8 @@ def compose_document(plan: Plan, *, context: str, config_sources: Mapping[str, s
             svc["cpu_rt_runtime"] = agent_rt_runtime(sum(1 for x in plan.services if x.role in ("leader", "follower")))
             svc["cpu_rt_period"] = AGENT_RT_PERIOD_US
         if s.role == "router":
-            # `tvf router` raises its Zenoh threads to the agents' network priority when permitted
+            # nice -10 for its threads (no real-time budget: SCHED_FIFO is refused, see above)
             svc["cap_add"] = ["SYS_NICE"]
-            svc["cpu_rt_runtime"] = ROUTER_RT_RUNTIME_US
-            svc["cpu_rt_period"] = AGENT_RT_PERIOD_US
         if s.role == "recorder":
             # `tvf swarm` passes the command's wall clock; compose-check sets it before `up` (startup_s)
             svc["environment"] = {"TVF_LAUNCHED_NS": "${TVF_LAUNCHED_NS:-}"}

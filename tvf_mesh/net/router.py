@@ -9,6 +9,7 @@ start-up on an idle machine, and up to 2.9 s next to a running swarm.
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
 from dataclasses import replace
@@ -28,6 +29,22 @@ def setup_logging(level: str = "INFO", name: str = "") -> None:
     )
 
 
+# Niceness of the router's threads at the normal policy (set before Zenoh starts them: they inherit
+# it). Where SCHED_FIFO is refused, or its budget is too small to be worth asking for (a container:
+# with 150 ms of real-time per second the router's threads were throttled every second, the leader's
+# samples stopping ~0.2 s at the same phase and every link losing 13.5 %), this puts every routed
+# message ahead of the normal-policy work beside it (the recorder's drain, builds, shells).
+ROUTER_NICE = -10
+
+
+def _raise_nice() -> int | None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, ROUTER_NICE)
+    except OSError:
+        return None
+    return ROUTER_NICE
+
+
 def run_router(net: NetConfig, net_priority: int) -> int:
     """Run until SIGINT/SIGTERM. Its Zenoh threads run at the agents' network priority when
     permitted: every routed message crosses them, and at the normal policy they forward behind the
@@ -38,6 +55,9 @@ def run_router(net: NetConfig, net_priority: int) -> int:
     old = signal.pthread_sigmask(signal.SIG_BLOCK, ends)
     try:
         setup_logging(name="router")
+        nice = _raise_nice()
+        log.info("router: nice %s%s", nice if nice is not None else os.getpriority(os.PRIO_PROCESS, 0),
+                 "" if nice is not None else f" ({ROUTER_NICE} refused: no CAP_SYS_NICE)")
         net = replace(net, mode="router", listen=net.listen or (transport.data_endpoint("0.0.0.0", 7447, secure=False),))
         sess = transport.open_session(net)
         log.info("router %s listening on %s", sess.zid(), list(net.listen))
