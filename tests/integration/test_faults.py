@@ -95,7 +95,7 @@ def _swarm(topo: Path, out: Path, duration: float, *extra: str) -> subprocess.Po
 
 def test_recorder_sigkill_keeps_everything_but_the_last_flush_interval(tmp_path: Path) -> None:
     """SIGKILL the recorder mid-run: every sample it received more than its lag bound (1 s; it
-    flushes every 0.25 s) before the kill is in its truncated file, contiguous by sequence numbers; the supervisor starts
+    flushes every 0.1 s) before the kill is in its truncated file, contiguous by sequence numbers; the supervisor starts
     a new recorder, which writes the run's next part; read_run merges both and `tvf recover` turns
     them into one finished file."""
     topo = unique_topology(tmp_path, "example1", "kill")
@@ -187,7 +187,7 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
 ) -> None:
     """SIGKILL the recorder late in the run (t >= kill_at, after the epoch), with every agent still
     sending: the killed file's newest message, read with mcap's own stream reader, is at most 1.5 s
-    older than the kill (the recorder flushes every 0.25 s and stays within its 1 s lag bound: at the
+    older than the kill (the recorder flushes every 0.1 s and stays within its 1 s lag bound: at the
     normal policy it once fell 23 s behind over a 30 s run). The report of the whole run (both
     parts) says the recorder's worst lag stayed within 1 s.
 

@@ -63,9 +63,11 @@ log = logging.getLogger(__name__)
 # near FLUSH_INTERVAL_S + this.
 DRAIN_INTERVAL_S = 0.1
 # Flush (finish the chunk) this often, by the drain loop's clock: what is on disk is at most this
-# old plus one drain, leaving 3/4 of RECORDER_LAG_BOUND_S for a backlog (a chunk of 0.25 s of
-# Example 1 is ~150 kB before zstd: ~2 ms to compress, compression ratio as with 1 MB chunks).
-FLUSH_INTERVAL_S = 0.25
+# old plus one drain, leaving ~4/5 of RECORDER_LAG_BOUND_S for a backlog or a stall of the host (a
+# chunk of 0.1 s of Example 1 is ~60 kB before zstd: ~1 ms to compress). At 0.25 s the lag's floor
+# was ~0.4 s and one 0.7 s pause of the VM (822 deadline misses in that minute of a 30 min soak)
+# took it to 1.08 s.
+FLUSH_INTERVAL_S = 0.1
 # Work at most this long per drain before blocking (a short sleep): at SCHED_FIFO the loop must
 # block regularly, or RLIMIT_RTTIME demotes it, and the polling thread needs the GIL.
 DRAIN_BUDGET_S = 0.05
