@@ -222,6 +222,16 @@ def _out_file(flag: str, path: str | Path) -> Path:
     return p
 
 
+def _write_out(flag: str, path: str | Path, text: str) -> Path:
+    """Write ``text`` to an output file (:func:`_out_file`'s checks); TvfError naming the OS error."""
+    o = _out_file(flag, path)
+    try:
+        o.write_text(text)
+    except OSError as e:
+        raise TvfError(f"{flag} {o}: expected a writable file, got: {e.strerror or e}") from e
+    return o
+
+
 def _seconds_signed(name: str) -> Any:
     def parse(s: str) -> float:
         neg = s.startswith("-")

@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from tvf_mesh.cli.args import _dump, _out_file
-from tvf_mesh.errors import TvfError
+from tvf_mesh.cli.args import _dump, _write_out
 
 
 def cmd_check(path: str) -> int:
@@ -65,11 +64,7 @@ def cmd_export_row(args: argparse.Namespace) -> int:
 
     text = row_toml(load_scenario(args.file), args.agent_id)
     if args.out:
-        o = _out_file("--out", args.out)
-        try:
-            o.write_text(text)
-        except OSError as e:
-            raise TvfError(f"--out {o}: expected a writable file, got: {e.strerror or e}") from e
+        _write_out("--out", args.out, text)
     else:
         print(text, end="")
     return 0

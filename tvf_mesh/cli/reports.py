@@ -166,18 +166,13 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 def cmd_layout(path: str, out: str | None) -> int:
     """`tvf layout`: the Foxglove layout of a scenario's run (tvf_mesh.runfile.layout)."""
-    from tvf_mesh.cli.args import _out_file
+    from tvf_mesh.cli.args import _write_out
     from tvf_mesh.model.topology import load_scenario
     from tvf_mesh.runfile.layout import layout_for_scenario
 
     text = layout_json(layout_for_scenario(load_scenario(path)))
     if out:
-        o = _out_file("--out", out)
-        try:
-            o.write_text(text)
-        except OSError as e:
-            raise TvfError(f"--out {o}: expected a writable file, got: {e.strerror or e}") from e
-        print(f"layout: {o} (Foxglove: Layouts, Import from file)")
+        print(f"layout: {_write_out('--out', out, text)} (Foxglove: Layouts, Import from file)")
     else:
         print(text, end="")
     return 0

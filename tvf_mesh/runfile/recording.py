@@ -608,19 +608,8 @@ class RunWriter:
             sequence = int(seq) & 0xFFFFFFFF
         else:
             sequence = n & 0xFFFFFFFF
-        try:
-            self._add(cid, log_ns, data, pub_ns, sequence)
-        except OSError as e:
-            raise RecordingError(f"cannot write run file {self.path}: {e}") from e
-        self.counts[topic] = n + 1
+        self._append(topic, cid, n, log_ns, pub_ns, data, sequence)
         self.nonfinite_count += nbad
-        self.message_count += 1
-        u = self.unflushed_oldest_log_ns
-        if u is None or log_ns < u:
-            self.unflushed_oldest_log_ns = log_ns
-        u = self._newest_log_ns
-        if u is None or log_ns > u:
-            self._newest_log_ns = log_ns
         if self.tee is not None:
             sd = self._schema_data.get(schema_name)
             if sd is None:
@@ -651,18 +640,24 @@ class RunWriter:
             cid = self._channels[topic] = int(
                 self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid))
         n = self.counts.get(topic, 0)
+        self._append(topic, cid, n, log_ns, pub_ns, data, n & 0xFFFFFFFF)
+        if self.tee is not None:
+            self.tee(topic, schema_name, schema_encoding, schema_data, message_encoding, data, log_ns)
+
+    def _append(self, topic: str, cid: int, n: int, log_ns: int, pub_ns: int, data: bytes, sequence: int) -> None:
+        """One record into the open chunk, and the writer's counts and unflushed/newest log times."""
         try:
-            self._add(cid, log_ns, data, pub_ns, n & 0xFFFFFFFF)
+            self._add(cid, log_ns, data, pub_ns, sequence)
         except OSError as e:
             raise RecordingError(f"cannot write run file {self.path}: {e}") from e
         self.counts[topic] = n + 1
         self.message_count += 1
-        if self.unflushed_oldest_log_ns is None or log_ns < self.unflushed_oldest_log_ns:
+        u = self.unflushed_oldest_log_ns
+        if u is None or log_ns < u:
             self.unflushed_oldest_log_ns = log_ns
-        if self._newest_log_ns is None or log_ns > self._newest_log_ns:
+        u = self._newest_log_ns
+        if u is None or log_ns > u:
             self._newest_log_ns = log_ns
-        if self.tee is not None:
-            self.tee(topic, schema_name, schema_encoding, schema_data, message_encoding, data, log_ns)
 
     def _add_message(self, cid: int, log: int, data: bytes, pub: int, seq: int) -> None:
         self._writer.add_message(channel_id=cid, log_time=log, data=data, publish_time=pub, sequence=seq)
