@@ -83,9 +83,10 @@ def ensure_engine() -> str:
     if dockerd is None or os.geteuid() != 0:
         raise DeployError("container engine: expected a running docker daemon, got none (start it: dockerd)")
     log(f"starting dockerd (real-time budget {RT_BUDGET_US} us/s for its containers)")
-    logf = open("/var/log/tvf-dockerd.log", "ab")  # noqa: SIM115 - the daemon outlives this process
-    subprocess.Popen([dockerd, f"--cpu-rt-runtime={RT_BUDGET_US}"], stdout=logf, stderr=logf,
-                     start_new_session=True)
+    # Detached through sh (setsid, backgrounded): the daemon outlives this process, and no Popen
+    # object or log handle of ours is left to be reaped or closed (a test's `-W error` counts both).
+    run(["sh", "-c", 'setsid "$0" "$1" </dev/null >>/var/log/tvf-dockerd.log 2>&1 &',
+         dockerd, f"--cpu-rt-runtime={RT_BUDGET_US}"])
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline:
         if daemon_up(docker):
