@@ -31,12 +31,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tvf_mesh import cache_base, source_hash
 from tvf_mesh.deploy.plan import ENGINE_RT_BUDGET_US
 from tvf_mesh.errors import DeployError
 
 OFFICIAL_BASE = "python:3.11-slim"
 LOCAL_BASE = "tvf-base:bookworm"
 IMAGE_REPO = "tvf-mesh"
+DEPS_IMAGE = "tvf-mesh-deps:latest"  # the dependencies' stage of deploy/Dockerfile
 RT_BUDGET_US = ENGINE_RT_BUDGET_US  # what the engine may hand its containers (the compose file's sum)
 
 
@@ -165,17 +167,35 @@ def image_key(root: Path, base_id: str) -> str:
     return h.hexdigest()[:12]
 
 
+def seed_compiled(root: Path) -> Path:
+    """deploy/numba-seed/: what this host compiled from the package's current sources, for the image's
+    build to load instead of compiling (the image's package has the same files, so the same cache
+    name and, by PackageCacheLocator, the same paths inside it). Empty when nothing is compiled yet."""
+    seed = root / "deploy" / "numba-seed"
+    seed.mkdir(parents=True, exist_ok=True)
+    for old in seed.glob("numba-*"):
+        shutil.rmtree(old, ignore_errors=True)
+    name = f"numba-{source_hash()[:16]}"
+    have = cache_base() / name / "tvf_mesh"
+    if have.is_dir():
+        shutil.copytree(have, seed / name / "tvf_mesh")
+    return seed
+
+
 def ensure_image(docker: str, root: Path, base: str) -> str:
     base_id = run([docker, "image", "inspect", "-f", "{{.Id}}", base], capture=True).stdout.strip()
     tag = f"{IMAGE_REPO}:{image_key(root, base_id)}"
     if run([docker, "image", "inspect", tag], check=False, capture=True).returncode == 0:
         log(f"image {tag} exists (reused)")
         return tag
-    log(f"building {tag} on {base}")
+    seed = seed_compiled(root)
+    log(f"building {tag} on {base} (compiled-code seed: {sum(1 for _ in seed.rglob('*.nbc'))} entries)")
     t0 = time.monotonic()
-    # the classic builder: Debian's docker.io ships no buildx
-    run([docker, "build", "--build-arg", f"BASE={base}", "-f", str(root / "deploy" / "Dockerfile"), "-t", tag, str(root)],
-        env={"DOCKER_BUILDKIT": "0"})
+    # the classic builder: Debian's docker.io ships no buildx. The dependencies' stage is tagged so
+    # that the prune below keeps it, and with it the layer cache the next build starts from.
+    build = [docker, "build", "--build-arg", f"BASE={base}", "-f", str(root / "deploy" / "Dockerfile")]
+    run([*build, "--target", "deps", "-t", DEPS_IMAGE, str(root)], env={"DOCKER_BUILDKIT": "0"})
+    run([*build, "-t", tag, str(root)], env={"DOCKER_BUILDKIT": "0"})
     log(f"built {tag} in {time.monotonic() - t0:.0f} s")
     # keep one image of this project (each is ~1 GB): older tags and the build's leftovers go
     old = [t for t in run([docker, "image", "ls", IMAGE_REPO, "--format", "{{.Repository}}:{{.Tag}}"],
