@@ -249,7 +249,10 @@ def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: 
     assert metrics["observer_delivery_min"] >= 0.99 and metrics["recorded_fraction"] >= 0.99, (
         metrics["observer_delivery_min"], metrics["recorded_fraction"], metrics["links"])
     assert metrics["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
-    assert 0.67 <= float(metrics["ratio_to_sim"]) <= 1.5, metrics["ratio_to_sim"]  # the error is unaffected
+    from tests.hoststall import host_state  # here: this file also runs as the probes' script
+
+    assert 0.67 <= float(metrics["ratio_to_sim"]) <= 1.5, (  # the error is unaffected
+        metrics["ratio_to_sim"], metrics.get("worst_window"), metrics.get("host_busy"), host_state())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,6 +25,7 @@ import pytest
 import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES
+from tests.hoststall import once_more_if_the_host_explains
 from tests.integration.test_swarm import unique_topology
 from tests.security_probe import check_rogue_outcome
 from tvf_mesh.deploy.plan import Plan, make_plan, zenoh_client_config, zenoh_router_config
@@ -304,6 +305,10 @@ def test_rogue_sessions_cannot_reach_the_secure_routed_swarm(tmp_path: Path) -> 
     """(i) no certificate, a forged one, plain TCP: refused; (ii) agent 5's valid certificate
     impersonating agents 2 and 3, joining as agent 99, forging records and the epoch: nothing
     reaches agent 3 or anyone else, and the tracking error matches the twin's."""
+    once_more_if_the_host_explains(_rogues_against_the_routed_swarm, tmp_path)
+
+
+def _rogues_against_the_routed_swarm(tmp_path: Path, seen: dict[str, Any]) -> None:
     topo = unique_topology(tmp_path, "example1", "sec")
     swarm = load_scenario(topo).name
     forged = forged_identity(tmp_path, swarm)
@@ -321,6 +326,7 @@ def test_rogue_sessions_cannot_reach_the_secure_routed_swarm(tmp_path: Path) -> 
     wall = time.monotonic() - t0
     run = read_run(dep.work / "run.mcap")
     m = report(dep.work / "run.mcap")
+    seen["worst_window"] = m.get("worst_window")
     check_rogue_outcome(swarm, probes, m, run)
     print(f"secure loopback: {wall:.1f} s; rogue sent {sum(probes['rogue']['sent'].values())} messages in "
           f"{probes['rogue']['rounds']} rounds, delivered 0; intruders {probes['intruders']}; observers accepted "

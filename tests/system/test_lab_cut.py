@@ -8,11 +8,13 @@ import os
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from tests.conftest import TOPOLOGIES
+from tests.hoststall import once_more_if_the_host_explains
 from tests.integration.test_router_restart import BOUND, recovered
 from tests.integration.test_swarm import _host_state
 from tvf_mesh.deploy.lab import LinkCut, run_lab
@@ -36,6 +38,10 @@ def namespaces(prefix: str) -> list[str]:
 
 
 def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) -> None:
+    once_more_if_the_host_explains(_cut_and_check, tmp_path)
+
+
+def _cut_and_check(tmp_path: Path, seen: dict[str, Any]) -> None:
     """Every packet the leader's host sends is dropped for t in [14, 19) s. The leader keeps its
     schedule (no publisher blocks: its tick lateness during the cut is measured); followers 1 and 4
     (the only ones hearing the leader) declare it lost 0.2 s in and track its model (degraded); the
@@ -67,6 +73,7 @@ def test_leader_link_cut_for_5s_followers_degrade_and_recover(tmp_path: Path) ->
 
     run = read_run(out)
     net = network_metrics(run)
+    seen["worst_window"] = net["worst_window"]
     assert net["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     # a hang, not a slow day: 47-52 s seen; 95 and 100 s twice on a host that had been idle for minutes
     assert wall < 150.0, (wall, res.wall_s, net["startup_s"], net["host_busy"], _host_state())

@@ -1,0 +1,43 @@
+"""A timing measurement spoiled by its host, told from a regression: measured once more.
+
+A networked run on this VM can meet a pause of the whole machine (steal) or a stall of every process
+at once (a common stall), which no code of ours causes; its figures then fail bounds that hold on
+every other run. The report names the run's worst second and whether the host explains it
+(`worst_window.host_explains`, tvf_mesh.reports.netreport.worst_window). A test wrapped here runs
+once more when, and only when, its first attempt failed and the host explains that attempt's worst
+second; the second attempt must pass on its own, so a regression still fails (both times), and the
+first attempt's failure, worst second and host state are printed."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def host_state() -> str:
+    """Load average and the CPUs' steal time so far."""
+    cpu = Path("/proc/stat").read_text().splitlines()[0].split()
+    steal_s = int(cpu[8]) / os.sysconf("SC_CLK_TCK") if len(cpu) > 8 else float("nan")
+    return f"load average {Path('/proc/loadavg').read_text().split()[:3]}, steal {steal_s:.1f} s since boot"
+
+
+def once_more_if_the_host_explains(body: Callable[[Path, dict[str, Any]], None], tmp_path: Path) -> None:
+    """``body(workdir, seen)`` runs and checks one attempt, storing its report's ``worst_window`` in
+    ``seen`` as soon as it has it."""
+    seen: dict[str, Any] = {}
+    first = tmp_path / "attempt-1"
+    first.mkdir()
+    try:
+        body(first, seen)
+        return
+    except AssertionError as e:
+        ww = seen.get("worst_window")
+        if not (isinstance(ww, dict) and ww.get("host_explains")):
+            raise
+        print(f"attempt 1 failed in a run the host explains (worst second {ww}; {host_state()}): {e!r:.2000}; "
+              "measuring once more")
+    second = tmp_path / "attempt-2"
+    second.mkdir()
+    body(second, {})
