@@ -14,6 +14,7 @@ import sys
 import time
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES, scenario_and_gains
 from tests.foxglove_check import channel_topics, check_schema, decoded
+from tests.hoststall import once_more_if_the_host_explains
 from tvf_mesh.agents.launch import warm_compiled
 from tvf_mesh.agents.runtime import RunSettings
 from tvf_mesh.model.local import agent_initial
@@ -340,6 +342,10 @@ def test_several_followers_per_process(tmp_path: Path) -> None:
 
 def test_routed_swarm_through_the_python_router(tmp_path: Path) -> None:
     """`tvf router` + every process in client mode, multicast scouting off: the deployment shape."""
+    once_more_if_the_host_explains(_routed_swarm, tmp_path)
+
+
+def _routed_swarm(tmp_path: Path, seen: dict[str, Any]) -> None:
     import socket
 
     with socket.socket() as s:
@@ -353,9 +359,12 @@ def test_routed_swarm_through_the_python_router(tmp_path: Path) -> None:
         assert router.poll() is None
         topo = unique_topology(tmp_path, "example1", "routed")
         m = swarm(topo, tmp_path / "routed.mcap", 8.0, "--mode", "client", "--connect", ep, "--no-scouting")
+        seen["worst_window"] = m.get("worst_window")
+        fig = (m["observer_delivery_min"], m["recorded_fraction"], m["ratio_to_sim"], m.get("worst_window"),
+               m.get("host_busy"), _host_state())
         assert m["processes"] == 8
-        assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999  # type: ignore[operator]
-        assert 0.67 <= float(m["ratio_to_sim"]) <= 1.5  # type: ignore[arg-type]
+        assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999, fig  # type: ignore[operator]
+        assert 0.67 <= float(m["ratio_to_sim"]) <= 1.5, fig  # type: ignore[arg-type]
     finally:
         router.send_signal(signal.SIGINT)
         _, err = router.communicate(timeout=20)
