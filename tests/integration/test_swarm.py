@@ -22,6 +22,7 @@ import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES, scenario_and_gains
 from tests.foxglove_check import channel_topics, check_schema, decoded
+from tests.hoststall import host_state as _host_state  # the name the other tests import from here
 from tests.hoststall import once_more_if_the_host_explains
 from tvf_mesh.agents.launch import warm_compiled
 from tvf_mesh.agents.runtime import RunSettings
@@ -60,13 +61,6 @@ def swarm(topo: Path, out: Path, duration: float, *extra: str) -> dict[str, obje
     assert isinstance(m, dict)
     assert "swarm: " in r.stderr and "report: " in r.stderr, r.stderr[-1000:]
     return m
-
-
-def _host_state() -> str:
-    """Load average and the CPUs' steal time so far: what a slow start-up was up against."""
-    cpu = Path("/proc/stat").read_text().splitlines()[0].split()
-    steal_s = int(cpu[8]) / os.sysconf("SC_CLK_TCK") if len(cpu) > 8 else float("nan")
-    return f"load average {Path('/proc/loadavg').read_text().split()[:3]}, steal {steal_s:.1f} s since boot"
 
 
 def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) -> None:
