@@ -41,13 +41,13 @@ from tvf_mesh.agents.runtime import Follower, RunSettings, quiet_gc  # noqa: E40
 from tvf_mesh.model.design import design  # noqa: E402
 from tvf_mesh.model.local import local_view  # noqa: E402
 from tvf_mesh.model.topology import load_scenario  # noqa: E402
-from tvf_mesh.net.transport import DEFAULT_PEER_LISTEN, NetConfig  # noqa: E402
+from tvf_mesh.net.transport import NetConfig, open_session  # noqa: E402
 from tvf_mesh.net.wire import encode_observer  # noqa: E402
 
 SUBSCRIBER = """
 import sys, time, zenoh
-c = zenoh.Config(); c.insert_json5("mode", '"peer"'); c.insert_json5("listen/endpoints", '["udp/127.0.0.1:0?rel=1;mixed_rel=1"]')
-s = zenoh.open(c); n = [0]
+from tvf_mesh.net.transport import NetConfig, open_session
+s = open_session(NetConfig()); n = [0]
 sub = s.declare_subscriber("tvf/**", lambda _s: n.__setitem__(0, n[0] + 1))
 time.sleep(float(sys.argv[1])); print(n[0])
 """
@@ -83,10 +83,7 @@ async def follower_ticks(fid: int, ticks: int, scouting: bool, state_dir: str) -
 
 
 def bare_put(ticks: int) -> dict[str, float]:
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
-    cfg.insert_json5("listen/endpoints", json.dumps(list(DEFAULT_PEER_LISTEN)))
-    s = zenoh.open(cfg)
+    s = open_session(NetConfig())  # the agents' session settings and links
     time.sleep(2.0)
     # the agents' observer publisher (tvf_mesh.agents.runtime): best-effort datagrams, DROP
     pub = s.declare_publisher("tvf/bench/obs/1", express=True, congestion_control=zenoh.CongestionControl.DROP,

@@ -4,7 +4,8 @@ held against (bench/net.py runs both in one invocation).
     zping.py sub KEY COUNT OUT.json [IDX]      # records receive - send (ns) of COUNT messages
     zping.py pub KEY COUNT RATE SIZE [NSUBS]   # COUNT puts of SIZE bytes at RATE Hz, send stamp inside,
                                                # once NSUBS subscribers are ready (fan-out)
-Same session settings as the agents: peer mode, loopback listener, multicast scouting, BLOCK.
+Same session settings as the agents (tvf_mesh.net.transport: peer mode, a TCP and a UDP loopback
+listener, multicast scouting), BLOCK.
 With ZPING_SCHED=agent both ends also get the agents' scheduling with --net-priority (tvf_mesh.net.sched):
 Zenoh's threads at SCHED_FIFO NET_PRIORITY, the publishing thread at TICK_PRIORITY (like a tick),
 the subscriber's callback on Zenoh's receive thread (tvf_mesh.net.transport.on_receive_thread); the
@@ -22,9 +23,11 @@ from pathlib import Path
 
 import zenoh
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tvf_mesh.net.transport import NetConfig, open_session
+
 AGENT_SCHED = os.environ.get("ZPING_SCHED") == "agent"
 if AGENT_SCHED:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from tvf_mesh.net.sched import NET_PRIORITY, TICK_PRIORITY
     from tvf_mesh.net.transport import NetThreads, on_receive_thread
 
@@ -37,9 +40,7 @@ def rescan() -> None:
 
 
 def session() -> zenoh.Session:
-    cfg = zenoh.Config()
-    cfg.insert_json5("listen/endpoints", json.dumps(["udp/127.0.0.1:0?rel=1;mixed_rel=1"]))  # the agents' links
-    return zenoh.open(cfg)
+    return open_session(NetConfig())  # the agents' own session settings and links
 
 
 def sub(key: str, count: int, out: str, idx: int = 0) -> None:

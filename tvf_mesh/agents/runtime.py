@@ -43,6 +43,7 @@ from tvf_mesh.net.transport import (
     close_session,
     on_receive_thread,
     open_session,
+    session_links,
     undeclare,
 )
 from tvf_mesh.net.wire import (
@@ -328,7 +329,8 @@ class _Agent:
         # Nothing put from the loop thread (the ticks' thread) may wait on the network: every
         # publisher drops on a full queue (after zenoh's wait_before_drop, 1 ms) rather than block.
         # Observer outputs are latest-value data: best-effort, so they travel as datagrams on a
-        # mixed-reliability link (transport.data_endpoint) and a lost one is a sequence gap; the
+        # UDP link (the default peer mode's TCP + UDP pair) or a mixed-reliability QUIC link (the
+        # routed deployments: transport.data_endpoint) and a lost one is a sequence gap; the
         # rest is reliable (retransmitted) unless the queue itself is full.
         drop = zenoh.CongestionControl.DROP
         self.pub_obs = self.session.declare_publisher(self.keys.obs(self.id), express=True, congestion_control=drop,
@@ -433,6 +435,12 @@ class _Agent:
         return None if final else max(1, int(self.s.rate))
 
     def stats_body(self, final: bool) -> dict[str, Any]:
+        body = self._stats_common(final)
+        if final:  # what carried this run's traffic, by protocol and reliability (the report's data_plane)
+            body["zenoh_links"] = session_links(self.session)
+        return body
+
+    def _stats_common(self, final: bool) -> dict[str, Any]:
         return {
             "role": self.view.role, "final": final, "pid": os.getpid(), "host": _host(),
             "zid": str(self.session.zid()), "epoch_ns": self.epoch_ns, "rate": self.s.rate,

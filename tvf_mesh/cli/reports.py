@@ -91,6 +91,13 @@ def _print_network(m: dict[str, Any]) -> None:
               f"-{f(cpu[worst]['median'], ' us')} over agents (highest: {worst}), p99 up to "
               f"{f(max(c['p99'] for c in cpu.values()), ' us')}; longest put "
               f"{f(max((t.get('put_max_ms') or 0.0) for t in timing.values()), ' ms')}")
+    dp = m.get("data_plane")
+    if dp:
+        links = ", ".join(f"{proto} {kind.replace('_', '-')} {n}" for proto, kinds in sorted(dp["links"].items())
+                          for kind, n in sorted(kinds.items()))
+        print(f"data plane (links at the agents' ends): {links}"
+              + (f"; WARNING: no best-effort link at agents {', '.join(dp['agents_without_best_effort_link'])}"
+                 " (their observer outputs went on a reliable link)" if dp["agents_without_best_effort_link"] else ""))
     for host, b in (m.get("host_busy") or {}).items():
         print(f"host {host}: CPUs busy {100 * b['mean']:.0f} % over the run, {100 * b['max_1s']:.0f} % in its busiest second")
     ww = m.get("worst_window")

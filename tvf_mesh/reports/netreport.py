@@ -180,10 +180,33 @@ def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]
         put = st.get("put_max_ms")
         late = tick.get("late_max_ms")
         rt = st.get("realtime")
+        links = st.get("zenoh_links")
         out[str(aid)] = {"tick_cpu_us": cpu, "put_max_ms": None if put is None else float(put),
                          "tick_lateness_max_ms": None if late is None else float(late),
-                         "realtime": None if rt is None else bool(rt)}
+                         "realtime": None if rt is None else bool(rt),
+                         "zenoh_links": links if isinstance(links, dict) else None}
     return out
+
+
+def data_plane(timing: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """What carried the run, from every agent's links at its end (``zenoh_links``): links per
+    protocol and reliability summed over agents, and which agents had no best-effort link (their
+    observer outputs then travelled on a reliable one: over TCP a lost packet holds later samples).
+    None when no agent reported its links (an older version)."""
+    reported = {a: t["zenoh_links"] for a, t in timing.items() if t.get("zenoh_links") is not None}
+    if not reported:
+        return None
+    total: dict[str, dict[str, int]] = {}
+    without: list[str] = []
+    for aid, links in sorted(reported.items()):
+        best_effort = 0
+        for proto, kinds in links.items():
+            for kind, n in kinds.items():
+                total.setdefault(proto, {})[kind] = total.get(proto, {}).get(kind, 0) + int(n)
+                best_effort += int(n) if kind == "best_effort" else 0
+        if not best_effort:
+            without.append(aid)
+    return {"links": total, "agents_without_best_effort_link": without, "agents_reported": len(reported)}
 
 
 def _host_cpu(run: RunData) -> dict[str, list[tuple[float, int, int]]]:
@@ -274,6 +297,7 @@ def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> 
 def network_metrics(run: RunData) -> dict[str, Any]:
     """Accounting and timing figures of a networked run (see the issue's list of JSON fields)."""
     finals = _final_stats(run)
+    timing = agent_timing(finals)
     members = sorted(set(run.agents) | set(run.stats) | set(run.observers))
     if not members:
         raise RecordingError(f"run file {run.path}: expected messages of at least one agent, found none")
@@ -369,7 +393,8 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "agent_stalls": sorted(single, key=lambda x: -x["ms"])[:AGENT_STALLS_LISTED],
         "startup_s": startup_seconds(run),
         **leader_awaited(finals, run.leader),
-        "agent_timing": agent_timing(finals),
+        "agent_timing": timing,
+        "data_plane": data_plane(timing),
         # every agent's tick at SCHED_FIFO (False: at least one ran at the normal policy; None: not reported)
         "realtime_all": (all(bool(f.get("realtime")) for f in finals.values())
                          if finals and all("realtime" in f for f in finals.values()) else None),
