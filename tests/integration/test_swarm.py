@@ -97,10 +97,13 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     assert all(p is not None and 0.0 < p <= 50.0 for p in puts.values()), (puts, m["worst_window"], _host_state())
     assert all(t["tick_lateness_max_ms"] is not None for t in timing.values())
     # the default data plane, as every agent found it at its end: each of its seven peers (the six
-    # other agents and the recorder) on one TCP link for reliable traffic and one plain UDP link for
-    # observer outputs (only the peer with the greater Zenoh id opens a pair's links)
+    # other agents and the recorder) on one QUIC connection (plain mode: zenoh's `udp` links), its
+    # stream for reliable traffic and its datagrams for observer outputs; two processes that find
+    # each other at once may each open one (zenoh limits inbound links only), so 7-14 of each
     for a, t in timing.items():
-        assert t["zenoh_links"] == {"tcp": {"reliable": 7}, "udp": {"best_effort": 7}}, (a, t["zenoh_links"])
+        links = t["zenoh_links"]
+        assert set(links) == {"udp"} and links["udp"]["reliable"] == links["udp"]["best_effort"], (a, links)
+        assert 7 <= links["udp"]["reliable"] <= 14, (a, links)
     assert m["data_plane"]["agents_without_best_effort_link"] == [] and m["data_plane"]["agents_reported"] == 7, m["data_plane"]
     ww = m["worst_window"]  # named, with the host's share of it
     assert isinstance(ww, dict) and ww["to_t"] > ww["from_t"] and isinstance(ww["host_explains"], bool), ww

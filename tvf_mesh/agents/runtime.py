@@ -329,8 +329,7 @@ class _Agent:
         # Nothing put from the loop thread (the ticks' thread) may wait on the network: every
         # publisher drops on a full queue (after zenoh's wait_before_drop, 1 ms) rather than block.
         # Observer outputs are latest-value data: best-effort, so they travel as datagrams on a
-        # UDP link (the default peer mode's TCP + UDP pair) or a mixed-reliability QUIC link (the
-        # routed deployments: transport.data_endpoint) and a lost one is a sequence gap; the
+        # mixed-reliability link (transport.data_endpoint) and a lost one is a sequence gap; the
         # rest is reliable (retransmitted) unless the queue itself is full.
         drop = zenoh.CongestionControl.DROP
         self.pub_obs = self.session.declare_publisher(self.keys.obs(self.id), express=True, congestion_control=drop,

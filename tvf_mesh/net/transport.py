@@ -31,22 +31,7 @@ from tvf_mesh.errors import TransportError
 log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
-# The data plane of the default peer mode (loopback, multicast scouting): every pair of processes
-# joined by two links of one Zenoh transport (zenoh's multilink, ``max_links`` 2): TCP carries the
-# reliable traffic (epoch, statistics, telemetry, liveliness, declarations) and plain UDP the
-# best-effort traffic (observer outputs), which zenoh sends on the link whose reliability matches.
-# No QUIC: a sample is one datagram with no congestion window, no crypto and no retransmission
-# state, and a lost one costs that sample only. Each process listens on both protocols at ports the
-# kernel picks; scouting finds them and opens one link per protocol (zenoh skips a locator whose
-# reliability an existing link already covers). Only the peer with the greater Zenoh id opens them
-# ("greater-zid"): when two peers found each other at once and both opened two links, zenoh could
-# shut every link of the pair (zenoh#169) and a late joiner never heard of one of its peers
-# (tests/integration/test_start_order.py, seen once). Measured, Example 2 (12 processes, 200 Hz):
-# docs/reliability.md "The data plane".
-PEER_LISTEN_PROTOCOLS = ("tcp", "udp")
-PEER_MAX_LINKS = 2
-PEER_AUTOCONNECT_STRATEGY = {"peer": {"to_router": "always", "to_peer": "greater-zid"}}
-# The routed deployments: one QUIC connection per pair of Zenoh nodes that carries reliable traffic (epoch,
+# The data plane: one QUIC connection per pair of Zenoh nodes that carries reliable traffic (epoch,
 # statistics, telemetry, liveliness, declarations) on a stream and best-effort traffic (observer
 # outputs) as QUIC datagrams, so a lost packet costs one sample and holds nothing else (zenoh's
 # "mixed reliability" links, 1.10). ``udp/...?rel=1`` is QUIC without TLS (the plain modes),
@@ -88,7 +73,7 @@ LINK_SETTINGS: tuple[tuple[str, int, int], ...] = (
 )
 
 # Default peer mode listens on loopback only; multicast scouting finds the other processes.
-DEFAULT_PEER_LISTEN = tuple(f"{proto}/127.0.0.1:0" for proto in PEER_LISTEN_PROTOCOLS)
+DEFAULT_PEER_LISTEN = (data_endpoint("127.0.0.1", 0, secure=False),)
 # A client that loses its router reconnects on its own and its session declares its subscribers,
 # publishers and liveliness tokens again on the new link (zenoh 1.10.2, tested). Zenoh's default
 # retry schedule is 1, 2, 4, 4, ... s after the loss, so a router back after 3.5 s was found 3.5 s
@@ -154,11 +139,6 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
         for path, zenoh_default, ours in LINK_SETTINGS:  # ours where the config keeps zenoh's
             if json.loads(cfg.get_json(path)) == zenoh_default:
                 cfg.insert_json5(path, str(ours))
-        if net.mode == "peer" and json.loads(cfg.get_json("transport/unicast/max_links")) == 1:
-            cfg.insert_json5("transport/unicast/max_links", str(PEER_MAX_LINKS))  # TCP + UDP per peer
-            for how in ("multicast", "gossip"):  # one side opens a pair's links (PEER_AUTOCONNECT_STRATEGY)
-                if json.loads(cfg.get_json(f"scouting/{how}/autoconnect_strategy")) is None:
-                    cfg.insert_json5(f"scouting/{how}/autoconnect_strategy", json.dumps(PEER_AUTOCONNECT_STRATEGY))
         if net.mode == "client" and json.loads(cfg.get_json("connect/retry")) is None:
             cfg.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
         if net.mode == "client" and json.loads(cfg.get_json("connect/timeout_ms")) is None:
@@ -169,8 +149,10 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
 
 
 def session_links(session: zenoh.Session) -> dict[str, dict[str, int]]:
-    """This session's links now, counted by protocol and by what they carry: ``{"tcp": {"reliable":
-    2}, "udp": {"best_effort": 2}}`` (the evidence of the data plane in an agent's final statistics)."""
+    """This session's links now, counted by protocol and by what they carry (the evidence of the data
+    plane in an agent's final statistics). zenoh lists a mixed-reliability QUIC connection as two
+    links, its stream (reliable) and its datagrams (best-effort): one peer over plain-mode QUIC is
+    ``{"udp": {"reliable": 1, "best_effort": 1}}``, over TLS ``{"quic": {...}}``."""
     out: dict[str, dict[str, int]] = {}
     with contextlib.suppress(Exception):  # a closing session: no links to tell
         for link in cast(Any, session).info.links():
@@ -407,4 +389,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "PEER_AUTOCONNECT_STRATEGY", "PEER_LISTEN_PROTOCOLS", "PEER_MAX_LINKS", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "session_links", "undeclare", "zenoh_config"]
+__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "session_links", "undeclare", "zenoh_config"]
