@@ -4,8 +4,8 @@ held against (bench/net.py runs both in one invocation).
     zping.py sub KEY COUNT OUT.json [IDX]      # records receive - send (ns) of COUNT messages
     zping.py pub KEY COUNT RATE SIZE [NSUBS]   # COUNT puts of SIZE bytes at RATE Hz, send stamp inside,
                                                # once NSUBS subscribers are ready (fan-out)
-Same session settings as the agents (tvf_mesh.net.transport: peer mode, a TCP and a UDP loopback
-listener, multicast scouting), BLOCK.
+Same session settings as the agents (tvf_mesh.net.transport: peer mode, the mixed-reliability QUIC
+loopback listener, multicast scouting), BLOCK.
 With ZPING_SCHED=agent both ends also get the agents' scheduling with --net-priority (tvf_mesh.net.sched):
 Zenoh's threads at SCHED_FIFO NET_PRIORITY, the publishing thread at TICK_PRIORITY (like a tick),
 the subscriber's callback on Zenoh's receive thread (tvf_mesh.net.transport.on_receive_thread); the
