@@ -434,13 +434,7 @@ class _Agent:
         return None if final else max(1, int(self.s.rate))
 
     def stats_body(self, final: bool) -> dict[str, Any]:
-        body = self._stats_common(final)
-        if final:  # what carried this run's traffic, by protocol and reliability (the report's data_plane)
-            body["zenoh_links"] = session_links(self.session)
-        return body
-
-    def _stats_common(self, final: bool) -> dict[str, Any]:
-        return {
+        body: dict[str, Any] = {
             "role": self.view.role, "final": final, "pid": os.getpid(), "host": _host(),
             "zid": str(self.session.zid()), "epoch_ns": self.epoch_ns, "rate": self.s.rate,
             "window": "run" if final else "last 1 s",
@@ -454,6 +448,9 @@ class _Agent:
             "host_steal_ms": host_steal_ms(),
             "guard_trips": self.guard_trips,
         }
+        if final:  # what carried this run's traffic, by protocol and reliability (the report's data_plane)
+            body["zenoh_links"] = session_links(self.session)
+        return body
 
     def maybe_stats(self, t: float) -> None:
         now = time.monotonic()

@@ -201,9 +201,10 @@ def data_plane(timing: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
     for aid, links in sorted(reported.items()):
         best_effort = 0
         for proto, kinds in links.items():
+            by_kind = total.setdefault(proto, {})
             for kind, n in kinds.items():
-                total.setdefault(proto, {})[kind] = total.get(proto, {}).get(kind, 0) + int(n)
-                best_effort += int(n) if kind == "best_effort" else 0
+                by_kind[kind] = by_kind.get(kind, 0) + int(n)
+            best_effort += int(kinds.get("best_effort", 0))
         if not best_effort:
             without.append(aid)
     return {"links": total, "agents_without_best_effort_link": without, "agents_reported": len(reported)}
