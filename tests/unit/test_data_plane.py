@@ -6,7 +6,12 @@ agent left without a best-effort link."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import time
+
+import pytest
 
 from tests.integration.test_security import _free_port
 from tvf_mesh.net.transport import (
@@ -53,5 +58,45 @@ def test_data_plane_sums_links_and_names_agents_without_a_best_effort_link() -> 
     }
     dp = data_plane(timing)
     assert dp == {"links": {"udp": {"reliable": 7, "best_effort": 7}, "tcp": {"reliable": 1}},
-                  "agents_without_best_effort_link": ["1"], "agents_reported": 2}
+                  "agents_without_best_effort_link": ["1"], "agents_reported": 2, "zenoh_threads_max": {}}
+    timing["0"]["zenoh_threads"] = {"app": 1}
+    timing["1"]["zenoh_threads"] = {"app": 2, "rx": 2}
+    dp = data_plane(timing)
+    assert dp is not None and dp["zenoh_threads_max"] == {"app": 2, "rx": 2}
     assert data_plane({"0": {"zenoh_links": None}}) is None
+
+
+_THREADS = """
+import time
+from tvf_mesh.net.transport import NetConfig, data_endpoint, open_session, zenoh_threads
+ep = data_endpoint("127.0.0.1", int({port}), secure=False)
+a = open_session(NetConfig(listen=(ep,), scouting=False))
+b = open_session(NetConfig(listen=(), connect=(ep,), scouting=False))
+pub = b.declare_publisher("t/x")
+sub = a.declare_subscriber("t/x", lambda s: None)
+for _ in range(50):
+    pub.put(b"x")
+    time.sleep(0.01)
+print(sorted(zenoh_threads().items()))
+b.close()
+a.close()
+"""
+
+
+@pytest.mark.parametrize("user_runtime, expected", [
+    (None, {"app"}),  # the product's default: one runtime (its worker, and tokio's blocking threads)
+    ("(app: (worker_threads: 2), rx: (worker_threads: 3))", None),  # the user's setting is kept
+])
+def test_zenoh_runs_on_the_runtime_threads_it_is_given(user_runtime: str | None, expected: set[str] | None) -> None:
+    """A real process with two sessions that exchange samples: its Zenoh threads as the stats list them."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if user_runtime is not None:
+        env["ZENOH_RUNTIME"] = user_runtime
+    out = subprocess.run([sys.executable, "-c", _THREADS.format(port=_free_port())], env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    threads = dict(eval(out.stdout.strip().splitlines()[-1]))  # a literal list of pairs printed above
+    if expected is not None:
+        assert set(threads) == expected, threads
+    else:  # the user's runtimes: two app workers, three rx workers, the others at zenoh's defaults
+        assert threads.get("app") == 2 and threads.get("rx") == 3, threads

@@ -217,5 +217,6 @@ def test_agent_timing_host_busy_and_the_worst_window_from_periodic_statistics() 
     assert 0.25 < hb["mean"] < 0.4 and hb["max_1s"] == pytest.approx(0.75)
     timing = agent_timing({0: {"final": True, "tick": a0[-1]["tick"]}, 1: a1[-1]})
     assert timing["1"] == {"tick_cpu_us": {"median": 120.0, "p99": 300.0, "max": 900.0}, "put_max_ms": 0.25,
-                           "tick_lateness_max_ms": 0.5, "realtime": None, "zenoh_links": None}
+                           "tick_lateness_max_ms": 0.5, "realtime": None, "zenoh_links": None,
+                           "zenoh_threads": None}
     assert timing["0"]["tick_cpu_us"] is None and timing["0"]["put_max_ms"] is None

@@ -45,6 +45,7 @@ from tvf_mesh.net.transport import (
     open_session,
     session_links,
     undeclare,
+    zenoh_threads,
 )
 from tvf_mesh.net.wire import (
     Decoder,
@@ -450,6 +451,7 @@ class _Agent:
         }
         if final:  # what carried this run's traffic, by protocol and reliability (the report's data_plane)
             body["zenoh_links"] = session_links(self.session)
+            body["zenoh_threads"] = zenoh_threads()
         return body
 
     def maybe_stats(self, t: float) -> None:

@@ -95,7 +95,9 @@ def _print_network(m: dict[str, Any]) -> None:
     if dp:
         links = ", ".join(f"{proto} {kind.replace('_', '-')} {n}" for proto, kinds in sorted(dp["links"].items())
                           for kind, n in sorted(kinds.items()))
+        threads = ", ".join(f"{pool} {n}" for pool, n in sorted((dp.get("zenoh_threads_max") or {}).items()))
         print(f"data plane (links at the agents' ends): {links}"
+              + (f"; Zenoh runtime threads per agent (most): {threads}" if threads else "")
               + (f"; WARNING: no best-effort link at agents {', '.join(dp['agents_without_best_effort_link'])}"
                  " (their observer outputs went on a reliable link)" if dp["agents_without_best_effort_link"] else ""))
     for host, b in (m.get("host_busy") or {}).items():

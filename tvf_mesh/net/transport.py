@@ -30,6 +30,20 @@ from tvf_mesh.errors import TransportError
 
 log = logging.getLogger(__name__)
 
+# Zenoh's async work runs on five tokio runtimes (zenoh-runtime: app, acc, tx, rx, net; six worker
+# threads by default): a sample's put wakes the tx thread, its datagram the net and acc threads (the
+# QUIC endpoint), its delivery the rx threads, each a cross-thread wake-up and a cold cache on a
+# host with more processes than cores. Handed over to one runtime with one worker thread, measured
+# interleaved in the same hour (docs/benchmarks.md): the lab (10 processes, 10 ms / 5 %) 0.68-0.76
+# host busy against 0.85-0.89, link age p99 12.7-12.8 against 14.5-15.0 ms; Example 2 (12
+# processes, 60 s) 0.85 against 0.92; Example 1 on loopback 0.36-0.67 against 0.49-0.70. Read by
+# zenoh when a process first uses a runtime (here, before any session can open; forked and
+# spawned children inherit it); a ZENOH_RUNTIME already in the environment (the user's) is kept.
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
+ONE_THREAD_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
+                      "rx: (handover: app), net: (handover: app))")
+os.environ.setdefault(ZENOH_RUNTIME_ENV, ONE_THREAD_RUNTIME)
+
 MODES = ("peer", "client", "router")
 # The data plane: one QUIC connection per pair of Zenoh nodes that carries reliable traffic (epoch,
 # statistics, telemetry, liveliness, declarations) on a stream and best-effort traffic (observer
@@ -179,8 +193,24 @@ def open_session(net: NetConfig) -> zenoh.Session:
     cfg = zenoh_config(net)
     try:
         return zenoh.open(cfg)
-    except Exception as e:
-        raise TransportError(f"cannot open a Zenoh session ({net.to_json()}): {e}") from e
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as e:  # a bad ZENOH_RUNTIME is a Rust panic (pyo3's PanicException)
+        rt = os.environ.get(ZENOH_RUNTIME_ENV)
+        hint = "" if rt == ONE_THREAD_RUNTIME else f"; {ZENOH_RUNTIME_ENV}={rt!r} (expected RON such as {ONE_THREAD_RUNTIME!r})"
+        raise TransportError(f"cannot open a Zenoh session ({net.to_json()}): {e}{hint}") from e
+
+
+def zenoh_threads() -> dict[str, int]:
+    """This process's Zenoh runtime threads counted by runtime (``{"app": 1}`` under
+    ONE_THREAD_RUNTIME, more while tokio's blocking threads, named like the runtime's, are alive):
+    the evidence, in an agent's final statistics, of what ran its network."""
+    out: dict[str, int] = {}
+    for name in network_threads().values():
+        if _CALLBACK_THREAD not in name:
+            pool = name.split("-", 1)[0]
+            out[pool] = out.get(pool, 0) + 1
+    return out
 
 
 @dataclass
@@ -389,4 +419,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "session_links", "undeclare", "zenoh_config"]
+__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "ONE_THREAD_RUNTIME", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "ZENOH_RUNTIME_ENV", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "session_links", "undeclare", "zenoh_config", "zenoh_threads"]

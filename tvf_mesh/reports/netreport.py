@@ -181,10 +181,12 @@ def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]
         late = tick.get("late_max_ms")
         rt = st.get("realtime")
         links = st.get("zenoh_links")
+        threads = st.get("zenoh_threads")
         out[str(aid)] = {"tick_cpu_us": cpu, "put_max_ms": None if put is None else float(put),
                          "tick_lateness_max_ms": None if late is None else float(late),
                          "realtime": None if rt is None else bool(rt),
-                         "zenoh_links": links if isinstance(links, dict) else None}
+                         "zenoh_links": links if isinstance(links, dict) else None,
+                         "zenoh_threads": threads if isinstance(threads, dict) else None}
     return out
 
 
@@ -207,7 +209,14 @@ def data_plane(timing: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
             best_effort += int(kinds.get("best_effort", 0))
         if not best_effort:
             without.append(aid)
-    return {"links": total, "agents_without_best_effort_link": without, "agents_reported": len(reported)}
+    # the most runtime threads of each kind in one agent (its network's threads: {"app": 1} when
+    # Zenoh's runtimes were handed to one, transport.ONE_THREAD_RUNTIME)
+    threads: dict[str, int] = {}
+    for t in timing.values():
+        for pool, n in (t.get("zenoh_threads") or {}).items():
+            threads[pool] = max(threads.get(pool, 0), int(n))
+    return {"links": total, "agents_without_best_effort_link": without, "agents_reported": len(reported),
+            "zenoh_threads_max": threads}
 
 
 def _host_cpu(run: RunData) -> dict[str, list[tuple[float, int, int]]]:
