@@ -36,12 +36,19 @@ log = logging.getLogger(__name__)
 # host with more processes than cores. Handed over to one runtime with one worker thread, measured
 # interleaved in the same hour (docs/benchmarks.md): the lab (10 processes, 10 ms / 5 %) 0.68-0.76
 # host busy against 0.85-0.89, link age p99 12.7-12.8 against 14.5-15.0 ms; Example 2 (12
-# processes, 60 s) 0.85 against 0.92; Example 1 on loopback 0.36-0.67 against 0.49-0.70. Read by
+# processes, 60 s) 0.85 against 0.92; Example 1 on loopback 0.36-0.67 against 0.49-0.70. The
+# router keeps zenoh's runtimes (tvf_mesh.net.router): it forwards every routed sample, a stall of
+# its one thread is a stall of every link (a compose run lost 5-13 samples on six links in one
+# 70-90 ms hole), and in the lab it measured the same either way (busy 0.66-0.73). Read by
 # zenoh when a process first uses a runtime (here, before any session can open; forked and
 # spawned children inherit it); a ZENOH_RUNTIME already in the environment (the user's) is kept.
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 ONE_THREAD_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
                       "rx: (handover: app), net: (handover: app))")
+# zenoh's own runtimes spelled out (app 1, acc 1, tx 1, rx 2, net 1 worker threads): the router's
+ZENOH_DEFAULT_RUNTIME = ("(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), "
+                         "rx: (worker_threads: 2), net: (worker_threads: 1))")
+USER_RUNTIME = os.environ.get(ZENOH_RUNTIME_ENV)  # the user's choice, if any, wins everywhere
 os.environ.setdefault(ZENOH_RUNTIME_ENV, ONE_THREAD_RUNTIME)
 
 MODES = ("peer", "client", "router")
