@@ -26,11 +26,9 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 
-from tvf_mesh.net.transport import ONE_THREAD_RUNTIME, ZENOH_RUNTIME_ENV  # noqa: E402
+from tvf_mesh.net.transport import ONE_THREAD_RUNTIME, ZENOH_DEFAULT_RUNTIME, ZENOH_RUNTIME_ENV  # noqa: E402
 
-# zenoh's defaults spelled out (zenoh-runtime: app 1, acc 1, tx 1, rx 2, net 1 worker threads)
-ZENOH_DEFAULT = "(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), rx: (worker_threads: 2), net: (worker_threads: 1))"
-VARIANTS = {"one_worker": ONE_THREAD_RUNTIME, "zenoh_default": ZENOH_DEFAULT}
+VARIANTS = {"one_worker": ONE_THREAD_RUNTIME, "zenoh_default": ZENOH_DEFAULT_RUNTIME}
 
 
 def python_loop_s() -> float:
@@ -76,7 +74,10 @@ def main() -> int:
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.pairs):
-            for name, rt in VARIANTS.items():  # interleaved: both meet the same hour
+            order = list(VARIANTS.items())
+            # interleaved, so both meet the same hour; the order alternates, so that neither is
+            # always the one that runs right after the other's linger
+            for name, rt in (order if i % 2 == 0 else order[::-1]):
                 loop = python_loop_s()
                 row = {"variant": name, "pair": i, "loop_s": loop, **run(rt, args, Path(tmp) / f"{name}{i}.mcap")}
                 rows.append(row)

@@ -33,10 +33,11 @@ log = logging.getLogger(__name__)
 # Zenoh's async work runs on five tokio runtimes (zenoh-runtime: app, acc, tx, rx, net; six worker
 # threads by default): a sample's put wakes the tx thread, its datagram the net and acc threads (the
 # QUIC endpoint), its delivery the rx threads, each a cross-thread wake-up and a cold cache on a
-# host with more processes than cores. Handed over to one runtime with one worker thread, measured
-# interleaved in the same hour (docs/benchmarks.md): the lab (10 processes, 10 ms / 5 %) 0.68-0.76
-# host busy against 0.85-0.89, link age p99 12.7-12.8 against 14.5-15.0 ms; Example 2 (12
-# processes, 60 s) 0.85 against 0.92; Example 1 on loopback 0.36-0.67 against 0.49-0.70. The
+# host with more processes than cores. Handed over to one runtime with one worker thread,
+# measured in interleaved pairs (bench/runtime_ab.py, docs/history.md): host busy x0.88 over four
+# Example 1 pairs (0.36-0.48 against 0.43-0.54), x0.97 and x0.84 over two lab pairs each, 0.85
+# against 0.92 in Example 2; observer age p99 lower in 13 of 15 pairs (x0.68 in Example 1); tick
+# CPU unchanged; single pairs spread from -0.21 to +0.16 in busy (the VM's own noise). The
 # router keeps zenoh's runtimes (tvf_mesh.net.router): it forwards every routed sample, a stall of
 # its one thread is a stall of every link (a compose run lost 5-13 samples on six links in one
 # 70-90 ms hole), and in the lab it measured the same either way (busy 0.66-0.73). Read by
@@ -426,4 +427,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "ONE_THREAD_RUNTIME", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "ZENOH_RUNTIME_ENV", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "session_links", "undeclare", "zenoh_config", "zenoh_threads"]
+__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "ONE_THREAD_RUNTIME", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "ZENOH_DEFAULT_RUNTIME", "ZENOH_RUNTIME_ENV", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "session_links", "undeclare", "zenoh_config", "zenoh_threads"]
