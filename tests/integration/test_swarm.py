@@ -105,11 +105,11 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
         assert set(links) == {"udp"} and links["udp"]["reliable"] == links["udp"]["best_effort"], (a, links)
         assert 7 <= links["udp"]["reliable"] <= 14, (a, links)
     assert m["data_plane"]["agents_without_best_effort_link"] == [] and m["data_plane"]["agents_reported"] == 7, m["data_plane"]
-    # ... and ran its network on one Zenoh runtime (transport.ONE_THREAD_RUNTIME: its worker, and
-    # tokio's blocking threads while one is in use), as each process listed its threads at its end
+    # ... and ran its network on zenoh's own runtimes (tx, rx and net among them), as each process
+    # listed its threads at its end
     threads = {a: t["zenoh_threads"] for a, t in timing.items()}
-    assert all(set(th) == {"app"} for th in threads.values()), threads
-    assert set(m["data_plane"]["zenoh_threads_max"]) == {"app"}, m["data_plane"]
+    assert all({"tx", "rx", "net"} <= set(th) for th in threads.values()), threads
+    assert {"tx", "rx", "net"} <= set(m["data_plane"]["zenoh_threads_max"]), m["data_plane"]
     ww = m["worst_window"]  # named, with the host's share of it
     assert isinstance(ww, dict) and ww["to_t"] > ww["from_t"] and isinstance(ww["host_explains"], bool), ww
     busy = m["host_busy"]
@@ -138,13 +138,12 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     for o in run.observers.values():
         lag = (o.log_time_ns - o.publish_time_ns) / 1e9
         assert float(np.min(lag)) > -0.01 and float(np.median(lag)) < 0.05
-    # as root every agent ticks SCHED_FIFO 10 and its Zenoh threads (the one runtime's worker, and
-    # tokio's blocking threads) run at 5 by default
+    # as root every agent ticks SCHED_FIFO 10 and its Zenoh threads (at least tx, rx, net) run at 5 by default
     root = os.geteuid() == 0
     for aid, rows in run.stats.items():
         fin = [s for s in rows if s.get("final")][-1]
         assert fin["realtime"] is root, aid
-        assert fin["net_priority"] == (5 if root else 0) and (fin["net_threads_raised"] >= 1) is root, (aid, fin)
+        assert fin["net_priority"] == (5 if root else 0) and (fin["net_threads_raised"] >= 3) is root, (aid, fin)
         assert fin["rt_demotions"] == 0, (aid, fin)  # no real-time thread spun (tvf_mesh.net.sched)
         steal = [s["host_steal_ms"] for s in rows]  # the host's steal counter: present, never decreasing
         assert all(v is not None and v >= 0 for v in steal) and steal == sorted(steal), (aid, steal)

@@ -14,9 +14,9 @@ import time
 import pytest
 
 from tests.integration.test_security import _free_port
-from tvf_mesh.errors import TransportError
 from tvf_mesh.net.transport import (
     DEFAULT_PEER_LISTEN,
+    ONE_THREAD_RUNTIME,
     NetConfig,
     data_endpoint,
     open_session,
@@ -85,8 +85,9 @@ a.close()
 
 
 @pytest.mark.parametrize("user_runtime, expected", [
-    (None, {"app"}),  # the product's default: one runtime (its worker, and tokio's blocking threads)
-    ("(app: (worker_threads: 2), rx: (worker_threads: 3))", None),  # the user's setting is kept
+    (None, {"app", "acc", "tx", "rx", "net"}),  # zenoh's own runtimes (the product's default)
+    (ONE_THREAD_RUNTIME, {"app"}),  # one worker (and tokio's blocking threads, named like it)
+    ("(app: (worker_threads: 2), rx: (worker_threads: 3))", None),  # any other setting of the user's
 ])
 def test_zenoh_runs_on_the_runtime_threads_it_is_given(user_runtime: str | None, expected: set[str] | None) -> None:
     """A real process with two sessions that exchange samples: its Zenoh threads as the stats list them."""
@@ -99,37 +100,6 @@ def test_zenoh_runs_on_the_runtime_threads_it_is_given(user_runtime: str | None,
     threads = dict(eval(out.stdout.strip().splitlines()[-1]))  # a literal list of pairs printed above
     if expected is not None:
         assert set(threads) == expected, threads
+        assert user_runtime is not None or threads["rx"] == 2, threads
     else:  # the user's runtimes: two app workers, three rx workers, the others at zenoh's defaults
         assert threads.get("app") == 2 and threads.get("rx") == 3, threads
-
-
-def test_the_router_keeps_zenohs_own_runtimes() -> None:
-    """`tvf router` forwards every routed sample: it keeps zenoh's runtimes (several threads, as
-    measured in the lab and compose), where the agents hand theirs to one worker."""
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    ep = data_endpoint("127.0.0.1", port, secure=False)
-    p = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "router", "--net-priority", "0", "--no-scouting",
-                          "--listen", ep], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    c = None
-    try:
-        deadline = time.monotonic() + 30.0
-        while c is None:  # the router's listener is up once a client's session opens
-            try:
-                c = open_session(NetConfig(mode="client", listen=(), connect=(ep,), scouting=False))
-            except TransportError:
-                assert time.monotonic() < deadline and p.poll() is None, p.returncode
-                time.sleep(0.2)
-        pools: set[str] = set()
-        while time.monotonic() < deadline and not {"app", "acc", "tx", "rx", "net"} <= pools:
-            time.sleep(0.2)
-            for t in os.listdir(f"/proc/{p.pid}/task"):
-                with open(f"/proc/{p.pid}/task/{t}/comm") as f:
-                    pools.add(f.read().strip().split("-", 1)[0])
-        assert {"app", "acc", "tx", "rx", "net"} <= pools, pools
-    finally:
-        if c is not None:
-            c.close()
-        p.terminate()
-        _, err = p.communicate(timeout=30)
-    assert p.returncode == 0, err[-2000:]

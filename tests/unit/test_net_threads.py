@@ -60,10 +60,9 @@ def test_network_threads_are_raised_below_the_tick_and_the_caller_is_not() -> No
     out = json.loads(r.stdout.strip().splitlines()[-1])
     threads = out["threads"]
     names = [v[0] for v in threads.values()]
-    # Zenoh's one runtime (transport.ONE_THREAD_RUNTIME: rx, tx, net and acc handed to app) and
-    # zenoh-python's callback thread are all found
-    zenoh_names = [n for n in names if "pyo3-closure" not in n]
-    assert zenoh_names and all(n.startswith("app-") for n in zenoh_names), names
+    # Zenoh's pools and zenoh-python's callback thread are all found
+    for pool in ("tx-", "rx-", "net-"):
+        assert any(n.startswith(pool) for n in names), names
     assert any("pyo3-closure" in n for n in names), names
     assert out["main"] == [os.SCHED_OTHER, 0]  # the caller keeps its policy
     assert out["again"] == 0  # each thread is raised once
@@ -110,8 +109,7 @@ s.close()
 
 
 def test_observer_callbacks_on_the_receive_thread_share_its_priority() -> None:
-    """on_receive_thread(cb, True): the callback runs on Zenoh's receive thread (raised with it;
-    the one runtime's worker, transport.ONE_THREAD_RUNTIME);
+    """on_receive_thread(cb, True): the callback runs on Zenoh's rx thread (raised with it);
     False: on zenoh-python's callback thread, which stays at the normal policy."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     r = subprocess.run([sys.executable, "-c", CHILD_ON_RX], capture_output=True, text=True, timeout=60, cwd=ROOT,
@@ -120,7 +118,7 @@ def test_observer_callbacks_on_the_receive_thread_share_its_priority() -> None:
     out = json.loads(r.stdout.strip().splitlines()[-1])
     rx, cb = out["seen"]["rx"], out["seen"]["cb"]
     assert len(rx) >= 3 and len(cb) >= 3, out
-    assert all(c[0].startswith("app-") for c in rx), rx  # the receive work runs on the one runtime
+    assert all(c[0].startswith("rx-") for c in rx), rx
     assert all("pyo3-closure" in c[1] for c in cb), cb
     assert all(c[2:] == [os.SCHED_OTHER, 0] for c in cb), cb
     if os.geteuid() == 0:

@@ -59,10 +59,6 @@ def run_router(net: NetConfig, net_priority: int) -> int:
         log.info("router: nice %s%s", nice if nice is not None else os.getpriority(os.PRIO_PROCESS, 0),
                  "" if nice is not None else f" ({ROUTER_NICE} refused: no CAP_SYS_NICE)")
         net = replace(net, mode="router", listen=net.listen or (transport.data_endpoint("0.0.0.0", 7447, secure=False),))
-        # zenoh's own runtimes, not the agents' one worker (tvf_mesh.net.transport says why); read
-        # by zenoh when the session below opens
-        if transport.USER_RUNTIME is None:
-            os.environ[transport.ZENOH_RUNTIME_ENV] = transport.ZENOH_DEFAULT_RUNTIME
         sess = transport.open_session(net)
         log.info("router %s listening on %s", sess.zid(), list(net.listen))
         threads = NetThreads(net_priority)

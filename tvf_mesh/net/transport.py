@@ -31,26 +31,20 @@ from tvf_mesh.errors import TransportError
 log = logging.getLogger(__name__)
 
 # Zenoh's async work runs on five tokio runtimes (zenoh-runtime: app, acc, tx, rx, net; six worker
-# threads by default): a sample's put wakes the tx thread, its datagram the net and acc threads (the
-# QUIC endpoint), its delivery the rx threads, each a cross-thread wake-up and a cold cache on a
-# host with more processes than cores. Handed over to one runtime with one worker thread,
-# measured in interleaved pairs (bench/runtime_ab.py, docs/history.md): host busy x0.88 over four
-# Example 1 pairs (0.36-0.48 against 0.43-0.54), x0.97 and x0.84 over two lab pairs each, 0.85
-# against 0.92 in Example 2; observer age p99 lower in 13 of 15 pairs (x0.68 in Example 1); tick
-# CPU unchanged; single pairs spread from -0.21 to +0.16 in busy (the VM's own noise). The
-# router keeps zenoh's runtimes (tvf_mesh.net.router): it forwards every routed sample, a stall of
-# its one thread is a stall of every link (a compose run lost 5-13 samples on six links in one
-# 70-90 ms hole), and in the lab it measured the same either way (busy 0.66-0.73). Read by
-# zenoh when a process first uses a runtime (here, before any session can open; forked and
-# spawned children inherit it); a ZENOH_RUNTIME already in the environment (the user's) is kept.
+# threads by default), set by ZENOH_RUNTIME when a process first uses one. ONE_THREAD_RUNTIME
+# hands them all to one worker thread: measured in 15 interleaved pairs (bench/runtime_ab.py,
+# docs/history.md) host busy x0.84-0.97 and observer age p99 lower in 13 of 15, tick CPU unchanged;
+# NOT the default: one thread then both drains the QUIC socket and runs the receive callbacks,
+# which wait for the GIL, so a burst into one process (the leader's catch-up after a freeze) lost
+# samples on that process's other in-links (8 on a fault-free link in a suite run). The product
+# leaves the variable to the user (either value works: the statistics say which threads ran,
+# zenoh_threads).
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 ONE_THREAD_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
                       "rx: (handover: app), net: (handover: app))")
-# zenoh's own runtimes spelled out (app 1, acc 1, tx 1, rx 2, net 1 worker threads): the router's
+# zenoh's own runtimes spelled out (app 1, acc 1, tx 1, rx 2, net 1 worker threads)
 ZENOH_DEFAULT_RUNTIME = ("(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), "
                          "rx: (worker_threads: 2), net: (worker_threads: 1))")
-USER_RUNTIME = os.environ.get(ZENOH_RUNTIME_ENV)  # the user's choice, if any, wins everywhere
-os.environ.setdefault(ZENOH_RUNTIME_ENV, ONE_THREAD_RUNTIME)
 
 MODES = ("peer", "client", "router")
 # The data plane: one QUIC connection per pair of Zenoh nodes that carries reliable traffic (epoch,
@@ -205,13 +199,14 @@ def open_session(net: NetConfig) -> zenoh.Session:
         raise
     except BaseException as e:  # a bad ZENOH_RUNTIME is a Rust panic (pyo3's PanicException)
         rt = os.environ.get(ZENOH_RUNTIME_ENV)
-        hint = "" if rt == ONE_THREAD_RUNTIME else f"; {ZENOH_RUNTIME_ENV}={rt!r} (expected RON such as {ONE_THREAD_RUNTIME!r})"
+        hint = "" if rt is None else f"; {ZENOH_RUNTIME_ENV}={rt!r} (expected RON such as {ONE_THREAD_RUNTIME!r})"
         raise TransportError(f"cannot open a Zenoh session ({net.to_json()}): {e}{hint}") from e
 
 
 def zenoh_threads() -> dict[str, int]:
-    """This process's Zenoh runtime threads counted by runtime (``{"app": 1}`` under
-    ONE_THREAD_RUNTIME, more while tokio's blocking threads, named like the runtime's, are alive):
+    """This process's Zenoh runtime threads counted by runtime (zenoh's default: app 1, acc 1, tx 1,
+    rx 2, net 1; ``{"app": 1}`` under ONE_THREAD_RUNTIME; more while tokio's blocking threads,
+    named like their runtime's, are alive):
     the evidence, in an agent's final statistics, of what ran its network."""
     out: dict[str, int] = {}
     for name in network_threads().values():
