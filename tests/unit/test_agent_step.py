@@ -134,6 +134,18 @@ def test_lockstep_unicycle_final_hand_states_match_simulator() -> None:
     assert _close(ls.leader.plant.measure(), res.final_state["x0"]) < TOL
 
 
+@pytest.mark.parametrize("name", ["example1", "example2"])
+def test_the_state_an_agent_reports_is_its_state_now(name: str) -> None:
+    """``.x`` (what the telemetry of t_k carries next to h(t_k)) is the plant's state after the last
+    tick, as the simulator's: a unicycle's hand state used to be the one measured at the tick before
+    (Example 2's networked error then read 1.3-1.45x its twin's)."""
+    sc, _ = scenario_and_gains(name)
+    ls, res = lockstep(name), reference(name)
+    X = np.array([ls.followers[i].x for i in sc.graph.followers])
+    assert _close(X, res.final_state["X"]) < TOL
+    assert _close(ls.leader.x, res.final_state["x0"]) < TOL
+
+
 # -- warm() --------------------------------------------------------------------------------------
 
 

@@ -198,7 +198,10 @@ class FollowerStep:
 
     @property
     def x(self) -> FloatArray:
-        return self.plant.x
+        # the plant's state now: a unicycle's hand state is otherwise the one measured at the last
+        # tick (one tick old after its advance), and the telemetry of t_k carried x(t_{k-1}) next to
+        # h(t_k): Example 2's reported error was 1.3-1.45x its twin's from that alone
+        return self.plant.measure()
 
     @property
     def w(self) -> FloatArray:
@@ -367,7 +370,7 @@ class LeaderStep:
 
     @property
     def x(self) -> FloatArray:
-        return self.plant.x
+        return self.plant.measure()  # now, not as of the last tick (FollowerStep.x says why)
 
     def measure(self) -> FloatArray:
         self.y = self.P.Cm @ self.plant.measure()
