@@ -204,10 +204,10 @@ def open_session(net: NetConfig) -> zenoh.Session:
 
 
 def zenoh_threads() -> dict[str, int]:
-    """This process's Zenoh runtime threads counted by runtime (zenoh's default: app 1, acc 1, tx 1,
-    rx 2, net 1; ``{"app": 1}`` under ONE_THREAD_RUNTIME; more while tokio's blocking threads,
-    named like their runtime's, are alive):
-    the evidence, in an agent's final statistics, of what ran its network."""
+    """This process's Zenoh runtime threads counted by runtime, the evidence in an agent's final
+    statistics of what ran its network: zenoh's default is app 1, acc 1, tx 1, rx 2, net 1;
+    ``{"app": 1}`` under ONE_THREAD_RUNTIME; more while tokio's blocking threads (named like their
+    runtime's) are alive."""
     out: dict[str, int] = {}
     for name in network_threads().values():
         if _CALLBACK_THREAD not in name:
