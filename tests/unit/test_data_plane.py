@@ -68,6 +68,7 @@ def test_data_plane_sums_links_and_names_agents_without_a_best_effort_link() -> 
 
 
 _THREADS = """
+import json
 import time
 from tvf_mesh.net.transport import NetConfig, data_endpoint, open_session, zenoh_threads
 ep = data_endpoint("127.0.0.1", int({port}), secure=False)
@@ -78,7 +79,7 @@ sub = a.declare_subscriber("t/x", lambda s: None)
 for _ in range(50):
     pub.put(b"x")
     time.sleep(0.01)
-print(sorted(zenoh_threads().items()))
+print(json.dumps(zenoh_threads()))
 b.close()
 a.close()
 """
@@ -97,7 +98,7 @@ def test_zenoh_runs_on_the_runtime_threads_it_is_given(user_runtime: str | None,
     out = subprocess.run([sys.executable, "-c", _THREADS.format(port=_free_port())], env=env,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
-    threads = dict(eval(out.stdout.strip().splitlines()[-1]))  # a literal list of pairs printed above
+    threads = json.loads(out.stdout.strip().splitlines()[-1])
     if expected is not None:
         assert set(threads) == expected, threads
         assert user_runtime is not None or threads["rx"] == 2, threads
