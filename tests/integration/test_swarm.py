@@ -125,6 +125,12 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     assert e < 6.0
     assert 0.67 <= e / sim <= 1.5
     assert m["c_bounded"] is True
+    # the replay twin (every link's sample ages as the receivers used them, from the telemetry):
+    # the simulator given the run's own ages computes the run's error, on a busy host too (a
+    # saturated run with 625 ms late ticks and 3 % misses: 5.5e-11 apart); whatever the host did,
+    # only a defect on the way (wire, step, telemetry, recorder) can move this ratio off 1
+    assert m["replay_coverage"] == pytest.approx(1.0, abs=1e-9), m["replay_coverage"]
+    assert m["ratio_to_replay"] == pytest.approx(1.0, abs=1e-6), (m["ratio_to_replay"], m["ratio_to_sim"])
     # the finished file reads back whole, with every channel
     run = read_run(out)
     assert not run.truncated

@@ -42,7 +42,9 @@ def _figures(res: CheckResult) -> str:
     r: dict[str, Any] = res.report
     return (f"image {res.image} on {res.base}; {res.services_up} services up; exits {res.exit_codes}; "
             f"error over the last 10 s {r.get('tracking_error_max_last_10s')}, twin "
-            f"{r.get('sim_tracking_error_max_last_10s')}, ratio {r.get('ratio_to_sim')}; delivery min "
+            f"{r.get('sim_tracking_error_max_last_10s')}, ratio {r.get('ratio_to_sim')}; replay twin "
+            f"{r.get('replay_tracking_error_max_last_10s')}, ratio {r.get('ratio_to_replay')} over "
+            f"{r.get('replay_coverage')} of the ticks; delivery min "
             f"{r.get('observer_delivery_min')}; misses {r.get('deadline_miss_fraction')}; real-time "
             f"{r.get('realtime_all')}; recorder lag {r.get('recorder_lag_max_s')} s; start-up {r.get('startup_s')} s; "
             f"host busy {r.get('host_busy')}; {_host()}; timings {res.timings}")
@@ -58,7 +60,13 @@ def test_compose_up_example1_30s_mtls(engine: str, tmp_path: Path) -> None:
     assert mcap_finished(out / "run.mcap") and (out / "run.report.json").is_file(), fig
     assert len(r["agents_with_final_stats"]) == 7 and r["truncated"] is False, fig
     err, twin = float(r["tracking_error_max_last_10s"]), float(r["sim_tracking_error_max_last_10s"])
-    assert err <= 0.6 and err <= 1.5 * twin, fig
+    assert err <= 0.6, fig
+    # the containers computed what the simulator computes from the run's own sample ages (to
+    # rounding: 1e-10 measured), whatever the host did to them; against the link model (each link's
+    # usual age and hold share) a saturated host adds its stalls: 1.51 at 92 % busy in one CI run,
+    # 1.0-1.1 on a quiet one; the 4x margin still catches a loop that did not converge
+    assert float(r["replay_coverage"]) >= 0.999 and abs(float(r["ratio_to_replay"]) - 1.0) <= 1e-3, fig
+    assert err <= 4.0 * twin, fig
     assert float(r["observer_delivery_min"]) >= 0.999, fig
     # the engine grants the agents a real-time budget; the report says whether they got it
     assert r["realtime_all"] is True, fig

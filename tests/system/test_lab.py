@@ -92,7 +92,8 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
     print(f"lab 10 ms / 5 % ({'mtls' if secure else 'insecure'}): delivery {min(deliv.values())}-"
           f"{max(deliv.values())}, link age median {m['link_age_ms']['median']:.2f} ms, p99 {p99:.1f} ms; error "
           f"{m['tracking_error_max_last_10s']:.3f}, twin {m['sim_tracking_error_max_last_10s']:.3f}, ratio "
-          f"{m['ratio_to_sim']:.3f}, c_max {m['c_max']:.2f}; {host}; wall {wall:.1f} s")
+          f"{m['ratio_to_sim']:.3f}, replay ratio {m['ratio_to_replay']} over {m['replay_coverage']} of the ticks, "
+          f"c_max {m['c_max']:.2f}; {host}; wall {wall:.1f} s")
     assert p99 <= 150.0, (p99, ages, host)
     # every message is recorded or counted as shed (a lost datagram to the recorder is counted as
     # not recorded: its observer samples cross an impaired link too)
@@ -107,6 +108,10 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
     # below are the busy host's: converged and bounded, as the TCP-era test asked
     assert m["c_max"] is not None and m["c_max"] <= 10.0, (m["c_max"], host)
     assert m["ratio_to_sim"] is not None and m["ratio_to_sim"] >= 0.7, (m["ratio_to_sim"], host)
+    # what the busy host adds is in the ages: given the run's own sample ages, tick by tick, the
+    # simulator computes the run's error to rounding (telemetry is reliable: every row arrives)
+    assert m["replay_coverage"] >= 0.999 and abs(float(m["ratio_to_replay"]) - 1.0) <= 1e-3, (
+        m["ratio_to_replay"], m["replay_coverage"], m["ratio_to_sim"], host)
     run = read_run(out)
     t, _, err = tracking_errors(run)
     last = (t >= 20.0) & (t <= 30.0)

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from tvf_mesh.agents.step import DEFAULT_LEADER_TIMEOUT, FollowerStep, LeaderStep, LinkBuffer, Prefetch
+from tvf_mesh.agents.step import FollowerStep, LeaderStep, LinkBuffer, Prefetch
 from tvf_mesh.errors import AgentError, TvfError
 from tvf_mesh.model.local import LocalView
 from tvf_mesh.net.keys import SwarmKeys
@@ -59,7 +59,7 @@ from tvf_mesh.net.wire import (
 from tvf_mesh.protocols.core import ADAPTATIONS
 from tvf_mesh.protocols.impair import Impairment, LinkSampler, on_exchange_grid
 from tvf_mesh.protocols.params import default_adaptation, exchange_age
-from tvf_mesh.protocols.predict import DEFAULT_STALE, MODES
+from tvf_mesh.protocols.predict import DEFAULT_LEADER_TIMEOUT, DEFAULT_STALE, MODES
 
 log = logging.getLogger(__name__)
 
@@ -533,6 +533,10 @@ class Follower(_Agent):
         self.msgs = np.zeros((len(ins), 2 * self.core.n))
         self.have = np.zeros(len(ins), dtype=np.bool_)
         self.t_samples = np.zeros(len(ins))
+        # every tick's sample age per in-link (whole ticks; None: no sample yet), sent with the next
+        # telemetry row: the replay twin (reports.netreport.compare_replay) re-runs the run on them
+        self.tick_ages: list[int | None] = []
+        self.tick_ages_width = self.tel_every * len(ins)
         imp = settings.impairment
         # receive-path impairment only where it does something beyond the sender's exchange grid
         self.samplers: dict[int, LinkSampler] | None = None
@@ -681,15 +685,18 @@ class Follower(_Agent):
         ages_rx: list[float | None] = []
         now_ns = self.now_ns() if self.samplers is not None else None
         n = self.core.n
+        ages = self.tick_ages
         for e, j in enumerate(self.order):
             held = self.links[j].select(t, now_ns)
             if held is None:
+                ages.append(None)
                 if want_tel:
                     ages_tick.append(None)
                     ages_rx.append(None)
                 continue
             self.have[e] = True
             m = held.msg
+            ages.append(int(round((t - m.t) / self.dt)))
             self.msgs[e, :n] = m.w
             self.msgs[e, n:] = m.v
             self.t_samples[e] = m.t
@@ -703,7 +710,7 @@ class Follower(_Agent):
             tel = {
                 "role": "follower", "x": self.core.x.tolist(), "h": h.tolist(), "w": self.core.w.tolist(),
                 "v": self.core.v.tolist(), "c": self.core.c, "src": self.order, "age_tick_ms": ages_tick,
-                "age_rx_ms": ages_rx,
+                "age_rx_ms": ages_rx, "tick_ages": self._take_tick_ages(),
             }
         refused = self.core.guard_rejects
         finite = self.core.tick(h, self.msgs, self.have, k, self.t_samples)
@@ -721,6 +728,16 @@ class Follower(_Agent):
             tel["y"], tel["u"], tel["degraded"] = self.core.y.tolist(), self.core.u.tolist(), int(self.degraded)
         # the plant-state file is written by the compiled tick itself (FollowerStep.store_plant_state)
         return tel
+
+    def _take_tick_ages(self) -> list[int | None]:
+        """The ages since the last row, tick-major (tick k - m + 1: link 0, 1, ..; .. tick k), m ticks
+        (a row every m-th tick); padded in front with None where the run began between rows."""
+        a, w = self.tick_ages, self.tick_ages_width
+        self.tick_ages = []
+        if len(a) == w:
+            return a
+        pad: list[int | None] = [None] * (w - len(a))
+        return pad + a if len(a) < w else a[len(a) - w:]
 
     def stats_body(self, final: bool) -> dict[str, Any]:
         body = super().stats_body(final)

@@ -47,6 +47,7 @@ from tvf_mesh.protocols.params import (
     leader_observer_zoh,
 )
 from tvf_mesh.protocols.predict import (
+    DEFAULT_LEADER_TIMEOUT,
     DEFAULT_STALE,
     NONE,
     leader_model,
@@ -54,8 +55,6 @@ from tvf_mesh.protocols.predict import (
     mode_code,
     ring_slots,
 )
-
-DEFAULT_LEADER_TIMEOUT = 0.2  # s without a new leader sample before a follower predicts the leader
 
 
 def all_finite(*arrays: FloatArray) -> bool:

@@ -127,6 +127,11 @@ def _print_network(m: dict[str, Any]) -> None:
     if "sim_tracking_error_max_last_10s" in m:
         print(f"digital twin: network {f(m.get('tracking_error_max_last_10s'))} vs simulator "
               f"{f(m.get('sim_tracking_error_max_last_10s'))} over the last 10 s (ratio {f(m.get('ratio_to_sim'))})")
+    if m.get("replay_tracking_error_max_last_10s") is not None:
+        cov = m.get("replay_coverage")
+        print(f"replay twin (every link's sample ages, tick by tick; {f(None if cov is None else 100 * cov)} % of "
+              f"the ticks recorded): {f(m.get('replay_tracking_error_max_last_10s'))} "
+              f"(ratio {f(m.get('ratio_to_replay'))})")
 
 
 def _report_run(what: str, out: Path, compare: bool, as_json: bool, interrupted: bool,

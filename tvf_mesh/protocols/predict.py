@@ -46,6 +46,7 @@ DERIVATIVE = 1
 ALIGN = 2
 MODES = {"none": NONE, "derivative": DERIVATIVE, "align": ALIGN}
 DEFAULT_STALE = 0.5  # s: longer than any delay or loss burst of the experiments, short vs. the shapes
+DEFAULT_LEADER_TIMEOUT = 0.2  # s without a new leader sample before a follower predicts the leader
 # Longest extrapolation. Predicting by the full age at 50 ms made both examples diverge (the adaptive
 # gains grow on the prediction's residual until the delayed loop's fast poles go unstable, t ~ 40-60 s);
 # capped at 25 ms they stay stable (Example 1: 1.85 over [190, 200] instead of 3.06 held).
@@ -288,6 +289,6 @@ def predict_np(mode: int, n: int, leader: bool, age: float, span: float, mj: Flo
     return out
 
 
-__all__ = ["ALIGN", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "compensate_edges", "leader_model",
+__all__ = ["ALIGN", "DEFAULT_LEADER_TIMEOUT", "DEFAULT_STALE", "DERIVATIVE", "MODES", "NONE", "compensate_edge", "compensate_edges", "leader_model",
            "leader_model_at", "leader_prev", "mode_code", "predict", "predict_leader", "predict_np", "ring_prev",
            "ring_push", "ring_slots"]

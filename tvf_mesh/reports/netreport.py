@@ -462,13 +462,76 @@ def measured_links(
     return tuple(sorted(out))
 
 
+def replay_trace(
+    run: RunData, period: float, steps: int, links: tuple[tuple[int, int, float, float], ...] = (),
+) -> tuple[dict[tuple[int, int], np.ndarray], float | None]:
+    """Each link's history as the receiver lived it, for the simulator to replay: (src, dst) -> per
+    sample (sent at step s) the step it was first used minus s (its delay in steps), -1 never used;
+    and the coverage (the share of the links' ticks whose ages the telemetry carried).
+
+    The telemetry's ``tick_ages`` hold the age of the sample every in-link used at every tick
+    (agents.runtime.FollowerAgent). An agent uses the newest sample with a time <= its tick's, so
+    the samples used form a non-decreasing sequence, and marking each as arriving at its first use
+    (every other sample lost) makes the simulator use exactly the same ones, whatever the host did
+    to the ticks (a stall is a run of older samples, its catch-up a jump). Ticks whose row is
+    missing (a row dropped by a recorder under load) take the link's most frequent age from
+    ``links`` (measured_links)."""
+    nominal = {(int(a), int(b)): int(round(d / period)) for a, b, d, _ in links}
+    trace: dict[tuple[int, int], np.ndarray] = {}
+    known_ticks = total_ticks = 0
+    for dst, series in run.agents.items():
+        src, ages = series.get("src"), series.get("tick_ages")
+        if series.role != "follower" or src is None or ages is None or not len(series):
+            continue
+        if src.ndim != 2 or ages.ndim != 2 or src.shape[1] == 0 or ages.shape[1] % src.shape[1]:
+            continue
+        E = src.shape[1]
+        m = ages.shape[1] // E
+        rows = np.rint(series.t / period)
+        ok = np.isfinite(rows)
+        for e in range(E):
+            ids = src[np.isfinite(src[:, e]), e]
+            if ids.size == 0:
+                continue
+            at = np.full(steps, np.nan)  # the age used at each tick (NaN: not known)
+            for q in range(m):
+                k = rows[ok].astype(np.int64) - (m - 1) + q
+                a = ages[ok, q * E + e]
+                keep = (k >= 0) & (k < steps)
+                at[k[keep]] = a[keep]
+            known = np.flatnonzero(np.isfinite(at))
+            if known.size == 0:
+                continue
+            k_first = int(known[0])
+            lat = np.full(steps, -1, dtype=np.int64)
+            a_k = at[known].astype(np.int64)
+            used = known - a_k
+            first_use = np.unique(used, return_index=True)[1]
+            good = used[first_use] >= 0
+            lat[used[first_use][good]] = a_k[first_use][good]
+            key = (int(ids[0]), int(dst))
+            d = nominal.get(key, 1)
+            gaps = np.flatnonzero(~np.isfinite(at[k_first:])) + k_first - d
+            gaps = gaps[(gaps >= 0) & (lat[np.clip(gaps, 0, steps - 1)] < 0)]
+            lat[gaps] = d
+            trace[key] = lat
+            known_ticks += known.size
+            total_ticks += steps - k_first
+    return trace, (known_ticks / total_ticks if total_ticks else None)
+
+
 def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Simulate the run's configuration with its measured links; both errors and their ratio."""
+    """Simulate the run's configuration with its measured links; both errors and their ratio. Two
+    twins: the link model (``ratio_to_sim``: each link's most frequent age and its hold share, what
+    an experiment compares with) and the replay (``ratio_to_replay``: every link's sample ages
+    tick by tick, see replay_trace): the replay removes the host from the comparison, so a ratio
+    near 1 there with a large one against the model says the excess came from the ages the host
+    and the network produced, not from the control."""
     from tvf_mesh.model.design import gains_from_json
     from tvf_mesh.model.topology import parse_scenario
     from tvf_mesh.protocols.impair import Impairment
     from tvf_mesh.protocols.params import Adaptation
-    from tvf_mesh.protocols.predict import DEFAULT_STALE
+    from tvf_mesh.protocols.predict import DEFAULT_LEADER_TIMEOUT, DEFAULT_STALE
     from tvf_mesh.reports.report import run_metrics
     from tvf_mesh.sim.simulator import simulate
 
@@ -490,6 +553,7 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     xp = float(imp.get("exchange_period", 0.0)) if isinstance(imp, dict) else 0.0
     comp = str(settings.get("compensation", "none"))
     stale = float(settings.get("stale", DEFAULT_STALE))
+    leader_timeout = float(settings.get("leader_timeout", DEFAULT_LEADER_TIMEOUT))
     links = measured_links(run, dt, xp)
     duration = round(t_end / dt) * dt + dt
     # the adaptive law the followers ran (runs recorded before it was recorded ran the paper's)
@@ -497,11 +561,22 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     ad = Adaptation.from_json(law)
     res = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
                    link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale,
-                   adaptation=ad)
+                   adaptation=ad, leader_timeout=leader_timeout)
     sim_last = res.summary.get("tracking_error_max_last_10s")
     net_last = m.get("tracking_error_max_last_10s")
     ratio = (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None
-    return {
+    steps = int(round(duration / dt))
+    trace, coverage = replay_trace(run, dt, steps, links)
+    replay: dict[str, Any] = {"replay_tracking_error_max_last_10s": None, "replay_c_bounded": None,
+                              "ratio_to_replay": None, "replay_coverage": coverage}
+    if trace:
+        rp = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
+                      link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale,
+                      adaptation=ad, trace=trace, leader_timeout=leader_timeout)
+        rp_last = rp.summary.get("tracking_error_max_last_10s")
+        replay.update(replay_tracking_error_max_last_10s=rp_last, replay_c_bounded=rp.summary.get("c_bounded"),
+                      ratio_to_replay=(float(net_last) / float(rp_last)) if net_last is not None and rp_last else None)
+    return {**replay,
         "sim_tracking_error_max_last_10s": sim_last,
         "sim_tracking_error_final": res.summary.get("tracking_error_final"),
         "sim_segments": res.summary.get("segments"),
@@ -512,7 +587,7 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     }
 
 
-__all__ = ["compare_sim", "link_gaps", "measured_links", "network_metrics"]
+__all__ = ["compare_sim", "link_gaps", "measured_links", "network_metrics", "replay_trace"]
 
 
 def startup_seconds(run: RunData) -> float | None:

@@ -95,6 +95,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "v": _VEC,
             "c": _NUM,
             "tracking_error": _NUM,
+            "src": {"type": "array", "items": {"type": "integer"}, "description": "in-neighbours, link order"},
+            "age_tick_ms": {**_VEC, "description": "per in-link: t - the time of the sample in use (ms)"},
+            "age_rx_ms": {**_VEC, "description": "per in-link: receive - send of the sample in use (ms)"},
+            "tick_ages": {**_VEC, "description": "the sample age (whole ticks, null: none yet) of every "
+                                                 "in-link at every tick since the previous row, tick-major"},
         },
         "required": ["id", "role", "seq", "t", "x", "y"],
     },

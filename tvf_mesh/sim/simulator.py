@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.linalg import expm
 
 from tvf_mesh.errors import SimulationError
 from tvf_mesh.jit import jit
@@ -39,10 +40,13 @@ from tvf_mesh.protocols.params import (
     leader_observer_zoh,
 )
 from tvf_mesh.protocols.predict import (
+    DEFAULT_LEADER_TIMEOUT,
     DEFAULT_STALE,
     compensate_edge,
     leader_model,
+    leader_prev,
     mode_code,
+    predict_leader,
     ring_push,
     ring_slots,
 )
@@ -62,6 +66,66 @@ class SimResult:
 
 
 @jit
+def _aug_power(M1: FloatArray, a: int, out: FloatArray, tmp: FloatArray) -> None:
+    """out = M1^a by repeated squaring (M1 = e^{[[A, B], [0, 0]] dt}: out = e^{.. a dt})."""
+    m = M1.shape[0]
+    sq = M1.copy()
+    for r in range(m):
+        for c in range(m):
+            out[r, c] = 1.0 if r == c else 0.0
+    while a > 0:
+        if a & 1:
+            tmp[:, :] = out @ sq
+            out[:, :] = tmp
+        a >>= 1
+        if a:
+            tmp[:, :] = sq @ sq
+            sq[:, :] = tmp
+
+
+@jit
+def _leader_lost(
+    P: Params, n: int, comp: int, t: float, dt: float, leader_timeout: float, esrc: np.ndarray,
+    RT: FloatArray, RV: FloatArray, RP: np.ndarray, ea: FloatArray, ea_eff: FloatArray, hold: FloatArray,
+    ERATE: FloatArray, TE: FloatArray, TG: FloatArray, TGp: FloatArray, M1: FloatArray,
+    pm: FloatArray, px: FloatArray, out: FloatArray, rate: FloatArray,
+) -> None:
+    """Every leader edge whose newest sample is older than leader_timeout: its hold becomes the
+    leader model's prediction (predict_leader from the last two samples), and it is not left out as
+    stale. TE/TG/TGp are the follower's tables (leader_model over its compensation's ages); beyond
+    them e^{A a}, Γ(a) come from M1^a, as a follower computes them for longer outages."""
+    steps = TE.shape[0] - 1
+    for e in range(ea.shape[0]):
+        if esrc[e] >= 0:
+            continue
+        ts = RT[e, RP[e]]
+        if ts != ts or t - ts <= leader_timeout:
+            continue
+        ai = int(np.rint((t - ts) / dt))
+        if ai <= steps:
+            Ea = TE[ai]
+            Ga = TG[ai]
+        else:
+            _aug_power(M1, ai, pm, px)
+            Ea = np.ascontiguousarray(pm[:n, :n])
+            Ga = np.ascontiguousarray(pm[:n, n:])
+        qq = -1
+        sp = 0
+        if comp != 0:
+            qq, sp = leader_prev(RT[e], RP[e : e + 1], dt, steps)
+        cur = RV[e, RP[e]]
+        prev = RV[e, qq] if qq >= 0 else cur
+        predict_leader(n, Ea, Ga, TE[sp], TGp[sp], P.A, P.B, cur, prev, qq >= 0, out, rate)
+        for kk in range(n):
+            hold[e, kk] = out[kk]
+            hold[e, n + kk] = 0.0
+        ea_eff[e] = ea[e]
+        if comp != 0:
+            for kk in range(2 * n):
+                ERATE[e, kk] = rate[kk]
+
+
+@jit
 def _kernel(
     P: Params, plant: int, Phi: FloatArray, Gam: FloatArray, um: float, uJ: float, uL: float,
     has_leader: bool, x0: FloatArray, q0: FloatArray, w0: FloatArray,
@@ -72,6 +136,7 @@ def _kernel(
     RT: FloatArray, RV: FloatArray, RO: FloatArray, RP: np.ndarray, hold: FloatArray, ea_eff: FloatArray,
     comp: int, stale_steps: int, MEASP: FloatArray, MRATE: FloatArray, ERATE: FloatArray,
     LE: FloatArray, LG: FloatArray, LGp: FloatArray,
+    leader_timeout: float, TE: FloatArray, TG: FloatArray, TGp: FloatArray, M1: FloatArray,
     h_chunk: FloatArray, u0_chunk: FloatArray, k0: int, dt: float, rec_every: int, record: bool,
     err_out: FloatArray, lest_out: FloatArray,
     rec_t: FloatArray, rec_x: FloatArray, rec_h: FloatArray, rec_u: FloatArray, rec_s: FloatArray,
@@ -90,6 +155,10 @@ def _kernel(
     state_meas = proto == 4 or proto == 6
     msg_now = np.zeros((N + 1, 2 * n))
     mbuf = np.zeros(2 * n)
+    pred_m = np.zeros((n + p, n + p))
+    pred_x = np.zeros((n + p, n + p))
+    pred_out = np.zeros(2 * n)
+    pred_rate = np.zeros(2 * n)
     erel = np.zeros((E, n))
     U = np.zeros((N, p))
     MEAS = np.zeros((N, n))
@@ -160,6 +229,11 @@ def _kernel(
                                     mbuf, ERATE[e], dt, LE, LG, LGp, P.A, P.B)
                     for kk in range(2 * n):
                         hold[e, kk] = mbuf[kk]
+            # the leader lost, as a follower handles it (protocols.follower.follower_tick): a leader
+            # sample older than leader_timeout is replaced by the leader model's prediction
+            if has_leader:
+                _leader_lost(P, n, comp, kg * dt, dt, leader_timeout, esrc, RT, RV, RP, ea, ea_eff, hold, ERATE,
+                             TE, TG, TGp, M1, pred_m, pred_x, pred_out, pred_rate)
         # 4. metrics at t_k
         emax = 0.0
         for i in range(N):
@@ -371,10 +445,16 @@ def simulate(
     record_rate: float | None = None,
     progress: bool | None = None,
     adaptation: str | Adaptation | None = None,
+    trace: dict[tuple[int, int], np.ndarray] | None = None,
+    leader_timeout: float = DEFAULT_LEADER_TIMEOUT,
 ) -> SimResult:
     """Run the scenario; optionally write an MCAP with the recorder's channel layout.
     ``adaptation``: the adaptive law of c_i, a mode (sized for the link's delay) or an explicit
-    Adaptation; None: the default for ``compensation`` (protocols.params.default_adaptation)."""
+    Adaptation; None: the default for ``compensation`` (protocols.params.default_adaptation).
+    ``leader_timeout``: the age of a leader sample beyond which a follower predicts the leader with
+    its model (agents' --leader-timeout). ``trace``: (src, dst) -> int array, per sample (sent at step k) its delay in steps, -1 lost;
+    the links then replay it instead of drawing from ``link`` (a recorded run's own link history,
+    reports.netreport.replay_trace); steps past its end are lost."""
     from tvf_mesh.runfile.progress import Progress
     from tvf_mesh.sim.metrics import series_metrics
 
@@ -394,6 +474,8 @@ def simulate(
         raise SimulationError(f"--exchange-period: expected a whole number of steps (dt = {h:g} s), got {xp:g} s")
     if not (math.isfinite(stale) and stale > 0):
         raise SimulationError(f"--stale: expected a positive number of seconds, got {stale}")
+    if not (math.isfinite(leader_timeout) and leader_timeout > 0):
+        raise SimulationError(f"--leader-timeout: expected a positive number of seconds, got {leader_timeout}")
     if not isinstance(adaptation, Adaptation):
         delay = max([link.delay, *(d for _, _, d, _ in link.per_edge)])
         tau = exchange_age(delay, link.jitter, max(h, link.exchange_period))
@@ -438,10 +520,21 @@ def simulate(
         if (src, dst) not in pairs:
             raise SimulationError(f"link impairment: expected an edge of the graph, got {src} -> {dst}")
     samplers = [link.sampler(src, dst) for src, dst in pairs]
+    traced: np.ndarray | None = None
+    if trace is not None:
+        unknown = sorted(set(trace) - set(pairs))
+        if unknown:
+            raise SimulationError(f"link trace: expected edges of the graph, got {unknown}")
+        traced = np.full((steps, len(pairs)), -1, dtype=np.int64)
+        for e, pr in enumerate(pairs):
+            tr = np.asarray(trace.get(pr, ()), dtype=np.int64)[:steps]
+            traced[: tr.size, e] = tr
     if P.proto < core.DIRECTED_TRACKING:
         comp = 0  # relative-measurement protocols exchange v_j + h_j: nothing to predict
-    ideal = not link.active() and comp == 0
+    ideal = not link.active() and comp == 0 and traced is None
     Hh = int(math.ceil(link.max_delay() / h)) + 2 if not ideal else 1
+    if traced is not None:
+        Hh = int(max(0, traced.max(initial=0))) + 2
     hist = np.zeros((Hh, N + 1, 2 * n))
     latr = np.full((Hh, E), -1, dtype=np.int64)
     R = ring_slots(stale, h) if comp != 0 else 2
@@ -455,11 +548,19 @@ def simulate(
     stale_steps = int(math.floor(stale / h + 1e-9))
     # the leader's model over every age an edge may still use (leader edges beyond the horizon)
     LE, LG, LGp = leader_model(P.A, P.B, h, stale_steps if comp != 0 and has_leader else 0)
+    # a lost leader's prediction: the follower's own tables (agents.step.FollowerStep) and, for
+    # longer outages, the one-step exponential of the augmented model
+    TE, TG, TGp = leader_model(P.A, P.B, h, int(math.ceil(stale / h)) + 1 if comp != 0 else 0)
+    Maug = np.zeros((n + p, n + p))
+    Maug[:n, :n], Maug[:n, n:] = P.A, P.B
+    M1 = np.ascontiguousarray(expm(Maug * h))
     MEASP = np.zeros((N, n))
     MRATE = np.zeros((N, n))
     ERATE = np.zeros((E, 2 * n))
 
     def fates(start: int, K: int) -> np.ndarray:
+        if traced is not None:
+            return np.ascontiguousarray(traced[start : start + K])
         lat = np.full((K, E), -1, dtype=np.int64)
         m = max(1, int(round(link.exchange_period / h))) if link.exchange_period > 0 else 1
         grid = (start + np.arange(K)) % m == 0  # the rule of on_exchange_grid, vectorised
@@ -507,7 +608,7 @@ def simulate(
                 P, plant, Phi, Gm, um, uJ, uL, has_leader, x0, q0, w0, Pho, Gou, Gox,
                 X, QV, S, EC, indptr, esrc, ea, eleader, lat, latr, hist, hist_pos, ideal,
                 RT, RV, RO, RP, hold, ea_eff, comp, stale_steps, MEASP, MRATE, ERATE, LE, LG, LGp,
-                hc, uc, k0, h, rec_every, record, err[k0 : k0 + K], lest[k0 : k0 + K],
+                float(leader_timeout), TE, TG, TGp, M1, hc, uc, k0, h, rec_every, record, err[k0 : k0 + K], lest[k0 : k0 + K],
                 bufs["t"], bufs["x"], bufs["h"], bufs["u"], bufs["s"], bufs["c"], bufs["err"],
                 bufs["x0"], bufs["w0"], bufs["u0"], sub,
             )

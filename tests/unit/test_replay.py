@@ -1,0 +1,164 @@
+"""The replay twin: a recorded run's per-tick sample ages (telemetry ``tick_ages``) become a link
+trace (reports.netreport.replay_trace) that the simulator replays (simulate(trace=...)).
+
+The chain is checked against the agents' own step code: followers driven in lockstep with
+irregular ages (holds, a 30-tick stall, its catch-up, losses), their ages written as the runtime
+writes them, turned into a trace and replayed by the simulator, which must then compute the same
+errors to rounding."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import scenario_and_gains
+from tvf_mesh.agents.step import FollowerStep, LeaderStep, Prefetch
+from tvf_mesh.errors import SimulationError
+from tvf_mesh.model.local import local_view
+from tvf_mesh.model.scenario import FloatArray
+from tvf_mesh.protocols.impair import Impairment
+from tvf_mesh.protocols.params import default_adaptation, exchange_age
+from tvf_mesh.reports.netreport import replay_trace
+from tvf_mesh.runfile.recording import AgentSeries, RunData
+from tvf_mesh.sim.simulator import edge_pairs, simulate
+
+DT = 0.005
+TICKS = 401  # rows at 0, 4, .., 400: every tick in a row
+EVERY = 4  # telemetry every 4th tick (50 Hz at 200 Hz)
+
+
+def _rows(aid: int, src: list[int], ages: np.ndarray, drop: frozenset[int] = frozenset()) -> AgentSeries:
+    """Telemetry rows as FollowerAgent writes them: a row at every EVERY-th tick carrying the ages
+    (ticks, NaN: none yet) of the ticks since the previous row, tick-major; rows in `drop` lost."""
+    K, E = ages.shape
+    ks = [k for k in range(0, K, EVERY) if k not in drop]
+    tick_ages = np.full((len(ks), EVERY * E), np.nan)
+    for r, k in enumerate(ks):
+        for q in range(EVERY):
+            kk = k - (EVERY - 1) + q
+            if kk >= 0:
+                tick_ages[r, q * E:(q + 1) * E] = ages[kk]
+    n = len(ks)
+    z = np.zeros(n, dtype=np.int64)
+    fields = {"src": np.tile(np.asarray(src, dtype=np.float64), (n, 1)), "tick_ages": tick_ages}
+    return AgentSeries(aid, "follower", np.asarray(ks, dtype=np.float64) * DT, z, z, z, fields)
+
+
+def _used(rng: np.random.Generator, stall: int) -> np.ndarray:
+    """The sample (its step) an edge uses at each tick: non-decreasing and <= the tick, as
+    LinkBuffer.select makes it: mostly 1 tick old, some 0 or 2, 8 % holds (a lost sample), and a
+    stall of its sender for `stall` ticks from tick 150, then the catch-up."""
+    used = np.full(TICKS, -1, dtype=np.int64)
+    last = -1
+    for k in range(TICKS):
+        if k >= 1 and rng.random() > 0.08 and not 150 <= k < 150 + stall:
+            last = max(last, k - int(rng.choice([0, 1, 1, 1, 2])))
+        used[k] = last
+    return used
+
+
+def _lockstep(name: str, mode: str, seed: int, stall: int) -> tuple[FloatArray, dict[int, np.ndarray], dict[int, list[int]]]:
+    """Followers and the leader stepped in lockstep; every edge irregular, and the first leader edge
+    of the first follower hearing the leader stalled for `stall` ticks (beyond 40, 0.2 s, the
+    follower predicts the leader: its degraded mode)."""
+    sc, gains = scenario_and_gains(name)
+    g = sc.graph
+    assert g.leader is not None
+    n = sc.dynamics.n
+    lview = local_view(sc, gains, g.leader)
+    leader = LeaderStep(lview, "continuous", DT, mode)
+    u0 = Prefetch(lview.signal, DT)
+    views = {i: local_view(sc, gains, i) for i in g.followers}
+    tau = exchange_age(DT, 0.0, DT)
+    steps = {i: FollowerStep(views[i], "continuous", DT, mode, adaptation=default_adaptation(mode),
+                             adaptation_tau=tau) for i in g.followers}
+    hs = {i: Prefetch(views[i].signal, DT) for i in g.followers}
+    rng = np.random.default_rng(seed)
+    target = next((i, e) for i in g.followers for e, ed in enumerate(views[i].in_edges) if ed.src == g.leader)
+    used = {i: np.stack([_used(rng, stall if (i, e) == target else 0) for e in range(len(views[i].in_edges))],
+                        axis=1) for i in g.followers}
+    history: list[dict[int, FloatArray]] = [{a: np.zeros(2 * n) for a in (g.leader, *g.followers)}]
+    err = np.empty(TICKS)
+    for k in range(TICKS):
+        x0 = leader.plant.measure().copy()
+        X = [steps[i].plant.measure().copy() for i in g.followers]
+        err[k] = max(float(np.linalg.norm(X[j] - hs[i].at(k) - x0)) for j, i in enumerate(g.followers))
+        new: dict[int, FloatArray] = {}
+        for i in g.followers:
+            ins = views[i].in_edges
+            s = used[i][k]
+            have = s >= 0
+            msgs = np.array([history[max(int(s[e]), 0)][ed.src] for e, ed in enumerate(ins)])
+            steps[i].tick(hs[i].at(k), msgs, have, k, np.maximum(s, 0) * DT)
+            new[i] = np.concatenate([steps[i].w, steps[i].v])
+        leader.tick(u0.at(k))
+        new[g.leader] = np.concatenate([leader.w, np.zeros(n)])
+        history.append(new)
+    ages = {i: np.where(used[i] >= 0, np.arange(TICKS)[:, None] - used[i], np.nan) for i in g.followers}
+    srcs = {i: [e.src for e in views[i].in_edges] for i in g.followers}
+    return err, ages, srcs
+
+
+@pytest.mark.parametrize(("name", "mode", "seed", "stall"), [
+    ("example1", "derivative", 1, 30), ("example1", "none", 2, 30), ("example2", "derivative", 3, 30),
+    # the leader's samples held 0.65 s (beyond the 0.2 s timeout and the 0.5 s staleness limit): the
+    # follower runs on its model of the leader, and so must the twin
+    ("example1", "derivative", 4, 130), ("example1", "none", 5, 130), ("example2", "derivative", 6, 130),
+])
+def test_the_simulator_replays_a_run_from_its_recorded_ages(name: str, mode: str, seed: int, stall: int) -> None:
+    err, ages, srcs = _lockstep(name, mode, seed, stall)
+    agents = {i: _rows(i, srcs[i], ages[i]) for i in ages}
+    run = RunData(path=Path("synthetic.mcap"), manifest={}, agents=agents, counts={})
+    trace, coverage = replay_trace(run, DT, TICKS)
+    assert coverage == pytest.approx(1.0, abs=1e-12)  # every tick after each link's first sample
+    sc, gains = scenario_and_gains(name)
+    assert sorted(trace) == sorted(edge_pairs(sc))
+    res = simulate(sc, gains, duration=TICKS * DT, dt=DT, variant="continuous", link=Impairment(delay=DT),
+                   compensation=mode, trace=trace, adaptation=default_adaptation(mode))
+    assert float(np.max(np.abs(err - res.err))) < 1e-8 * max(1.0, float(np.max(res.err)))
+    if stall > 100:  # the twin's own prediction of the lost leader is what matched (without it: 8e-3 - 3e-2 off)
+        blind = simulate(sc, gains, duration=TICKS * DT, dt=DT, variant="continuous", link=Impairment(delay=DT),
+                         compensation=mode, trace=trace, adaptation=default_adaptation(mode), leader_timeout=100.0)
+        assert float(np.max(np.abs(err - blind.err))) > 1e-3
+    # the link model of the same run (its delay and hold share) is another run: the replay is what matches
+    model = simulate(sc, gains, duration=TICKS * DT, dt=DT, variant="continuous",
+                     link=Impairment(delay=DT, loss=0.08), compensation=mode, adaptation=default_adaptation(mode))
+    assert float(np.max(np.abs(err - model.err))) > 1e-4
+
+
+def test_each_used_sample_arrives_at_its_first_use_and_lost_rows_take_the_nominal_age() -> None:
+    # one edge 0 -> 1: ticks 0-1 no sample, then 1 tick old, a stall (held sample 5 over ticks 7-12), catch-up
+    used = np.array([-1, -1, 1, 2, 3, 4, 5, 5, 5, 5, 5, 5, 5, 12, 13, 14, 15, 16, 16, 18, 19, 20, 21, 22, 23])
+    K = used.size
+    ages = np.where(used >= 0, np.arange(K) - used, np.nan)[:, None]
+    run = RunData(path=Path("s.mcap"), manifest={}, agents={1: _rows(1, [0], ages)}, counts={})
+    trace, cov = replay_trace(run, DT, K)
+    lat = trace[(0, 1)]
+    want = np.full(K, -1)
+    for k in range(K):
+        s = used[k]
+        if s >= 0 and want[s] < 0:
+            want[s] = k - s
+    assert lat.tolist() == want.tolist()
+    assert lat[5] == 1 and lat[6:12].tolist() == [-1] * 6 and lat[12] == 1  # the stall: 6 .. 11 never used
+    assert cov == pytest.approx(1.0)
+    # the row of tick 16 (ticks 13-16) lost: those ticks take the link's most frequent age (2 ticks here)
+    run = RunData(path=Path("s.mcap"), manifest={}, agents={1: _rows(1, [0], ages, drop=frozenset({16}))}, counts={})
+    trace, cov = replay_trace(run, DT, K, ((0, 1, 2 * DT, 0.0),))
+    lat2 = trace[(0, 1)]
+    assert lat2[11:15].tolist() == [2, 2, 2, 2]  # ticks 13-16 use samples 11-14, 2 ticks old
+    assert lat2[15] == -1 and lat2[16] == 1  # sample 15's first use was tick 16, in the lost row
+    assert lat2[:11].tolist() == want[:11].tolist() and lat2[17:].tolist() == want[17:].tolist()
+    assert cov == pytest.approx((K - 2 - 4) / (K - 2))
+    # a follower without tick_ages (a run recorded before them) gives no trace
+    old = AgentSeries(1, "follower", np.zeros(1), np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
+                      {"src": np.zeros((1, 1))})
+    assert replay_trace(RunData(path=Path("s.mcap"), manifest={}, agents={1: old}, counts={}), DT, K) == ({}, None)
+
+
+def test_a_trace_on_a_link_the_graph_lacks_is_refused() -> None:
+    sc, gains = scenario_and_gains("example1")
+    with pytest.raises(SimulationError, match=r"link trace: expected edges of the graph, got \[\(5, 0\)\]"):
+        simulate(sc, gains, duration=0.1, dt=DT, trace={(5, 0): np.zeros(20, dtype=np.int64)})
