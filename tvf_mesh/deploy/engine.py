@@ -232,6 +232,15 @@ def _containers(docker: str, project: str) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _logged_epoch(docker: str, cid: str) -> int | None:
+    """The epoch (ns) an agent's log names ("epoch N, first tick K"), or None before it has one."""
+    import re
+
+    logs = run([docker, "logs", cid], check=False, capture=True)
+    m = re.search(r"epoch (\d+), first tick", (logs.stdout or "") + (logs.stderr or ""))
+    return int(m.group(1)) if m else None
+
+
 def run_check(root: Path, out_dir: Path, *, duration: float = 30.0, crash: str | None = None,
               crash_at: float = 12.0, project: str = "tvf-check", extra_files: tuple[Path, ...] = ()) -> CheckResult:
     """The whole check (module docstring). `crash`: a service whose main process is killed
@@ -266,14 +275,17 @@ def run_check(root: Path, out_dir: Path, *, duration: float = 30.0, crash: str |
     log(f"{running} of {len(up)} services running")
     agents = [s for s in up if s == "leader" or s.startswith("follower-")]
     crashed = False
+    epoch: int | None = None  # the run's t = 0 as the crash target logged it (start-up took 2-28 s)
     deadline = t_up + duration + 120.0 + 60.0  # start-up, the run, the agents' linger
     while True:
         now = time.monotonic()
         cs = _containers(docker, project)
-        if crash and not crashed and now - t_up > crash_at + 5.0 and cs.get(crash, {}).get("status") == "running":
-            log(f"crash: SIGKILL to {crash}'s process {cs[crash]['pid']}")
-            os.kill(int(cs[crash]["pid"]), signal.SIGKILL)
-            crashed = True
+        if crash and not crashed and cs.get(crash, {}).get("status") == "running":
+            epoch = epoch or _logged_epoch(docker, str(cs[crash]["id"]))
+            if epoch is not None and time.time_ns() >= epoch + int(crash_at * 1e9):
+                log(f"crash: SIGKILL to {crash}'s process {cs[crash]['pid']} at t = {(time.time_ns() - epoch) / 1e9:.1f} s")
+                os.kill(int(cs[crash]["pid"]), signal.SIGKILL)
+                crashed = True
         if all(cs[a]["status"] == "exited" for a in agents if a in cs) and (not crash or crashed):
             break
         if now > deadline:
