@@ -532,7 +532,7 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     from tvf_mesh.protocols.impair import Impairment
     from tvf_mesh.protocols.params import Adaptation
     from tvf_mesh.protocols.predict import DEFAULT_LEADER_TIMEOUT, DEFAULT_STALE
-    from tvf_mesh.reports.report import run_metrics
+    from tvf_mesh.reports.report import run_metrics, tracking_errors
     from tvf_mesh.sim.simulator import simulate
 
     man = run.manifest
@@ -573,7 +573,12 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
         rp = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
                       link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale,
                       adaptation=ad, trace=trace, leader_timeout=leader_timeout)
-        rp_last = rp.summary.get("tracking_error_max_last_10s")
+        # judged at the run's own samples (its telemetry rows, 50 Hz by default), not every step: at
+        # 10 ms / 5 % the error's ripple between rows alone made the two maxima 5e-4 apart
+        t_net, _, _ = tracking_errors(run)
+        k = np.rint(t_net / dt).astype(np.int64)
+        sel = (k >= 0) & (k < rp.err.size) & (t_net >= float(t_net[-1]) - 10.0)
+        rp_last = float(np.nanmax(rp.err[k[sel]])) if sel.any() else None
         replay.update(replay_tracking_error_max_last_10s=rp_last, replay_c_bounded=rp.summary.get("c_bounded"),
                       ratio_to_replay=(float(net_last) / float(rp_last)) if net_last is not None and rp_last else None)
     return {**replay,
