@@ -162,3 +162,17 @@ def test_a_trace_on_a_link_the_graph_lacks_is_refused() -> None:
     sc, gains = scenario_and_gains("example1")
     with pytest.raises(SimulationError, match=r"link trace: expected edges of the graph, got \[\(5, 0\)\]"):
         simulate(sc, gains, duration=0.1, dt=DT, trace={(5, 0): np.zeros(20, dtype=np.int64)})
+
+
+def test_the_report_says_when_the_runs_ages_explain_its_excess(capsys: pytest.CaptureFixture[str]) -> None:
+    from tvf_mesh.cli.reports import _print_network
+
+    base = {"processes": 8, "tracking_error_max_last_10s": 0.5, "sim_tracking_error_max_last_10s": 0.25,
+            "ratio_to_sim": 2.0, "replay_tracking_error_max_last_10s": 0.5, "ratio_to_replay": 1.0,
+            "replay_coverage": 1.0}
+    _print_network(base)
+    out = capsys.readouterr().out
+    assert "replay twin (every link's sample ages, tick by tick; 100 % of the ticks recorded): 0.5 (ratio 1)" in out
+    assert "the 2.00x over the link model came with the ages the run had" in out
+    _print_network({**base, "ratio_to_replay": 1.6})  # the replay does not explain it: no such line
+    assert "came with the ages" not in capsys.readouterr().out

@@ -132,6 +132,10 @@ def _print_network(m: dict[str, Any]) -> None:
         print(f"replay twin (every link's sample ages, tick by tick; {f(None if cov is None else 100 * cov)} % of "
               f"the ticks recorded): {f(m.get('replay_tracking_error_max_last_10s'))} "
               f"(ratio {f(m.get('ratio_to_replay'))})")
+        rs, rr = m.get("ratio_to_sim"), m.get("ratio_to_replay")
+        if isinstance(rs, float) and isinstance(rr, float) and rs > 1.2 and abs(rr - 1.0) <= 0.05:
+            print(f"  the {rs:.2f}x over the link model came with the ages the run had (late, held or lost samples: "
+                  "the worst second above says whether the host), not from the control")
 
 
 def _report_run(what: str, out: Path, compare: bool, as_json: bool, interrupted: bool,
