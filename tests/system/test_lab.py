@@ -186,3 +186,4 @@ def test_cleanup_removes_leftovers_of_dead_labs_only() -> None:
     finally:
         for ns in (dead, live):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+

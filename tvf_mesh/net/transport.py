@@ -65,7 +65,7 @@ def data_endpoint(host: str, port: int, *, secure: bool) -> str:
 
 DATA_QUEUE_BATCHES = 16
 LINK_LEASE_MS = 4000
-OPEN_TIMEOUT_MS = 1000
+OPEN_TIMEOUT_MS = 3000
 # (config path, zenoh's default, ours): applied to every session whose config keeps zenoh's value.
 # - Deep send queues for data (16 batches, zenoh's maximum; 2 by default): with DROP, a put that
 #   finds no free batch for 1 ms is dropped, and on a busy host the sending thread can be away that
@@ -78,9 +78,12 @@ OPEN_TIMEOUT_MS = 1000
 #   TCP's reset told them at once). 4 s, keep-alives every second, any data refreshes it: a process
 #   frozen for 3 s keeps its session (2 s made the frozen leader's peers drop it, and its catch-up
 #   lost 1 055 samples instead of ~410).
-# - A link that expired during an outage is reopened by fresh attempts of 1 s each (zenoh's 10 s):
+# - A link that expired during an outage is reopened by fresh attempts of 3 s each (zenoh's 10 s):
 #   one attempt begun during the outage waits out QUIC's handshake back-off (1, 2, 4 s) and came
-#   back 4 s after a 5 s cut ended.
+#   back 4 s after a 5 s cut ended. 1 s attempts came back ~1 s after the restore but left a lossy
+#   link no time for QUIC's first retransmission (a PTO of about 1 s, before any RTT sample): at
+#   30 % loss in the lab (20 and 50 ms) clients failed every attempt for 20 s and two of three runs
+#   could not start; with 3 s three of three started, and the cut came back 2.1 s after its restore.
 LINK_SETTINGS: tuple[tuple[str, int, int], ...] = (
     ("transport/link/tx/queue/size/data_high", 2, DATA_QUEUE_BATCHES),
     ("transport/link/tx/queue/size/data", 2, DATA_QUEUE_BATCHES),
