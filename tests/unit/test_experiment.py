@@ -80,3 +80,44 @@ def test_table_and_plot(tmp_path: Path) -> None:
     line = next(x for x in table if x.startswith("| 20 | 10 | 0 | derivative |"))
     assert "| 0.7 |" in line and line.rstrip().endswith("| 1.00 |")  # 0.2 + 0.4 + 0.1; net = sim
     assert Path(out["plot"]).stat().st_size > 20_000
+
+
+def _replayed(calls: list[str]) -> ex.Runner:
+    """A networked runner whose runs are 1.25x their own replay at 30 % loss, 1.0x elsewhere."""
+    base = _runner(calls)
+
+    def run(cell: ex.Cell, out: Path) -> dict[str, Any]:
+        m = base(cell, out)
+        return {**m, "replay_error_last_10s": m["error_last_10s"] / (1.25 if cell.loss >= 0.3 else 1.0),
+                "replay_coverage": 1.0}
+
+    return run
+
+
+def test_the_table_has_each_networked_cell_against_its_replay(tmp_path: Path) -> None:
+    cells = ex.grid([0.02], [0.0, 0.3], [0.0], ["derivative"], 2)
+    rows = ex.run_grid(cells, tmp_path, {"sim": _runner([]), "net": _replayed([])}, 0)
+    assert {r["replay_coverage"] for r in rows if r["kind"] == "net"} == {"1"}
+    table = ex.summary_table(rows).splitlines()
+    assert table[0].rstrip().endswith("| network / sim | network / replay |")
+    assert table[1].count("---") == 4 + 4 + 2
+    assert next(x for x in table if x.startswith("| 20 | 0 |")).rstrip().endswith("| 1.00 | 1.000 |")
+    assert next(x for x in table if x.startswith("| 20 | 30 |")).rstrip().endswith("| 1.250 |")
+
+
+def test_a_results_file_from_before_the_replay_columns_resumes(tmp_path: Path) -> None:
+    """Its header has no replay columns: resumed rows keep to it (nothing shifts), and the table
+    leaves the replay column out while no row has one."""
+    cells = _cells()
+    ex.run_grid(cells[:2], tmp_path, {"net": _runner([])}, 0)
+    csv_path = tmp_path / "results.csv"
+    lines = csv_path.read_text().splitlines()
+    header = lines[0].split(",")
+    assert header == ex.FIELDS + ex.REPLAY_FIELDS
+    old = [",".join(ex.FIELDS)] + [",".join(x.split(",")[: len(ex.FIELDS)]) for x in lines[1:]]
+    csv_path.write_text("\n".join(old) + "\n")  # as a file of the earlier format
+    rows = ex.run_grid(cells[:4], tmp_path, {"net": _replayed([])}, 0)
+    assert csv_path.read_text().splitlines()[0] == ",".join(ex.FIELDS)
+    assert [r["cell"] for r in rows] == [c.key for c in cells[:4]] and all(r["kind"] == "net" for r in rows)
+    assert all(r["error_ss"] and r["c_bounded"] == "True" for r in rows)
+    assert "replay" not in ex.summary_table(rows)

@@ -37,6 +37,9 @@ FIELDS = [
     "cell", "kind", "delay_ms", "loss", "jitter_ms", "compensation", "repeat", "seed", "error_ss", "t_conv",
     "error_last_10s", "c_bounded", "delivery_min", "link_age_median_ms", "wall_s", "run",
 ]
+# networked rows also carry their replay twin (the simulator given the run's own sample ages,
+# reports.netreport.compare_sim): optional, so that results files written before them still resume
+REPLAY_FIELDS = ["replay_error_last_10s", "replay_coverage"]
 DEFAULT_TOL = 1.0
 
 
@@ -106,13 +109,18 @@ def read_rows(path: Path) -> list[dict[str, str]]:
 
 
 def append_row(path: Path, row: dict[str, Any]) -> None:
-    """One finished run, durably: a crash after this returns keeps it (resume skips it)."""
+    """One finished run, durably: a crash after this returns keeps it (resume skips it). A file
+    begun before the replay columns keeps its own header (its new rows leave them out)."""
     new = not path.is_file()
+    names = FIELDS + REPLAY_FIELDS
+    if not new:
+        with path.open(newline="") as f:
+            names = next(csv.reader(f), names)
     with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=FIELDS)
+        w = csv.DictWriter(f, fieldnames=names, extrasaction="ignore")
         if new:
             w.writeheader()
-        w.writerow({k: _cell_value(row.get(k)) for k in FIELDS})
+        w.writerow({k: _cell_value(row.get(k)) for k in names})
         f.flush()
         os.fsync(f.fileno())
 
@@ -124,7 +132,8 @@ def _cell_value(v: Any) -> Any:
 
 
 # A runner takes (cell, out path or None) and returns the metrics dict of one run:
-# error_ss, t_conv, error_last_10s, c_bounded, and for networked runs delivery_min, link_age_median_ms, run.
+# error_ss, t_conv, error_last_10s, c_bounded, and for networked runs delivery_min, link_age_median_ms, run,
+# replay_error_last_10s, replay_coverage.
 Runner = Callable[[Cell, Path], dict[str, Any]]
 
 
@@ -174,9 +183,12 @@ def summary_table(rows: Sequence[dict[str, str]]) -> str:
         key = (_num(r["delay_ms"]), _num(r["loss"]), _num(r["jitter_ms"]), r["compensation"])
         groups.setdefault(key, {}).setdefault(r["kind"], []).append(r)
     kinds = sorted({r["kind"] for r in rows})
+    both = {"net", "sim"} <= set(kinds)
+    replayed = any(r.get("replay_error_last_10s") for r in rows if r["kind"] == "net")
     head = "| delay ms | loss % | jitter ms | compensation | " + " | ".join(
-        f"{k} error | {k} t_conv s" for k in kinds) + (" | network / sim |" if {"net", "sim"} <= set(kinds) else " |")
-    sep = "|" + "---|" * (4 + 2 * len(kinds) + (1 if {"net", "sim"} <= set(kinds) else 0))
+        f"{k} error | {k} t_conv s" for k in kinds) + (" | network / sim |" if both else " |") + (
+        " network / replay |" if replayed else "")
+    sep = "|" + "---|" * (4 + 2 * len(kinds) + (1 if both else 0) + (1 if replayed else 0))
     lines = [head, sep]
     for (d, p, j, comp), by in sorted(groups.items()):
         cells = [f"{d:g}", f"{100 * p:g}", f"{j:g}", comp]
@@ -188,9 +200,14 @@ def summary_table(rows: Sequence[dict[str, str]]) -> str:
             tcm = float(np.nanmean(tc)) if rs and not all(math.isnan(x) for x in tc) else math.nan
             means[k] = e
             cells += [f"{e:.3g}" if math.isfinite(e) else "n/a", f"{tcm:.3g}" if math.isfinite(tcm) else "never"]
-        if {"net", "sim"} <= set(kinds):
+        if both:
             ratio = means["net"] / means["sim"] if means.get("sim") else math.nan
             cells.append(f"{ratio:.2f}" if math.isfinite(ratio) else "n/a")
+        if replayed:  # the last 10 s of each networked run against its own replay, mean over repeats
+            pairs = [(_num(r.get("error_last_10s")), _num(r.get("replay_error_last_10s"))) for r in by.get("net", [])]
+            ok = [(a, b) for a, b in pairs if math.isfinite(a) and math.isfinite(b) and b > 0]
+            rr = float(np.mean([a / b for a, b in ok])) if ok else math.nan
+            cells.append(f"{rr:.3f}" if math.isfinite(rr) else "n/a")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -261,7 +278,7 @@ def sim_runner(scenario: Any, gains: Any, duration: float, rate: float, variant:
 
 
 def _net_metrics(out: Path, duration: float, tol: float) -> dict[str, Any]:
-    from tvf_mesh.reports.netreport import network_metrics
+    from tvf_mesh.reports.netreport import compare_sim, network_metrics
     from tvf_mesh.reports.report import run_metrics, tracking_errors
     from tvf_mesh.runfile.recording import read_run
 
@@ -270,10 +287,13 @@ def _net_metrics(out: Path, duration: float, tol: float) -> dict[str, Any]:
     nm = network_metrics(run)
     t, _, err = tracking_errors(run)
     ss = steady_state(m)
+    twin = compare_sim(run, {**m, **nm})  # its replay: what the run's own sample ages give
     return {"error_ss": ss, "t_conv": convergence_time(t, err, tol, duration),
             "error_last_10s": m.get("tracking_error_max_last_10s"), "c_bounded": m.get("c_bounded"),
             "delivery_min": nm.get("observer_delivery_min"),
-            "link_age_median_ms": (nm.get("link_age_ms") or {}).get("median"), "run": str(out)}
+            "link_age_median_ms": (nm.get("link_age_ms") or {}).get("median"), "run": str(out),
+            "replay_error_last_10s": twin.get("replay_tracking_error_max_last_10s"),
+            "replay_coverage": twin.get("replay_coverage")}
 
 
 def swarm_runner(path: str, settings: Any, base_seed: int, burst: float = 1.0, tol: float = DEFAULT_TOL) -> Runner:
