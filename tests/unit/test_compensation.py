@@ -3,6 +3,7 @@ the networked agents' compensation in lockstep with the simulator's under a cons
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import cache
 
 import numpy as np
@@ -145,8 +146,13 @@ TICKS = 300
 DELAY_TICKS = 4  # 20 ms
 
 
-@cache
-def _lockstep(name: str, mode: str, delay_ticks: int = DELAY_TICKS) -> tuple[FloatArray, FloatArray, dict[int, FollowerStep]]:
+def run_lockstep(
+    name: str, mode: str, tau: float, ticks: int, used_sample: Callable[[int, int, int], int],
+) -> tuple[FloatArray, dict[int, FollowerStep]]:
+    """The leader and every follower stepped in lockstep for `ticks` ticks, follower i's in-edge e
+    using at tick k the sample stamped t_{used_sample(i, e, k)} (-1: none yet), as a networked
+    agent's LinkBuffer hands it over; the followers run the default adaptive law for `mode` sized
+    for the age `tau`. Returns the max tracking error per tick and the followers' steps."""
     sc, gains = scenario_and_gains(name)
     g = sc.graph
     assert g.leader is not None
@@ -155,31 +161,36 @@ def _lockstep(name: str, mode: str, delay_ticks: int = DELAY_TICKS) -> tuple[Flo
     leader = LeaderStep(lview, "continuous", DT, mode)
     u0 = Prefetch(lview.signal, DT)
     views = {i: local_view(sc, gains, i) for i in g.followers}
-    # the law the simulator runs for this delay (the default with compensation: the projection sized
-    # for the data's age; its scaled leakage acts from the first tick, so both sides must run it)
-    tau = exchange_age(delay_ticks * DT, 0.0, DT)
     steps = {i: FollowerStep(views[i], "continuous", DT, mode, adaptation=default_adaptation(mode),
                              adaptation_tau=tau) for i in g.followers}
     hs = {i: Prefetch(views[i].signal, DT) for i in g.followers}
     # history[k]: the messages stamped t_k (published at the end of tick k - 1; t_0: initial states)
     history: list[dict[int, FloatArray]] = [{a: np.zeros(2 * n) for a in (g.leader, *g.followers)}]
-    err = np.empty(TICKS)
-    for k in range(TICKS):
+    err = np.empty(ticks)
+    for k in range(ticks):
         x0 = leader.plant.measure().copy()
         X = [steps[i].plant.measure().copy() for i in g.followers]
         err[k] = max(float(np.linalg.norm(X[j] - hs[i].at(k) - x0)) for j, i in enumerate(g.followers))
-        ks = k - delay_ticks  # the newest sample that has arrived
         new: dict[int, FloatArray] = {}
         for i in g.followers:
             ins = views[i].in_edges
-            have = np.full(len(ins), ks >= 0)
-            msgs = np.array([history[max(ks, 0)][e.src] for e in ins])
-            steps[i].tick(hs[i].at(k), msgs, have, k, np.full(len(ins), max(ks, 0) * DT))
+            s = np.array([used_sample(i, e, k) for e in range(len(ins))], dtype=np.int64)
+            msgs = np.array([history[max(int(s[e]), 0)][ed.src] for e, ed in enumerate(ins)])
+            steps[i].tick(hs[i].at(k), msgs, s >= 0, k, np.maximum(s, 0) * DT)
             new[i] = np.concatenate([steps[i].w, steps[i].v])
         leader.tick(u0.at(k))
         new[g.leader] = np.concatenate([leader.w, np.zeros(n)])
         history.append(new)
-    S = np.array([steps[i].S[0] for i in g.followers])
+    return err, steps
+
+
+@cache
+def _lockstep(name: str, mode: str, delay_ticks: int = DELAY_TICKS) -> tuple[FloatArray, FloatArray, dict[int, FollowerStep]]:
+    # the law the simulator runs for this delay (the default with compensation: the projection sized
+    # for the data's age; its scaled leakage acts from the first tick, so both sides must run it)
+    tau = exchange_age(delay_ticks * DT, 0.0, DT)
+    err, steps = run_lockstep(name, mode, tau, TICKS, lambda i, e, k: k - delay_ticks)  # the newest arrived
+    S = np.array([st.S[0] for st in steps.values()])
     return err, S, steps
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import scenario_and_gains
-from tvf_mesh.agents.step import FollowerStep, LeaderStep, Prefetch
+from tests.unit.test_compensation import run_lockstep
 from tvf_mesh.errors import SimulationError
 from tvf_mesh.model.local import local_view
 from tvf_mesh.model.scenario import FloatArray
@@ -66,36 +66,12 @@ def _lockstep(name: str, mode: str, seed: int, stall: int) -> tuple[FloatArray, 
     sc, gains = scenario_and_gains(name)
     g = sc.graph
     assert g.leader is not None
-    n = sc.dynamics.n
-    lview = local_view(sc, gains, g.leader)
-    leader = LeaderStep(lview, "continuous", DT, mode)
-    u0 = Prefetch(lview.signal, DT)
     views = {i: local_view(sc, gains, i) for i in g.followers}
-    tau = exchange_age(DT, 0.0, DT)
-    steps = {i: FollowerStep(views[i], "continuous", DT, mode, adaptation=default_adaptation(mode),
-                             adaptation_tau=tau) for i in g.followers}
-    hs = {i: Prefetch(views[i].signal, DT) for i in g.followers}
     rng = np.random.default_rng(seed)
     target = next((i, e) for i in g.followers for e, ed in enumerate(views[i].in_edges) if ed.src == g.leader)
     used = {i: np.stack([_used(rng, stall if (i, e) == target else 0) for e in range(len(views[i].in_edges))],
                         axis=1) for i in g.followers}
-    history: list[dict[int, FloatArray]] = [{a: np.zeros(2 * n) for a in (g.leader, *g.followers)}]
-    err = np.empty(TICKS)
-    for k in range(TICKS):
-        x0 = leader.plant.measure().copy()
-        X = [steps[i].plant.measure().copy() for i in g.followers]
-        err[k] = max(float(np.linalg.norm(X[j] - hs[i].at(k) - x0)) for j, i in enumerate(g.followers))
-        new: dict[int, FloatArray] = {}
-        for i in g.followers:
-            ins = views[i].in_edges
-            s = used[i][k]
-            have = s >= 0
-            msgs = np.array([history[max(int(s[e]), 0)][ed.src] for e, ed in enumerate(ins)])
-            steps[i].tick(hs[i].at(k), msgs, have, k, np.maximum(s, 0) * DT)
-            new[i] = np.concatenate([steps[i].w, steps[i].v])
-        leader.tick(u0.at(k))
-        new[g.leader] = np.concatenate([leader.w, np.zeros(n)])
-        history.append(new)
+    err, _ = run_lockstep(name, mode, exchange_age(DT, 0.0, DT), TICKS, lambda i, e, k: int(used[i][k, e]))
     ages = {i: np.where(used[i] >= 0, np.arange(TICKS)[:, None] - used[i], np.nan) for i in g.followers}
     srcs = {i: [e.src for e in views[i].in_edges] for i in g.followers}
     return err, ages, srcs
