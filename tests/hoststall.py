@@ -41,3 +41,15 @@ def once_more_if_the_host_explains(body: Callable[[Path, dict[str, Any]], None],
     second = tmp_path / "attempt-2"
     second.mkdir()
     body(second, {})
+
+
+def assert_matches_its_replay(m: dict[str, Any], exact: float) -> None:
+    """A linear swarm's error is its replay twin's (the simulator given the run's own sample ages,
+    tick by tick), whatever the host did: to `exact` when every tick's ages arrived; when the
+    recorder shed telemetry rows (a host far behind), their ticks take the link's usual age and
+    the two agree to 5 % only (coverage >= 0.95 is asserted first: a run that lost more is not
+    judged by its replay)."""
+    cov, ratio = m.get("replay_coverage"), m.get("ratio_to_replay")
+    fig = (ratio, cov, m.get("ratio_to_sim"), m.get("worst_window"), m.get("host_busy"), host_state())
+    assert isinstance(cov, float) and cov >= 0.95, fig
+    assert isinstance(ratio, float) and abs(ratio - 1.0) <= (exact if cov >= 1.0 - 1e-12 else 0.05), fig

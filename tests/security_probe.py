@@ -249,13 +249,16 @@ def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: 
     assert metrics["observer_delivery_min"] >= 0.99 and metrics["recorded_fraction"] >= 0.99, (
         metrics["observer_delivery_min"], metrics["recorded_fraction"], metrics["links"])
     assert metrics["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
-    from tests.hoststall import host_state  # here: this file also runs as the probes' script
+    from tests.hoststall import (  # here: this file also runs as the probes' script
+        assert_matches_its_replay,
+        host_state,
+    )
 
     fig = (metrics["ratio_to_replay"], metrics["replay_coverage"], metrics["ratio_to_sim"], metrics.get("worst_window"),
            metrics.get("host_busy"), host_state())
     # the error is unaffected: it is what the simulator computes from the run's own sample ages (so
     # every value every follower used was genuine), to rounding, however busy the host was
-    assert metrics["replay_coverage"] >= 0.999 and abs(float(metrics["ratio_to_replay"]) - 1.0) <= 1e-3, fig
+    assert_matches_its_replay(metrics, 1e-3)
     # and against the link model: 1.0-1.1 on a quiet host, a saturated one adds its stalls (1.82 and
     # 2.41 at 97-98 % busy); 4x still catches a swarm the probes threw off
     assert 0.67 <= float(metrics["ratio_to_sim"]) <= 4.0, fig

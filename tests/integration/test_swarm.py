@@ -22,8 +22,8 @@ import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES, scenario_and_gains
 from tests.foxglove_check import channel_topics, check_schema, decoded
+from tests.hoststall import assert_matches_its_replay, once_more_if_the_host_explains
 from tests.hoststall import host_state as _host_state  # the name the other tests import from here
-from tests.hoststall import once_more_if_the_host_explains
 from tvf_mesh.agents.launch import warm_compiled
 from tvf_mesh.agents.runtime import RunSettings
 from tvf_mesh.model.local import agent_initial
@@ -129,8 +129,7 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     # the simulator given the run's own ages computes the run's error, on a busy host too (a
     # saturated run with 625 ms late ticks and 3 % misses: 5.5e-11 apart); whatever the host did,
     # only a defect on the way (wire, step, telemetry, recorder) can move this ratio off 1
-    assert m["replay_coverage"] == pytest.approx(1.0, abs=1e-9), m["replay_coverage"]
-    assert m["ratio_to_replay"] == pytest.approx(1.0, abs=1e-6), (m["ratio_to_replay"], m["ratio_to_sim"])
+    assert_matches_its_replay(m, 1e-6)
     # the finished file reads back whole, with every channel
     run = read_run(out)
     assert not run.truncated

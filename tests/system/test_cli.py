@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import ROOT, TOPOLOGIES
+from tests.hoststall import assert_matches_its_replay
 
 TVF = [sys.executable, "-m", "tvf_mesh.cli"]
 
@@ -94,7 +95,7 @@ def test_demo_writes_report_and_figures(tmp_path: Path):
     net = json.loads((tmp_path / "demo" / "swarm.report.json").read_text())
     assert net["processes"] == 8 and net["recorded_fraction"] >= 0.999
     assert 0.67 <= net["ratio_to_sim"] <= 1.5
-    assert net["replay_coverage"] == pytest.approx(1.0) and net["ratio_to_replay"] == pytest.approx(1.0, abs=1e-6)
+    assert_matches_its_replay(net, 1e-6)
     assert (tmp_path / "demo" / "swarm_plots" / "tracking_error.png").stat().st_size > 10_000
     assert "digital twin: network" in p.stdout and "replay twin (every link's sample ages" in p.stdout
 

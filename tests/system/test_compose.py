@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT
+from tests.hoststall import assert_matches_its_replay
 from tvf_mesh.deploy.engine import CheckResult, ensure_engine, mcap_finished, run_check
 from tvf_mesh.errors import DeployError
 from tvf_mesh.reports.report import tracking_errors
@@ -65,7 +66,7 @@ def test_compose_up_example1_30s_mtls(engine: str, tmp_path: Path) -> None:
     # rounding: 1e-10 measured), whatever the host did to them; against the link model (each link's
     # usual age and hold share) a saturated host adds its stalls: 1.51 at 92 % busy in one CI run,
     # 1.0-1.1 on a quiet one; the 4x margin still catches a loop that did not converge
-    assert float(r["replay_coverage"]) >= 0.999 and abs(float(r["ratio_to_replay"]) - 1.0) <= 1e-3, fig
+    assert_matches_its_replay(r, 1e-3)
     assert err <= 4.0 * twin, fig
     assert float(r["observer_delivery_min"]) >= 0.999, fig
     # the engine grants the agents a real-time budget; the report says whether they got it

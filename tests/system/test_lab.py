@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT, TOPOLOGIES
+from tests.hoststall import assert_matches_its_replay
 from tvf_mesh.errors import LabError
 from tvf_mesh.reports.report import tracking_errors
 from tvf_mesh.runfile.recording import read_run
@@ -110,8 +111,7 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
     assert m["ratio_to_sim"] is not None and m["ratio_to_sim"] >= 0.7, (m["ratio_to_sim"], host)
     # what the busy host adds is in the ages: given the run's own sample ages, tick by tick, the
     # simulator computes the run's error to rounding (telemetry is reliable: every row arrives)
-    assert m["replay_coverage"] >= 0.999 and abs(float(m["ratio_to_replay"]) - 1.0) <= 1e-3, (
-        m["ratio_to_replay"], m["replay_coverage"], m["ratio_to_sim"], host)
+    assert_matches_its_replay(m, 1e-3)
     run = read_run(out)
     t, _, err = tracking_errors(run)
     last = (t >= 20.0) & (t <= 30.0)
