@@ -534,7 +534,7 @@ class Follower(_Agent):
         self.have = np.zeros(len(ins), dtype=np.bool_)
         self.t_samples = np.zeros(len(ins))
         # every tick's sample age per in-link (whole ticks; None: no sample yet), sent with the next
-        # telemetry row: the replay twin (reports.netreport.compare_replay) re-runs the run on them
+        # telemetry row: the replay twin (reports.netreport.replay_trace) re-runs the run on them
         self.tick_ages: list[int | None] = []
         self.tick_ages_width = self.tel_every * len(ins)
         imp = settings.impairment
@@ -696,7 +696,7 @@ class Follower(_Agent):
                 continue
             self.have[e] = True
             m = held.msg
-            ages.append(int(round((t - m.t) / self.dt)))
+            ages.append(self.links[j].last_steps)
             self.msgs[e, :n] = m.w
             self.msgs[e, n:] = m.v
             self.t_samples[e] = m.t
@@ -732,12 +732,10 @@ class Follower(_Agent):
     def _take_tick_ages(self) -> list[int | None]:
         """The ages since the last row, tick-major (tick k - m + 1: link 0, 1, ..; .. tick k), m ticks
         (a row every m-th tick); padded in front with None where the run began between rows."""
-        a, w = self.tick_ages, self.tick_ages_width
+        a = self.tick_ages
         self.tick_ages = []
-        if len(a) == w:
-            return a
-        pad: list[int | None] = [None] * (w - len(a))
-        return pad + a if len(a) < w else a[len(a) - w:]
+        pad: list[int | None] = [None] * (self.tick_ages_width - len(a))
+        return pad + a
 
     def stats_body(self, final: bool) -> dict[str, Any]:
         body = super().stats_body(final)

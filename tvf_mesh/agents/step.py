@@ -424,6 +424,7 @@ class LinkBuffer:
         self.age_rx_ms = Series(1)  # receive - send of each received sample (bounded: net.ticker.Series)
         self.age_tick_ms = Series(2)  # tick time - sample time of the data used, per tick
         self.age_steps: dict[int, int] = {}
+        self.last_steps = 0  # the age in ticks of the sample the last select() handed over
 
     def offer(self, msg: ObserverMsg, rx_ns: int) -> None:
         self.received += 1
@@ -469,6 +470,7 @@ class LinkBuffer:
         self.age_tick_ms.append(age * 1e3)
         steps = max(0, int(math.floor(age / self.period + 0.5)))
         self.age_steps[steps] = self.age_steps.get(steps, 0) + 1
+        self.last_steps = steps
         return self.current
 
     def delivery(self) -> float | None:

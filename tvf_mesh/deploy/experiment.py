@@ -287,7 +287,7 @@ def _net_metrics(out: Path, duration: float, tol: float) -> dict[str, Any]:
     nm = network_metrics(run)
     t, _, err = tracking_errors(run)
     ss = steady_state(m)
-    twin = compare_sim(run, {**m, **nm})  # its replay: what the run's own sample ages give
+    twin = compare_sim(run, {**m, **nm}, link_model=False)  # its replay: what the run's own sample ages give
     return {"error_ss": ss, "t_conv": convergence_time(t, err, tol, duration),
             "error_last_10s": m.get("tracking_error_max_last_10s"), "c_bounded": m.get("c_bounded"),
             "delivery_min": nm.get("observer_delivery_min"),

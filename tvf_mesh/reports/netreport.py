@@ -520,13 +520,14 @@ def replay_trace(
     return trace, (known_ticks / total_ticks if total_ticks else None)
 
 
-def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[str, Any]:
+def compare_sim(run: RunData, measured: dict[str, Any] | None = None, *, link_model: bool = True) -> dict[str, Any]:
     """Simulate the run's configuration with its measured links; both errors and their ratio. Two
     twins: the link model (``ratio_to_sim``: each link's most frequent age and its hold share, what
     an experiment compares with) and the replay (``ratio_to_replay``: every link's sample ages
     tick by tick, see replay_trace): the replay removes the host from the comparison, so a ratio
     near 1 there with a large one against the model says the excess came from the ages the host
-    and the network produced, not from the control."""
+    and the network produced, not from the control. ``link_model=False``: the replay only (an
+    experiment grid has its own prediction at the nominal profile)."""
     from tvf_mesh.model.design import gains_from_json
     from tvf_mesh.model.topology import parse_scenario
     from tvf_mesh.protocols.impair import Impairment
@@ -559,20 +560,33 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
     # the adaptive law the followers ran (runs recorded before it was recorded ran the paper's)
     law = man.get("adaptation")
     ad = Adaptation.from_json(law)
-    res = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
-                   link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale,
-                   adaptation=ad, leader_timeout=leader_timeout)
-    sim_last = res.summary.get("tracking_error_max_last_10s")
     net_last = m.get("tracking_error_max_last_10s")
-    ratio = (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None
+
+    def twin(trace: dict[tuple[int, int], np.ndarray] | None) -> Any:
+        return simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
+                        link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale,
+                        adaptation=ad, trace=trace, leader_timeout=leader_timeout)
+
+    out: dict[str, Any] = {}
+    if link_model:
+        res = twin(None)
+        sim_last = res.summary.get("tracking_error_max_last_10s")
+        out = {
+            "sim_tracking_error_max_last_10s": sim_last,
+            "sim_tracking_error_final": res.summary.get("tracking_error_final"),
+            "sim_segments": res.summary.get("segments"),
+            "sim_c_bounded": res.summary.get("c_bounded"),
+            "ratio_to_sim": (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None,
+            "sim_settings": {"dt": dt, "duration": duration, "variant": settings.get("variant"),
+                             "compensation": comp, "adaptation": ad.to_json(), "exchange_period": xp,
+                             "links": [list(x) for x in links]},
+        }
     steps = int(round(duration / dt))
     trace, coverage = replay_trace(run, dt, steps, links)
     replay: dict[str, Any] = {"replay_tracking_error_max_last_10s": None, "replay_c_bounded": None,
                               "ratio_to_replay": None, "replay_coverage": coverage}
     if trace:
-        rp = simulate(sc, gains, duration=duration, dt=dt, variant=settings.get("variant"),
-                      link=Impairment(per_edge=links, exchange_period=xp), compensation=comp, stale=stale,
-                      adaptation=ad, trace=trace, leader_timeout=leader_timeout)
+        rp = twin(trace)
         # judged at the run's own samples (its telemetry rows, 50 Hz by default), not every step: at
         # 10 ms / 5 % the error's ripple between rows alone made the two maxima 5e-4 apart
         t_net, _, _ = tracking_errors(run)
@@ -581,15 +595,7 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None) -> dict[st
         rp_last = float(np.nanmax(rp.err[k[sel]])) if sel.any() else None
         replay.update(replay_tracking_error_max_last_10s=rp_last, replay_c_bounded=rp.summary.get("c_bounded"),
                       ratio_to_replay=(float(net_last) / float(rp_last)) if net_last is not None and rp_last else None)
-    return {**replay,
-        "sim_tracking_error_max_last_10s": sim_last,
-        "sim_tracking_error_final": res.summary.get("tracking_error_final"),
-        "sim_segments": res.summary.get("segments"),
-        "sim_c_bounded": res.summary.get("c_bounded"),
-        "ratio_to_sim": ratio,
-        "sim_settings": {"dt": dt, "duration": duration, "variant": settings.get("variant"),
-                         "compensation": comp, "adaptation": ad.to_json(), "exchange_period": xp, "links": [list(x) for x in links]},
-    }
+    return {**replay, **out}
 
 
 __all__ = ["compare_sim", "link_gaps", "measured_links", "network_metrics", "replay_trace"]
