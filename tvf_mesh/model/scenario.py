@@ -136,7 +136,7 @@ class Graph:
     def laplacian(self) -> FloatArray:
         """Laplacian of the follower subgraph (N x N). L1 = laplacian() + diag(leader_weights())."""
         M = self.adjacency()
-        return np.diag(M.sum(axis=1)) - M
+        return np.asarray(np.diag(M.sum(axis=1)) - M, dtype=np.float64)
 
 
 @dataclass(frozen=True)

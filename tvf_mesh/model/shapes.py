@@ -100,7 +100,7 @@ def _fit_k1(shape: Shape, A: FloatArray, B: FloatArray, t_end: float, samples: i
                 f"ones (max |A| = {np.abs(A).max():g}, max finite |b_k| = {np.abs(H[np.isfinite(H)]).max(initial=0):g})"
             )
     Bp, Hp = np.linalg.pinv(B), np.linalg.pinv(H, rcond=1e-10)
-    k_ls = Bp @ R @ Hp  # minimum-norm least-squares solution of min ||B K1 H - R||_F
+    k_ls = np.asarray(Bp @ R @ Hp, dtype=np.float64)  # minimum-norm least squares: min ||B K1 H - R||_F
     if not np.all(np.isfinite(k_ls)):
         raise DesignError(
             f"K1 from the shape: expected a finite least-squares K1, got non-finite entries "
