@@ -65,6 +65,7 @@ def data_endpoint(host: str, port: int, *, secure: bool) -> str:
 
 DATA_QUEUE_BATCHES = 16
 LINK_LEASE_MS = 4000
+KEEP_ALIVES_PER_LEASE = 10
 OPEN_TIMEOUT_MS = 3000
 # (config path, zenoh's default, ours): applied to every session whose config keeps zenoh's value.
 # - Deep send queues for data (16 batches, zenoh's maximum; 2 by default): with DROP, a put that
@@ -78,6 +79,11 @@ OPEN_TIMEOUT_MS = 3000
 #   TCP's reset told them at once). 4 s, keep-alives every second, any data refreshes it: a process
 #   frozen for 3 s keeps its session (2 s made the frozen leader's peers drop it, and its catch-up
 #   lost 1 055 samples instead of ~410).
+# - Ten keep-alives per lease (zenoh's 4): a mixed-reliability QUIC link's datagram half sends its
+#   own keep-alives as datagrams, and an idle one (before the epoch; the recorder's, which sends
+#   little) is closed when a lease's worth of them is lost. Four per 4 s lost 2 of 6 idle client
+#   sessions in 60 s at 30 % loss and 11 drops in 3 x 60 s at 50 % (the lab's 30 % runs: tokens
+#   left before the epoch, a follower never joined); ten: none in 6 x 60 s at 30 %, 3 x 60 s at 50 %.
 # - A link that expired during an outage is reopened by fresh attempts of 3 s each (zenoh's 10 s):
 #   one attempt begun during the outage waits out QUIC's handshake back-off (1, 2, 4 s) and came
 #   back 4 s after a 5 s cut ended. 1 s attempts came back ~1 s after the restore but left a lossy
@@ -88,6 +94,7 @@ LINK_SETTINGS: tuple[tuple[str, int, int], ...] = (
     ("transport/link/tx/queue/size/data_high", 2, DATA_QUEUE_BATCHES),
     ("transport/link/tx/queue/size/data", 2, DATA_QUEUE_BATCHES),
     ("transport/link/tx/lease", 10000, LINK_LEASE_MS),
+    ("transport/link/tx/keep_alive", 4, KEEP_ALIVES_PER_LEASE),
     ("transport/unicast/open_timeout", 10000, OPEN_TIMEOUT_MS),
 )
 

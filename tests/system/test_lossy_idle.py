@@ -1,0 +1,101 @@
+"""Idle sessions over a lossy link stay open: a mixed-reliability QUIC link's datagram half keeps
+its lease alive with keep-alive datagrams, so at zenoh's 4 per lease a run of 4 lost ones closed
+the whole session (the lab's 30 % runs lost followers before the epoch). Real processes in two
+network namespaces, iptables dropping a share of the client host's packets. Needs root."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import ROOT
+from tvf_mesh.net.transport import KEEP_ALIVES_PER_LEASE, LINK_LEASE_MS, data_endpoint
+
+pytestmark = [
+    pytest.mark.skipif(os.geteuid() != 0, reason="needs root (network namespaces, veth, iptables): "
+                                                 "run the suite as root to include it"),
+    pytest.mark.timeout(120),
+]
+
+LOSS = 0.30  # the lab grid's harshest
+IDLE_S = 20.0
+SESSIONS = 12
+
+# Opens SESSIONS client sessions with the product's settings (transport.open_session), leaves them
+# idle and polls each one's router list every 50 ms; prints the drops (router gone) per session.
+CLIENT = """
+import json, sys, time
+from tvf_mesh.net.transport import NetConfig, open_session
+endpoint, n, idle = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+ss = [open_session(NetConfig(mode="client", connect=(endpoint,), scouting=False)) for _ in range(n)]
+up = [True] * n
+drops = [0] * n
+t0 = time.monotonic()
+while time.monotonic() - t0 < idle:
+    for i, s in enumerate(ss):
+        now = len(list(s.info.routers_zid())) > 0
+        if up[i] and not now:
+            drops[i] += 1
+        up[i] = now
+    time.sleep(0.05)
+print(json.dumps({"drops": drops, "opened": n}))
+for s in ss:
+    s.close()
+"""
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
+
+
+def test_idle_sessions_survive_30pct_loss(tmp_path: Path) -> None:
+    pre = f"tvfidle{os.getpid() % 100000}"
+    r_ns, c_ns = f"{pre}-r", f"{pre}-c"
+    endpoint = data_endpoint("10.217.0.1", 7447, secure=False)
+    router = None
+    try:
+        _ip("netns", "add", r_ns)
+        _ip("netns", "add", c_ns)
+        _ip("link", "add", f"{pre}a", "type", "veth", "peer", "name", f"{pre}b")
+        _ip("link", "set", f"{pre}a", "netns", r_ns)
+        _ip("link", "set", f"{pre}b", "netns", c_ns)
+        _ip("-n", r_ns, "addr", "add", "10.217.0.1/24", "dev", f"{pre}a")
+        _ip("-n", c_ns, "addr", "add", "10.217.0.2/24", "dev", f"{pre}b")
+        for ns, dev in ((r_ns, f"{pre}a"), (c_ns, f"{pre}b")):
+            _ip("-n", ns, "link", "set", dev, "up")
+            _ip("-n", ns, "link", "set", "lo", "up")
+        # the client host's egress loses LOSS of its packets: its keep-alives, ACKs and handshakes
+        subprocess.run(["ip", "netns", "exec", c_ns, "iptables", "-A", "OUTPUT", "-o", f"{pre}b", "-p", "udp", "-m",
+                        "statistic", "--mode", "random", "--probability", str(LOSS), "-j", "DROP"], check=True)
+        with open(tmp_path / "router.log", "wb") as log:  # the child keeps its own descriptor
+            router = subprocess.Popen(["ip", "netns", "exec", r_ns, sys.executable, "-m", "tvf_mesh.cli", "router",
+                                       "--listen", endpoint], stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        time.sleep(2.0)
+        t0 = time.monotonic()
+        c = subprocess.run(["ip", "netns", "exec", c_ns, sys.executable, "-c", CLIENT, endpoint, str(SESSIONS),
+                            str(IDLE_S)], capture_output=True, text=True, timeout=90, cwd=ROOT)
+        wall = time.monotonic() - t0
+        assert c.returncode == 0, c.stdout[-1000:] + c.stderr[-2000:]
+        res = json.loads(c.stdout.strip().splitlines()[-1])
+        # a lease's worth of consecutive keep-alives lost closes a session: with 4 per 4 s lease a
+        # run starts at a given second with probability 0.7 * 0.3^4 (1.4 drops expected in this
+        # test's 240 session-seconds; measured 0.33 a minute per session at 30 %, 3.7 at 50 %, as
+        # that predicts); with 10 per lease 0.7 * 0.3^10 per 0.4 s (0.0025 expected here)
+        print(f"{SESSIONS} idle sessions for {IDLE_S:.0f} s at {LOSS:.0%} loss, {KEEP_ALIVES_PER_LEASE} keep-alives "
+              f"per {LINK_LEASE_MS} ms lease: drops {res['drops']}; wall {wall:.1f} s, load {os.getloadavg()}")
+        assert res["opened"] == SESSIONS and sum(res["drops"]) == 0, res
+    finally:
+        if router is not None:
+            router.terminate()
+            try:
+                router.wait(10)
+            except subprocess.TimeoutExpired:
+                router.kill()
+        for ns in (r_ns, c_ns):
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
