@@ -86,7 +86,8 @@ def test_idle_sessions_survive_30pct_loss(tmp_path: Path) -> None:
         # a lease's worth of consecutive keep-alives lost closes a session: with 4 per 4 s lease a
         # run starts at a given second with probability 0.7 * 0.3^4 (1.4 drops expected in this
         # test's 240 session-seconds; measured 0.33 a minute per session at 30 %, 3.7 at 50 %, as
-        # that predicts); with 10 per lease 0.7 * 0.3^10 per 0.4 s (0.0025 expected here)
+        # that predicts; with 4 this test saw 4 drops); with 10 per lease 0.7 * 0.3^10 per 0.4 s (0.0025
+        # expected here)
         print(f"{SESSIONS} idle sessions for {IDLE_S:.0f} s at {LOSS:.0%} loss, {KEEP_ALIVES_PER_LEASE} keep-alives "
               f"per {LINK_LEASE_MS} ms lease: drops {res['drops']}; wall {wall:.1f} s, load {os.getloadavg()}")
         assert res["opened"] == SESSIONS and sum(res["drops"]) == 0, res
