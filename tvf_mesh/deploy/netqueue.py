@@ -49,6 +49,10 @@ NLM_F_REQUEST = 1
 NLMSG_ERROR = 2
 NF_DROP, NF_ACCEPT = 0, 1
 QUEUE_MAXLEN = 20000
+# A packet due within this much of a wake-up is released with it (early by at most this): packets
+# come in clusters (each agent's tick sends its samples together), and a wake-up per packet cost
+# ~50 us of CPU each on a busy 2-core host (23 % of a core for the lab at 10 ms / 5 %).
+RELEASE_SLACK_S = 0.0002
 
 
 @dataclass(frozen=True)
@@ -178,6 +182,11 @@ def _attrs(buf: bytes, off: int, end: int) -> dict[int, bytes]:
     return out
 
 
+def verdict(queue: int, packet_id: int, decision: int) -> bytes:
+    """One NFQNL_MSG_VERDICT message (sequence 0: its acknowledgement, if any, is ignored)."""
+    return _msg(NFQNL_MSG_VERDICT, queue, [(NFQA_VERDICT_HDR, struct.pack("!II", decision, packet_id))], 0)
+
+
 def bind(sock: socket.socket, prof: QueueProfile, seq: int) -> None:
     sock.send(_msg(NFQNL_MSG_CONFIG, prof.queue, [(NFQA_CFG_CMD, struct.pack("!BBH", NFQNL_CFG_CMD_BIND, 0, 0))], seq))
     sock.send(_msg(NFQNL_MSG_CONFIG, prof.queue, [(NFQA_CFG_PARAMS, struct.pack("!IB", 0, NFQNL_COPY_META))], seq + 1))
@@ -206,6 +215,7 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     pending: list[tuple[float, int, int, int]] = []  # (release monotonic s, order, queue, packet id)
+    out = bytearray()  # verdicts not yet sent: netlink takes several messages in one send
     order = 0
     counts = {p.queue: [0, 0] for p in profiles}  # queued, dropped
     sock.setblocking(False)
@@ -223,9 +233,14 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
                 applied[ch.profile.queue].append({**ch.to_json(), "applied_ns": time.time_ns()})
                 first_after[ch.profile.queue] = applied[ch.profile.queue][-1]
                 print(f"netqueue: queue {ch.profile.queue} now {ch.profile.arg()}", file=sys.stderr, flush=True)
-        while pending and pending[0][0] <= now:
+        # what is due within the slack goes now, all verdicts in one send: one wake-up and one
+        # system call for a cluster of packets (the agents' ticks send theirs together)
+        while pending and pending[0][0] <= now + RELEASE_SLACK_S:
             _, _, q, pid = heapq.heappop(pending)
-            sock.send(_msg(NFQNL_MSG_VERDICT, q, [(NFQA_VERDICT_HDR, struct.pack("!II", NF_ACCEPT, pid))], 0))
+            out += verdict(q, pid, NF_ACCEPT)
+        if out:
+            sock.send(out)
+            out.clear()
         timeout = max(0.0, pending[0][0] - time.monotonic()) if pending else 0.2
         if sched is not None:
             timeout = min(timeout, sched.wait_s(time.time_ns()))
@@ -259,7 +274,7 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
                             first_after.pop(q)["first_packet_ns"] = time.time_ns()
                         if prof.loss > 0 and rng.random() < prof.loss:
                             counts[q][1] += 1
-                            sock.send(_msg(NFQNL_MSG_VERDICT, q, [(NFQA_VERDICT_HDR, struct.pack("!II", NF_DROP, pid))], 0))
+                            out += verdict(q, pid, NF_DROP)
                         else:
                             d = prof.delay_us + (rng.uniform(-prof.jitter_us, prof.jitter_us) if prof.jitter_us else 0.0)
                             heapq.heappush(pending, (t_rx + max(0.0, d) * 1e-6, order, q, pid))
@@ -271,8 +286,13 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
                               file=sys.stderr, flush=True)
                         return 2
                 off += (ln + 3) & ~3
+        if out:  # the drops of what came in
+            sock.send(out)
+            out.clear()
     for _, _, q, pid in pending:  # let what is in flight go rather than strand it
-        sock.send(_msg(NFQNL_MSG_VERDICT, q, [(NFQA_VERDICT_HDR, struct.pack("!II", NF_ACCEPT, pid))], 0))
+        out += verdict(q, pid, NF_ACCEPT)
+    if out:
+        sock.send(out)
     print("netqueue: " + ", ".join(f"queue {q}: {c[0]} packets, {c[1]} dropped" for q, c in counts.items()),
           file=sys.stderr, flush=True)
     sock.close()
