@@ -7,7 +7,8 @@ ACCEPT once `delay ± jitter` (uniform, like netem's default) has passed since i
 payload stays in the kernel (copy mode META): only the packet id crosses to userspace.
 
 Verdicts may be given in any order, so jitter reorders packets as netem's does. The process runs
-SCHED_FIFO when permitted, so the release times hold within ~0.1 ms under load.
+SCHED_FIFO when permitted, so the release times hold within ~0.1 ms under load; a packet due within
+RELEASE_SLACK_S (0.2 ms) of a wake-up goes with it, early by at most that.
 
 Run as `python -m tvf_mesh.deploy.netqueue [--seed S] [--stats FILE] [--schedule FILE] K=DELAY_US/JITTER_US/LOSS
 ...` in the namespace whose iptables rules queue the packets; it stops on SIGINT/SIGTERM and then

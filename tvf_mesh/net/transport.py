@@ -76,7 +76,7 @@ OPEN_TIMEOUT_MS = 3000
 #   63 ms of a host stall (18 samples lost in a 110 ms one).
 # - A shorter link lease: over UDP (QUIC) a dead peer sends no reset, so a link is found dead only
 #   when its lease expires (zenoh's 10 s: clients of a SIGKILLed router reconnected 10 s late, where
-#   TCP's reset told them at once). 4 s, keep-alives every second, any data refreshes it: a process
+#   TCP's reset told them at once). 4 s, any data refreshes it (keep-alives below): a process
 #   frozen for 3 s keeps its session (2 s made the frozen leader's peers drop it, and its catch-up
 #   lost 1 055 samples instead of ~410).
 # - Ten keep-alives per lease (zenoh's 4): a mixed-reliability QUIC link's datagram half sends its
