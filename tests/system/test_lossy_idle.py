@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import ROOT
+from tvf_mesh.deploy.lab import delete_namespace
 from tvf_mesh.net.transport import KEEP_ALIVES_PER_LEASE, LINK_LEASE_MS, data_endpoint
 
 pytestmark = [
@@ -99,4 +100,4 @@ def test_idle_sessions_survive_30pct_loss(tmp_path: Path) -> None:
             except subprocess.TimeoutExpired:
                 router.kill()
         for ns in (r_ns, c_ns):
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+            delete_namespace(ns)

@@ -217,6 +217,12 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
     signal.signal(signal.SIGTERM, on_signal)
     pending: list[tuple[float, int, int, int]] = []  # (release monotonic s, order, queue, packet id)
     out = bytearray()  # verdicts not yet sent: netlink takes several messages in one send
+
+    def flush() -> None:
+        if out:
+            sock.send(out)
+            out.clear()
+
     order = 0
     counts = {p.queue: [0, 0] for p in profiles}  # queued, dropped
     sock.setblocking(False)
@@ -239,9 +245,7 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
         while pending and pending[0][0] <= now + RELEASE_SLACK_S:
             _, _, q, pid = heapq.heappop(pending)
             out += verdict(q, pid, NF_ACCEPT)
-        if out:
-            sock.send(out)
-            out.clear()
+        flush()
         timeout = max(0.0, pending[0][0] - time.monotonic()) if pending else 0.2
         if sched is not None:
             timeout = min(timeout, sched.wait_s(time.time_ns()))
@@ -287,13 +291,10 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
                               file=sys.stderr, flush=True)
                         return 2
                 off += (ln + 3) & ~3
-        if out:  # the drops of what came in
-            sock.send(out)
-            out.clear()
+        flush()  # the drops of what came in
     for _, _, q, pid in pending:  # let what is in flight go rather than strand it
         out += verdict(q, pid, NF_ACCEPT)
-    if out:
-        sock.send(out)
+    flush()
     print("netqueue: " + ", ".join(f"queue {q}: {c[0]} packets, {c[1]} dropped" for q, c in counts.items()),
           file=sys.stderr, flush=True)
     sock.close()
