@@ -57,14 +57,14 @@ def test_exact_grants_of_every_principal_of_example1() -> None:
     ins = {1: (0, 3), 2: (1,), 3: (2,), 4: (0, 6), 5: (4,), 6: (3, 5)}
     for i, js in ins.items():
         gr = g[f"follower-{i}"]
-        assert gr.put == K(f"obs/{i}", f"telemetry/{i}", f"stats/{i}")
+        assert gr.put == K(f"obs/{i}", f"obslog/{i}", f"telemetry/{i}", f"stats/{i}")
         assert gr.tokens == K(f"alive/{i}")
         assert gr.subscribe == gr.receive == (*K(*(f"obs/{j}" for j in js)), P + "epoch")
         assert gr.watch == K("alive/*")
         assert gr.sees_tokens == K(*(f"alive/{j}" for j in js))
         assert gr.sees_subscribers == K("**")  # the recorder's tvf/example1/** must reach every publisher
     lead = g["leader"]
-    assert lead.put == K("obs/0", "telemetry/0", "stats/0", "epoch") and lead.tokens == K("alive/0")
+    assert lead.put == K("obs/0", "obslog/0", "telemetry/0", "stats/0", "epoch") and lead.tokens == K("alive/0")
     assert lead.subscribe == lead.receive == ()
     assert lead.sees_tokens == K(*(f"alive/{i}" for i in range(1, 7)), "alive/recorder")  # whom it awaits
     rec = g["recorder"]

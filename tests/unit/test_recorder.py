@@ -35,7 +35,7 @@ from tvf_mesh.model.design import Gains
 from tvf_mesh.model.scenario import Scenario
 from tvf_mesh.net.keys import SwarmKeys
 from tvf_mesh.net.transport import BoundedInbox, NetConfig, close_session, open_session
-from tvf_mesh.net.wire import Decoder, encode_observer, encode_record
+from tvf_mesh.net.wire import Decoder, encode_obs_log, encode_observer, encode_record
 from tvf_mesh.runfile.recording import (
     MANIFEST_METADATA,
     RECORDER_LAG_BOUND_S,
@@ -163,8 +163,18 @@ def test_record_sink_writes_what_the_decoder_accepts(tmp_path: Path) -> None:
             "final": True, "links": {"0": {"src": 0, "received": 3, "age_rx_ms": {"p50": 0.5}}}}), 15)
         assert sink.decoder.rejected == {"replayed": 1, "wrong_key": 1, "role": 1}
         assert sink.final_seen == {1} and sink.heard == {1}
+        # an observer log: its samples as if put on obs/1, at the log's receive time; a bad entry
+        # is counted and skipped, a log that is not one is refused whole
+        def obs(seq: int, sender: int = 1) -> bytes:
+            return encode_observer(sender, seq, seq * 0.005, 20 + seq, np.array([1.0, 2.0]), np.array([3.0, float(seq)]))
+        assert sink.write(keys.obslog(1), encode_obs_log([obs(1), obs(1), b"\xc1", obs(2)]), 16) == 2
+        assert sink.write(keys.obslog(1), b"\x01", 17) == 1  # an int, not a log
+        assert sink.write(keys.obslog(2), encode_obs_log([obs(3)]), 18) == 1  # 1's sample in 2's log
+        assert sink.decoder.rejected == {"replayed": 2, "wrong_key": 2, "role": 1, "msgpack": 1, "type": 1}
     run = read_run(p)
-    assert len(run.observers[1]) == 1 and run.observers[1].fields["w"].tolist() == [[1.0, 2.0]]
+    o = run.observers[1]
+    assert len(o) == 3 and o.fields["w"].tolist() == [[1.0, 2.0]] * 3 and o.fields["v"][:, 1].tolist() == [4.0, 1.0, 2.0]
+    assert o.log_time_ns.tolist() == [10, 16, 16] and o.publish_time_ns.tolist() == [5, 21, 22]
     assert len(run.agents[1]) == 1 and run.stats[1][0]["final"] is True
     assert run.links[(1, 0)].fields["age_rx_ms_p50"].tolist() == [0.5]
 
@@ -248,13 +258,14 @@ def test_recorder_fed_faster_than_its_cap_drops_counts_and_says_so(
         rec = Recorder(sc, gains, out, settings, queue_cap=200)
         tx = open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",), scouting=False))
         try:
-            pubs = {k: tx.declare_publisher(k) for k in (keys.telemetry(1), keys.obs(1), keys.stats(1), keys.epoch)}
+            pubs = {k: tx.declare_publisher(k) for k in (keys.telemetry(1), keys.obslog(1), keys.stats(1), keys.epoch)}
             await asyncio.sleep(0.5)
             pubs[keys.epoch].put(encode_record("epoch", 0, 0, 0.0, time.time_ns(), {"epoch_ns": time.time_ns()}))
             for i in range(600):  # ~3 s of one agent's streams at once, nobody draining
                 pubs[keys.telemetry(1)].put(encode_record("tel", 1, i, i * 0.02, time.time_ns(),
                                                           {"role": "follower", "x": [0.0] * n, "y": [0.0]}))
-                pubs[keys.obs(1)].put(encode_observer(1, i, i * 0.005, time.time_ns(), np.ones(n), np.zeros(n)))
+                # each sample in an observer log of its own (the recorder takes them from the logs)
+                pubs[keys.obslog(1)].put(encode_obs_log([encode_observer(1, i, i * 0.005, time.time_ns(), np.ones(n), np.zeros(n))]))
                 if i % 100 == 0:
                     pubs[keys.stats(1)].put(encode_record("stats", 1, i // 100, 0.0, time.time_ns(), {"final": False}))
             deadline = time.monotonic() + 10

@@ -21,6 +21,7 @@ from tvf_mesh.net.keys import SwarmKeys
 from tvf_mesh.net.wire import (
     KINDS,
     MAX_MESSAGE_BYTES,
+    MAX_OBS_LOG,
     REASONS,
     WIRE_VERSION,
     Decoder,
@@ -28,8 +29,10 @@ from tvf_mesh.net.wire import (
     RecordMsg,
     Rejection,
     decode,
+    encode_obs_log,
     encode_observer,
     encode_record,
+    obs_log_count,
 )
 
 KEYS = SwarmKeys("ex")
@@ -665,6 +668,59 @@ def test_fuzz_decoder_never_raises_anything_but_rejection(case: tuple[str, bytes
         assert isinstance(msg, RecordMsg) and msg.kind in ("tel", "stats", "epoch")
         assert isinstance(msg.body, dict)
     assert key == own_key(msg.kind if isinstance(msg, RecordMsg) else "obs", msg.sender)
+
+
+def test_observer_log_carries_obs_messages_checked_as_if_on_their_own_key() -> None:
+    d = Decoder(KEYS, N, senders=[2, 3])
+    log = encode_obs_log([obs_payload(3, 1), obs_payload(3, 2), obs_payload(2, 0), b"\xc1", obs_payload(3, 2),
+                          encode_record("tel", 3, 0, 0.0, 0, {})])
+    got = d.decode_log("tvf/ex/obslog/3", log)
+    assert [(m.sender, m.seq) for m in got] == [(3, 1), (3, 2)] and got[0].w.tolist() == W
+    # 2's sample and a record are on the wrong key, garbage is garbage, a repeat is a replay
+    assert d.rejected == {"wrong_key": 2, "msgpack": 1, "replayed": 1} and d.accepted == 2
+    assert d.last_seq("obs", 3) == 2  # the same sequence as obs/3's
+    with pytest.raises(Rejection) as exc:
+        d.decode("tvf/ex/obs/3", obs_payload(3, 2))
+    assert exc.value.reason == "replayed"
+    for key, payload, reason in [
+        ("tvf/ex/obs/3", encode_obs_log([obs_payload(3, 9)]), "wrong_key"),  # a log on a stream's key
+        ("tvf/ex/obslog/03", encode_obs_log([obs_payload(3, 9)]), "wrong_key"),
+        ("tvf/ex/obslog/3", pack({"a": 1}), "type"),
+        ("tvf/ex/obslog/3", pack([obs_payload(3, 9), "text"]), "type"),
+        ("tvf/ex/obslog/3", pack([b""] * (MAX_OBS_LOG + 1)), "length"),
+        ("tvf/ex/obslog/3", b"\x92\xc4", "msgpack"),
+    ]:
+        before = d.rejected[reason]
+        with pytest.raises(Rejection) as exc:
+            d.decode_log(key, payload)
+        assert exc.value.reason == reason and d.rejected[reason] == before + 1, (key, payload[:8], exc.value)
+    assert d.last_seq("obs", 3) == 2
+    assert str(exc.value).startswith("obslog from key tvf/ex/obslog/3: ")
+    with pytest.raises(WireError, match="at most 1024 samples, got 1025"):
+        encode_obs_log([b""] * (MAX_OBS_LOG + 1))
+
+
+@pytest.mark.parametrize("n", [0, 1, 4, 15, 16, 300, MAX_OBS_LOG])
+def test_obs_log_count_reads_the_array_header(n: int) -> None:
+    assert obs_log_count(encode_obs_log([obs_payload(3, i) for i in range(n)])) == n
+
+
+def test_obs_log_count_of_garbage_is_one() -> None:
+    assert obs_log_count(b"") == 1 and obs_log_count(b"\x01") == 1 and obs_log_count(pack({"a": 1})) == 1
+
+
+@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(entries=st.lists(cases.map(lambda c: c[1]) | st.binary(max_size=40) | values, max_size=5), raw=st.booleans())
+def test_fuzz_observer_log_never_raises_anything_but_rejection(entries: list[object], raw: bool) -> None:
+    d = Decoder(KEYS, N, senders=[0, 1, 3])
+    payload = pack(entries) if not raw else b"".join(e for e in entries if isinstance(e, bytes))
+    try:
+        got = d.decode_log("tvf/ex/obslog/3", payload)
+    except Rejection as r:
+        assert r.reason in REASONS and d.accepted == 0
+        return
+    assert all(isinstance(m, ObserverMsg) and m.sender == 3 for m in got) and d.accepted == len(got)
+    assert set(d.rejected) <= set(REASONS)
 
 
 def test_the_observer_encoder_packs_what_encode_observer_packs_and_refuses_the_same() -> None:

@@ -1,4 +1,6 @@
-"""Recorder process: subscribes to everything of one swarm and writes it to an MCAP run file.
+"""Recorder process: subscribes to one swarm's records (SwarmKeys.recorded: the observer logs,
+telemetry, statistics, the epoch) and writes them to an MCAP run file; the observer samples come
+from the logs, not from the 200 Hz obs streams, and are written on their obs channels.
 
 log_time = receive time (stamped on Zenoh's receive thread as the sample is read,
 transport.BoundedInbox), publish_time = the sender's send stamp. Every message is decoded and validated like an agent would
@@ -118,8 +120,8 @@ class RecordSink:
     """The recorder's hot path without Zenoh: decode and validate one sample, write it to the run file.
 
     Zenoh keys and MCAP topics are the same strings (``tvf/<swarm>/obs/<id>`` ...), and the decoder
-    has checked the key against the sender, so the key is the topic. ``cost_s`` and ``written`` add up
-    the time spent in :meth:`write` and the samples taken (accepted or not)."""
+    has checked the key against the sender, so the key is the topic; an observer log
+    (``obslog/<id>``) is written as the ``obs/<id>`` messages it carries, at its receive time."""
 
     def __init__(self, writer: RunWriter, decoder: Decoder, swarm: str, scene: SceneBuilder | None = None) -> None:
         self.writer = writer
@@ -130,7 +132,23 @@ class RecordSink:
         self.final_seen: set[int] = set()
         self.heard: set[int] = set()  # agents that sent telemetry or statistics
 
-    def write(self, key: str, payload: bytes, rx: int) -> None:
+    def write(self, key: str, payload: bytes, rx: int) -> int:
+        """Record one sample; returns the messages it carried (an observer log carries several)."""
+        if "/obslog/" in key:
+            try:
+                msgs = self.decoder.decode_log(key, payload)
+            except Rejection:
+                return 1
+            w = self.writer
+            for m in msgs:  # each as it was put on obs/<id>, received with its log
+                w.write(self.decoder.keys.obs(m.sender), "tvf.Observer", {
+                    "id": m.sender, "inc": m.inc, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns, "w": m.w, "v": m.v,
+                }, rx, m.sent_ns)
+            return max(1, len(msgs))
+        self._record(key, payload, rx)
+        return 1
+
+    def _record(self, key: str, payload: bytes, rx: int) -> None:
         try:
             m = self.decoder.decode(key, payload)
         except Rejection:
@@ -236,7 +254,7 @@ class Recorder:
         # waits for the CPU, so what is waiting is always counted in the lag and bounded by the cap.
         # (A polling thread at the drain thread's priority starved with it on a saturated host:
         # samples then waited in Zenoh's own queue, unstamped, unbounded and unseen by the lag.)
-        self.inbox = BoundedInbox(self.session, self.keys.everything, cap=queue_cap,
+        self.inbox = BoundedInbox(self.session, self.keys.recorded, cap=queue_cap,
                                   on_rx=settings.realtime != "off" and settings.net_priority > 0,
                                   telemetry_age_s=TELEMETRY_DROP_AGE_S, obs_age_s=OBS_DROP_AGE_S)
         self.alive = Liveliness(self.session, self.keys.alive_all, self.loop, self._member)
@@ -259,13 +277,14 @@ class Recorder:
         self.failure: RecordingError | None = None  # a write failed (disk full...): stop, keep the file
         # figures: the run's, and the current second's (written as tvf.RecorderStats)
         self.taken = 0  # samples taken from the queue (accepted or rejected)
+        self.written = 0  # the messages they carried (an observer log carries a few ticks' samples)
         # CPU time of the drain thread spent decoding, writing and flushing them (thread time: being
         # preempted by the agents' real-time threads is not the recorder's cost)
         self.busy_s = 0.0
         self.lag_max_s = 0.0
         self.queue_max = 0
         self.stats_seq = 0
-        self._sec: dict[str, float] = {"taken": 0, "busy_s": 0.0, "wall_s": 0.0, "lag_max_s": 0.0, "queue_max": 0}
+        self._sec: dict[str, float] = {"taken": 0, "msgs": 0, "busy_s": 0.0, "wall_s": 0.0, "lag_max_s": 0.0, "queue_max": 0}
         self._sec_main_cpu = time.thread_time()
         self._sec_start = time.monotonic()
         self._sec_cpu = time.process_time()
@@ -315,10 +334,11 @@ class Recorder:
         items = self.inbox.items
         write = self.sink.write
         n = 0
+        msgs = 0
         try:
             while items:
                 key, payload, rx = items.popleft()
-                write(key, payload, rx)
+                msgs += write(key, payload, rx)
                 n += 1
                 if budget_s is not None and not n & 31 and time.perf_counter() - t0 >= budget_s:
                     break
@@ -334,9 +354,11 @@ class Recorder:
             self.drain_max_s = took
         cpu = time.thread_time() - c0
         self.taken += n
+        self.written += msgs
         self.busy_s += cpu
         sec = self._sec
         sec["taken"] += n
+        sec["msgs"] += msgs
         sec["busy_s"] += cpu
         sec["wall_s"] += took
         return n
@@ -361,7 +383,7 @@ class Recorder:
             log.warning("recorder: falling behind: lag %.2f s (bound %.1f s: a kill -9 now would lose that much), "
                         "%d samples waiting (cap %d), dropped %s; %.1f us per message, CPU %.2f s",
                         lag, RECORDER_LAG_BOUND_S, q, self.inbox.cap, dict(self.inbox.dropped),
-                        sec["busy_s"] / max(1, sec["taken"]) * 1e6, time.process_time())
+                        sec["busy_s"] / max(1, sec["msgs"]) * 1e6, time.process_time())
         if now - self._sec_start >= STATS_INTERVAL_S:
             self.write_stats(now, lag, q)
 
@@ -395,22 +417,22 @@ class Recorder:
         wall = max(1e-9, now - self._sec_start)
         cpu = time.process_time()
         main_cpu = time.thread_time()  # observe() runs on the drain thread
-        cost = sec["busy_s"] / sec["taken"] * 1e6 if sec["taken"] else None
+        cost = sec["busy_s"] / sec["msgs"] * 1e6 if sec["msgs"] else None
         if cost is not None:
             self._costs.append(cost)
         dropped = dict(self.inbox.dropped)
         body = {
             "seq": self.stats_seq, "final": final, "lag_s": lag, "lag_max_s": max(sec["lag_max_s"], lag),
             "queue": queue, "queue_max": int(max(sec["queue_max"], queue)),
-            "received_per_s": (sec["taken"] + queue - self._sec_received) / wall, "written_per_s": sec["taken"] / wall,
-            "cost_us": cost, "cost_wall_us": sec["wall_s"] / sec["taken"] * 1e6 if sec["taken"] else None,
+            "received_per_s": (sec["taken"] + queue - self._sec_received) / wall, "written_per_s": sec["msgs"] / wall,
+            "cost_us": cost, "cost_wall_us": sec["wall_s"] / sec["msgs"] * 1e6 if sec["msgs"] else None,
             "drain_cpu_share": (main_cpu - self._sec_main_cpu) / wall, "dropped": dropped, "dropped_total": sum(dropped.values()),
             "cpu_s": cpu, "cpu_share": (cpu - self._sec_cpu) / wall, "rss_mb": _rss_mb(),
             "flushes": self.writer.flush_count, "realtime": self.realtime and RT_GUARD.demotions == 0,
             "boosted": self.boosted, "boosts": self.boosts, "boosted_s": self.boosted_total_s(),
         }
         self.stats_seq += 1
-        self._sec = {"taken": 0, "busy_s": 0.0, "wall_s": 0.0, "lag_max_s": 0.0, "queue_max": 0}
+        self._sec = {"taken": 0, "msgs": 0, "busy_s": 0.0, "wall_s": 0.0, "lag_max_s": 0.0, "queue_max": 0}
         self._sec_main_cpu = main_cpu
         self._sec_start, self._sec_cpu, self._sec_received = now, cpu, queue
         if self.net_threads is not None:
@@ -461,7 +483,8 @@ class Recorder:
             "lag_max_s": self.lag_max_s, "lag_bound_s": RECORDER_LAG_BOUND_S, "queue_max": self.queue_max,
             "queue_cap": self.inbox.cap, "dropped": dict(self.inbox.dropped),
             "dropped_total": sum(self.inbox.dropped.values()), "taken": self.taken,
-            "cost_us_mean": self.busy_s / self.taken * 1e6 if self.taken else None,
+            "written": self.written,
+            "cost_us_mean": self.busy_s / self.written * 1e6 if self.written else None,
             "cost_us_median": costs[len(costs) // 2] if costs else None,
             "flushes": self.writer.flush_count, "flush_interval_s": self.writer._flush_interval_s,
             "cpu_s": time.process_time(), "rss_mb": _rss_mb(), "realtime": self.realtime,
@@ -500,7 +523,7 @@ class Recorder:
         self.writer.close()
         log.info("recorder: %d messages in %s (%d rejected); lag max %.2f s, dropped %s, %.1f us per message",
                  self.writer.message_count, self.writer.path, sum(self.decoder.rejected.values()), self.lag_max_s,
-                 dict(self.inbox.dropped), (self.busy_s / self.taken * 1e6) if self.taken else 0.0)
+                 dict(self.inbox.dropped), (self.busy_s / self.written * 1e6) if self.written else 0.0)
 
 
 async def run_recorder(

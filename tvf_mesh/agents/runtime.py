@@ -54,6 +54,7 @@ from tvf_mesh.net.wire import (
     RecordEncoder,
     RecordMsg,
     Rejection,
+    encode_obs_log,
     encode_record,
 )
 from tvf_mesh.protocols.core import ADAPTATIONS
@@ -64,6 +65,9 @@ from tvf_mesh.protocols.predict import DEFAULT_LEADER_TIMEOUT, DEFAULT_STALE, MO
 log = logging.getLogger(__name__)
 
 STATS_INTERVAL_S = 1.0
+# observer logs a second at most (every round(rate / this) ticks): what the recorder receives of the
+# observer samples, and with FLUSH_INTERVAL_S how old its newest recorded sample can be
+OBS_LOG_RATE_HZ = 50.0
 DEFAULT_COMPENSATION = "derivative"  # wins in every case measured (docs/delay.md); "none" is the paper's
 # the tick's and the network threads' SCHED_FIFO priorities: tvf_mesh.net.sched says why
 # GIL switch interval of an agent process: Python's 5 ms. A thread that waits longer than this
@@ -340,6 +344,15 @@ class _Agent:
                                                       reliability=zenoh.Reliability.RELIABLE)
         self.pub_stats = self.session.declare_publisher(self.keys.stats(self.id), congestion_control=drop,
                                                         reliability=zenoh.Reliability.RELIABLE)
+        # The recorder takes the observer samples from a log of them sent every few ticks
+        # (OBS_LOG_RATE_HZ), reliable, instead of from obs/<id>: one message instead of four to
+        # receive and one datagram fewer per tick to send (Example 2: the recorder 0.35-0.41 ->
+        # 0.28-0.29 of a core). A log goes out right after the tick's sample, so its newest sample is as fresh as
+        # the stream's (the report's clock-offset estimate takes the freshest).
+        self.pub_obslog = self.session.declare_publisher(self.keys.obslog(self.id), congestion_control=drop,
+                                                         reliability=zenoh.Reliability.RELIABLE)
+        self.obs_log: list[bytes] = []
+        self.log_every = max(1, int(round(settings.rate / OBS_LOG_RATE_HZ)))
         self.seq = {"obs": 0, "tel": 0, "stats": 0}
         # incarnation: this process's start (us; exact in JSON and float64). A restarted agent sends
         # a larger one, so receivers take its seq restarting at 0 as a new sequence, not a replay.
@@ -382,6 +395,7 @@ class _Agent:
         sched = self.epoch_ns - self.off_ns + self.phase_ns + k * self.period_ns  # on the host's clock
         if k == self.k0 - 1:  # pre-tick: send the initial sample for t_{k0}
             self.put_obs(self.k0 * self.dt, *self.sample())
+            self.put_obs_log()
             return True
         if self.done(k):
             return False
@@ -393,6 +407,8 @@ class _Agent:
             self.put_record("tel", t, tel)
         if self.xp <= 0 or on_exchange_grid(k + 1, self.dt, self.xp):
             self.put_obs((k + 1) * self.dt, *self.sample())
+        if (k + 1) % self.log_every == 0:
+            self.put_obs_log()
         self.maybe_stats(t)
         self.k_last = k
         self.ticks.record(sched, start, time.time_ns(), time.thread_time_ns() - cpu0)
@@ -415,8 +431,16 @@ class _Agent:
 
     # -- publishing ----------------------------------------------------------------------------
     def put_obs(self, t: float, w: np.ndarray, v: np.ndarray) -> None:
-        self._put(self.pub_obs, self.obs_enc.encode(self.seq["obs"], t, self.now_ns(), w, v))
+        payload = self.obs_enc.encode(self.seq["obs"], t, self.now_ns(), w, v)
+        self._put(self.pub_obs, payload)
+        self.obs_log.append(payload)
         self.seq["obs"] += 1
+
+    def put_obs_log(self) -> None:
+        """The samples put since the last log, to the recorder (none waiting: nothing to send)."""
+        if self.obs_log:
+            self._put(self.pub_obslog, encode_obs_log(self.obs_log))
+            self.obs_log = []
 
     def put_record(self, kind: str, t: float, body: dict[str, Any]) -> None:
         pub = self.pub_tel if kind == "tel" else self.pub_stats
@@ -482,6 +506,7 @@ class _Agent:
     def close(self, t: float) -> None:
         self.closed = True
         try:
+            self.put_obs_log()  # the last ticks' samples
             # after the last tick: the final statistics may wait for room (they must arrive)
             self.session.put(
                 self.keys.stats(self.id),
@@ -494,7 +519,7 @@ class _Agent:
             time.sleep(0.5)
         except Exception as e:
             log.warning("agent %s: final statistics not sent: %s", self.id, e)
-        undeclare(self.token, self.pub_obs, self.pub_tel, self.pub_stats)
+        undeclare(self.token, self.pub_obs, self.pub_obslog, self.pub_tel, self.pub_stats)
         if self.own_session:
             close_session(self.session)
 

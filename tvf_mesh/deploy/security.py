@@ -10,12 +10,13 @@ clients verify the router's certificate, whose subject alternative name is its a
 ``access_control`` denies by default and allows, per principal (bound by ``cert_common_names`` and
 ``link_protocols: ["quic"]``), exactly the :class:`Grant` computed here:
 
-* an agent puts only on its own keys (obs, telemetry, stats; the leader also the epoch) and declares
+* an agent puts only on its own keys (obs, obslog, telemetry, stats; the leader also the epoch) and declares
   only its own liveliness token;
 * a follower subscribes only to its in-neighbours' observer keys and the epoch, and of the tokens it
   watches (``alive/*``) receives only its in-neighbours'; the leader receives the tokens of every
   member it awaits (followers and recorder) and subscribes to nothing;
-* the recorder puts nothing: it subscribes to everything of the swarm and declares its own token
+* the recorder puts nothing: it may subscribe to everything of the swarm (it takes the observer
+  logs, telemetry, statistics and the epoch) and declares its own token
   (the leader awaits it before fixing the epoch).
 
 Zenoh's ACL facts this relies on, found by experiment with eclipse-zenoh 1.10.2 and pinned by
@@ -146,7 +147,7 @@ def grants(scenario: Scenario) -> tuple[Grant, ...]:
             continue
         i = p.agent_id
         assert i is not None
-        own = (k.obs(i), k.telemetry(i), k.stats(i))
+        own = (k.obs(i), k.obslog(i), k.telemetry(i), k.stats(i))
         if p.role == "leader":
             members = (*(k.alive(f) for f in g.followers), k.alive(RECORDER))
             out.append(Grant(p, put=(*own, k.epoch), tokens=(k.alive(i),), watch=(k.alive_all,),

@@ -3,6 +3,7 @@
 Layout (``<id>`` is a non-negative agent id in canonical decimal, no sign, no leading zeros)::
 
     tvf/<swarm>/obs/<id>          observer output (w, v), the 200 Hz hot path
+    tvf/<swarm>/obslog/<id>       the same samples a few ticks at a time, reliable, for the recorder
     tvf/<swarm>/telemetry/<id>    telemetry records
     tvf/<swarm>/stats/<id>        per-agent tick and per-link statistics
     tvf/<swarm>/alive/<id>        liveliness tokens of agents ...
@@ -26,7 +27,7 @@ RECORDER = "recorder"
 
 # Canonical decimal only: "03", "+3", " 3" or "3_0" (all accepted by int()) would alias "3".
 _ID = re.compile(r"0|[1-9][0-9]*")
-_PER_AGENT = frozenset({"obs", "telemetry", "stats"})
+_PER_AGENT = frozenset({"obs", "obslog", "telemetry", "stats"})
 
 
 def _agent_id(agent_id: object, what: str = "agent id") -> int:
@@ -54,6 +55,9 @@ class SwarmKeys:
     def obs(self, agent_id: int) -> str:
         return f"{self._prefix}obs/{_agent_id(agent_id)}"
 
+    def obslog(self, agent_id: int) -> str:
+        return f"{self._prefix}obslog/{_agent_id(agent_id)}"
+
     def telemetry(self, agent_id: int) -> str:
         return f"{self._prefix}telemetry/{_agent_id(agent_id)}"
 
@@ -74,6 +78,13 @@ class SwarmKeys:
     @property
     def everything(self) -> str:
         return f"{self._prefix}**"
+
+    @property
+    def recorded(self) -> tuple[str, ...]:
+        """What the recorder subscribes to: everything but the 200 Hz ``obs/<id>`` streams, whose
+        samples it takes from the observer logs (one message every few ticks instead of one a tick)."""
+        p = self._prefix
+        return (f"{p}obslog/*", f"{p}telemetry/*", f"{p}stats/*", f"{p}epoch")
 
     @property
     def alive_all(self) -> str:

@@ -27,6 +27,7 @@ from typing import Any, cast
 import zenoh
 
 from tvf_mesh.errors import TransportError
+from tvf_mesh.net.wire import obs_log_count
 
 log = logging.getLogger(__name__)
 
@@ -256,7 +257,8 @@ def on_receive_thread(cb: Callable[[zenoh.Sample], None], on_rx: bool) -> Any:
 
 
 # Kinds a BoundedInbox may drop, in the order it drops them (key segment after the swarm):
-# telemetry first (50 Hz of it is a plot), then observer samples (the exchanged data); statistics
+# telemetry first (50 Hz of it is a plot), then observer samples (the exchanged data, or the
+# observer logs that carry them to the recorder, counted by the samples they hold); statistics
 # and the epoch (1 Hz, the run's accounting) are never dropped.
 DROPPABLE = ("telemetry", "obs")
 
@@ -275,7 +277,7 @@ class BoundedInbox(Inbox):
     counts by kind, ``queue_max`` is the most samples that waited at once (the consumer may reset it)."""
 
     def __init__(
-        self, session: zenoh.Session, key: str, cap: int | None = None, on_rx: bool = True,
+        self, session: zenoh.Session, key: str | Sequence[str], cap: int | None = None, on_rx: bool = True,
         telemetry_age_s: float | None = None, obs_age_s: float | None = None,
     ) -> None:
         super().__init__()
@@ -292,7 +294,8 @@ class BoundedInbox(Inbox):
         self._obs_age_ns = int(obs_age_s * 1e9) if obs_age_s is not None else 1 << 62
         self.dropped: dict[str, int] = dict.fromkeys(DROPPABLE, 0)
         self.queue_max = 0
-        self._sub = session.declare_subscriber(key, on_receive_thread(self._on_sample, on_rx))
+        keys = [key] if isinstance(key, str) else list(key)
+        self._subs = [session.declare_subscriber(k, on_receive_thread(self._on_sample, on_rx)) for k in keys]
 
     def _on_sample(self, s: zenoh.Sample) -> None:
         rx = time.time_ns()
@@ -303,15 +306,18 @@ class BoundedInbox(Inbox):
         age = rx - items[0][2] if n > 64 else 0
         if n >= self._soft or age > self._tel_age_ns:
             kind = key.split("/", 3)[2] if key.count("/") >= 3 else ""
-            if kind == "telemetry" or (kind == "obs" and (n >= self.cap or age > self._obs_age_ns)):
+            if kind == "telemetry":
                 self.dropped[kind] += 1
+                return
+            if kind in ("obs", "obslog") and (n >= self.cap or age > self._obs_age_ns):
+                self.dropped["obs"] += obs_log_count(s.payload.to_bytes()) if kind == "obslog" else 1
                 return
         items.append((key, s.payload.to_bytes(), rx))
         if n >= self.queue_max:
             self.queue_max = n + 1
 
     def close(self) -> None:
-        undeclare(self._sub)
+        undeclare(*self._subs)
 
 
 # Zenoh's runtime threads (zenoh-runtime names them <pool>-<n>: tx, rx, net, acc, app) and the

@@ -17,6 +17,10 @@ Every message is a msgpack map with str keys and exactly these fields (no more, 
                     (<= 4096 items) or maps of the same (the body is depth 1, at most depth 4);
                     "epoch" bodies carry "epoch_ns": int in [0, 2**63)
 
+An observer log (``tvf/<swarm>/obslog/<id>``, for the recorder) is a msgpack array of at most
+MAX_OBS_LOG byte strings, each one "obs" message exactly as it was put on ``obs/<id>``
+(:func:`encode_obs_log`, :meth:`Decoder.decode_log`).
+
 Payloads above MAX_MESSAGE_BYTES are refused before unpacking. bool is never accepted as a number;
 ints are accepted (and converted) where floats are expected.
 
@@ -52,6 +56,8 @@ FloatArray = NDArray[np.float64]
 WIRE_VERSION: Final = 2  # 2: the "inc" (incarnation) header field
 MAX_MESSAGE_BYTES: Final = 1 << 20
 KINDS: Final = ("obs", "tel", "stats", "epoch")
+# observer samples per observer-log message at most (one is sent every few ticks: ~4 at 200 Hz)
+MAX_OBS_LOG: Final = 1024
 REASONS: Final = (
     "oversize",
     "msgpack",
@@ -571,6 +577,26 @@ class ObserverEncoder:
         return encode_observer(self.sender, seq, t, sent_ns, w, v, inc=self.inc)
 
 
+def encode_obs_log(payloads: list[bytes]) -> bytes:
+    """One observer-log message: the "obs" payloads as they were put, in order."""
+    if len(payloads) > MAX_OBS_LOG:
+        raise WireError(f"cannot encode observer log: expected at most {MAX_OBS_LOG} samples, got {len(payloads)}")
+    payload: bytes = msgpack.packb(payloads, use_bin_type=True)
+    return payload
+
+
+def obs_log_count(payload: bytes) -> int:
+    """The number of samples an observer-log payload says it holds (its array header; 1 if it is
+    not one): what a dropped one loses, without unpacking it."""
+    if payload:
+        b = payload[0]
+        if 0x90 <= b <= 0x9F:
+            return b & 0x0F
+        if b == 0xDC and len(payload) >= 3:
+            return int.from_bytes(payload[1:3], "big")
+    return 1
+
+
 class RecordEncoder:
     """The "tel"/"stats" records of one sender: :func:`encode_record` for the tick's hot path. A flat
     body of plain values (str keys; float, int, bool, None or short str; lists of floats and ints)
@@ -729,6 +755,36 @@ class Decoder:
         self._last[slot] = (msg.inc, msg.seq)
         self.accepted += 1
         return msg
+
+    def decode_log(self, key: str, payload: bytes) -> list[ObserverMsg]:
+        """The observer samples of an observer log from ``key`` (``tvf/<swarm>/obslog/<id>``): each
+        one decoded and checked as if it had arrived on ``obs/<id>``; a sample refused is counted
+        and skipped, a container that is not a log of byte strings is refused whole."""
+        try:
+            parsed = self.keys.parse(key) if type(key) is str else None
+            if parsed is None or parsed[0] != "obslog":
+                raise Rejection("wrong_key", f"expected an observer-log key {self.keys.obslog(0)[:-1]}<id>, got {key!r}")
+            entries = _unpack(payload)
+            if type(entries) is not list:
+                raise Rejection("type", f"payload: expected an array of obs messages, got {_got(entries)}")
+            if len(entries) > MAX_OBS_LOG:
+                raise Rejection("length", f"payload: expected at most {MAX_OBS_LOG} obs messages, got {len(entries)}")
+            for e in entries:
+                if type(e) is not bytes:
+                    raise Rejection("type", f"observer log entry: expected the bytes of an obs message, got {_got(e)}")
+        except Rejection as r:
+            self._reject(Rejection(r.reason, r.detail, kind="obslog", key=key if type(key) is str else repr(key)))
+        obs_key = self.keys.obs(int(parsed[1]))
+        out: list[ObserverMsg] = []
+        for e in entries:
+            try:
+                m = self.decode(obs_key, e)
+            except Rejection:  # counted by decode
+                continue
+            # only an "obs" message is accepted on an obs key (a record's key is its kind's)
+            assert type(m) is ObserverMsg
+            out.append(m)
+        return out
 
     def _reject(self, r: Rejection) -> NoReturn:
         self.rejected[r.reason] += 1
