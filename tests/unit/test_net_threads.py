@@ -126,3 +126,45 @@ def test_observer_callbacks_on_the_receive_thread_share_its_priority() -> None:
         assert all(c[2:] == [os.SCHED_FIFO, 5] for c in rx), rx
     else:
         assert all(c[2:] == [os.SCHED_OTHER, 0] for c in rx), rx
+
+
+CHILD_KEPT = LINKED + r"""
+import sys
+from tvf_mesh.net.transport import keep_thread_state
+KEEP = sys.argv[1] == "keep"
+local = threading.local()  # its values live in the calling thread's Python state
+calls, fresh, tids = [0], [0], set()
+def cb(smp):
+    if KEEP:
+        keep_thread_state()
+    calls[0] += 1
+    tids.add(threading.get_ident())
+    if not hasattr(local, "seen"):
+        local.seen = True
+        fresh[0] += 1
+key = "tvf_test/kept/" + str(os.getpid())
+sub = s.declare_subscriber(key, on_receive_thread(cb, True))
+deadline = time.monotonic() + 10.0
+while calls[0] < 20 and time.monotonic() < deadline:
+    peer.put(key, b"x")
+    time.sleep(0.02)
+print(json.dumps({"calls": calls[0], "fresh": fresh[0], "threads": len(tids)}))
+sub.undeclare()
+peer.close()
+s.close()
+"""
+
+
+def test_a_receive_thread_keeps_its_python_thread_state() -> None:
+    """pyo3 gives each callback on a Zenoh thread a Python thread state of its own and destroys it
+    after (an mmap, a munmap and a gettid a sample); keep_thread_state keeps the first for good."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = {}
+    for mode in ("plain", "keep"):
+        r = subprocess.run([sys.executable, "-c", CHILD_KEPT, mode], capture_output=True, text=True, timeout=60,
+                           cwd=ROOT, env=env)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[mode] = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["plain"]["calls"] >= 20 and out["keep"]["calls"] >= 20, out
+    assert out["plain"]["fresh"] == out["plain"]["calls"], out  # a new state every call
+    assert out["keep"]["fresh"] == out["keep"]["threads"] <= 2, out  # one per receive thread

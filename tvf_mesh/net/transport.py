@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
 import json
 import logging
 import os
@@ -227,6 +228,23 @@ def zenoh_threads() -> dict[str, int]:
     return out
 
 
+# Zenoh's receive threads are not Python's: pyo3 runs each callback on them inside
+# PyGILState_Ensure/Release, which creates a Python thread state for the call and destroys it after
+# (an mmap, a munmap and a gettid per sample: strace of a follower, 2 per tick with two in-links).
+# One extra Ensure, never released, keeps the thread's state for good: 90-93 us of the receiving
+# process's CPU per sample against 108-124 us (a bare subscriber at 2 kHz, interleaved).
+_KEPT: set[int] = set()
+_ensure = ctypes.pythonapi.PyGILState_Ensure
+
+
+def keep_thread_state() -> None:
+    """Called first by a callback that may run on a Zenoh thread (it holds the GIL)."""
+    tid = threading.get_ident()
+    if tid not in _KEPT:
+        _KEPT.add(tid)
+        _ensure()
+
+
 @dataclass
 class Inbox:
     """Samples received on Zenoh threads, waiting for the loop: (key, payload, rx_ns)."""
@@ -235,6 +253,8 @@ class Inbox:
 
     def callback(self, sample: zenoh.Sample) -> None:
         rx = time.time_ns()
+        if threading.get_ident() not in _KEPT:
+            keep_thread_state()
         self.items.append((str(sample.key_expr), sample.payload.to_bytes(), rx))
 
     def drain(self) -> list[tuple[str, bytes, int]]:
@@ -299,6 +319,8 @@ class BoundedInbox(Inbox):
 
     def _on_sample(self, s: zenoh.Sample) -> None:
         rx = time.time_ns()
+        if threading.get_ident() not in _KEPT:
+            keep_thread_state()
         key = str(s.key_expr)
         items = self.items
         n = len(items)
