@@ -231,8 +231,8 @@ def zenoh_threads() -> dict[str, int]:
 # Zenoh's receive threads are not Python's: pyo3 runs each callback on them inside
 # PyGILState_Ensure/Release, which creates a Python thread state for the call and destroys it after
 # (an mmap, a munmap and a gettid per sample: strace of a follower, 2 per tick with two in-links).
-# One extra Ensure, never released, keeps the thread's state for good: 90-93 us of the receiving
-# process's CPU per sample against 108-124 us (a bare subscriber at 2 kHz, interleaved).
+# One extra Ensure, never released, keeps the thread's state for good: 91-94 us of the receiving
+# process's CPU per sample against 125 us (bench/thread_state.py, a bare subscriber at 2 kHz).
 _KEPT: set[int] = set()
 _ensure = ctypes.pythonapi.PyGILState_Ensure
 
