@@ -235,6 +235,7 @@ def zenoh_threads() -> dict[str, int]:
 # process's CPU per sample against 125 us (bench/thread_state.py, a bare subscriber at 2 kHz).
 _KEPT: set[int] = set()
 _ensure = ctypes.pythonapi.PyGILState_Ensure
+os.register_at_fork(after_in_child=_KEPT.clear)  # a forked child has none of its parent's threads
 
 
 def keep_thread_state() -> None:
