@@ -180,10 +180,10 @@ def _newest_on_disk_ns(path: Path) -> tuple[int, int]:
     return newest, n
 
 
-@pytest.mark.parametrize(("base", "duration", "kill_at", "strict"),
-                         [("example1", 38.0, 30.0, True), ("example2", 34.0, 26.0, False)])
+@pytest.mark.parametrize(("base", "duration", "kill_at", "strict", "extra"),
+                         [("example1", 38.0, 30.0, True, ()), ("example2", 34.0, 26.0, True, ("--per-process", "2"))])
 def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
-    tmp_path: Path, base: str, duration: float, kill_at: float, strict: bool,
+    tmp_path: Path, base: str, duration: float, kill_at: float, strict: bool, extra: tuple[str, ...],
 ) -> None:
     """SIGKILL the recorder late in the run (t >= kill_at, after the epoch), with every agent still
     sending: the killed file's newest message, read with mcap's own stream reader, is at most 1.5 s
@@ -191,16 +191,16 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
     normal policy it once fell 23 s behind over a 30 s run). The report of the whole run (both
     parts) says the recorder's worst lag stayed within 1 s.
 
-    Example 2 (12 processes) keeps both cores of a 2-core host busy with real-time agents; even with
-    the recorder's drain thread raised above Zenoh's threads while behind, it lost 0.20 s in one run
-    and 1.68 s (worst lag 2.3 s, load average 11.6) in the next: there the test asserts that the
-    degradation is honest and bounded instead: what the kill lost is what the recorder's own last
-    lag figure said it would (plus the time since that figure), at most QUEUE_CAP samples waited, and a lag over the bound was logged
-    and printed as a WARNING by the report."""
+    Example 2 runs two followers per process (7 processes): with one each (12) it saturates a 2-core
+    host (busy 0.92-0.96, the recorder 1.6-6.5 s behind), two per process ran it at 0.65-0.69 busy
+    with the recorder 0.22-0.24 s behind (2026-12-22). A run that is not strict (none now) asserts
+    that the degradation is honest and bounded instead: what the kill lost is what the recorder's own
+    last lag figure said it would (plus the time since that figure), at most QUEUE_CAP samples
+    waited, and a lag over the bound was logged and printed as a WARNING by the report."""
     topo = unique_topology(tmp_path, base, "latekill")
     out = tmp_path / "run.mcap"
     log = tmp_path / "run.logs" / "recorder.log"
-    swarm = _swarm(topo, out, duration, "--restart", "1")
+    swarm = _swarm(topo, out, duration, "--restart", "1", *extra)
     try:
         pid = _pid(f"tvf_mesh.cli record .*--out {out}", time.monotonic() + 90)
         deadline = time.monotonic() + 120
@@ -228,7 +228,8 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
     assert first.truncated and first.recorder
     said = max(float(r["lag_max_s"]) for r in first.recorder[-2:])  # its last figures before the kill
     lag = report.get("recorder_lag_max_s")
-    figures = (f"{base}: newest message on disk {lost_s:.3f} s before the kill ({n} messages); recorder lag "
+    figures = (f"{base} {' '.join(extra)}: host busy {report.get('host_busy')}, {report.get('processes')} processes; "
+               f"newest message on disk {lost_s:.3f} s before the kill ({n} messages); recorder lag "
                f"max {lag} s (bound 1.0), last said {said:.2f} s, queue max {report.get('recorder_queue_max')}, "
                f"{report.get('recorder_cost_us')} us per message, dropped {report.get('recorder_dropped')}; {state}")
     # not strict: the loss is what the recorder's last figure (up to a second before the kill, and

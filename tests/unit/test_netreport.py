@@ -220,3 +220,19 @@ def test_agent_timing_host_busy_and_the_worst_window_from_periodic_statistics() 
                            "tick_lateness_max_ms": 0.5, "realtime": None, "zenoh_links": None,
                            "zenoh_threads": None}
     assert timing["0"]["tick_cpu_us"] is None and timing["0"]["put_max_ms"] is None
+
+
+def test_a_saturated_host_is_named_and_the_report_says_what_helps(capsys: pytest.CaptureFixture[str]) -> None:
+    from tvf_mesh.cli.reports import _print_network
+    from tvf_mesh.reports.netreport import SATURATED_BUSY, host_busy, saturated_hosts
+
+    # one agent's statistics on each of two hosts: "h" 95 % busy, "b" 60 %
+    run = run_with({0: [_periodic(float(t), 0.4, 0, 0.0, 95 * t, 100 * t) for t in range(1, 6)],
+                    1: [{**_periodic(float(t), 0.4, 0, 0.0, 60 * t, 100 * t), "host": "b"} for t in range(1, 6)]})
+    busy = host_busy(run)
+    assert busy["h"]["mean"] == pytest.approx(0.95) and busy["b"]["mean"] == pytest.approx(0.6)
+    assert saturated_hosts(busy) == ["h"] and saturated_hosts({"x": {"mean": SATURATED_BUSY - 1e-9, "max_1s": 1.0}}) == []
+    _print_network({"processes": 12, "host_busy": busy, "hosts_saturated": saturated_hosts(busy)})
+    out = capsys.readouterr().out
+    assert "WARNING: host h was saturated (95 % busy over the run, 12 processes)" in out
+    assert "--per-process 2" in out and "host b" in out and "WARNING: host b" not in out

@@ -102,6 +102,11 @@ def _print_network(m: dict[str, Any]) -> None:
                  " (their observer outputs went on a reliable link)" if dp["agents_without_best_effort_link"] else ""))
     for host, b in (m.get("host_busy") or {}).items():
         print(f"host {host}: CPUs busy {100 * b['mean']:.0f} % over the run, {100 * b['max_1s']:.0f} % in its busiest second")
+    for host in m.get("hosts_saturated") or []:
+        print(f"WARNING: host {host} was saturated ({100 * m['host_busy'][host]['mean']:.0f} % busy over the run, "
+              f"{m['processes']} processes): late ticks, a recorder behind and an error above the twin's follow "
+              f"from it, not from the network. Fewer processes help: tvf swarm --per-process 2 ran Example 2 at "
+              f"65-69 % busy on two cores (docs/network.md)")
     ww = m.get("worst_window")
     if ww:
         why = ("the host: " + ", ".join(x for x in (

@@ -230,6 +230,18 @@ def _host_cpu(run: RunData) -> dict[str, list[tuple[float, int, int]]]:
     return {h: sorted(v.values(), key=lambda r: r[2]) for h, v in per.items()}
 
 
+# A host busier than this over the run is saturated: its ticks and the recorder wait for the CPU.
+# (Example 2's twelve processes at 200 Hz on this project's two cores: 0.92-0.96, c unbounded in
+# most runs, the recorder seconds behind; with two followers per process 0.65-0.69 and matching
+# its twin.)
+SATURATED_BUSY = 0.9
+
+
+def saturated_hosts(busy: dict[str, dict[str, float]]) -> list[str]:
+    """The hosts whose CPUs were busier than SATURATED_BUSY over the run (host_busy's ``mean``)."""
+    return sorted(h for h, b in busy.items() if b["mean"] >= SATURATED_BUSY)
+
+
 def host_busy(run: RunData) -> dict[str, dict[str, float]]:
     """Per host, the fraction of all its CPUs busy (/proc/stat: not idle, not iowait) over the run
     (``mean``) and in its busiest 1-second stretch between two statistics (``max_1s``), from the
@@ -380,6 +392,7 @@ def network_metrics(run: RunData) -> dict[str, Any]:
             rejected[k] = rejected.get(k, 0) + int(v)
     stalls = common_stalls(run)
     single = agent_stalls(run)
+    busy = host_busy(run)
     return {
         "processes": len(procs),
         "agents_with_final_stats": sorted(a for a, s in finals.items() if s.get("final")),
@@ -408,7 +421,8 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         # every agent's tick at SCHED_FIFO (False: at least one ran at the normal policy; None: not reported)
         "realtime_all": (all(bool(f.get("realtime")) for f in finals.values())
                          if finals and all("realtime" in f for f in finals.values()) else None),
-        "host_busy": host_busy(run),
+        "host_busy": busy,
+        "hosts_saturated": saturated_hosts(busy),
         "worst_window": worst_window(run, stalls),
         "ticks": ticks,
         "deadline_misses": misses,
