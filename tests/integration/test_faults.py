@@ -180,10 +180,10 @@ def _newest_on_disk_ns(path: Path) -> tuple[int, int]:
     return newest, n
 
 
-@pytest.mark.parametrize(("base", "duration", "kill_at", "strict", "extra"),
-                         [("example1", 38.0, 30.0, True, ()), ("example2", 34.0, 26.0, True, ("--per-process", "2"))])
+@pytest.mark.parametrize(("base", "duration", "kill_at", "extra"),
+                         [("example1", 38.0, 30.0, ()), ("example2", 34.0, 26.0, ("--per-process", "2"))])
 def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
-    tmp_path: Path, base: str, duration: float, kill_at: float, strict: bool, extra: tuple[str, ...],
+    tmp_path: Path, base: str, duration: float, kill_at: float, extra: tuple[str, ...],
 ) -> None:
     """SIGKILL the recorder late in the run (t >= kill_at, after the epoch), with every agent still
     sending: the killed file's newest message, read with mcap's own stream reader, is at most 1.5 s
@@ -193,10 +193,9 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
 
     Example 2 runs two followers per process (7 processes): with one each (12) it saturates a 2-core
     host (busy 0.92-0.96, the recorder 1.6-6.5 s behind), two per process ran it at 0.65-0.69 busy
-    with the recorder 0.22-0.24 s behind (2026-12-22). A run that is not strict (none now) asserts
-    that the degradation is honest and bounded instead: what the kill lost is what the recorder's own
-    last lag figure said it would (plus the time since that figure), at most QUEUE_CAP samples
-    waited, and a lag over the bound was logged and printed as a WARNING by the report."""
+    with the recorder 0.22-0.24 s behind (2026-12-22). Until then the 12-process run was held only to
+    an honest degradation: a loss no larger than the recorder's own last lag figure said, a lag over
+    the bound logged and printed as a WARNING by the report."""
     topo = unique_topology(tmp_path, base, "latekill")
     out = tmp_path / "run.mcap"
     log = tmp_path / "run.logs" / "recorder.log"
@@ -232,15 +231,11 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
                f"newest message on disk {lost_s:.3f} s before the kill ({n} messages); recorder lag "
                f"max {lag} s (bound 1.0), last said {said:.2f} s, queue max {report.get('recorder_queue_max')}, "
                f"{report.get('recorder_cost_us')} us per message, dropped {report.get('recorder_dropped')}; {state}")
-    # not strict: the loss is what the recorder's last figure (up to a second before the kill, and
-    # itself written late by a starved recorder) said, plus the time since
-    assert n > 1000 and 0.0 <= lost_s <= 1.5 + (0.0 if strict else said + 1.5), figures
+    assert n > 1000 and 0.0 <= lost_s <= 1.5, figures
     assert lag is not None and report.get("recorder_queue_max", 0) <= QUEUE_CAP + 100, figures  # + stats
-    if strict:  # drops are allowed (counted, logged, reported): they are how the bound holds on a busy day
-        assert lag <= 1.0, figures
-    elif lag > 1.0:  # loud: logged at once, and the report's WARNING line
-        assert "recorder: falling behind" in log.read_text(), figures
-        assert "WARNING: the recorder fell behind" in stdout, figures
+    # drops are allowed (counted, logged, reported): they are how the bound holds on a busy day
+    assert lag <= 1.0, figures
+    assert "WARNING: the recorder fell behind" not in stdout, figures  # and the report says so
     print(f"{base} recorder SIGKILL at t = {kill_at:g} s: newest message on disk {lost_s:.3f} s before the kill; "
           f"recorder lag max {lag:.3f} s, cost {report.get('recorder_cost_us')} us per message, "
           f"CPU {report.get('recorder_cpu_share')} of a core; {_host_state()}")

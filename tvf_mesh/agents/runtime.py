@@ -347,8 +347,8 @@ class _Agent:
         # The recorder takes the observer samples from a log of them sent every few ticks
         # (OBS_LOG_RATE_HZ), reliable, instead of from obs/<id>: one message instead of four to
         # receive and one datagram fewer per tick to send (Example 2: the recorder 0.35-0.41 ->
-        # 0.28-0.29 of a core). A log goes out right after the tick's sample, so its newest sample is as fresh as
-        # the stream's (the report's clock-offset estimate takes the freshest).
+        # 0.28-0.29 of a core). A log goes out right after the tick's sample, so its newest sample
+        # is as fresh as the stream's (the report's clock-offset estimate takes the freshest).
         self.pub_obslog = self.session.declare_publisher(self.keys.obslog(self.id), congestion_control=drop,
                                                          reliability=zenoh.Reliability.RELIABLE)
         self.obs_log: list[bytes] = []
