@@ -2,11 +2,13 @@
 
     .venv/bin/python bench/recorder_cost.py [--seconds 10] [--profile]
 
-Feeds real wire messages (tvf_mesh.net.wire.encode_observer / encode_record, Example 1's mix: 7 agents,
-observer samples at 200 Hz, telemetry at 50 Hz, statistics with link records at 1 Hz) through the
-recorder's decode-and-write path (tvf_mesh.agents.recorder.RecordSink) into a real RunWriter on a
-temporary file, closes it and reads it back. Prints µs per message (the recorder's target: <= 20),
-in CPU time of the thread (time.thread_time: other work on the machine does not count).
+Feeds real wire messages in the mix the recorder receives in Example 1 (7 agents; observer samples
+at 200 Hz carried by observer logs of 4 ticks, tvf_mesh.net.wire.encode_obs_log; telemetry at 50 Hz;
+statistics with link records at 1 Hz) through the recorder's decode-and-write path
+(tvf_mesh.agents.recorder.RecordSink, with the Foxglove scene) into a real RunWriter on a temporary
+file, closes it and reads it back. Prints µs per MCAP message written (the recorder's figure
+``cost_us``, target <= 20), in CPU time of the thread (time.thread_time: other work on the machine
+does not count).
 """
 
 from __future__ import annotations
@@ -19,15 +21,18 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from tvf_mesh.net.keys import SwarmKeys
-from tvf_mesh.net.wire import Decoder, encode_observer, encode_record
+from tvf_mesh.net.wire import Decoder, encode_obs_log, encode_observer, encode_record
 from tvf_mesh.runfile.recording import RunWriter, read_run
+from tvf_mesh.runfile.scene import builder_for
 
 SWARM = "example1"
+EDGES = [SimpleNamespace(src=s, dst=d) for s, d in ((0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 1))]
 AGENTS = 7
 N = 6
 
@@ -40,6 +45,7 @@ def messages(seconds: float, rate: float = 200.0, tel_rate: float = 50.0) -> lis
     seq = {(k, a): 0 for k in ("obs", "tel", "stats") for a in range(AGENTS)}
     ticks = int(seconds * rate)
     every = int(round(rate / tel_rate))
+    logs: dict[int, list[bytes]] = {a: [] for a in range(AGENTS)}
     for k in range(ticks):
         t = k / rate
         for a in range(AGENTS):
@@ -66,8 +72,11 @@ def messages(seconds: float, rate: float = 200.0, tel_rate: float = 50.0) -> lis
                 out.append((keys.stats(a), encode_record("stats", a, seq["stats", a], t, now, body, inc=1), now + 500_000))
                 seq["stats", a] += 1
             w, v = rng.normal(size=N), rng.normal(size=N)
-            out.append((keys.obs(a), encode_observer(a, seq["obs", a], t, now, w, v, inc=1), now + 300_000))
+            logs[a].append(encode_observer(a, seq["obs", a], t, now, w, v, inc=1))
             seq["obs", a] += 1
+            if k % every == every - 1:  # as the agents do: right after the tick's sample
+                out.append((keys.obslog(a), encode_obs_log(logs[a]), now + 300_000))
+                logs[a] = []
     return out
 
 
@@ -86,20 +95,25 @@ def run(seconds: float, profile: bool, repeat: int = 5) -> float:
         dec = Decoder(SwarmKeys(SWARM), N)
         t0 = time.thread_time()
         for key, payload, _rx in msgs:
-            dec.decode(key, payload)
+            if "/obslog/" in key:
+                dec.decode_log(key, payload)
+            else:
+                dec.decode(key, payload)
         decode_only.append((time.thread_time() - t0) / len(msgs) * 1e6)
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / "bench.mcap"
             writer = RunWriter(path, {"format": "tvf_mesh.run/1", "swarm": SWARM}, flush_interval_s=0.5)
-            sink = RecordSink(writer, Decoder(SwarmKeys(SWARM), N), SWARM)
+            sink = RecordSink(writer, Decoder(SwarmKeys(SWARM), N), SWARM,
+                              builder_for(SWARM, range(1, AGENTS), 0, EDGES, (0, 1)))
             prof = cProfile.Profile() if profile else None
             if prof is not None:
                 prof.enable()
             t0 = time.thread_time()
+            written = 0
             for key, payload, rx in msgs:
-                sink.write(key, payload, rx)
+                written += sink.write(key, payload, rx)
             writer.close()
-            full.append((time.thread_time() - t0) / len(msgs) * 1e6)
+            full.append((time.thread_time() - t0) / written * 1e6)
             if prof is not None:
                 prof.disable()
                 pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
@@ -109,9 +123,9 @@ def run(seconds: float, profile: bool, repeat: int = 5) -> float:
             size = path.stat().st_size
     us = statistics.median(full)
     print(f"{len(msgs)} wire messages ({seconds:g} s of Example 1) -> {got} MCAP messages, {size / 1e6:.2f} MB, "
-          f"{repeat} repeats: {us:.1f} us per message median (min {min(full):.1f}), of which decode + validate "
-          f"{statistics.median(decode_only):.1f} (min {min(decode_only):.1f}); "
-          f"{us * len(msgs) / seconds / 1e4:.1f} % of a core at {len(msgs) / seconds:.0f} msg/s")
+          f"{repeat} repeats: {us:.1f} us per message written, median (min {min(full):.1f}); decode + validate "
+          f"{statistics.median(decode_only):.1f} us per wire message (min {min(decode_only):.1f}); "
+          f"{us * got / seconds / 1e4:.1f} % of a core at {got / seconds:.0f} msg/s")
     return us
 
 

@@ -303,6 +303,36 @@ def test_writer_lifecycle_and_validation(tmp_path: Path) -> None:
         RunWriter(tmp_path / "x.mcap", manifest(), flush_interval_s=0.0)
 
 
+def test_write_many_writes_what_write_writes_byte_for_byte(tmp_path: Path) -> None:
+    def obs(seq: int, w0: float) -> dict[str, Any]:
+        return {"id": 2, "inc": 7, "seq": seq, "t": seq / 200, "sent_ns": 1000 + seq, "w": [w0, 1.0], "v": [0.0, -2.5]}
+
+    batches = [[obs(0, 0.5), obs(1, math.nan)], [], [obs(2, 1e300), obs(3, -0.0), obs(4, 3.0)]]
+    one, many = tmp_path / "one.mcap", tmp_path / "many.mcap"
+    a, b = RunWriter(one, manifest()), RunWriter(many, manifest())
+    for i, batch in enumerate(batches):
+        for m in batch:
+            a.write(observer_topic(SWARM, 2), "tvf.Observer", m, 5000 + i, m["sent_ns"])
+        b.write_many(observer_topic(SWARM, 2), "tvf.Observer", batch, 5000 + i, "sent_ns")
+    assert (b.message_count, b.counts, b.nonfinite_count) == (a.message_count, a.counts, a.nonfinite_count) == (
+        5, {observer_topic(SWARM, 2): 5}, 1)
+    assert b.unflushed_oldest_log_ns == a.unflushed_oldest_log_ns == 5000
+    with pytest.raises(RecordingError, match="expected an int 'sent_ns' >= 0 and an int 'seq'"):
+        b.write_many(observer_topic(SWARM, 2), "tvf.Observer", [obs(5, 0.0), {**obs(6, 0.0), "sent_ns": -1}], 6000, "sent_ns")
+    assert b.message_count == 6 and b.counts[observer_topic(SWARM, 2)] == 6  # what went in before the bad one counts
+    a.write(observer_topic(SWARM, 2), "tvf.Observer", obs(5, 0.0), 6000, 1005)
+    a.close()
+    b.close()
+    with pytest.raises(RecordingError, match="after close"):
+        b.write_many(observer_topic(SWARM, 2), "tvf.Observer", [obs(7, 0.0)], 0, "sent_ns")
+
+    def records(p: Path) -> list[tuple[int, int, int, bytes]]:
+        with p.open("rb") as f:
+            return [(m.sequence, m.log_time, m.publish_time, m.data) for _, _, m in make_reader(f).iter_messages()]
+
+    assert records(many) == records(one) and len(records(one)) == 6
+
+
 def test_observer_and_link_series_and_reordering(tmp_path: Path) -> None:
     p = tmp_path / "net.mcap"
     with RunWriter(p, {**manifest(), "source": "network"}) as w:

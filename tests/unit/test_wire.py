@@ -700,6 +700,47 @@ def test_observer_log_carries_obs_messages_checked_as_if_on_their_own_key() -> N
         encode_obs_log([b""] * (MAX_OBS_LOG + 1))
 
 
+def _as_fields(m: ObserverMsg) -> dict[str, object]:
+    return {"id": m.sender, "inc": m.inc, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns, "w": m.w.tolist(), "v": m.v.tolist()}
+
+
+def test_observer_log_fields_are_what_decode_log_decodes_with_the_same_rejections() -> None:
+    ints = pack({"ver": WIRE_VERSION, "kind": "obs", "id": 3, "inc": 0, "seq": 5, "t": 0.5, "sent_ns": 7,
+                 "w": [1] * N, "v": [0.5] * N})  # ints where floats are expected: the exact path converts them
+    log = encode_obs_log([obs_payload(3, 1), obs_payload(3, 2), obs_payload(2, 0), b"\xc1", obs_payload(3, 2),
+                          encode_record("tel", 3, 0, 0.0, 0, {}), ints,
+                          pack({"ver": WIRE_VERSION, "kind": "obs", "id": 3, "inc": 0, "seq": 6, "t": 0.5,
+                                "sent_ns": 7, "w": [float("nan")] * N, "v": [0.5] * N})])
+    a, b = Decoder(KEYS, N, senders=[2, 3]), Decoder(KEYS, N, senders=[2, 3])
+    expected = [_as_fields(m) for m in a.decode_log("tvf/ex/obslog/3", log)]
+    topic, got = b.decode_log_fields("tvf/ex/obslog/3", log)
+    assert topic == "tvf/ex/obs/3" and got == expected and [m["seq"] for m in got] == [1, 2, 5]
+    assert [list(m) for m in got] == [["id", "inc", "seq", "t", "sent_ns", "w", "v"]] * 3  # the recorder's field order
+    assert got[2]["w"] == [1.0] * N and all(type(x) is float for x in got[2]["w"])
+    assert b.rejected == a.rejected == {"wrong_key": 2, "msgpack": 1, "replayed": 1, "non_finite": 1}
+    assert b.accepted == a.accepted == 3 and b.last_seq("obs", 3) == 5
+    with pytest.raises(Rejection) as exc:
+        b.decode_log_fields("tvf/ex/obs/3", log)
+    assert exc.value.reason == "wrong_key" and b.rejected["wrong_key"] == 3
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(entries=st.lists(st.builds(obs_payload, st.sampled_from([3, 1]), st.integers(0, 4)) | cases.map(lambda c: c[1])
+                        | st.binary(max_size=40) | values, max_size=6))
+def test_fuzz_observer_log_fields_agree_with_decode_log(entries: list[object]) -> None:
+    payload = pack([e if isinstance(e, bytes) else pack(e) for e in entries])
+    a, b = Decoder(KEYS, N, senders=[0, 1, 3]), Decoder(KEYS, N, senders=[0, 1, 3])
+    try:
+        expected = [_as_fields(m) for m in a.decode_log("tvf/ex/obslog/3", payload)]
+    except Rejection as r:
+        with pytest.raises(Rejection) as exc:
+            b.decode_log_fields("tvf/ex/obslog/3", payload)
+        assert exc.value.reason == r.reason
+        return
+    assert b.decode_log_fields("tvf/ex/obslog/3", payload)[1] == expected
+    assert b.rejected == a.rejected and b.accepted == a.accepted
+
+
 @pytest.mark.parametrize("n", [0, 1, 4, 15, 16, 300, MAX_OBS_LOG])
 def test_obs_log_count_reads_the_array_header(n: int) -> None:
     assert obs_log_count(encode_obs_log([obs_payload(3, i) for i in range(n)])) == n

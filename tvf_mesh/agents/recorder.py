@@ -136,14 +136,11 @@ class RecordSink:
         """Record one sample; returns the messages it carried (an observer log carries several)."""
         if "/obslog/" in key:
             try:
-                msgs = self.decoder.decode_log(key, payload)
+                topic, msgs = self.decoder.decode_log_fields(key, payload)
             except Rejection:
                 return 1
-            w = self.writer
-            for m in msgs:  # each as it was put on obs/<id>, received with its log
-                w.write(self.decoder.keys.obs(m.sender), "tvf.Observer", {
-                    "id": m.sender, "inc": m.inc, "seq": m.seq, "t": m.t, "sent_ns": m.sent_ns, "w": m.w, "v": m.v,
-                }, rx, m.sent_ns)
+            # each as it was put on obs/<id>, received with its log
+            self.writer.write_many(topic, "tvf.Observer", msgs, rx, "sent_ns")
             return max(1, len(msgs))
         self._record(key, payload, rx)
         return 1

@@ -33,6 +33,7 @@ so nothing the decoder would reject is ever put on the wire.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import operator
@@ -376,6 +377,26 @@ def _unpack(payload: bytes) -> object:
         raise Rejection("msgpack", f"payload: expected one msgpack value, got {type(e).__name__}: {e}") from None
 
 
+_FLOAT_TYPE: Final = frozenset((float,))
+_OBS_FIELDS: Final = _FIELDS["obs"]
+
+
+def _fast_obs_values(m: dict[str, Any], n: int, number_types: frozenset[type]) -> list[Any] | None:
+    """w + v of an "obs" map with exactly its fields when every field is exactly typed and in range
+    and every value is of ``number_types``, finite and within MAX_ABS_OBS (one pass of cheap checks);
+    None when any is not (the exact checks then say what is wrong)."""
+    sender, inc, seq, t, sent_ns, w, v = m["id"], m["inc"], m["seq"], m["t"], m["sent_ns"], m["w"], m["v"]
+    if (type(sender) is int and type(inc) is int and type(seq) is int and type(t) is float and type(sent_ns) is int
+            and 0 <= sender <= _INT_MAX and 0 <= inc < SENT_NS_LIMIT and 0 <= seq < SEQ_LIMIT
+            and -MAX_ABS_T <= t <= MAX_ABS_T and 0 <= sent_ns < SENT_NS_LIMIT
+            and type(w) is list and type(v) is list and len(w) == n and len(v) == n):
+        both: list[Any] = w + v
+        if not both or (number_types.issuperset(map(type, both)) and math.isfinite(sum(both))
+                        and max(both) <= MAX_ABS_OBS and min(both) >= -MAX_ABS_OBS):
+            return both
+    return None
+
+
 def _structural(payload: bytes, n: int | None) -> ObserverMsg | RecordMsg:
     m = _unpack(payload)
     if type(m) is not dict:
@@ -391,17 +412,11 @@ def _structural(payload: bytes, n: int | None) -> ObserverMsg | RecordMsg:
     if kind == "obs" and n is not None:
         # the receivers' hot path: exactly typed, in-range values take one pass of cheap checks;
         # anything else goes through the exact checks below, which say what is wrong
-        sender, inc, seq, t, sent_ns, w, v = m["id"], m["inc"], m["seq"], m["t"], m["sent_ns"], m["w"], m["v"]
-        if (type(sender) is int and type(inc) is int and type(seq) is int and type(t) is float and type(sent_ns) is int
-                and 0 <= sender <= _INT_MAX and 0 <= inc < SENT_NS_LIMIT and 0 <= seq < SEQ_LIMIT
-                and -MAX_ABS_T <= t <= MAX_ABS_T and 0 <= sent_ns < SENT_NS_LIMIT
-                and type(w) is list and type(v) is list and len(w) == n and len(v) == n):
-            both = w + v
-            if not both or (_NUMBER_TYPES.issuperset(map(type, both)) and math.isfinite(sum(both))
-                            and max(both) <= MAX_ABS_OBS and min(both) >= -MAX_ABS_OBS):
-                arr = np.array(both, dtype=np.float64)
-                arr.setflags(write=False)
-                return ObserverMsg(sender, seq, t, sent_ns, arr[:n], arr[n:], inc)
+        both = _fast_obs_values(m, n, _NUMBER_TYPES)
+        if both is not None:
+            arr = np.array(both, dtype=np.float64)
+            arr.setflags(write=False)
+            return ObserverMsg(m["id"], m["seq"], m["t"], m["sent_ns"], arr[:n], arr[n:], m["inc"])
     try:
         sender, inc, seq, t, sent_ns = _check_header(m)
         if kind == "obs":
@@ -723,43 +738,91 @@ class Decoder:
         try:
             msg = _structural(payload, self.n)
             kind = msg.kind if isinstance(msg, RecordMsg) else "obs"
-            sender = msg.sender
-            # keys.parse(key) == (segment, sender) iff key equals the built key (parse is canonical),
-            # and comparing strings is cheaper than parsing on the hot path.
-            expected = self._keys.get((kind, sender))
-            if expected is None:
-                expected = self.keys.epoch if kind == "epoch" else self._key_of[kind](sender)
-                if len(self._keys) < 4096:  # bounded: a flood of garbage ids cannot grow it
-                    self._keys[(kind, sender)] = expected
-            if key != expected:
-                raise Rejection("wrong_key", f"expected key {expected} for sender {sender}, got {key!r}", kind=kind)
-            if self.senders is not None and sender not in self.senders:
-                raise Rejection(
-                    "unknown_sender",
-                    f"sender: expected one of {sorted(self.senders)}, got {sender}",
-                    kind=kind,
-                )
-            slot = (kind, sender)
-            last = self._last.get(slot)
-            if last is not None and (msg.inc, msg.seq) <= last:
-                if msg.inc < last[0]:
-                    detail = f"field 'inc' of sender {sender}: expected >= {last[0]} (current incarnation), got {msg.inc}"
-                else:
-                    detail = f"field 'seq' of sender {sender}: expected > {last[1]} (last accepted), got {msg.seq}"
-                raise Rejection("replayed", detail, kind=kind)
+            self._admit(key, kind, msg.sender, msg.inc, msg.seq)
         except Rejection as r:
             self._reject(Rejection(r.reason, r.detail, kind=r.kind, key=key if type(key) is str else repr(key)))
-        if last is not None and msg.inc > last[0]:
-            self.restarts[sender] += 1
-            logger.info("%s sender %d restarted: incarnation %d after %d", kind, sender, msg.inc, last[0])
-        self._last[slot] = (msg.inc, msg.seq)
-        self.accepted += 1
         return msg
+
+    def _admit(self, key: str, kind: str, sender: int, inc: int, seq: int) -> None:
+        """The checks of a structurally valid message against the key it came on, the accepted
+        senders and its sender's sequence; accepts it (raises Rejection, not yet counted, if not)."""
+        # keys.parse(key) == (segment, sender) iff key equals the built key (parse is canonical),
+        # and comparing strings is cheaper than parsing on the hot path.
+        expected = self._keys.get((kind, sender))
+        if expected is None:
+            expected = self.keys.epoch if kind == "epoch" else self._key_of[kind](sender)
+            if len(self._keys) < 4096:  # bounded: a flood of garbage ids cannot grow it
+                self._keys[(kind, sender)] = expected
+        if key != expected:
+            raise Rejection("wrong_key", f"expected key {expected} for sender {sender}, got {key!r}", kind=kind)
+        if self.senders is not None and sender not in self.senders:
+            raise Rejection(
+                "unknown_sender",
+                f"sender: expected one of {sorted(self.senders)}, got {sender}",
+                kind=kind,
+            )
+        slot = (kind, sender)
+        last = self._last.get(slot)
+        if last is not None:
+            if (inc, seq) <= last:
+                if inc < last[0]:
+                    detail = f"field 'inc' of sender {sender}: expected >= {last[0]} (current incarnation), got {inc}"
+                else:
+                    detail = f"field 'seq' of sender {sender}: expected > {last[1]} (last accepted), got {seq}"
+                raise Rejection("replayed", detail, kind=kind)
+            if inc > last[0]:
+                self.restarts[sender] += 1
+                logger.info("%s sender %d restarted: incarnation %d after %d", kind, sender, inc, last[0])
+        self._last[slot] = (inc, seq)
+        self.accepted += 1
 
     def decode_log(self, key: str, payload: bytes) -> list[ObserverMsg]:
         """The observer samples of an observer log from ``key`` (``tvf/<swarm>/obslog/<id>``): each
         one decoded and checked as if it had arrived on ``obs/<id>``; a sample refused is counted
         and skipped, a container that is not a log of byte strings is refused whole."""
+        obs_key, entries = self._log_entries(key, payload)
+        out: list[ObserverMsg] = []
+        for e in entries:
+            try:
+                m = self.decode(obs_key, e)
+            except Rejection:  # counted by decode
+                continue
+            # only an "obs" message is accepted on an obs key (a record's key is its kind's)
+            assert type(m) is ObserverMsg
+            out.append(m)
+        return out
+
+    def decode_log_fields(self, key: str, payload: bytes) -> tuple[str, list[dict[str, Any]]]:
+        """:meth:`decode_log` for a writer of the samples (the recorder): the ``obs/<id>`` key and each
+        accepted sample as a map of its fields but ``ver`` and ``kind`` (id, inc, seq, t, sent_ns,
+        w and v as lists of floats). The same checks, rejections and counts; a sample whose values
+        are all floats skips the arrays (~40 % of the recorder's cost of an observer sample)."""
+        obs_key, entries = self._log_entries(key, payload)
+        n = self.n
+        out: list[dict[str, Any]] = []
+        for e in entries:
+            try:
+                m = _unpack(e)
+                if (type(m) is dict and m.keys() == _OBS_FIELDS and type(m["ver"]) is int and m["ver"] == WIRE_VERSION
+                        and m["kind"] == "obs" and _fast_obs_values(m, n, _FLOAT_TYPE) is not None):
+                    self._admit(obs_key, "obs", m["id"], m["inc"], m["seq"])
+                    del m["ver"], m["kind"]
+                    out.append(m)
+                    continue
+            except Rejection as r:
+                with contextlib.suppress(Rejection):  # counted, skipped
+                    self._reject(Rejection(r.reason, r.detail, kind=r.kind, key=obs_key))
+                continue
+            try:  # anything else: the exact path, which converts or names what is wrong
+                msg = self.decode(obs_key, e)
+            except Rejection:
+                continue
+            assert type(msg) is ObserverMsg
+            out.append({"id": msg.sender, "inc": msg.inc, "seq": msg.seq, "t": msg.t, "sent_ns": msg.sent_ns,
+                        "w": msg.w.tolist(), "v": msg.v.tolist()})
+        return obs_key, out
+
+    def _log_entries(self, key: str, payload: bytes) -> tuple[str, list[bytes]]:
         try:
             parsed = self.keys.parse(key) if type(key) is str else None
             if parsed is None or parsed[0] != "obslog":
@@ -774,17 +837,7 @@ class Decoder:
                     raise Rejection("type", f"observer log entry: expected the bytes of an obs message, got {_got(e)}")
         except Rejection as r:
             self._reject(Rejection(r.reason, r.detail, kind="obslog", key=key if type(key) is str else repr(key)))
-        obs_key = self.keys.obs(int(parsed[1]))
-        out: list[ObserverMsg] = []
-        for e in entries:
-            try:
-                m = self.decode(obs_key, e)
-            except Rejection:  # counted by decode
-                continue
-            # only an "obs" message is accepted on an obs key (a record's key is its kind's)
-            assert type(m) is ObserverMsg
-            out.append(m)
-        return out
+        return self.keys.obs(int(parsed[1])), entries
 
     def _reject(self, r: Rejection) -> NoReturn:
         self.rejected[r.reason] += 1

@@ -37,14 +37,16 @@ import struct
 import tempfile
 import time
 from array import array
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Literal, cast
 
+import mcap.writer
 import numpy as np
 import orjson
+import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, MessageIndex, Metadata, Schema
@@ -339,6 +341,25 @@ def encode_message(msg: Mapping[str, Any], where: str = "message") -> tuple[byte
 # Writer
 # ----------------------------------------------------------------------------------------------
 
+
+class _Level1Zstd:
+    """What mcap.writer (1.6) calls to compress a chunk, at zstd level 1 instead of the module's
+    default 3: on the recorder's JSON chunks 2.1 against 5.6 us a message (a fifth of the recorder's
+    cost of an observer sample), and as small (2.6x against 2.5x). Any zstd reader decodes both.
+    Installed into mcap.writer's namespace below, only where it holds the zstandard module."""
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(zstandard, name)
+
+    @staticmethod
+    def compress(data: bytes) -> bytes:
+        out: bytes = zstandard.ZstdCompressor(level=1).compress(data)  # per chunk: no state shared by threads
+        return out
+
+
+if getattr(mcap.writer, "zstandard", None) is zstandard:
+    mcap.writer.zstandard = _Level1Zstd()  # type: ignore[assignment,attr-defined]
+
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish
 _MESSAGE_OPCODE = 0x05
 
@@ -620,6 +641,51 @@ class RunWriter:
             if sd is None:
                 sd = self._schema_data[schema_name] = json.dumps(SCHEMAS[schema_name]).encode()
             self.tee(topic, schema_name, SCHEMA_ENCODING, sd, MESSAGE_ENCODING, data, log_ns)
+        if time.monotonic() - self._last_flush >= self._flush_interval_s:
+            self.flush()
+
+    def write_many(self, topic: str, schema_name: str, msgs: Sequence[Mapping[str, Any]], log_time_ns: int,
+                   publish_field: str) -> None:
+        """:meth:`write` of several messages on one topic received together (an observer log): one log
+        time, each one's publish time its ``publish_field`` (an int >= 0) and its sequence its "seq";
+        the checks and the flush once for the batch."""
+        if not msgs:
+            return
+        if self._closed:
+            raise RecordingError(f"run file {self.path}: expected an open writer, got write_many() after close()")
+        if self.tee is not None or any(type(m) is not dict for m in msgs):
+            for m in msgs:  # the general path: the live server's tee, or messages to check one by one
+                self.write(topic, schema_name, m, log_time_ns, m.get(publish_field, log_time_ns))
+            return
+        log_ns = log_time_ns if type(log_time_ns) is int else int(log_time_ns)
+        if log_ns < 0:
+            raise RecordingError(f"{topic}: expected a non-negative log time (ns), got {log_ns}")
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channel(topic, schema_name)
+        n = self.counts.get(topic, 0)
+        add = self._add
+        try:
+            for m in msgs:
+                pub_ns, seq = m.get(publish_field), m.get("seq")
+                if type(pub_ns) is not int or pub_ns < 0 or type(seq) is not int:
+                    raise RecordingError(f"{topic}: expected an int {publish_field!r} >= 0 and an int 'seq' in "
+                                         f"every message, got {pub_ns!r}, {seq!r}")
+                data, nbad = encode_message(m, topic)
+                add(cid, log_ns, data, pub_ns, seq & 0xFFFFFFFF)
+                n += 1
+                self.nonfinite_count += nbad
+        except OSError as e:
+            raise RecordingError(f"cannot write run file {self.path}: {e}") from e
+        finally:  # what was added is counted, also when a later one failed
+            self.message_count += n - self.counts.get(topic, 0)
+            self.counts[topic] = n
+        u = self.unflushed_oldest_log_ns
+        if u is None or log_ns < u:
+            self.unflushed_oldest_log_ns = log_ns
+        u = self._newest_log_ns
+        if u is None or log_ns > u:
+            self._newest_log_ns = log_ns
         if time.monotonic() - self._last_flush >= self._flush_interval_s:
             self.flush()
 
