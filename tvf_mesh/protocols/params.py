@@ -144,7 +144,10 @@ def build_params(scenario: Scenario, gains: Gains, variant: str | None = None, d
     rho_mode = {"output": core.RHO_OUTPUT, "oracle": core.RHO_ORACLE, "zero": core.RHO_ZERO}[spec.rho]
 
     def c(a: Any) -> FloatArray:
-        return np.ascontiguousarray(np.asarray(a, dtype=np.float64))
+        # always a fresh writable C-ordered copy: numba types a read-only array (a scenario loaded
+        # from a topology file) apart from a writable one (built in code), and a second type
+        # compiles the whole kernel chain again (~40 s: the benchmark smoke test, before)
+        return np.array(a, dtype=np.float64, order="C")
 
     return Params(
         proto=PROTOCOLS.index(spec.name), n=n, p=p, r=r,
