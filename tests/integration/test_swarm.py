@@ -31,7 +31,7 @@ from tvf_mesh.model.topology import load_scenario
 from tvf_mesh.reports.netreport import common_stalls
 from tvf_mesh.reports.report import tracking_errors
 from tvf_mesh.runfile.layout import layout_for_scenario, layout_topics
-from tvf_mesh.runfile.recording import RunData, read_run
+from tvf_mesh.runfile.recording import RunData, part_paths, read_run
 from tvf_mesh.runfile.scene import SCENE_PERIOD_S, scene_topic, transform_topic
 
 pytestmark = pytest.mark.timeout(240)
@@ -69,8 +69,14 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     # the start-up bound below is for warm caches: a fresh clone's one numba compilation happens here
     sc, gains = scenario_and_gains("example1")
     warm_compiled(sc, gains, RunSettings(duration=16.0))
+    # what an earlier run on the same --out left (its file and a restarted recorder's part): a new
+    # run replaces it (before, its recorder wrote part 2 and the report merged the two runs)
+    out.write_bytes(b"an earlier run")
+    earlier_part = tmp_path / "run.part1.mcap"
+    earlier_part.write_bytes(b"its second part")
     steal0 = _host_state()
     m = swarm(topo, out, 16.0)
+    assert part_paths(out) == [] and not earlier_part.exists(), part_paths(out)
     # command -> t = 0: the children are forked from the warmed launcher (measured 3.5-4 s on 2 busy
     # cores; exec'd interpreters took 18-23 s); 15 s is the margin of a 3x slower day
     assert m["startup_s"] is not None and 0.0 < float(m["startup_s"]) <= 15.0, (  # type: ignore[arg-type]

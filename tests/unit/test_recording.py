@@ -19,6 +19,7 @@ from tvf_mesh.runfile.recording import (
     MANIFEST_ATTACHMENT,
     MANIFEST_METADATA,
     RunWriter,
+    clear_run,
     encode_message,
     link_topic,
     next_part_path,
@@ -405,3 +406,17 @@ def test_parts_of_a_run_are_found_merged_and_recovered(tmp_path: Path) -> None:
     assert fixed.observers[1].fields["seq"].tolist() == [0, 1, 2, 10, 11, 12, 13] and not fixed.truncated
     with pytest.raises(RecordingError, match="expected a new file, got one of the run's own files"):
         recover(out, tmp_path / "run.part1.mcap")
+
+
+def test_a_new_run_clears_an_earlier_runs_file_and_parts_only(tmp_path: Path) -> None:
+    """clear_run (called by `tvf swarm` and `tvf lab` before a run): the file and its parts go,
+    anything else beside them stays."""
+    out = tmp_path / "run.mcap"
+    assert clear_run(out) == []
+    for name in ("run.mcap", "run.part1.mcap", "run.part3.mcap", "run.partx.mcap", "run.report.json", "other.mcap"):
+        (tmp_path / name).write_bytes(b"x")
+    assert clear_run(out) == [out, tmp_path / "run.part1.mcap", tmp_path / "run.part3.mcap"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other.mcap", "run.partx.mcap", "run.report.json"]
+    assert next_part_path(out) == (out, 0)
+    (tmp_path / "run.part1.mcap").mkdir()  # not a file: left alone (the recorder would refuse it)
+    assert clear_run(out) == []

@@ -40,6 +40,7 @@ from tvf_mesh.model.local import local_view
 from tvf_mesh.model.scenario import Scenario
 from tvf_mesh.model.topology import load_scenario
 from tvf_mesh.net.router import setup_logging
+from tvf_mesh.runfile.recording import clear_run
 
 log = logging.getLogger(__name__)
 
@@ -446,6 +447,15 @@ def swarm_children(
     return kids
 
 
+def replace_earlier_run(out: Path) -> None:
+    """A new run on ``out`` replaces the recording an earlier run left there (its logs, gains and
+    report are rewritten too); said, not silent. Within a run a restarted recorder still writes
+    the next part."""
+    gone = clear_run(out)
+    if gone:
+        log.warning("%s: replacing the earlier run recorded there (removed %s)", out, ", ".join(q.name for q in gone))
+
+
 def run_swarm(
     path: str, out: str, settings: RunSettings, *, rows: dict[int, str] | None = None,
     grace_s: float = 20.0, per_process: int = 1, restarts: int = 0, gains_file: str | None = None,
@@ -477,6 +487,7 @@ def run_swarm(
     outp = Path(out)
     run_dir = outp.parent
     run_dir.mkdir(parents=True, exist_ok=True)
+    replace_earlier_run(outp)
     log_dir = run_dir / f"{outp.stem}.logs"
     log_dir.mkdir(exist_ok=True)
     gains_path = run_dir / f"{outp.stem}.gains.json"

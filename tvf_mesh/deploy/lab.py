@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from tvf_mesh.agents.launch import Child, failure_tails, stop_children
+from tvf_mesh.agents.launch import Child, failure_tails, replace_earlier_run, stop_children
 from tvf_mesh.deploy import security
 from tvf_mesh.deploy.plan import Plan, Service, make_plan
 from tvf_mesh.errors import LabError
@@ -545,6 +545,7 @@ def run_lab(
             certs = work / security.CERTS_DIR
             shutil.rmtree(certs, ignore_errors=True)  # a new CA for every run
             security.make_certs(certs, plan.principals, plan.addresses, sc.name, days=CERT_DAYS, keep_ca_key=False)
+        replace_earlier_run(outp)
         (run_dir / f"{outp.stem}.impairment.json").write_text(json.dumps(profile, indent=1) + "\n")
         stats_path = run_dir / f"{outp.stem}.netqueue.json"
         stats_path.unlink(missing_ok=True)

@@ -1045,6 +1045,24 @@ def next_part_path(path: str | Path) -> tuple[Path, int]:
     return p.with_name(f"{p.stem}.part{k}{p.suffix}"), k
 
 
+def clear_run(path: str | Path) -> list[Path]:
+    """Remove the recording of an earlier run at ``path`` (the file and its parts) before a new run
+    is launched there: a recorder keeps what it finds and writes the next part, and read_run
+    merges the parts, so a second run on the same --out was reported together with the first.
+    Returns what was removed; RecordingError naming the file that could not be."""
+    p = Path(path)
+    gone: list[Path] = []
+    for q in [p, *part_paths(p)]:
+        try:
+            if q.is_file():
+                q.unlink()
+                gone.append(q)
+        except OSError as e:
+            raise RecordingError(f"run file {q}: an earlier run's recording that a new run on this path replaces; "
+                                 f"expected to remove it, got: {e.strerror or e}") from e
+    return gone
+
+
 def _read_file(p: Path, progress: bool | None) -> _FileRead:
     """Every record of one MCAP file; every complete chunk of a truncated one."""
     try:
@@ -1273,6 +1291,7 @@ __all__ = [
     "RunWriter",
     "TopicInfo",
     "TopicSeries",
+    "clear_run",
     "encode_message",
     "link_topic",
     "next_part_path",
