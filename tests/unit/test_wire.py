@@ -800,3 +800,64 @@ def test_record_encoder_writes_encode_records_bytes_and_refuses_what_it_refuses(
                      ({"k" * 65: 1.0}, "64 chars")):
         with pytest.raises(WireError, match=why):
             enc.encode("tel", 2, 0.5, 7, bad)
+
+
+def _exact_check_map(d: dict[Any, Any], path: str, depth: int) -> None:
+    """The body check without its fast paths: every field and item through wire._check_scalar."""
+    for k, x in d.items():
+        if type(k) is not str:
+            raise Rejection("type", f"field {path!r}: expected str keys, got {wire._got(k)}")
+        if len(k) > wire.MAX_BODY_KEY_CHARS:
+            raise Rejection("length", f"field {path!r}: expected keys of at most {wire.MAX_BODY_KEY_CHARS} chars, "
+                                      f"got {wire._got(k)}")
+        p = f"{path}.{k}"
+        if type(x) is dict:
+            if depth >= wire.MAX_BODY_DEPTH:
+                raise Rejection("type", f"field {p!r}: expected a scalar or list (maps nest at most "
+                                        f"{wire.MAX_BODY_DEPTH} deep), got dict")
+            _exact_check_map(x, p, depth + 1)
+        elif type(x) is list:
+            if len(x) > wire.MAX_BODY_LIST_ITEMS:
+                raise Rejection("length", f"field {p!r}: expected at most {wire.MAX_BODY_LIST_ITEMS} items, got {len(x)}")
+            for i, xi in enumerate(x):
+                if type(xi) is list or type(xi) is dict:
+                    raise Rejection("type", f"field {f'{p}[{i}]'!r}: expected int, float, bool, None or str, "
+                                            f"got {wire._got(xi)}")
+                wire._check_scalar(xi, f"{p}[{i}]")
+        else:
+            wire._check_scalar(x, p)
+
+
+_body_scalars = (st.none() | st.booleans() | st.integers(-(1 << 65), 1 << 65) | st.floats(allow_nan=True, allow_infinity=True)
+                 | st.sampled_from([1e15, -1e15, 1.0000001e15, -2e15]) | st.text(max_size=3)
+                 | st.sampled_from(["x" * 256, "x" * 257]) | st.binary(max_size=2))
+_body_values = st.recursive(_body_scalars | st.lists(_body_scalars, max_size=6),
+                            lambda inner: st.dictionaries(st.text(max_size=3) | st.sampled_from(["k" * 65]), inner,
+                                                          max_size=4) | st.lists(inner, max_size=3), max_leaves=12)
+
+
+@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(body=st.dictionaries(st.text(max_size=4) | st.integers(0, 3), _body_values, max_size=6))
+def test_fuzz_body_fast_paths_accept_and_refuse_what_the_exact_checks_do(body: dict[Any, Any]) -> None:
+    """The body check's fast paths (floats, number lists checked by sum/min/max, ints, bools and None
+    without building a path) against every value through the exact checks: the same verdict and
+    the same first complaint, word for word."""
+    try:
+        _exact_check_map(body, "body", 1)
+    except Rejection as r:
+        with pytest.raises(Rejection) as exc:
+            wire._check_map(body, "body", 1)
+        assert (exc.value.reason, exc.value.detail) == (r.reason, r.detail)
+        return
+    wire._check_map(body, "body", 1)
+
+
+def test_telemetry_body_with_missing_ages_is_accepted_and_a_bad_age_named() -> None:
+    body = {"role": "follower", "age_tick_ms": [None, 5.0], "tick_ages": [1, None, 0, 2], "src": [0, 6]}
+    wire._check_map(body, "body", 1)
+    for bad, detail in (([None, math.inf], "field 'body.age_tick_ms[1]': expected a finite float, got inf"),
+                        ([None, 2e15], "field 'body.age_tick_ms[1]': expected |x| <= 1e+15, got 2000000000000000.0"),
+                        ([None, b"x"], "field 'body.age_tick_ms[1]': expected int, float, bool, None or str, got bytes")):
+        with pytest.raises(Rejection) as exc:
+            wire._check_map({**body, "age_tick_ms": bad}, "body", 1)
+        assert exc.value.detail.startswith(detail), exc.value.detail
