@@ -1,5 +1,6 @@
 """tvf_mesh: fully distributed adaptive output time-varying formation control."""
 
+import functools
 import hashlib
 import os
 from pathlib import Path
@@ -7,6 +8,7 @@ from pathlib import Path
 __version__ = "0.1.0"
 
 
+@functools.cache  # the code this process runs (6 ms a call: every topology load asks)
 def source_hash() -> str:
     """sha256 (hex) of every source file of the package: names the caches built from this code."""
     h = hashlib.sha256()

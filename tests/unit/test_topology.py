@@ -654,3 +654,40 @@ def test_weights_whose_row_sum_overflows_are_refused() -> None:
         "base.toml: [graph] edges[5]: expected weights whose sum into agent 1 is finite (a row of the "
         "Laplacian), got weight 1.7e+308 in [2, 1, 1.7e+308], which makes the sum overflow"
     )
+
+
+def test_the_grid_check_runs_once_per_text_and_a_file_that_fails_it_is_never_marked(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """load_scenario evaluates the expressions on the grid once per text (and version of the code):
+    a mark in the cache directory records the pass, a failing text gets none and fails every time."""
+    from tvf_mesh.model import topology
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    marks = tmp_path / "cache" / "tvf_mesh" / "grid-checked"
+    good, bad = tmp_path / "good.toml", tmp_path / "bad.toml"
+    good.write_text(make())
+    bad.write_text(make({"leader_input": 'u0 = ["1", "1", "1/(t-t)"]'}))
+    grids: list[float] = []
+    real_grid = topology._grid
+    monkeypatch.setattr(topology, "_grid", lambda d, dt: grids.append(d) or real_grid(d, dt))
+    first = load_scenario(good)
+    assert len(list(marks.iterdir())) == 1 and grids == [5.0]
+    topology._LOADED.clear()  # a new process
+    again = load_scenario(good)
+    assert grids == [5.0], "the marked text's grid was evaluated again"
+    t = np.linspace(0.0, 5.0, 11)
+    assert np.array_equal(again.shape.base(t), first.shape.base(t))
+    assert np.array_equal(again.leader_input.fn(t), first.leader_input.fn(t))
+    moved = tmp_path / "moved.toml"  # the same text elsewhere: the mark holds (the path only names it)
+    moved.write_text(make())
+    load_scenario(moved)
+    assert grids == [5.0]
+    good.write_text(make() + "\n# an edit\n")  # another text: checked again, marked again
+    load_scenario(good)
+    assert grids == [5.0, 5.0] and len(list(marks.iterdir())) == 2
+    for _ in range(2):
+        topology._LOADED.clear()
+        with pytest.raises(TopologyError, match=r"u0\[2\]: expected finite values of '1/\(t-t\)'"):
+            load_scenario(bad)
+    assert grids == [5.0, 5.0, 5.0, 5.0] and len(list(marks.iterdir())) == 2

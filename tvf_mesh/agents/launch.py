@@ -527,10 +527,8 @@ def run_swarm(
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     try:
-        for k in kids:
+        for k in kids:  # all at once: the leader awaits every member's token (the recorder's too)
             k.start(env)
-            if k.name == "recorder":
-                time.sleep(0.3)  # its subscriptions first; the leader awaits its token anyway
         agents = [k for k in kids if k.name != "recorder"]
         deadline = time.monotonic() + settings.wait + settings.start_lead + duration + grace_s
         while not stopping and time.monotonic() < deadline:

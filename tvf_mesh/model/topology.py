@@ -102,6 +102,7 @@ File format (all tables except [dynamics], [agents], [shape] and [protocol] are 
 from __future__ import annotations
 
 import copy
+import hashlib
 import keyword
 import math
 import tomllib
@@ -563,7 +564,7 @@ def _simulation(file: str, raw: object) -> SimulationSpec:
     )
 
 
-def _shape(file: str, raw: object, n: int, n_followers: int, grid: FloatArray) -> Shape:
+def _shape(file: str, raw: object, n: int, n_followers: int, grid: FloatArray | None) -> Shape:
     tab = _Table(
         file, "shape", raw, ("constants", "components", "phases", "segment"), ("components", "phases")
     )
@@ -593,6 +594,8 @@ def _shape(file: str, raw: object, n: int, n_followers: int, grid: FloatArray) -
         return np.stack(cols, axis=-1)
 
     for j, e in enumerate(exprs):
+        if grid is None:  # found finite on the grid before (parse_scenario's grid_checked)
+            break
         vals = np.broadcast_to(e(t=grid[:, None], phi=phases), (grid.shape[0], n_base))
         bad = ~np.isfinite(vals)
         if np.any(bad):
@@ -647,7 +650,7 @@ def _shape(file: str, raw: object, n: int, n_followers: int, grid: FloatArray) -
     return Shape(base=base, segments=tuple(segments), n_base=n_base, source=copy.deepcopy(tab.data))
 
 
-def _leader_input(file: str, raw: object, p: int, grid: FloatArray) -> LeaderInput:
+def _leader_input(file: str, raw: object, p: int, grid: FloatArray | None) -> LeaderInput:
     def zero(t: FloatArray) -> FloatArray:
         return np.zeros((*np.shape(t), p))
 
@@ -667,6 +670,8 @@ def _leader_input(file: str, raw: object, p: int, grid: FloatArray) -> LeaderInp
         )
     exprs = [_expr(tab, f"u0[{j}]", s, (), consts) for j, s in enumerate(u0)]
     for j, e in enumerate(exprs):
+        if grid is None:
+            break
         _check_finite(e(t=grid), grid, tab.loc(f"u0[{j}]"), e.src)
 
     def fn(t: FloatArray) -> FloatArray:
@@ -860,8 +865,12 @@ def _deepest(text: str) -> tuple[int, int, int]:
     return where[0], where[1], best
 
 
-def parse_scenario(text: str, path: str) -> Scenario:
-    """Parse and validate a topology file's text; `path` names the file in messages."""
+def parse_scenario(text: str, path: str, *, grid_checked: bool = False) -> Scenario:
+    """Parse and validate a topology file's text; `path` names the file in messages.
+
+    grid_checked: the expressions of this very text were found finite on the grid before (by this
+    code: load_scenario's record of it), so their evaluation on the grid, most of the cost, is skipped;
+    every other check runs."""
     file = str(path)
     try:
         doc = tomllib.loads(text)
@@ -891,7 +900,7 @@ def parse_scenario(text: str, path: str) -> Scenario:
     followers, leader, external = _agents(file, doc["agents"])
     graph = _graph(file, doc.get("graph", empty), followers, leader, external)
     sim = _simulation(file, doc.get("simulation", empty))
-    grid = _grid(sim.duration, sim.dt)
+    grid = None if grid_checked else _grid(sim.duration, sim.dt)
     shape = _shape(file, doc["shape"], dyn.n, len(followers), grid)
     u0 = _leader_input(file, doc.get("leader_input"), dyn.p, grid)
     return Scenario(
@@ -917,9 +926,41 @@ def parse_scenario(text: str, path: str) -> Scenario:
 _LOADED: dict[tuple[str, str], Scenario] = {}
 
 
+def _grid_mark(path: str, text: str) -> Path | None:
+    """The file whose existence records that this code found `text`'s expressions finite on its grid
+    (keyed by the package's sources and the text, not the path, which only names the file in
+    messages; None: no cache directory to be had)."""
+    from tvf_mesh import cache_base, source_hash
+
+    h = hashlib.sha256(f"{source_hash()}\0".encode())
+    h.update(text.encode())
+    try:
+        return cache_base() / "grid-checked" / h.hexdigest()
+    except RuntimeError:  # Path.home() without a home
+        return None
+
+
+GRID_MARKS_MAX = 1024  # marks kept (empty files); beyond, the directory starts afresh
+
+
+def _set_mark(mark: Path) -> None:
+    """Best effort: without its mark the next load of the text checks the grid again."""
+    try:
+        mark.parent.mkdir(parents=True, exist_ok=True)
+        old = list(mark.parent.iterdir())
+        if len(old) >= GRID_MARKS_MAX:  # e.g. a fuzzer's many texts
+            for p in old:
+                p.unlink(missing_ok=True)
+        mark.touch()
+    except OSError:
+        pass
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a topology file (TOML). The file is read every time; the same text is
-    parsed once per process."""
+    parsed once per process. Evaluating the expressions on the grid (0.2-1 s, most of a load) is
+    done once per text and version of this code: a mark in the cache directory records that it
+    passed (a file whose expressions fail never gets one)."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
@@ -929,7 +970,11 @@ def load_scenario(path: str | Path) -> Scenario:
     key = (str(path), text)
     sc = _LOADED.get(key)
     if sc is None:
-        sc = parse_scenario(text, str(path))
+        mark = _grid_mark(str(path), text)
+        checked = mark is not None and mark.exists()
+        sc = parse_scenario(text, str(path), grid_checked=checked)
+        if mark is not None and not checked:
+            _set_mark(mark)
         if len(_LOADED) >= 16:  # a long process (tests, experiments) loading many files
             _LOADED.pop(next(iter(_LOADED)))
         _LOADED[key] = sc
