@@ -919,10 +919,11 @@ def parse_scenario(text: str, path: str, *, grid_checked: bool = False) -> Scena
     )
 
 
-# (path, text) -> its Scenario. Validating the expressions on the grid costs 0.2-1 s per load
-# (200 001 times x every base shape); an agent process loads its file twice (CLI checks, then the
-# command), and the children `tvf swarm` forks inherit the launcher's loads. parse_scenario is a pure
-# function of (text, path) and Scenario is frozen with read-only arrays, so sharing one is sound.
+# (path, text) -> its Scenario. Validating the expressions on the grid costs 0.2-1 s per text
+# (200 001 times x every base shape; done once per text and code version, see _grid_mark); an agent
+# process loads its file twice (CLI checks, then the command), and the children `tvf swarm` forks
+# inherit the launcher's loads. parse_scenario is a pure function of (text, path, grid_checked) and
+# Scenario is frozen with read-only arrays, so sharing one is sound.
 _LOADED: dict[tuple[str, str], Scenario] = {}
 
 
