@@ -680,12 +680,7 @@ class RunWriter:
         finally:  # what was added is counted, also when a later one failed
             self.message_count += n - self.counts.get(topic, 0)
             self.counts[topic] = n
-        u = self.unflushed_oldest_log_ns
-        if u is None or log_ns < u:
-            self.unflushed_oldest_log_ns = log_ns
-        u = self._newest_log_ns
-        if u is None or log_ns > u:
-            self._newest_log_ns = log_ns
+        self._note_log_time(log_ns)
         if time.monotonic() - self._last_flush >= self._flush_interval_s:
             self.flush()
 
@@ -723,6 +718,10 @@ class RunWriter:
             raise RecordingError(f"cannot write run file {self.path}: {e}") from e
         self.counts[topic] = n + 1
         self.message_count += 1
+        self._note_log_time(log_ns)
+
+    def _note_log_time(self, log_ns: int) -> None:
+        """The oldest log time not yet flushed (the flush's due time) and the newest (the lag)."""
         u = self.unflushed_oldest_log_ns
         if u is None or log_ns < u:
             self.unflushed_oldest_log_ns = log_ns
