@@ -17,6 +17,8 @@ import json
 import logging
 import os
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -348,3 +350,75 @@ def test_inbox_sheds_telemetry_then_observer_samples_while_its_backlog_is_too_ol
     assert inbox.dropped == {"telemetry": 40, "obs": 0 if obs_age_s is None else 40}
     assert sum(1 for key, _, _ in got if "/obs/" in key) == (140 if obs_age_s is None else 100)
     assert sum(1 for key, _, _ in got if "/stats/" in key) == 3
+
+
+_STARVED = r"""
+import asyncio, dataclasses, json, os, sys, threading, time
+import numpy as np
+from tvf_mesh.agents.recorder import Recorder
+from tvf_mesh.agents.runtime import RunSettings
+from tvf_mesh.model.design import design_cached
+from tvf_mesh.model.topology import load_scenario
+from tvf_mesh.net.keys import SwarmKeys
+from tvf_mesh.net.transport import NetConfig, close_session, open_session
+from tvf_mesh.net.wire import encode_record
+
+topo, out, port = sys.argv[1], sys.argv[2], int(sys.argv[3])
+sc0 = load_scenario(topo)
+sc = dataclasses.replace(sc0, name=f"recstarved{os.getpid()}")
+keys = SwarmKeys(sc.name)
+settings = RunSettings(net=NetConfig(listen=(f"tcp/127.0.0.1:{port}",), scouting=False), realtime="on")
+
+def prio():
+    return os.sched_getscheduler(0) == os.SCHED_FIFO, os.sched_getparam(0).sched_priority
+
+async def main():
+    rec = Recorder(sc, design_cached(sc), out, settings)
+    res = {"realtime": rec.realtime, "start": prio()}
+    tx = open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",), scouting=False))
+    pub = tx.declare_publisher(keys.telemetry(1))
+    await asyncio.sleep(0.5)
+    def put(i):
+        pub.put(encode_record("tel", 1, i, i * 0.02, time.time_ns(), {"role": "follower", "x": [0.0]}))
+    for i in range(80):  # a backlog the drain loop never takes: this thread is busy elsewhere
+        put(i)
+    time.sleep(0.6)  # older than BOOST_LAG_S, the drain thread blocked without a drain
+    res["before"] = prio()
+    for i in range(80, 90):  # the receive thread sees the old backlog
+        put(i)
+    time.sleep(0.3)
+    res["raised"] = prio()
+    res["boosted"], res["boosts"], res["from_rx"] = rec.boosted, rec.boosts, rec.boosts_from_rx
+    res["lag_s"] = rec.lag_s()
+    while rec.inbox.items:
+        rec.drain()
+    rec.writer.flush()
+    rec.observe()  # caught up: the drain thread lowers itself
+    res["after"], res["boosted_after"] = prio(), rec.boosted
+    close_session(tx)
+    rec.close()
+    print(json.dumps(res))
+
+asyncio.run(main())
+"""
+
+
+def test_a_starved_drain_thread_is_raised_by_the_receive_thread(tmp_path: Path) -> None:
+    """The drain thread cannot notice its own backlog when it gets no CPU (real-time agents on a slow
+    host): Zenoh's receive thread, which still runs, raises it to RECORDER_BOOST_PRIORITY once the
+    oldest waiting sample is older than BOOST_LAG_S; caught up, the drain thread lowers itself.
+    In a process of its own: it is real-time."""
+    from tvf_mesh.agents.recorder import BOOST_LAG_S
+    from tvf_mesh.net.sched import RECORDER_BOOST_PRIORITY, RECORDER_PRIORITY
+
+    topo = Path(__file__).resolve().parents[2] / "topologies" / "example1.toml"
+    r = subprocess.run([sys.executable, "-c", _STARVED, str(topo), str(tmp_path / "s.mcap"), str(_free_port())],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["realtime"] is True, res  # this machine permits SCHED_FIFO (the suite runs as root)
+    assert res["start"] == [True, RECORDER_PRIORITY] and res["before"] == [True, RECORDER_PRIORITY], res
+    assert res["lag_s"] > BOOST_LAG_S, res
+    assert res["raised"] == [True, RECORDER_BOOST_PRIORITY], res
+    assert res["boosted"] is True and res["boosts"] == 1 and res["from_rx"] == 1, res
+    assert res["after"] == [True, RECORDER_PRIORITY] and res["boosted_after"] is False, res

@@ -32,6 +32,7 @@ import logging
 import os
 import socket
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -251,18 +252,23 @@ class Recorder:
         # waits for the CPU, so what is waiting is always counted in the lag and bounded by the cap.
         # (A polling thread at the drain thread's priority starved with it on a saturated host:
         # samples then waited in Zenoh's own queue, unstamped, unbounded and unseen by the lag.)
+        self.realtime = False  # set below, once the declarations are made
+        self.boosted = False  # the drain thread at RECORDER_BOOST_PRIORITY (behind)
+        self._prio_lock = threading.Lock()  # the drain thread and the receive thread both set it
+        self._drain_tid = threading.get_native_id()  # this thread runs the drain loop
         self.inbox = BoundedInbox(self.session, self.keys.recorded, cap=queue_cap,
                                   on_rx=settings.realtime != "off" and settings.net_priority > 0,
-                                  telemetry_age_s=TELEMETRY_DROP_AGE_S, obs_age_s=OBS_DROP_AGE_S)
+                                  telemetry_age_s=TELEMETRY_DROP_AGE_S, obs_age_s=OBS_DROP_AGE_S,
+                                  behind_s=BOOST_LAG_S, on_behind=self._behind_from_rx)
         self.alive = Liveliness(self.session, self.keys.alive_all, self.loop, self._member)
         self.token = self.session.liveliness().declare_token(self.keys.alive("recorder"))
         # real-time after the declarations (threads Zenoh starts for them would inherit the policy),
         # then Zenoh's threads at the agents' network priority
-        self.realtime = recorder_realtime(settings.realtime)
-        self.boosted = False  # the drain thread at RECORDER_BOOST_PRIORITY (behind)
         self.boosts = 0
+        self.boosts_from_rx = 0  # of which the receive thread raised (the drain thread could not run)
         self.boosted_s = 0.0
         self._boost_t0 = 0.0
+        self.realtime = recorder_realtime(settings.realtime)
         self.net_threads: NetThreads | None = net_threads(self.realtime, settings)
         self.decoder = Decoder(self.keys, scenario.dynamics.n)
         g = scenario.graph
@@ -391,20 +397,45 @@ class Recorder:
         want = lag > BOOST_LAG_S if not self.boosted else lag >= UNBOOST_LAG_S
         if want == self.boosted:
             return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RECORDER_BOOST_PRIORITY if want else RECORDER_PRIORITY))
-        except OSError as e:
-            log.warning("recorder: could not change the drain thread's priority: %s", e)
-            return
-        self.boosted = want
+        with self._prio_lock:
+            if want == self.boosted:  # the receive thread raised it meanwhile
+                return
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RECORDER_BOOST_PRIORITY if want else RECORDER_PRIORITY))
+            except OSError as e:
+                log.warning("recorder: could not change the drain thread's priority: %s", e)
+                return
+            self.boosted = want
+            if want:
+                self.boosts += 1
+                self._boost_t0 = time.monotonic()
+            else:
+                self.boosted_s += time.monotonic() - self._boost_t0
         if want:
-            self.boosts += 1
-            self._boost_t0 = time.monotonic()
             log.info("recorder: lag %.2f s: drain thread raised to SCHED_FIFO %d until caught up", lag,
                      RECORDER_BOOST_PRIORITY)
         else:
-            self.boosted_s += time.monotonic() - self._boost_t0
             log.info("recorder: caught up (lag %.2f s): drain thread back at SCHED_FIFO %d", lag, RECORDER_PRIORITY)
+
+    def _behind_from_rx(self, age_s: float) -> None:
+        """On Zenoh's receive thread, the oldest waiting sample older than BOOST_LAG_S: raise the drain
+        thread from here. Real-time agents and Zenoh threads above RECORDER_PRIORITY can take every
+        cycle of a slow host, and then the drain thread never runs to see its own lag (Example 2 at
+        loop 6.7 s: 61 s behind, raised only once the agents had stopped). It lowers itself once
+        caught up (_boost)."""
+        if self.boosted or not self.realtime or RT_GUARD.demotions:
+            return
+        with self._prio_lock:
+            if self.boosted:
+                return
+            try:
+                os.sched_setscheduler(self._drain_tid, os.SCHED_FIFO, os.sched_param(RECORDER_BOOST_PRIORITY))
+            except OSError:
+                return  # the drain thread says so when it runs (_boost)
+            self.boosted = True
+            self.boosts += 1
+            self.boosts_from_rx += 1
+            self._boost_t0 = time.monotonic()
 
     def boosted_total_s(self) -> float:
         return self.boosted_s + (time.monotonic() - self._boost_t0 if self.boosted else 0.0)
@@ -426,7 +457,8 @@ class Recorder:
             "drain_cpu_share": (main_cpu - self._sec_main_cpu) / wall, "dropped": dropped, "dropped_total": sum(dropped.values()),
             "cpu_s": cpu, "cpu_share": (cpu - self._sec_cpu) / wall, "rss_mb": _rss_mb(),
             "flushes": self.writer.flush_count, "realtime": self.realtime and RT_GUARD.demotions == 0,
-            "boosted": self.boosted, "boosts": self.boosts, "boosted_s": self.boosted_total_s(),
+            "boosted": self.boosted, "boosts": self.boosts, "boosts_from_rx": self.boosts_from_rx,
+            "boosted_s": self.boosted_total_s(),
         }
         self.stats_seq += 1
         self._sec = {"taken": 0, "msgs": 0, "busy_s": 0.0, "wall_s": 0.0, "lag_max_s": 0.0, "queue_max": 0}
@@ -485,7 +517,7 @@ class Recorder:
             "cost_us_median": costs[len(costs) // 2] if costs else None,
             "flushes": self.writer.flush_count, "flush_interval_s": self.writer._flush_interval_s,
             "cpu_s": time.process_time(), "rss_mb": _rss_mb(), "realtime": self.realtime,
-            "boosts": self.boosts, "boosted_s": self.boosted_total_s(),
+            "boosts": self.boosts, "boosts_from_rx": self.boosts_from_rx, "boosted_s": self.boosted_total_s(),
             "rt_demotions": RT_GUARD.demotions,
             "receive_on_rx_thread": self.inbox.on_rx,
             "net_threads_raised": self.net_threads.raised if self.net_threads is not None else 0,

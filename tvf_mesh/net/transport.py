@@ -295,11 +295,16 @@ class BoundedInbox(Inbox):
     Bounded: with ``cap`` samples waiting, telemetry is dropped from ``cap // 2`` on (and while the
     oldest waiting sample is older than ``telemetry_age_s``) and observer samples from ``cap`` on
     (or while it is older than ``obs_age_s``) (DROPPABLE); statistics and the epoch always get in (1 Hz each). ``dropped``
-    counts by kind, ``queue_max`` is the most samples that waited at once (the consumer may reset it)."""
+    counts by kind, ``queue_max`` is the most samples that waited at once (the consumer may reset it).
+
+    ``on_behind(age_s)`` is called on the receive thread for each sample that arrives while the
+    oldest waiting one is older than ``behind_s``: a consumer starved of the CPU cannot notice its
+    own backlog, the receive thread (at --net-priority) still runs."""
 
     def __init__(
         self, session: zenoh.Session, key: str | Sequence[str], cap: int | None = None, on_rx: bool = True,
         telemetry_age_s: float | None = None, obs_age_s: float | None = None,
+        behind_s: float | None = None, on_behind: Callable[[float], None] | None = None,
     ) -> None:
         super().__init__()
         if cap is not None and cap < 2:
@@ -315,6 +320,8 @@ class BoundedInbox(Inbox):
         self._obs_age_ns = int(obs_age_s * 1e9) if obs_age_s is not None else 1 << 62
         self.dropped: dict[str, int] = dict.fromkeys(DROPPABLE, 0)
         self.queue_max = 0
+        self._behind_ns = int(behind_s * 1e9) if behind_s is not None and on_behind is not None else 1 << 62
+        self._on_behind = on_behind
         keys = [key] if isinstance(key, str) else list(key)
         self._subs = [session.declare_subscriber(k, on_receive_thread(self._on_sample, on_rx)) for k in keys]
 
@@ -327,6 +334,8 @@ class BoundedInbox(Inbox):
         n = len(items)
         # the drop policy (rare path): over half the cap, or (past a few samples) too old a backlog
         age = rx - items[0][2] if n > 64 else 0
+        if age > self._behind_ns and self._on_behind is not None:
+            self._on_behind(age / 1e9)
         if n >= self._soft or age > self._tel_age_ns:
             kind = key.split("/", 3)[2] if key.count("/") >= 3 else ""
             if kind == "telemetry":

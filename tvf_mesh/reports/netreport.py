@@ -679,6 +679,9 @@ def recorder_metrics(run: RunData) -> dict[str, Any]:
         "recorder_boosted_s": max((float(r["boosted_s"]) for r in rows if isinstance(r.get("boosted_s"), int | float)),
                                   default=None),
         "recorder_boosts": max((int(r["boosts"]) for r in rows if isinstance(r.get("boosts"), int)), default=None),
+        # ... of which Zenoh's receive thread raised it: the drain thread itself got no CPU to notice
+        "recorder_boosts_from_rx": max((int(r["boosts_from_rx"]) for r in rows
+                                        if isinstance(r.get("boosts_from_rx"), int)), default=None),
     }
 
 

@@ -184,6 +184,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "rss_mb": _NUM,
             "flushes": {"type": "integer"},
             "realtime": {"type": "boolean"},
+            "boosts": {"type": "integer", "description": "times the drain thread was raised above Zenoh's "
+                                                         "threads while behind, since the start"},
+            "boosts_from_rx": {"type": "integer", "description": "of which raised by the receive thread "
+                                                                 "(the drain thread had no CPU to notice)"},
         },
         "required": ["seq", "lag_s", "queue"],
     },
