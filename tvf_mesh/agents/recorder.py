@@ -11,7 +11,8 @@ Lag = now - the receive time of the oldest sample not yet on disk: what a ``kill
 lose. It is bounded by scheduling and flushing: the drain thread runs SCHED_FIFO
 ``RECORDER_PRIORITY`` (below the agents' ticks and Zenoh threads, above everything else; armed with
 the agents' RealtimeGuard, so a spinning recorder is demoted instead of hanging the host), raised to
-``RECORDER_BOOST_PRIORITY`` (above Zenoh's threads) while its lag is past BOOST_LAG_S, its Zenoh
+``RECORDER_BOOST_PRIORITY`` (above Zenoh's threads) while its lag is past BOOST_LAG_S (raised by
+Zenoh's receive thread when it gets no CPU to notice, lowered by itself once caught up), its Zenoh
 threads (which stamp and queue) at --net-priority like an agent's, the drain loop works at most
 DRAIN_BUDGET_S before it blocks, and the file is flushed every FLUSH_INTERVAL_S by the loop's clock. Every second the recorder writes its own figures (``tvf/<swarm>/recorder``,
 ``tvf.RecorderStats``: lag, queue, rates, cost, drops, CPU, RSS); the final ``tvf.recorder`` metadata
