@@ -398,20 +398,12 @@ class Recorder:
         want = lag > BOOST_LAG_S if not self.boosted else lag >= UNBOOST_LAG_S
         if want == self.boosted:
             return
-        with self._prio_lock:
-            if want == self.boosted:  # the receive thread raised it meanwhile
-                return
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RECORDER_BOOST_PRIORITY if want else RECORDER_PRIORITY))
-            except OSError as e:
-                log.warning("recorder: could not change the drain thread's priority: %s", e)
-                return
-            self.boosted = want
-            if want:
-                self.boosts += 1
-                self._boost_t0 = time.monotonic()
-            else:
-                self.boosted_s += time.monotonic() - self._boost_t0
+        try:
+            if not self._set_boost(want):
+                return  # the receive thread raised it meanwhile
+        except OSError as e:
+            log.warning("recorder: could not change the drain thread's priority: %s", e)
+            return
         if want:
             log.info("recorder: lag %.2f s: drain thread raised to SCHED_FIFO %d until caught up", lag,
                      RECORDER_BOOST_PRIORITY)
@@ -426,17 +418,25 @@ class Recorder:
         caught up (_boost)."""
         if self.boosted or not self.realtime or RT_GUARD.demotions:
             return
+        with contextlib.suppress(OSError):  # the drain thread says so when it runs (_boost)
+            if self._set_boost(True):
+                self.boosts_from_rx += 1
+
+    def _set_boost(self, want: bool) -> bool:
+        """The drain thread at RECORDER_BOOST_PRIORITY (want) or RECORDER_PRIORITY, from either thread;
+        False when it already was. Raises OSError when the scheduler refuses."""
         with self._prio_lock:
-            if self.boosted:
-                return
-            try:
-                os.sched_setscheduler(self._drain_tid, os.SCHED_FIFO, os.sched_param(RECORDER_BOOST_PRIORITY))
-            except OSError:
-                return  # the drain thread says so when it runs (_boost)
-            self.boosted = True
-            self.boosts += 1
-            self.boosts_from_rx += 1
-            self._boost_t0 = time.monotonic()
+            if want == self.boosted:
+                return False
+            os.sched_setscheduler(self._drain_tid, os.SCHED_FIFO,
+                                  os.sched_param(RECORDER_BOOST_PRIORITY if want else RECORDER_PRIORITY))
+            self.boosted = want
+            if want:
+                self.boosts += 1
+                self._boost_t0 = time.monotonic()
+            else:
+                self.boosted_s += time.monotonic() - self._boost_t0
+            return True
 
     def boosted_total_s(self) -> float:
         return self.boosted_s + (time.monotonic() - self._boost_t0 if self.boosted else 0.0)

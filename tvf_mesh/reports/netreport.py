@@ -230,7 +230,7 @@ def _host_cpu(run: RunData) -> dict[str, list[tuple[float, int, int]]]:
     return {h: sorted(v.values(), key=lambda r: r[2]) for h, v in per.items()}
 
 
-# A host busier than this over the run is saturated: its ticks and the recorder wait for the CPU.
+# A host at least this busy over the run is saturated: its ticks and the recorder wait for the CPU.
 # (Example 2's twelve processes at 200 Hz on this project's two cores: 0.92-0.96, c unbounded in
 # most runs, the recorder seconds behind; with two followers per process 0.65-0.69 and matching
 # its twin.)
@@ -238,7 +238,7 @@ SATURATED_BUSY = 0.9
 
 
 def saturated_hosts(busy: dict[str, dict[str, float]]) -> list[str]:
-    """The hosts whose CPUs were busier than SATURATED_BUSY over the run (host_busy's ``mean``)."""
+    """The hosts whose CPUs were at least SATURATED_BUSY busy over the run (host_busy's ``mean``)."""
     return sorted(h for h, b in busy.items() if b["mean"] >= SATURATED_BUSY)
 
 
@@ -673,16 +673,20 @@ def recorder_metrics(run: RunData) -> dict[str, Any]:
         "recorder_cost_us": float(np.median(costs)) if costs else None,
         "recorder_dropped": dropped,
         "recorder_cpu_share": float(np.median(cpu)) if cpu else None,
-        "recorder_rss_mb_max": max((float(r["rss_mb"]) for r in rows if isinstance(r.get("rss_mb"), int | float)),
-                                   default=None),
+        "recorder_rss_mb_max": _row_max(rows, "rss_mb", float),
         # the drain thread raised above Zenoh's threads while behind (agents.recorder): how often, how long
-        "recorder_boosted_s": max((float(r["boosted_s"]) for r in rows if isinstance(r.get("boosted_s"), int | float)),
-                                  default=None),
-        "recorder_boosts": max((int(r["boosts"]) for r in rows if isinstance(r.get("boosts"), int)), default=None),
+        "recorder_boosted_s": _row_max(rows, "boosted_s", float),
+        "recorder_boosts": _row_max(rows, "boosts", int),
         # ... of which Zenoh's receive thread raised it: the drain thread itself got no CPU to notice
-        "recorder_boosts_from_rx": max((int(r["boosts_from_rx"]) for r in rows
-                                        if isinstance(r.get("boosts_from_rx"), int)), default=None),
+        "recorder_boosts_from_rx": _row_max(rows, "boosts_from_rx", int),
     }
+
+
+def _row_max(rows: list[dict[str, Any]], key: str, kind: type[int] | type[float]) -> Any:
+    """The largest ``key`` over the recorder's statistics that carry it as a ``kind`` (a float: an int
+    too), converted to ``kind``; None when none does."""
+    ok = (int, float) if kind is float else (int,)
+    return max((kind(r[key]) for r in rows if isinstance(r.get(key), ok)), default=None)
 
 
 __all__ += ["recorder_metrics"]
