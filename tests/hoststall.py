@@ -1,12 +1,14 @@
 """A timing measurement spoiled by its host, told from a regression: measured once more.
 
-A networked run on this VM can meet a pause of the whole machine (steal) or a stall of every process
-at once (a common stall), which no code of ours causes; its figures then fail bounds that hold on
-every other run. The report names the run's worst second and whether the host explains it
-(`worst_window.host_explains`, tvf_mesh.reports.netreport.worst_window). A test wrapped here runs
-once more when, and only when, its first attempt failed and the host explains that attempt's worst
-second; the second attempt must pass on its own, so a regression still fails (both times), and the
-first attempt's failure, worst second and host state are printed."""
+A networked run on this VM can meet a pause of the whole machine (steal), a stall of every process
+at once (a common stall) or a host with no CPU to spare (the VM runs up to 3x slower at some hours,
+with no steal to show for it); its figures then fail bounds that hold on every other run. The report
+names the run's worst second, whether the host explains it (`worst_window.host_explains`) and
+whether the host was saturated in it (`worst_window.saturated`, tvf_mesh.reports.netreport). A test
+wrapped here runs once more when, and only when, its first attempt failed and either holds for that
+attempt's worst second; the second attempt must pass on its own, so a regression still fails (both
+times: a tick that costs too much saturates the second attempt as well), and the first attempt's
+failure, worst second and host state are printed."""
 
 from __future__ import annotations
 
@@ -34,9 +36,10 @@ def once_more_if_the_host_explains(body: Callable[[Path, dict[str, Any]], None],
         return
     except AssertionError as e:
         ww = seen.get("worst_window")
-        if not (isinstance(ww, dict) and ww.get("host_explains")):
+        if not (isinstance(ww, dict) and (ww.get("host_explains") or ww.get("saturated"))):
             raise
-        print(f"attempt 1 failed in a run the host explains (worst second {ww}; {host_state()}): {e!r:.2000}; "
+        why = "the host explains" if ww.get("host_explains") else "spent on a saturated host"
+        print(f"attempt 1 failed in a run {why} (worst second {ww}; {host_state()}): {e!r:.2000}; "
               "measuring once more")
     second = tmp_path / "attempt-2"
     second.mkdir()

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT
-from tests.hoststall import assert_matches_its_replay
+from tests.hoststall import assert_matches_its_replay, once_more_if_the_host_explains
 from tvf_mesh.deploy.engine import CheckResult, ensure_engine, mcap_finished, run_check
 from tvf_mesh.errors import DeployError
 from tvf_mesh.reports.report import tracking_errors
@@ -48,15 +48,23 @@ def _figures(res: CheckResult) -> str:
             f"{r.get('replay_coverage')} of the ticks; delivery min "
             f"{r.get('observer_delivery_min')}; misses {r.get('deadline_miss_fraction')}; real-time "
             f"{r.get('realtime_all')}; recorder lag {r.get('recorder_lag_max_s')} s; start-up {r.get('startup_s')} s; "
-            f"host busy {r.get('host_busy')}; {_host()}; timings {res.timings}")
+            f"host busy {r.get('host_busy')}; worst second {r.get('worst_window')}; {_host()}; timings {res.timings}")
 
 
 def test_compose_up_example1_30s_mtls(engine: str, tmp_path: Path) -> None:
-    out = ROOT / "runs" / "compose"
+    # measured once more when the host explains or saturated the first attempt's worst second (a
+    # CI run at a slow hour: error 1.38 against the twin's 0.20 with the host 91 % busy over the
+    # run, its replay exact: the ages the host made, not the control)
+    once_more_if_the_host_explains(_compose_mtls, tmp_path)
+
+
+def _compose_mtls(work: Path, seen: dict[str, Any]) -> None:
+    out = ROOT / "runs" / "compose"  # what `./dev compose-check` leaves; a second attempt replaces it
     res = run_check(ROOT, out, duration=30.0)
     fig = _figures(res)
-    print(f"compose check: {fig}")
+    print(f"compose check ({work.name}): {fig}")
     r = res.report
+    seen["worst_window"] = r.get("worst_window")
     assert res.services_up == 9 and set(res.exit_codes.values()) == {0}, fig
     assert mcap_finished(out / "run.mcap") and (out / "run.report.json").is_file(), fig
     assert len(r["agents_with_final_stats"]) == 7 and r["truncated"] is False, fig

@@ -212,6 +212,12 @@ def test_agent_timing_host_busy_and_the_worst_window_from_periodic_statistics() 
     w = worst_window(run, [{"from_t": 4.5, "to_t": 4.6, "ms": 100.0}])
     assert w is not None and w["common_stall_ms"] == pytest.approx(100.0) and w["host_explains"] is True
     assert worst_window(run_with({})) is None
+    assert w["host_busy_fraction"] is not None and w["host_busy_fraction"] < 0.97 and w["saturated"] is False
+    # the same second on a host 99 % busy: saturated (the host does not explain it: no steal, no stall)
+    sat = [{**m, "host_cpu": [m["host_cpu"][0] + (48 if m["t"] >= 5 else 0), m["host_cpu"][1]]} for m in a1]
+    w = worst_window(run_with({1: sat}), [])
+    assert w is not None and w["host_explains"] is False and w["saturated"] is True, w
+    assert w["host_busy_fraction"] == pytest.approx(0.99), w
     # busy fraction: the host's rows from both agents (deduplicated by jiffies), 0.25 mean to t = 4
     hb = host_busy(run)["h"]
     assert 0.25 < hb["mean"] < 0.4 and hb["max_1s"] == pytest.approx(0.75)

@@ -112,7 +112,9 @@ def _print_network(m: dict[str, Any]) -> None:
         why = ("the host: " + ", ".join(x for x in (
             f"steal {ww['host_steal_ms']:.0f} ms" if ww["host_steal_ms"] > 0 else "",
             f"a common stall of {ww['common_stall_ms']:.0f} ms" if ww["common_stall_ms"] > 0 else "") if x)
-            if ww.get("host_explains") else "not the host (no steal, no common stall): the swarm's own")
+            if ww.get("host_explains")
+            else "a saturated host (no steal, no common stall; every process waited for a CPU, the swarm's own included)"
+            if ww.get("saturated") else "not the host (no steal, no common stall, CPUs to spare): the swarm's own")
         print(f"worst second: t = {ww['from_t']:g}-{ww['to_t']:g} s, lateness up to {f(ww['late_max_ms'], ' ms')}, "
               f"{ww['deadline_misses']} deadline misses"
               + (f", host busy {100 * ww['host_busy_fraction']:.0f} %" if ww.get("host_busy_fraction") is not None else "")

@@ -235,6 +235,9 @@ def _host_cpu(run: RunData) -> dict[str, list[tuple[float, int, int]]]:
 # most runs, the recorder seconds behind; with two followers per process 0.65-0.69 and matching
 # its twin.)
 SATURATED_BUSY = 0.9
+# A worst second whose host was at least this busy was saturated: every process on it, the run's
+# own included, waited for a CPU in it (worst_window's ``saturated``).
+SATURATED_WINDOW_BUSY = 0.97
 
 
 def saturated_hosts(busy: dict[str, dict[str, float]]) -> list[str]:
@@ -266,8 +269,9 @@ def host_busy(run: RunData) -> dict[str, dict[str, float]]:
 def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> dict[str, Any] | None:
     """The run's worst 1-second window of swarm time, by the largest tick lateness of any agent (then
     by deadline misses), with what else happened in it: misses, the hosts' steal time, a common stall
-    (every agent behind at once) and the recorder's lag. So a bad number can be told at once to come
-    from the host (steal, a pause of every process) or from the swarm itself. From the agents'
+    (every agent behind at once), the host's busy fraction (``saturated`` at SATURATED_WINDOW_BUSY)
+    and the recorder's lag. So a bad number can be told at once to come from the host (steal, a
+    pause of every process), from a host with no CPU to spare, or from the swarm itself. From the agents'
     per-second statistics (each covers the last second's ticks); None without them."""
     win: dict[int, dict[str, float]] = {}
     for msgs in run.stats.values():
@@ -313,7 +317,8 @@ def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> 
     return {"from_t": lo, "to_t": hi, "late_max_ms": w["late"], "deadline_misses": int(w["misses"]),
             "host_steal_ms": w["steal"], "common_stall_ms": stall_ms, "host_busy_fraction": busy,
             "recorder_lag_max_s": rec_lag,
-            "host_explains": bool(w["steal"] > STEAL_EXPLAINS_MS or stall_ms > 0.0)}
+            "host_explains": bool(w["steal"] > STEAL_EXPLAINS_MS or stall_ms > 0.0),
+            "saturated": bool(busy is not None and busy >= SATURATED_WINDOW_BUSY)}
 
 
 def network_metrics(run: RunData) -> dict[str, Any]:
