@@ -861,3 +861,102 @@ def test_telemetry_body_with_missing_ages_is_accepted_and_a_bad_age_named() -> N
         with pytest.raises(Rejection) as exc:
             wire._check_map({**body, "age_tick_ms": bad}, "body", 1)
         assert exc.value.detail.startswith(detail), exc.value.detail
+
+
+# -- the fixed layout of "obs" messages (wire._obs_layout) ---------------------------------------
+
+_EDGE_FLOATS = st.sampled_from([0.0, -0.0, 1e12, -1e12, 1e12 * (1 + 1e-15), math.inf, -math.inf, math.nan, 5e-324, 1.5])
+_VALUES = st.floats(allow_nan=True, allow_infinity=True, width=64) | _EDGE_FLOATS
+_UINTS = st.sampled_from([0, 1, 127, 128, 2**32, 2**53 - 1, 2**53, 2**63 - 1, 2**63, 2**64 - 1]) | st.integers(0, 2**64 - 1)
+
+
+def _general(payload: bytes, n: int, monkeypatch: pytest.MonkeyPatch) -> tuple[str, Any]:
+    """What the general path (msgpack and the checks) makes of a payload: ("ok", msg) or (reason, detail)."""
+    with monkeypatch.context() as mp:
+        mp.setattr(wire, "_obs_layout", lambda _n: None)
+        try:
+            return "ok", decode(payload, n=n)
+        except Rejection as r:
+            return r.reason, r.detail
+
+
+def _verdict(payload: bytes, n: int) -> tuple[str, Any]:
+    try:
+        return "ok", decode(payload, n=n)
+    except Rejection as r:
+        return r.reason, r.detail
+
+
+def _layout_payload(n: int, head: tuple[int, int, int, float, int], vals: list[float]) -> bytes:
+    """A payload of the layout with any values, the checks bypassed (what a faulty sender could put)."""
+    lay = wire._obs_layout(n)
+    assert lay is not None
+    return wire._pack_obs(lay, wire._obs_args(lay), head[0], head[1], head[2], head[3], head[4], vals)
+
+
+@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(n=st.integers(1, 4), data=st.data())
+def test_fuzz_the_obs_layout_decodes_what_the_general_path_does(n: int, data: st.DataObject,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """Payloads of the fixed layout with any header values and vector values (out of range, NaN,
+    inf, the bounds) and then damaged (a byte changed, cut, extended): the layout's fast path and the
+    general path (msgpack and the exact checks) reach the same verdict, the same message when they
+    accept and the same first complaint when they refuse, word for word."""
+    if data.draw(st.integers(0, 3)):  # mostly a valid header and in-range values, one of them perhaps bad
+        head = (data.draw(_UINTS), data.draw(st.integers(0, 2**63 - 1)), data.draw(st.integers(0, 2**53 - 1)),
+                data.draw(st.floats(-1e9, 1e9)), data.draw(st.integers(0, 2**63 - 1)))
+        vals = data.draw(st.lists(st.floats(-1e12, 1e12), min_size=2 * n, max_size=2 * n))
+        if data.draw(st.booleans()):
+            vals[data.draw(st.integers(0, 2 * n - 1))] = data.draw(_VALUES)
+    else:
+        head = (data.draw(_UINTS), data.draw(_UINTS), data.draw(_UINTS), data.draw(_VALUES), data.draw(_UINTS))
+        vals = data.draw(st.lists(_VALUES, min_size=2 * n, max_size=2 * n))
+    payload = _layout_payload(n, head, vals)
+    how = data.draw(st.sampled_from(["as is", "byte", "cut", "extend", "other n"]))
+    if how == "byte":
+        i = data.draw(st.integers(0, len(payload) - 1))
+        payload = payload[:i] + bytes([data.draw(st.integers(0, 255))]) + payload[i + 1:]
+    elif how == "cut":
+        payload = payload[: data.draw(st.integers(0, len(payload) - 1))]
+    elif how == "extend":
+        payload = payload + data.draw(st.binary(min_size=1, max_size=9))
+    m = n + 1 if how == "other n" else n
+    fast, general = _verdict(payload, m), _general(payload, m, monkeypatch)
+    assert fast[0] == general[0], (fast, general)
+    assert fast[1] == general[1], (fast, general)  # ObserverMsg.__eq__ compares the arrays too
+    if fast[0] == "ok":
+        assert fast[1].w.flags.writeable is False and fast[1].v.flags.writeable is False
+
+
+def test_the_obs_layout_is_plain_msgpack_and_both_encoders_write_it() -> None:
+    from tvf_mesh.net.wire import OBS_LAYOUT_MAX_N, ObserverEncoder
+
+    w, v = np.array([0.5, -1.0, 2.0]), np.array([3.0, 1e-300, -7.25])
+    fast = ObserverEncoder(6, 3, inc=1_797_942_425_039_320).encode(42, 0.21, 1_797_942_425_039_320_869, w, v)
+    assert fast == encode_observer(6, 42, 0.21, 1_797_942_425_039_320_869, w, v, inc=1_797_942_425_039_320)
+    lay = wire._obs_layout(3)
+    assert lay is not None and len(fast) == lay.packer.size
+    # any msgpack reader: the same map a minimal encoding gives (ints are ints, whatever their width)
+    assert msgpack.unpackb(fast) == {"ver": 2, "kind": "obs", "id": 6, "inc": 1_797_942_425_039_320, "seq": 42,
+                                     "t": 0.21, "sent_ns": 1_797_942_425_039_320_869, "w": w.tolist(), "v": v.tolist()}
+    # a minimal encoding (another sender's) takes the general path to the same message
+    minimal = msgpack.packb(msgpack.unpackb(fast))
+    assert minimal != fast and decode(minimal, n=3) == decode(fast, n=3)
+    # beyond a fixarray's 15 items: msgpack's own encoding, decoded the general way
+    big = np.arange(OBS_LAYOUT_MAX_N + 1, dtype=np.float64)
+    wide = ObserverEncoder(1, OBS_LAYOUT_MAX_N + 1).encode(0, 0.0, 1, big, big)
+    assert wire._obs_layout(OBS_LAYOUT_MAX_N + 1) is None and wide == msgpack.packb(msgpack.unpackb(wide))
+    assert decode(wide, n=OBS_LAYOUT_MAX_N + 1).w.tolist() == big.tolist()
+
+
+def test_the_recorders_log_decode_takes_the_layout_and_still_counts_replays_and_damage() -> None:
+    keys = SwarmKeys("lay")
+    d = Decoder(keys, 2, senders=[3])
+    enc = wire.ObserverEncoder(3, 2, inc=5)
+    good = [enc.encode(k, 0.005 * k, 10 + k, np.array([k, 1.0]), np.array([2.0, -k])) for k in range(4)]
+    bad = _layout_payload(2, (3, 5, 9, math.nan, 1), [0.0] * 4)  # the layout, t NaN: non_finite
+    log = wire.encode_obs_log([good[0], good[2], good[1], bad, good[3]])  # good[1] arrives late: replayed
+    key, rows = d.decode_log_fields(keys.obslog(3), log)
+    assert key == keys.obs(3) and [r["seq"] for r in rows] == [0, 2, 3]
+    assert rows[1] == {"id": 3, "inc": 5, "seq": 2, "t": 0.01, "sent_ns": 12, "w": [2.0, 1.0], "v": [2.0, -2.0]}
+    assert dict(d.rejected) == {"replayed": 1, "non_finite": 1} and d.accepted == 3

@@ -37,6 +37,7 @@ import contextlib
 import logging
 import math
 import operator
+import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
@@ -397,7 +398,91 @@ def _fast_obs_values(m: dict[str, Any], n: int, number_types: frozenset[type]) -
     return None
 
 
+# The "obs" message as this package's encoders write it: the map's fields in _HEADER order, then w
+# and v; every int field a msgpack uint 64 (0xcf) and every float a float 64 (0xcb), whatever its
+# value. Plain msgpack that any reader decodes, and with n fixed its values sit at fixed offsets:
+# one struct unpack reads them all, and one comparison checks every byte around them (the keys,
+# the markers, ver 2, kind "obs", the array lengths). A payload of that layout decodes to exactly
+# what msgpack and the checks make of it; any other (another encoder's, a damaged one) goes the
+# general way, which takes or names what it finds as before. Receivers: 16.97 -> ~8 us a sample.
+OBS_LAYOUT_MAX_N: Final = 15  # msgpack fixarray: w and v of up to 15 items have a one-byte length
+
+
+@dataclass(frozen=True, slots=True)
+class _ObsLayout:
+    n: int
+    packer: struct.Struct
+    consts: tuple[bytes, ...]  # the bytes around the values, in order (the even items of an unpack)
+
+
+_LAYOUTS: dict[int, _ObsLayout] = {}
+
+
+def _obs_layout(n: int) -> _ObsLayout | None:
+    """The fixed layout of an "obs" message of n-vectors; None for n outside 1..OBS_LAYOUT_MAX_N."""
+    lay = _LAYOUTS.get(n)
+    if lay is not None or not 1 <= n <= OBS_LAYOUT_MAX_N:
+        return lay
+    cb, arr = b"\xcb", bytes([0x90 | n])
+    consts = (b"\x89\xa3ver" + bytes([WIRE_VERSION]) + b"\xa4kind\xa3obs\xa2id\xcf", b"\xa3inc\xcf", b"\xa3seq\xcf",
+              b"\xa1t" + cb, b"\xa7sent_ns\xcf", b"\xa1w" + arr + cb, *([cb] * (n - 1)), b"\xa1v" + arr + cb,
+              *([cb] * (n - 1)))
+    kinds = "QQQdQ" + "d" * (2 * n)
+    lay = _ObsLayout(n, struct.Struct(">" + "".join(f"{len(c)}s{k}" for c, k in zip(consts, kinds, strict=True))),
+                     consts)
+    _LAYOUTS[n] = lay
+    return lay
+
+
+def _pack_obs(lay: _ObsLayout, args: list[Any], sender: int, inc: int, seq: int, t: float, sent_ns: int,
+              both: list[Any]) -> bytes:
+    """An "obs" message in ``lay`` from checked values; ``args`` is the sender's reusable argument
+    list (_obs_args), its constants in place."""
+    args[1], args[3], args[5], args[7], args[9] = sender, inc, seq, t, sent_ns
+    args[11::2] = both
+    return lay.packer.pack(*args)
+
+
+def _obs_args(lay: _ObsLayout) -> list[Any]:
+    args: list[Any] = [0] * (2 * len(lay.consts))
+    args[0::2] = lay.consts
+    return args
+
+
+def _layout_values(payload: bytes, lay: _ObsLayout) -> tuple[Any, ...] | None:
+    """(id, inc, seq, t, sent_ns, *w, *v) of a payload of this layout whose values pass every check
+    of the general path; None when it is not of the layout or a value fails (the general path then
+    says which)."""
+    if len(payload) != lay.packer.size:
+        return None
+    u = lay.packer.unpack(payload)
+    if u[0::2] != lay.consts:
+        return None
+    vals = u[11::2]
+    # ints read as uint 64 are >= 0 and below 2**64 (the id's whole range); NaN fails every comparison
+    if (u[3] < SENT_NS_LIMIT and u[5] < SEQ_LIMIT and -MAX_ABS_T <= u[7] <= MAX_ABS_T and u[9] < SENT_NS_LIMIT
+            and math.isfinite(sum(vals)) and max(vals) <= MAX_ABS_OBS and min(vals) >= -MAX_ABS_OBS):
+        return u[1::2]
+    return None
+
+
+def _layout_obs(payload: bytes, lay: _ObsLayout) -> ObserverMsg | None:
+    v = _layout_values(payload, lay)
+    if v is None:
+        return None
+    arr = np.array(v[5:], dtype=np.float64)
+    arr.setflags(write=False)
+    n = lay.n
+    return ObserverMsg(v[0], v[2], v[3], v[4], arr[:n], arr[n:], v[1])
+
+
 def _structural(payload: bytes, n: int | None) -> ObserverMsg | RecordMsg:
+    if n is not None and type(payload) is bytes:
+        lay = _obs_layout(n)
+        if lay is not None:
+            msg = _layout_obs(payload, lay)
+            if msg is not None:
+                return msg
     m = _unpack(payload)
     if type(m) is not dict:
         raise Rejection("not_a_map", f"payload: expected a map, got {_got(m)}")
@@ -554,9 +639,12 @@ def encode_observer(
             "w": wl,
             "v": vl,
         }
-        _check_header(m)
+        sender_, inc_, seq_, t_, sent_ = _check_header(m)
         _check_vectors(m, len(wl))
-        return _pack(m)
+        lay = _obs_layout(len(wl))
+        if lay is None:  # no fixed layout for this n: msgpack's own
+            return _pack(m)
+        return _pack_obs(lay, _obs_args(lay), sender_, inc_, seq_, t_, sent_, [float(x) for x in wl + vl])
     except Rejection as r:
         raise WireError(f"cannot encode obs message: {r.detail}") from None
 
@@ -573,7 +661,8 @@ class ObserverEncoder:
         if not (0 <= self.sender <= _INT_MAX and 0 <= self.inc < SENT_NS_LIMIT):
             raise WireError(f"cannot encode obs message: expected id >= 0 and inc in [0, 2**63), got {sender}, {inc}")
         self.n = int(n)
-        self._packer = msgpack.Packer(use_bin_type=True, autoreset=True)
+        self._lay = _obs_layout(self.n)
+        self._args = _obs_args(self._lay) if self._lay is not None else []
 
     def encode(self, seq: int, t: float, sent_ns: int, w: FloatArray, v: FloatArray) -> bytes:
         if type(w) is np.ndarray and type(v) is np.ndarray and w.dtype == np.float64 and v.dtype == np.float64:
@@ -583,12 +672,8 @@ class ObserverEncoder:
             if (type(seq) is int and 0 <= seq < SEQ_LIMIT and type(t) is float and -MAX_ABS_T <= t <= MAX_ABS_T
                     and type(sent_ns) is int and 0 <= sent_ns < SENT_NS_LIMIT and len(wl) == n and len(vl) == n
                     and _NUMBER_TYPES.issuperset(map(type, both)) and math.isfinite(sum(both))
-                    and max(both) <= MAX_ABS_OBS and min(both) >= -MAX_ABS_OBS):
-                payload: bytes = self._packer.pack({
-                    "ver": WIRE_VERSION, "kind": "obs", "id": self.sender, "inc": self.inc, "seq": seq, "t": t,
-                    "sent_ns": sent_ns, "w": wl, "v": vl,
-                })
-                return payload
+                    and max(both) <= MAX_ABS_OBS and min(both) >= -MAX_ABS_OBS and self._lay is not None):
+                return _pack_obs(self._lay, self._args, self.sender, self.inc, seq, t, sent_ns, both)
         return encode_observer(self.sender, seq, t, sent_ns, w, v, inc=self.inc)
 
 
@@ -800,7 +885,20 @@ class Decoder:
         obs_key, entries = self._log_entries(key, payload)
         n = self.n
         out: list[dict[str, Any]] = []
+        lay = _obs_layout(n)
         for e in entries:
+            if lay is not None and type(e) is bytes:
+                u = _layout_values(e, lay)
+                if u is not None:
+                    try:
+                        self._admit(obs_key, "obs", u[0], u[1], u[2])
+                    except Rejection as r:
+                        with contextlib.suppress(Rejection):  # counted, skipped
+                            self._reject(Rejection(r.reason, r.detail, kind=r.kind, key=obs_key))
+                        continue
+                    out.append({"id": u[0], "inc": u[1], "seq": u[2], "t": u[3], "sent_ns": u[4],
+                                "w": list(u[5:5 + n]), "v": list(u[5 + n:])})
+                    continue
             try:
                 m = _unpack(e)
                 if (type(m) is dict and m.keys() == _OBS_FIELDS and type(m["ver"]) is int and m["ver"] == WIRE_VERSION
