@@ -195,8 +195,10 @@ def _attempt(endpoint: str, tls: dict[str, Any], swarm: str) -> str:
 
 
 def intruders(a: argparse.Namespace) -> dict[str, Any]:
-    """Sessions without a certificate of the deployment's CA."""
+    """Sessions without a certificate of the deployment's CA (with --go: from the test's go on, its
+    imports done before, so that the swarm meets the attempts and not a process starting)."""
     host = a.endpoint.split("/", 1)[1].split("?", 1)[0]
+    _ready_then_wait(a)
     return {
         "no_certificate": _attempt(a.endpoint, {"root_ca_certificate": a.ca}, a.swarm),
         "forged_certificate": _attempt(a.endpoint, mtls(a.ca, a.forged_cert, a.forged_key), a.swarm),

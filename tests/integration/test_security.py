@@ -253,11 +253,13 @@ def _wait_for(cond: Any, timeout: float, what: str) -> None:
 
 def run_probes(dep: Deployment, out: Path, forged: Path, seconds: float, go_after: Callable[[], None],
                prefix: tuple[str, ...] = ()) -> dict[str, dict[str, Any]]:
-    """Observers with agents 3's and 1's certificates, the rogue with agent 5's, then intruders
-    without a certificate of the CA; returns each probe's JSON. The observers and the rogue are
-    started at once and set up (imports, TLS, subscriptions) before ``go_after`` returns (the
-    caller's moment, e.g. t ~ 1 s of the swarm): at the normal policy on a host the swarm's
-    real-time agents keep busy, a probe started then took 8 s to begin its window."""
+    """Observers with agents 3's and 1's certificates, the rogue with agent 5's, and intruders
+    without a certificate of the CA; returns each probe's JSON. All are started at once and set up
+    (imports, TLS, subscriptions) before ``go_after`` returns (the caller's moment, e.g. t ~ 1 s of
+    the swarm): at the normal policy on a host the swarm's real-time agents keep busy, a probe
+    started then took 8 s to begin its window, and the intruders' start-up at t ~ 1-5 s (a Python
+    process importing Zenoh on a saturated host: 126 ms late ticks in that second, the ratio to the
+    twin 4.04 in a CI run) loaded the swarm where only their attempts should."""
     n = ("--n", "6")
     go = out / "probes.go"
     go.unlink(missing_ok=True)
@@ -268,6 +270,8 @@ def run_probes(dep: Deployment, out: Path, forged: Path, seconds: float, go_afte
                                 str(seconds + 2), "--sub", "obs/3", "--go", str(go), prefix=prefix),
         "rogue": dep.probe("rogue", out / "rogue.json", *dep.identity("follower-5"), *n, "--seconds", str(seconds),
                            "--go", str(go), prefix=prefix),
+        "intruders": dep.probe("intruders", out / "intruders.json", "--forged-cert", str(forged / "follower-5.pem"),
+                               "--forged-key", str(forged / "follower-5.key"), "--go", str(go), prefix=prefix),
     }
     end = time.monotonic() + 90
     for name, p in procs.items():
@@ -276,8 +280,6 @@ def run_probes(dep: Deployment, out: Path, forged: Path, seconds: float, go_afte
             time.sleep(0.05)
     go_after()
     go.write_text("go")
-    procs["intruders"] = dep.probe("intruders", out / "intruders.json", "--forged-cert", str(forged / "follower-5.pem"),
-                                   "--forged-key", str(forged / "follower-5.key"), prefix=prefix)
     res: dict[str, dict[str, Any]] = {}
     for name, p in procs.items():
         so, _ = p.communicate(timeout=seconds + 60)
