@@ -19,6 +19,7 @@ import pytest
 
 from tests.conftest import ROOT, TOPOLOGIES
 from tests.hoststall import assert_matches_its_replay
+from tvf_mesh.deploy.lab import UDP_ERRORS
 from tvf_mesh.errors import LabError
 from tvf_mesh.reports.report import tracking_errors
 from tvf_mesh.runfile.recording import read_run
@@ -81,7 +82,11 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
     assert sent > 20000 and 0.04 <= dropped / sent <= 0.06
     # ... and each link lost that share of its samples (sequence gaps; seen 0.947-0.954)
     deliv = {f"{ln['src']}->{ln['dst']}": round(ln["delivery"], 4) for ln in m["links"]}
-    assert len(deliv) == 9 and all(0.93 <= d <= 0.97 for d in deliv.values()), deliv
+    # (with where else a sample could have gone: the kernel's queue, the hosts' UDP buffers)
+    unasked = ({h: c.get("kernel_dropped") for h, c in m["lab_packets"].items()}, m["lab_udp_errors"])
+    assert len(deliv) == 9 and all(0.93 <= d <= 0.97 for d in deliv.values()), (deliv, unasked)
+    # every host's UDP counters were read (a namespace per host, fresh: its counters are the run's)
+    assert set(m["lab_udp_errors"]) == set(wire) and all(set(c) == set(UDP_ERRORS) for c in m["lab_udp_errors"].values())
     # the injected delay is in the link ages: never below it, and not far above (seen: median
     # 11.0 ms). The p99 is the host's: 12-14 ms in a quiet second, 25-60 ms in the busiest, 26 ms
     # over a run at 93 % busy, 85 ms at 96 %. Over TCP the retransmissions made it 101-266 ms,
@@ -94,7 +99,7 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
           f"{max(deliv.values())}, link age median {m['link_age_ms']['median']:.2f} ms, p99 {p99:.1f} ms; error "
           f"{m['tracking_error_max_last_10s']:.3f}, twin {m['sim_tracking_error_max_last_10s']:.3f}, ratio "
           f"{m['ratio_to_sim']:.3f}, replay ratio {m['ratio_to_replay']} over {m['replay_coverage']} of the ticks, "
-          f"c_max {m['c_max']:.2f}; {host}; wall {wall:.1f} s")
+          f"c_max {m['c_max']:.2f}; {host}; wall {wall:.1f} s; dropped unasked (kernel queue, UDP errors) {unasked}")
     assert p99 <= 150.0, (p99, ages, host)
     # every message is recorded or counted as shed (a lost datagram to the recorder is counted as
     # not recorded: its observer samples cross an impaired link too)

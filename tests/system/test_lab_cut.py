@@ -92,7 +92,10 @@ def _cut_and_check(tmp_path: Path, seen: dict[str, Any]) -> None:
     # (the goal, 0.999, held in three runs with 1.0; a host stall of 110 ms once dropped 18 samples
     # of 2 -> 3 at its sender's queue: best-effort data is dropped, not held, when a stall outlasts it)
     deliv = {k: round(ln["delivery"], 4) for k, ln in links.items() if k[0] != 0}
-    assert all(d >= 0.995 for d in deliv.values()), (deliv, net["host_busy"], net["worst_window"])
+    # where a loss happened, when one did: the queue's own drops in the kernel (full, or netqueue
+    # behind), the receivers' UDP buffers (a process that did not read in time), else the sender
+    assert all(d >= 0.995 for d in deliv.values()), (deliv, net["host_busy"], net["worst_window"], res.packets,
+                                                     res.udp_errors)
     # seen: 25-220 ms (the router's forwarding to the cut host can hold the others' data briefly)
     assert max(others_gap.values()) < 1.0, others_gap
     assert net["link_gap_max_s"] == max(ln["link_gap_max_s"] for ln in links.values())

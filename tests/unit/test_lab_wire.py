@@ -3,6 +3,8 @@ in a lab that delays the epoch beacon: pure parts of tvf_mesh.deploy.lab."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from tests.conftest import TOPOLOGIES
 from tvf_mesh.agents.runtime import DEFAULT_MAX_CLOCK_OFFSET
 from tvf_mesh.deploy.lab import (
@@ -55,3 +57,24 @@ def test_the_clock_bound_widens_by_the_delay_the_beacon_crosses() -> None:
     plan = make_plan(load_scenario(EX1), "example1.toml", max_clock_offset=0.1)
     assert plan.service("follower-2").args[-6:-4] == ("--max-clock-offset", "0.1")
     assert "--max-clock-offset" not in plan.service("leader").args
+
+
+def test_udp_errors_and_the_kernels_queue_drops_are_read_from_their_proc_files(tmp_path: Path) -> None:
+    from tvf_mesh.deploy.lab import UDP_ERRORS, parse_udp_errors
+    from tvf_mesh.deploy.netqueue import kernel_queue_drops
+
+    # /proc/net/snmp as this kernel writes it (Udp and UdpLite share the layout; the first pair counts)
+    snmp = ("Ip: Forwarding DefaultTTL\nIp: 1 64\n"
+            "Udp: InDatagrams NoPorts InErrors OutDatagrams RcvbufErrors SndbufErrors InCsumErrors IgnoredMulti MemErrors\n"
+            "Udp: 74210 3 17 75002 17 0 0 0 0\n"
+            "UdpLite: InDatagrams NoPorts InErrors OutDatagrams RcvbufErrors SndbufErrors InCsumErrors IgnoredMulti MemErrors\n"
+            "UdpLite: 0 0 0 0 0 0 0 0 0\n")
+    assert parse_udp_errors(snmp) == {"InErrors": 17, "RcvbufErrors": 17, "SndbufErrors": 0, "MemErrors": 0}
+    assert set(parse_udp_errors(snmp)) == set(UDP_ERRORS)
+    assert parse_udp_errors("") == {} and parse_udp_errors("Udp: InErrors\n") == {}
+    # /proc/net/netfilter/nfnetlink_queue: queue, portid, waiting, copy mode, range, queue_dropped,
+    # user_dropped, id sequence, 1
+    f = tmp_path / "nfnetlink_queue"
+    f.write_text("    1  12345     0 1     0     4     9   80017 1\n    2  12345     0 1     0     0     0   4470 1\n")
+    assert kernel_queue_drops(str(f)) == {1: {"queue_full": 4, "undelivered": 9}, 2: {"queue_full": 0, "undelivered": 0}}
+    assert kernel_queue_drops(str(tmp_path / "none")) == {}

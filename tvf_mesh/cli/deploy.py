@@ -121,11 +121,21 @@ def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
         sent = sum(c["packets"] for c in res.packets.values())
         lost = sum(c["dropped"] for c in res.packets.values())
         print(f"lab: impaired links carried {sent} packets, dropped {lost} ({lost / max(sent, 1):.2%})", file=say)
+        kernel = {h: c["kernel_dropped"] for h, c in res.packets.items() if c.get("kernel_dropped", 0) != 0}
+        if kernel:
+            print("lab: WARNING: dropped in the kernel without a verdict (the queue full, or netqueue behind "
+                  "its messages; -1: not read), loss the profile did not ask for: "
+                  + ", ".join(f"{h} {n}" for h, n in sorted(kernel.items())), file=say)
+    overflow = {h: c for h, c in res.udp_errors.items() if any(c.values())}
+    if overflow:
+        print("lab: WARNING: UDP errors in the hosts (a receive buffer full: its process did not read in time): "
+              + "; ".join(f"{h} " + ", ".join(f"{k} {v}" for k, v in c.items() if v) for h, c in sorted(overflow.items())),
+              file=say)
     if res.protocols:
         udp = sum(c["udp"] for c in res.protocols.values())
         tcp = sum(c["tcp"] for c in res.protocols.values())
         print(f"lab: on the wire {udp} UDP packets (QUIC: streams and datagrams), {tcp} TCP", file=say)
-    extra = {"lab_packets": res.packets, "lab_wire_packets": res.protocols}
+    extra = {"lab_packets": res.packets, "lab_wire_packets": res.protocols, "lab_udp_errors": res.udp_errors}
     return _report_run("lab", res.out, args.compare_sim, args.json, res.interrupted, extra)
 
 

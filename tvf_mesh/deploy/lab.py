@@ -429,6 +429,7 @@ class LabResult:
     interrupted: bool = False
     packets: dict[str, dict[str, int]] = field(default_factory=dict)  # queue backend: host -> packets, dropped
     protocols: dict[str, dict[str, int]] = field(default_factory=dict)  # host -> {udp, tcp: packets sent}
+    udp_errors: dict[str, dict[str, int]] = field(default_factory=dict)  # host -> its UDP error counters (UDP_ERRORS)
     epoch_ns: int | None = None  # t = 0 of the run (known to the lab when it scheduled cuts)
     # cuts: host -> the profile changes netqueue applied, each {"t": swarm s, "planned_t", "loss",
     # "first_packet_t": when the host's next packet came (None: none did)}
@@ -444,9 +445,44 @@ def _queue_stats(path: Path) -> dict[str, Any]:
 
 
 def _queue_counts(path: Path, lay: Layout) -> dict[str, dict[str, int]]:
+    """host -> packets its queue saw, dropped by the profile, and dropped in the kernel without a
+    verdict (``kernel_dropped``: the queue full or its message to netqueue undelivered; -1 where
+    the counters could not be read): loss the profile did not ask for, on any link of the host."""
     names = {str(h.queue): h.service.name for h in lay.hosts}
-    return {names.get(q, q): {"packets": int(c["packets"]), "dropped": int(c["dropped"])}
-            for q, c in _queue_stats(path).items()}
+    out: dict[str, dict[str, int]] = {}
+    for q, c in _queue_stats(path).items():
+        k = c.get("kernel")
+        kernel = int(k["queue_full"]) + int(k["undelivered"]) if isinstance(k, dict) else -1
+        out[names.get(q, q)] = {"packets": int(c["packets"]), "dropped": int(c["dropped"]), "kernel_dropped": kernel}
+    return out
+
+
+UDP_ERRORS = ("InErrors", "RcvbufErrors", "SndbufErrors", "MemErrors")
+
+
+def parse_udp_errors(snmp: str) -> dict[str, int]:
+    """The UDP error counters of ``/proc/net/snmp`` (a header line and a value line, both "Udp:")."""
+    rows = [line.split()[1:] for line in snmp.splitlines() if line.startswith("Udp:")]
+    if len(rows) < 2 or len(rows[0]) != len(rows[1]):
+        return {}
+    got = dict(zip(rows[0], rows[1], strict=True))
+    return {k: int(got[k]) for k in UDP_ERRORS if k in got and got[k].lstrip("-").isdigit()}
+
+
+def _udp_errors(lay: Layout) -> dict[str, dict[str, int]]:
+    """host -> its namespace's UDP error counters since the lab made it (a receive buffer that
+    overflowed drops datagrams no queue saw: the receiving process did not read in time)."""
+    out: dict[str, dict[str, int]] = {}
+    for h in lay.hosts:
+        try:
+            r = subprocess.run(["ip", "netns", "exec", h.netns, "cat", "/proc/net/snmp"], capture_output=True,
+                               text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired) as e:
+            log.warning("lab: UDP counters of %s not read: %s", h.netns, e)
+            continue
+        if r.returncode == 0:
+            out[h.service.name] = parse_udp_errors(r.stdout)
+    return out
 
 
 def _queue_changes(path: Path, lay: Layout, epoch_ns: int) -> dict[str, list[dict[str, float | None]]]:
@@ -515,6 +551,7 @@ def run_lab(
     lay: Layout | None = None
     stats_path = sched_path = Path()
     protocols: dict[str, dict[str, int]] = {}
+    udp_errors: dict[str, dict[str, int]] = {}
     try:
         if cuts and backend not in ("auto", "queue"):
             raise LabError(f"lab cuts: expected the queue backend (netqueue changes profiles at run time), got "
@@ -605,6 +642,7 @@ def run_lab(
             _stop_all(kids)
             if lay is not None and lay.hub in made:
                 protocols = _protocol_counts(lay)
+                udp_errors = _udp_errors(lay)
         finally:
             for ns in reversed(made):
                 delete_namespace(ns)
@@ -612,7 +650,7 @@ def run_lab(
                 signal.signal(sig, handler)
     res = LabResult(outp, run_dir, {k.name: k.code for k in kids}, time.monotonic() - t0, prefix, backend,
                     profile, {k.name: str(k.log_path) for k in kids}, stopping, epoch_ns=epoch_ns,
-                    protocols=protocols)
+                    protocols=protocols, udp_errors=udp_errors)
     if backend == "queue" and lay is not None:
         res.packets = _queue_counts(stats_path, lay)
         if epoch_ns is not None:

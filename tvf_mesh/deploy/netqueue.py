@@ -225,6 +225,7 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
 
     order = 0
     counts = {p.queue: [0, 0] for p in profiles}  # queued, dropped
+    overruns = 0  # receives that failed with ENOBUFS: this process fell behind the kernel's queue messages
     sock.setblocking(False)
     print(f"netqueue: queues {[p.arg() for p in profiles]}", file=sys.stderr, flush=True)
     while not stop:
@@ -260,7 +261,8 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
                 buf = sock.recv(1 << 16)
             except BlockingIOError:
                 break
-            except OSError:  # ENOBUFS: the kernel dropped some queue messages; carry on
+            except OSError:  # ENOBUFS: the kernel dropped some queue messages (and their packets); carry on
+                overruns += 1
                 break
             t_rx = time.monotonic()
             off = 0
@@ -295,13 +297,33 @@ def run(profiles: list[QueueProfile], seed: int, stats: str | None = None, sched
     for _, _, q, pid in pending:  # let what is in flight go rather than strand it
         out += verdict(q, pid, NF_ACCEPT)
     flush()
-    print("netqueue: " + ", ".join(f"queue {q}: {c[0]} packets, {c[1]} dropped" for q, c in counts.items()),
-          file=sys.stderr, flush=True)
+    kernel = kernel_queue_drops()  # while the queues are bound: their lines go with the socket
+    print("netqueue: " + ", ".join(f"queue {q}: {c[0]} packets, {c[1]} dropped" for q, c in counts.items())
+          + f"; in the kernel {kernel or 'unknown'}, {overruns} receive overruns", file=sys.stderr, flush=True)
     sock.close()
     if stats:
         with open(stats, "w") as f:
-            json.dump({str(q): {"packets": c[0], "dropped": c[1], "changes": applied[q]} for q, c in counts.items()}, f)
+            json.dump({str(q): {"packets": c[0], "dropped": c[1], "changes": applied[q],
+                                "kernel": kernel.get(q), "overruns": overruns} for q, c in counts.items()}, f)
     return 0
+
+
+def kernel_queue_drops(path: str = "/proc/net/netfilter/nfnetlink_queue") -> dict[int, dict[str, int]]:
+    """queue -> the packets the kernel dropped on it without a verdict of ours, from the queues' own
+    counters (this namespace's): ``queue_full`` (queue_dropped: the queue at its maximum length) and
+    ``undelivered`` (user_dropped: its message to this process did not fit the socket, ENOBUFS).
+    Loss the profile did not ask for; {} when the file cannot be read."""
+    out: dict[int, dict[str, int]] = {}
+    try:
+        with open(path) as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        w = line.split()
+        if len(w) >= 7 and all(x.isdigit() for x in w[:7]):
+            out[int(w[0])] = {"queue_full": int(w[5]), "undelivered": int(w[6])}
+    return out
 
 
 def main(argv: list[str]) -> int:
