@@ -404,7 +404,8 @@ def _fast_obs_values(m: dict[str, Any], n: int, number_types: frozenset[type]) -
 # one struct unpack reads them all, and one comparison checks every byte around them (the keys,
 # the markers, ver 2, kind "obs", the array lengths). A payload of that layout decodes to exactly
 # what msgpack and the checks make of it; any other (another encoder's, a damaged one) goes the
-# general way, which takes or names what it finds as before. Receivers: 16.97 -> ~8 us a sample.
+# general way, which takes or names what it finds as before. Receivers: 17.0 -> 12.1 us a sample
+# (a slow hour: docs/history.md).
 OBS_LAYOUT_MAX_N: Final = 15  # msgpack fixarray: w and v of up to 15 items have a one-byte length
 
 
