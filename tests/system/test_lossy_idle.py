@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -37,15 +38,20 @@ endpoint, n, idle = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
 ss = [open_session(NetConfig(mode="client", connect=(endpoint,), scouting=False)) for _ in range(n)]
 up = [True] * n
 drops = [0] * n
-t0 = time.monotonic()
+drop_t = []
+t0 = last = time.monotonic()
+gap = 0.0  # the longest time between two polls: how long this process (its keep-alive task too) was held
 while time.monotonic() - t0 < idle:
     for i, s in enumerate(ss):
         now = len(list(s.info.routers_zid())) > 0
         if up[i] and not now:
             drops[i] += 1
+            drop_t.append(round(time.monotonic() - t0, 2))
         up[i] = now
     time.sleep(0.05)
-print(json.dumps({"drops": drops, "opened": n}))
+    now_t = time.monotonic()
+    gap, last = max(gap, now_t - last), now_t
+print(json.dumps({"drops": drops, "opened": n, "drop_t": drop_t, "poll_gap_max_s": round(gap, 3)}))
 for s in ss:
     s.close()
 """
@@ -55,7 +61,43 @@ def _ip(*args: str) -> None:
     subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
 
 
+# A drop while the client process was held this long is the host's: a lease (4 s) then saw at most
+# 3 keep-alives, all lost with probability 0.3^3 = 2.7 % (and 0.3^10 when none is held back)
+HELD_S = 2.0
+
+
+def _cpu() -> tuple[int, int, int]:
+    v = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    return sum(v[:8]), v[3] + v[4], v[7]  # total, idle + iowait, steal (jiffies)
+
+
+def _quiet(limit_s: float = 10.0) -> float:
+    """Wait (up to limit_s) for half a second with the host's CPUs under half busy: not in the wake
+    of the previous test's teardown. Returns the seconds waited."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < limit_s:
+        a = _cpu()
+        time.sleep(0.5)
+        b = _cpu()
+        if b[0] > a[0] and 1.0 - (b[1] - a[1]) / (b[0] - a[0]) < 0.5:
+            break
+    return time.monotonic() - t0
+
+
 def test_idle_sessions_survive_30pct_loss(tmp_path: Path) -> None:
+    """Measured once more only when a drop came while the client process was held (HELD_S); the
+    second attempt must then pass on its own."""
+    first = _idle_sessions(tmp_path / "attempt-1")
+    if sum(first["drops"]) and first["poll_gap_max_s"] >= HELD_S:
+        print(f"attempt 1: a drop while the client was held {first['poll_gap_max_s']} s (the host's): {first}; "
+              "measuring once more")
+        first = _idle_sessions(tmp_path / "attempt-2")
+    assert first["opened"] == SESSIONS and sum(first["drops"]) == 0, first
+
+
+def _idle_sessions(tmp_path: Path) -> dict[str, Any]:
+    tmp_path.mkdir(parents=True)
+    waited = _quiet()
     pre = f"tvfidle{os.getpid() % 100000}"
     r_ns, c_ns = f"{pre}-r", f"{pre}-c"
     endpoint = data_endpoint("10.217.0.1", 7447, secure=False)
@@ -78,20 +120,24 @@ def test_idle_sessions_survive_30pct_loss(tmp_path: Path) -> None:
             router = subprocess.Popen(["ip", "netns", "exec", r_ns, sys.executable, "-m", "tvf_mesh.cli", "router",
                                        "--listen", endpoint], stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         time.sleep(2.0)
-        t0 = time.monotonic()
+        t0, cpu0 = time.monotonic(), _cpu()
         c = subprocess.run(["ip", "netns", "exec", c_ns, sys.executable, "-c", CLIENT, endpoint, str(SESSIONS),
                             str(IDLE_S)], capture_output=True, text=True, timeout=90, cwd=ROOT)
-        wall = time.monotonic() - t0
+        wall, cpu1 = time.monotonic() - t0, _cpu()
         assert c.returncode == 0, c.stdout[-1000:] + c.stderr[-2000:]
-        res = json.loads(c.stdout.strip().splitlines()[-1])
+        res: dict[str, Any] = json.loads(c.stdout.strip().splitlines()[-1])
+        total = max(1, cpu1[0] - cpu0[0])
+        res["host"] = {"busy": round(1.0 - (cpu1[1] - cpu0[1]) / total, 3), "steal": round((cpu1[2] - cpu0[2]) / total, 4),
+                       "waited_for_quiet_s": round(waited, 1)}
         # a lease's worth of consecutive keep-alives lost closes a session: with 4 per 4 s lease a
         # run starts at a given second with probability 0.7 * 0.3^4 (1.4 drops expected in this
         # test's 240 session-seconds; measured 0.33 a minute per session at 30 %, 3.7 at 50 %, as
         # that predicts; with 4 this test saw 4 drops); with 10 per lease 0.7 * 0.3^10 per 0.4 s (0.0025
         # expected here)
         print(f"{SESSIONS} idle sessions for {IDLE_S:.0f} s at {LOSS:.0%} loss, {KEEP_ALIVES_PER_LEASE} keep-alives "
-              f"per {LINK_LEASE_MS} ms lease: drops {res['drops']}; wall {wall:.1f} s, load {os.getloadavg()}")
-        assert res["opened"] == SESSIONS and sum(res["drops"]) == 0, res
+              f"per {LINK_LEASE_MS} ms lease: drops {res['drops']} at t = {res['drop_t']} s; the client held up to "
+              f"{res['poll_gap_max_s']} s; host {res['host']}; wall {wall:.1f} s, load {os.getloadavg()}")
+        return res
     finally:
         if router is not None:
             router.terminate()
