@@ -48,7 +48,8 @@ def _figures(res: CheckResult) -> str:
             f"{r.get('replay_coverage')} of the ticks; delivery min "
             f"{r.get('observer_delivery_min')}; misses {r.get('deadline_miss_fraction')}; real-time "
             f"{r.get('realtime_all')}; recorder lag {r.get('recorder_lag_max_s')} s; start-up {r.get('startup_s')} s; "
-            f"host busy {r.get('host_busy')}; worst second {r.get('worst_window')}; {_host()}; timings {res.timings}")
+            f"host busy {r.get('host_busy')}; worst second {r.get('worst_window')}; real-time budgets {r.get('engine_rt')}; "
+            f"{_host()}; timings {res.timings}")
 
 
 def test_compose_up_example1_30s_mtls(engine: str, tmp_path: Path) -> None:
@@ -65,6 +66,11 @@ def _compose_mtls(work: Path, seen: dict[str, Any]) -> None:
     print(f"compose check ({work.name}): {fig}")
     r = res.report
     seen["worst_window"] = r.get("worst_window")
+    # the agents' real-time budgets were watched through the run (every agent container has one);
+    # a throttled one says so in the figures (its ticks and network threads stopped until its period ended)
+    rt = r["engine_rt"]  # (the engine runs as root here, so the scheduler's debug file can be read)
+    assert rt["services"] is not None and rt["samples"] >= 40, fig
+    assert {"leader", *(f"follower-{i}" for i in range(1, 7))} <= set(rt["services"]), fig
     assert res.services_up == 9 and set(res.exit_codes.values()) == {0}, fig
     assert mcap_finished(out / "run.mcap") and (out / "run.report.json").is_file(), fig
     assert len(r["agents_with_final_stats"]) == 7 and r["truncated"] is False, fig

@@ -410,3 +410,42 @@ def test_real_time_budgets_fit_the_engines_for_any_swarm_size() -> None:
         assert 0 < each <= AGENT_RT_RUNTIME_US, n
         assert ROUTER_RT_RUNTIME_US + n * each <= ENGINE_RT_BUDGET_US, n
     assert agent_rt_runtime(7) == AGENT_RT_RUNTIME_US
+
+
+def test_the_schedulers_real_time_groups_are_read_throttled_and_used() -> None:
+    """The compose check's watch on the containers' real-time budgets (engine.RtWatch) reads the
+    scheduler's debug file: per group, throttled on any CPU and the most used in a period."""
+    from tvf_mesh.deploy.engine import parse_rt_groups
+
+    text = """cfs_rq[0]:/docker/abc
+  .exec_clock                    : 0.000000
+  .throttled                     : 1
+
+rt_rq[0]:/
+  .rt_nr_running                 : 0
+  .rt_throttled                  : 0
+  .rt_time                       : 551.400000
+  .rt_runtime                    : 950.000000
+
+rt_rq[0]:/docker/abc
+  .rt_nr_running                 : 2
+  .rt_throttled                  : 0
+  .rt_time                       : 106.500000
+  .rt_runtime                    : 120.000000
+
+dl_rq[0]:
+  .dl_nr_running                 : 0
+
+rt_rq[1]:/docker/abc
+  .rt_nr_running                 : 1
+  .rt_throttled                  : 1
+  .rt_time                       : 120.200000
+  .rt_runtime                    : 120.000000
+
+rt_rq[1]:/docker/def
+  .rt_throttled                  : 0
+  .rt_time                       : 12.0
+"""
+    got = parse_rt_groups(text)
+    assert got == {"/": (False, 551.4), "/docker/abc": (True, 120.2), "/docker/def": (False, 12.0)}, got
+    assert parse_rt_groups("") == {}

@@ -206,6 +206,93 @@ def ensure_image(docker: str, root: Path, base: str) -> str:
     return tag
 
 
+SCHED_DEBUG = Path("/sys/kernel/debug/sched/debug")
+# How often the check reads the scheduler's per-group real-time state: a read of SCHED_DEBUG costs
+# ~5-7 ms of CPU here, and a throttled group stays throttled until its period (1 s) ends
+RT_WATCH_INTERVAL_S = 0.25
+
+
+def parse_rt_groups(text: str) -> dict[str, tuple[bool, float]]:
+    """cgroup path -> (throttled on any CPU, the largest real-time time used in the current period
+    on a CPU, ms) from the scheduler's debug file (its ``rt_rq[cpu]:/path`` sections)."""
+    out: dict[str, tuple[bool, float]] = {}
+    group: str | None = None
+    for line in text.splitlines():
+        if line and not line[0].isspace():  # a section's header: only rt_rq sections are read
+            group = line.split(":", 1)[1].strip() if line.startswith("rt_rq[") and ":" in line else None
+            continue
+        if group is None or ":" not in line:
+            continue
+        key, _, val = line.partition(":")
+        key = key.strip()
+        try:
+            x = float(val)
+        except ValueError:
+            continue
+        thr, used = out.get(group, (False, 0.0))
+        if key == ".rt_throttled":
+            out[group] = (thr or x != 0.0, used)
+        elif key == ".rt_time":
+            out[group] = (thr, max(used, x))
+    return out
+
+
+class RtWatch:
+    """The containers' real-time budgets during a run: a thread reads SCHED_DEBUG every
+    RT_WATCH_INTERVAL_S and keeps, per container id, how often it was throttled (its real-time
+    threads stopped until the period ends: ticks and Zenoh's raised threads alike) and the most of
+    its budget it used. Where the file cannot be read (no debugfs), ``available`` is False."""
+
+    def __init__(self) -> None:
+        import threading
+
+        if not SCHED_DEBUG.exists() and os.geteuid() == 0:
+            subprocess.run(["mount", "-t", "debugfs", "none", "/sys/kernel/debug"], check=False, capture_output=True)
+        self.available = os.access(SCHED_DEBUG, os.R_OK)
+        self.samples = 0
+        self.throttled: dict[str, int] = {}
+        self.used_ms: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rt-watch", daemon=True)
+
+    def start(self) -> None:
+        if self.available:
+            self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(RT_WATCH_INTERVAL_S):
+            try:
+                groups = parse_rt_groups(SCHED_DEBUG.read_text())
+            except OSError:
+                continue
+            self.samples += 1
+            for path, (thr, used) in groups.items():
+                cid = path.rsplit("/", 1)[-1]
+                if not path.startswith("/docker/") or not cid:
+                    continue
+                self.throttled[cid] = self.throttled.get(cid, 0) + int(thr)
+                self.used_ms[cid] = max(self.used_ms.get(cid, 0.0), used)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+
+    def by_service(self, containers: dict[str, dict[str, Any]]) -> dict[str, dict[str, float]] | None:
+        """service -> {"throttled_samples", "throttled_share" (of the samples), "rt_used_max_ms"}
+        for the containers that had a real-time group; None without the debug file."""
+        if not self.available:
+            return None
+        out: dict[str, dict[str, float]] = {}
+        for svc, c in containers.items():
+            cid = str(c.get("id", ""))
+            if cid in self.used_ms:
+                n = self.throttled.get(cid, 0)
+                out[svc] = {"throttled_samples": float(n), "throttled_share": n / max(1, self.samples),
+                            "rt_used_max_ms": self.used_ms[cid]}
+        return out
+
+
 @dataclass
 class CheckResult:
     image: str
@@ -216,6 +303,8 @@ class CheckResult:
     report: dict[str, Any]
     rt_budget_us: int | None
     timings: dict[str, float] = field(default_factory=dict)
+    # service -> its real-time budget's use during the run (RtWatch.by_service); None: not observable
+    rt_throttle: dict[str, dict[str, float]] | None = None
 
 
 def _containers(docker: str, project: str) -> dict[str, dict[str, Any]]:
@@ -248,8 +337,6 @@ def run_check(root: Path, out_dir: Path, *, duration: float = 30.0, crash: str |
     be restarted by its restart policy. (`docker kill` would not do: the engine counts a killed
     container as stopped by hand and does not restart it.) `extra_files`: compose files merged over
     the generated one (resource limits, another image)."""
-    import signal
-
     from tvf_mesh.deploy.plan import write_compose
 
     t0 = time.monotonic()
@@ -269,8 +356,40 @@ def run_check(root: Path, out_dir: Path, *, duration: float = 30.0, crash: str |
     run([*cli, "down", "-v", "-t", "5"], check=False, capture=True, env=env)
     t_up = time.monotonic()
     env["TVF_LAUNCHED_NS"] = str(time.time_ns())  # the report's startup_s: `up` -> t = 0
-    run([*cli, "up", "-d", "--no-build"], env=env)
-    up = _containers(docker, project)
+    watch = RtWatch()
+    watch.start()
+    try:
+        run([*cli, "up", "-d", "--no-build"], env=env)
+        up = _containers(docker, project)
+        final, mcap, report = _run_and_collect(docker, cli, env, project, up, duration, crash, crash_at, t_up, out_dir,
+                                               timings, watch)
+    finally:
+        watch.stop()
+    throttle = watch.by_service(up)
+    budget = {svc: c["rt_used_max_ms"] for svc, c in (throttle or {}).items()}
+    hit = {svc: int(c["throttled_samples"]) for svc, c in (throttle or {}).items() if c["throttled_samples"]}
+    if throttle is None:
+        log("real-time budgets not observable (no /sys/kernel/debug/sched/debug)")
+    elif hit:
+        log(f"WARNING: real-time budget exhausted: {hit} of {watch.samples} samples throttled (its ticks and raised "
+            f"network threads stopped until the period ended); most used per CPU and period (ms): {budget}")
+    else:
+        log(f"real-time budgets held: none throttled in {watch.samples} samples; most used per CPU and period (ms): {budget}")
+    report["engine_rt"] = {"interval_s": RT_WATCH_INTERVAL_S, "samples": watch.samples, "services": throttle}
+    (out_dir / "run.report.json").write_text(json.dumps(report, indent=1) + "\n")
+    return CheckResult(image, base, sum(1 for c in up.values() if c["status"] == "running"),
+                       {s: int(c["exit"]) for s, c in final.items()}, mcap, report, rt,
+                       {**timings, "restarts": float(sum(int(c["restarts"]) for c in final.values()))}, throttle)
+
+
+def _run_and_collect(docker: str, cli: list[str], env: dict[str, str], project: str, up: dict[str, dict[str, Any]],
+                     duration: float, crash: str | None, crash_at: float, t_up: float, out_dir: Path,
+                     timings: dict[str, float], watch: RtWatch) -> tuple[dict[str, dict[str, Any]], Path, dict[str, Any]]:
+    """run_check's run: wait for the agents (killing `crash` on the way; `watch` stops when they are
+    done), stop the recorder, copy the MCAP out, take the logs down and report; returns the final
+    containers, the MCAP, the report."""
+    import signal
+
     running = sum(1 for c in up.values() if c["status"] == "running")
     log(f"{running} of {len(up)} services running")
     agents = [s for s in up if s == "leader" or s.startswith("follower-")]
@@ -292,6 +411,7 @@ def run_check(root: Path, out_dir: Path, *, duration: float = 30.0, crash: str |
             raise DeployError(f"compose check: expected the agents to finish within {deadline - t_up:.0f} s, got "
                               f"{ {a: cs[a]['status'] for a in agents} }")
         time.sleep(1.0)
+    watch.stop()
     timings["run_s"] = time.monotonic() - t_up
     # the recorder last: it finishes its file on SIGINT (compose's stop_signal)
     run([*cli, "stop", "-t", "30", "recorder"], env=env)
@@ -302,10 +422,8 @@ def run_check(root: Path, out_dir: Path, *, duration: float = 30.0, crash: str |
     (out_dir / "compose.log").write_text(logs)
     run([*cli, "down", "-v", "-t", "5"], check=False, capture=True, env=env)
     rep = run([sys.executable, "-m", "tvf_mesh.cli", "report", str(mcap), "--compare-sim", "--json"], capture=True)
-    report = json.loads(rep.stdout)
-    (out_dir / "run.report.json").write_text(json.dumps(report, indent=1) + "\n")
-    return CheckResult(image, base, running, {s: int(c["exit"]) for s, c in final.items()}, mcap, report, rt,
-                       {**timings, "restarts": float(sum(int(c["restarts"]) for c in final.values()))})
+    report: dict[str, Any] = json.loads(rep.stdout)
+    return final, mcap, report
 
 
 def mcap_finished(path: Path) -> bool:
