@@ -257,9 +257,10 @@ def run_probes(dep: Deployment, out: Path, forged: Path, seconds: float, go_afte
     without a certificate of the CA; returns each probe's JSON. All are started at once and set up
     (imports, TLS, subscriptions) before ``go_after`` returns (the caller's moment, e.g. t ~ 1 s of
     the swarm): at the normal policy on a host the swarm's real-time agents keep busy, a probe
-    started then took 8 s to begin its window, and the intruders' start-up at t ~ 1-5 s (a Python
-    process importing Zenoh on a saturated host: 126 ms late ticks in that second, the ratio to the
-    twin 4.04 in a CI run) loaded the swarm where only their attempts should."""
+    started then took 8 s to begin its window; and the intruders' start-up (a Python process
+    importing Zenoh) fell inside the run, where only their attempts belong (in a CI run the worst
+    second, 126 ms late ticks on a saturated host and a ratio to the twin of 4.04, came at about the
+    time it would have finished importing: suggestive, not proven)."""
     n = ("--n", "6")
     go = out / "probes.go"
     go.unlink(missing_ok=True)

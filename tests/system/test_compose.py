@@ -55,7 +55,8 @@ def _figures(res: CheckResult) -> str:
 def test_compose_up_example1_30s_mtls(engine: str, tmp_path: Path) -> None:
     # measured once more when the host explains or saturated the first attempt's worst second (a
     # CI run at a slow hour: error 1.38 against the twin's 0.20 with the host 91 % busy over the
-    # run, its replay exact: the ages the host made, not the control)
+    # run, its replay exact: late samples, not the control; likely the agents' real-time budgets
+    # exhausted, which engine_rt now shows: docs/deploy.md)
     once_more_if_the_host_explains(_compose_mtls, tmp_path)
 
 
