@@ -8,7 +8,6 @@ suite on a machine each run costs its 30 s plus start and stop."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +15,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT
-from tests.hoststall import assert_matches_its_replay, once_more_if_the_host_explains
+from tests.hoststall import assert_matches_its_replay, host_state, once_more_if_the_host_explains
 from tvf_mesh.deploy.engine import CheckResult, ensure_engine, mcap_finished, run_check
 from tvf_mesh.errors import DeployError
 from tvf_mesh.reports.report import tracking_errors
@@ -33,12 +32,6 @@ def engine() -> str:
         pytest.skip(f"no container engine could be installed or started here: {e}")
 
 
-def _host() -> str:
-    cpu = Path("/proc/stat").read_text().splitlines()[0].split()
-    steal_s = int(cpu[8]) / os.sysconf("SC_CLK_TCK")
-    return f"load average {Path('/proc/loadavg').read_text().split()[:3]}, steal {steal_s:.1f} s since boot"
-
-
 def _figures(res: CheckResult) -> str:
     r: dict[str, Any] = res.report
     return (f"image {res.image} on {res.base}; {res.services_up} services up; exits {res.exit_codes}; "
@@ -49,7 +42,7 @@ def _figures(res: CheckResult) -> str:
             f"{r.get('observer_delivery_min')}; misses {r.get('deadline_miss_fraction')}; real-time "
             f"{r.get('realtime_all')}; recorder lag {r.get('recorder_lag_max_s')} s; start-up {r.get('startup_s')} s; "
             f"host busy {r.get('host_busy')}; worst second {r.get('worst_window')}; real-time budgets {r.get('engine_rt')}; "
-            f"{_host()}; timings {res.timings}")
+            f"{host_state()}; timings {res.timings}")
 
 
 def test_compose_up_example1_30s_mtls(engine: str, tmp_path: Path) -> None:

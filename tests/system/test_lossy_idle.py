@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 
 from tests.conftest import ROOT
+from tvf_mesh.agents.runtime import host_cpu_jiffies, host_steal_ms
 from tvf_mesh.deploy.lab import delete_namespace
 from tvf_mesh.net.transport import KEEP_ALIVES_PER_LEASE, LINK_LEASE_MS, data_endpoint
 
@@ -66,9 +67,9 @@ def _ip(*args: str) -> None:
 HELD_S = 2.0
 
 
-def _cpu() -> tuple[int, int, int]:
-    v = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-    return sum(v[:8]), v[3] + v[4], v[7]  # total, idle + iowait, steal (jiffies)
+def _busy(a: list[int] | None, b: list[int] | None) -> float | None:
+    """The host's busy fraction between two host_cpu_jiffies readings."""
+    return (b[0] - a[0]) / (b[1] - a[1]) if a and b and b[1] > a[1] else None
 
 
 def _quiet(limit_s: float = 10.0) -> float:
@@ -76,10 +77,10 @@ def _quiet(limit_s: float = 10.0) -> float:
     of the previous test's teardown. Returns the seconds waited."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < limit_s:
-        a = _cpu()
+        a = host_cpu_jiffies()
         time.sleep(0.5)
-        b = _cpu()
-        if b[0] > a[0] and 1.0 - (b[1] - a[1]) / (b[0] - a[0]) < 0.5:
+        busy = _busy(a, host_cpu_jiffies())
+        if busy is None or busy < 0.5:
             break
     return time.monotonic() - t0
 
@@ -120,14 +121,14 @@ def _idle_sessions(tmp_path: Path) -> dict[str, Any]:
             router = subprocess.Popen(["ip", "netns", "exec", r_ns, sys.executable, "-m", "tvf_mesh.cli", "router",
                                        "--listen", endpoint], stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         time.sleep(2.0)
-        t0, cpu0 = time.monotonic(), _cpu()
+        t0, cpu0, steal0 = time.monotonic(), host_cpu_jiffies(), host_steal_ms()
         c = subprocess.run(["ip", "netns", "exec", c_ns, sys.executable, "-c", CLIENT, endpoint, str(SESSIONS),
                             str(IDLE_S)], capture_output=True, text=True, timeout=90, cwd=ROOT)
-        wall, cpu1 = time.monotonic() - t0, _cpu()
+        wall, busy, steal1 = time.monotonic() - t0, _busy(cpu0, host_cpu_jiffies()), host_steal_ms()
         assert c.returncode == 0, c.stdout[-1000:] + c.stderr[-2000:]
         res: dict[str, Any] = json.loads(c.stdout.strip().splitlines()[-1])
-        total = max(1, cpu1[0] - cpu0[0])
-        res["host"] = {"busy": round(1.0 - (cpu1[1] - cpu0[1]) / total, 3), "steal": round((cpu1[2] - cpu0[2]) / total, 4),
+        res["host"] = {"busy": None if busy is None else round(busy, 3),
+                       "steal_ms": None if steal0 is None or steal1 is None else steal1 - steal0,
                        "waited_for_quiet_s": round(waited, 1)}
         # a lease's worth of consecutive keep-alives lost closes a session: with 4 per 4 s lease a
         # run starts at a given second with probability 0.7 * 0.3^4 (1.4 drops expected in this

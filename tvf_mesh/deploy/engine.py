@@ -377,9 +377,12 @@ def run_check(root: Path, out_dir: Path, *, duration: float = 30.0, crash: str |
         log(f"real-time budgets held: none throttled in {watch.samples} samples; most used per CPU and period (ms): {budget}")
     report["engine_rt"] = {"interval_s": RT_WATCH_INTERVAL_S, "samples": watch.samples, "services": throttle}
     (out_dir / "run.report.json").write_text(json.dumps(report, indent=1) + "\n")
-    return CheckResult(image, base, sum(1 for c in up.values() if c["status"] == "running"),
-                       {s: int(c["exit"]) for s, c in final.items()}, mcap, report, rt,
+    return CheckResult(image, base, _running(up), {s: int(c["exit"]) for s, c in final.items()}, mcap, report, rt,
                        {**timings, "restarts": float(sum(int(c["restarts"]) for c in final.values()))}, throttle)
+
+
+def _running(containers: dict[str, dict[str, Any]]) -> int:
+    return sum(1 for c in containers.values() if c["status"] == "running")
 
 
 def _run_and_collect(docker: str, cli: list[str], env: dict[str, str], project: str, up: dict[str, dict[str, Any]],
@@ -390,8 +393,7 @@ def _run_and_collect(docker: str, cli: list[str], env: dict[str, str], project: 
     containers, the MCAP, the report."""
     import signal
 
-    running = sum(1 for c in up.values() if c["status"] == "running")
-    log(f"{running} of {len(up)} services running")
+    log(f"{_running(up)} of {len(up)} services running")
     agents = [s for s in up if s == "leader" or s.startswith("follower-")]
     crashed = False
     epoch: int | None = None  # the run's t = 0 as the crash target logged it (start-up took 2-28 s)

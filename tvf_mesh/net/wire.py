@@ -467,14 +467,16 @@ def _layout_values(payload: bytes, lay: _ObsLayout) -> tuple[Any, ...] | None:
     return None
 
 
+def _checked_obs(sender: int, seq: int, t: float, sent_ns: int, both: Any, n: int, inc: int) -> ObserverMsg:
+    """The message of checked values; w and v read-only views of one array (one allocation)."""
+    arr = np.array(both, dtype=np.float64)
+    arr.setflags(write=False)
+    return ObserverMsg(sender, seq, t, sent_ns, arr[:n], arr[n:], inc)
+
+
 def _layout_obs(payload: bytes, lay: _ObsLayout) -> ObserverMsg | None:
     v = _layout_values(payload, lay)
-    if v is None:
-        return None
-    arr = np.array(v[5:], dtype=np.float64)
-    arr.setflags(write=False)
-    n = lay.n
-    return ObserverMsg(v[0], v[2], v[3], v[4], arr[:n], arr[n:], v[1])
+    return None if v is None else _checked_obs(v[0], v[2], v[3], v[4], v[5:], lay.n, v[1])
 
 
 def _structural(payload: bytes, n: int | None) -> ObserverMsg | RecordMsg:
@@ -500,9 +502,7 @@ def _structural(payload: bytes, n: int | None) -> ObserverMsg | RecordMsg:
         # anything else goes through the exact checks below, which say what is wrong
         both = _fast_obs_values(m, n, _NUMBER_TYPES)
         if both is not None:
-            arr = np.array(both, dtype=np.float64)
-            arr.setflags(write=False)
-            return ObserverMsg(m["id"], m["seq"], m["t"], m["sent_ns"], arr[:n], arr[n:], m["inc"])
+            return _checked_obs(m["id"], m["seq"], m["t"], m["sent_ns"], both, n, m["inc"])
     try:
         sender, inc, seq, t, sent_ns = _check_header(m)
         if kind == "obs":
@@ -888,19 +888,13 @@ class Decoder:
         out: list[dict[str, Any]] = []
         lay = _obs_layout(n)
         for e in entries:
-            if lay is not None and type(e) is bytes:
-                u = _layout_values(e, lay)
+            try:
+                u = _layout_values(e, lay) if lay is not None else None  # entries are bytes (_log_entries)
                 if u is not None:
-                    try:
-                        self._admit(obs_key, "obs", u[0], u[1], u[2])
-                    except Rejection as r:
-                        with contextlib.suppress(Rejection):  # counted, skipped
-                            self._reject(Rejection(r.reason, r.detail, kind=r.kind, key=obs_key))
-                        continue
+                    self._admit(obs_key, "obs", u[0], u[1], u[2])
                     out.append({"id": u[0], "inc": u[1], "seq": u[2], "t": u[3], "sent_ns": u[4],
                                 "w": list(u[5:5 + n]), "v": list(u[5 + n:])})
                     continue
-            try:
                 m = _unpack(e)
                 if (type(m) is dict and m.keys() == _OBS_FIELDS and type(m["ver"]) is int and m["ver"] == WIRE_VERSION
                         and m["kind"] == "obs" and _fast_obs_values(m, n, _FLOAT_TYPE) is not None):
