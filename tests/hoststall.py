@@ -8,11 +8,21 @@ whether the host was saturated in it (`worst_window.saturated`, tvf_mesh.reports
 wrapped here runs once more when, and only when, its first attempt failed and either holds for that
 attempt's worst second; the second attempt must pass on its own, so a regression still fails (both
 times: a tick that costs too much saturates the second attempt as well), and the first attempt's
-failure, worst second and host state are printed."""
+failure, worst second and host state are printed.
+
+A host that is both slow and saturated for a whole run is another matter: on a day when this VM
+runs three times slower, Example 1 at 200 Hz (eight processes; eleven with the lab's router and
+queue) needs more CPU than its two cores have, and every attempt that day meets the same host.
+Such a run is held to the bounds the product keeps on a saturated host (SlowHost.bound: what
+degrades, and by how much at most; the report names the saturation, which is asserted), and only
+when a plain Python loop timed outside the run measured the host slow as well: a regression that
+makes the product heavier saturates a host of normal speed, and that run is still held to the
+goals."""
 
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,6 +33,57 @@ def host_state() -> str:
     cpu = Path("/proc/stat").read_text().splitlines()[0].split()
     steal_s = int(cpu[8]) / os.sysconf("SC_CLK_TCK") if len(cpu) > 8 else float("nan")
     return f"load average {Path('/proc/loadavg').read_text().split()[:3]}, steal {steal_s:.1f} s since boot"
+
+
+# A plain Python loop of 20 M additions on this VM: ~2 s on a normal day, 1.1-1.5 s at a fast hour,
+# 4-6 s at the slow hours whose suites failed on saturation (docs/benchmarks.md). A host this much
+# slower than a normal day is slow.
+NORMAL_LOOP_S = 2.0
+SLOW_FACTOR = 1.25
+LOOP_N = 2_000_000
+
+
+def loop_slowdown() -> float:
+    """This host's speed now against a normal day: the best of two runs of 2 M additions, scaled to
+    20 M, over NORMAL_LOOP_S (> 1: slower)."""
+    best = float("inf")
+    for _ in range(2):
+        t0 = time.perf_counter()
+        s = 0
+        for i in range(LOOP_N):
+            s += i
+        best = min(best, time.perf_counter() - t0)
+    return best * (20_000_000 / LOOP_N) / NORMAL_LOOP_S
+
+
+class SlowHost:
+    """Which bounds a networked run is held to: made before the run (its loop is timed then) and
+    judged with the run's report. ``slow`` when the host was slow before or after the run (the
+    loop, outside the run) AND saturated over it (the report's ``hosts_saturated``: at least 0.9
+    of its CPUs busy); ``bound(goal, saturated)`` is then the second. ``why`` says which and why,
+    for every assertion message."""
+
+    def __init__(self) -> None:
+        self.before = loop_slowdown()
+        self.after: float | None = None
+        self.slow = False
+        self.why = f"host at {self.before:.2f}x a normal day's loop, not judged yet"
+
+    def judge(self, net: dict[str, Any]) -> bool:
+        self.after = loop_slowdown()
+        slowdown = max(self.before, self.after)
+        busy = net.get("host_busy") or {}
+        means = [float(b["mean"]) for b in busy.values() if isinstance(b, dict) and "mean" in b]
+        saturated = bool(net.get("hosts_saturated"))
+        self.slow = slowdown >= SLOW_FACTOR and saturated
+        self.why = (f"host {self.before:.2f}x / {self.after:.2f}x a normal day's loop (before / after the run), "
+                    f"busy {max(means, default=float('nan')):.3f} over the run, saturated {saturated}: "
+                    + ("held to the saturated host's bounds" if self.slow else "held to the goals") + f"; {host_state()}")
+        print(f"slow host? {self.why}")
+        return self.slow
+
+    def bound(self, goal: float, saturated: float) -> float:
+        return saturated if self.slow else goal
 
 
 def once_more_if_the_host_explains(body: Callable[[Path, dict[str, Any]], None], tmp_path: Path) -> None:

@@ -212,10 +212,13 @@ def _token_keys(probe: dict[str, Any]) -> set[str]:
     return {t.split(":", 1)[1] for t in probe["tokens_seen"]}
 
 
-def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: dict[str, Any], run: Any) -> None:
+def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: dict[str, Any], run: Any,
+                        host: Any) -> None:
     """The shared assertions: nothing a rogue sent reached anyone, and the swarm did not notice.
     `probes`: the JSON of each probe; `metrics`: `tvf report --compare-sim --json`; `run`: the
-    recording (tvf_mesh.runfile.recording.read_run)."""
+    recording (tvf_mesh.runfile.recording.read_run); `host`: the run's tests.hoststall.SlowHost,
+    judged here with `metrics`."""
+    host.judge(metrics)
     p = f"tvf/{swarm}/"
     intr = probes["intruders"]
     assert all(v.startswith("refused") for v in intr.values()), intr  # (i) no session without our CA
@@ -247,9 +250,11 @@ def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: 
     assert not any("rogue" in st for st in run.stats[3]), "a forged statistics record was recorded"
     assert float(np.max(run.agents[3].t)) < ROGUE_T
     # observer outputs are datagrams: a few may drop when the probes' sessions join (the router
-    # redeclares; seen once 4 of 3 600 on one link, in an 85 ms gap, 0 in other runs)
-    assert metrics["observer_delivery_min"] >= 0.99 and metrics["recorded_fraction"] >= 0.99, (
-        metrics["observer_delivery_min"], metrics["recorded_fraction"], metrics["links"])
+    # redeclares; seen once 4 of 3 600 on one link, in an 85 ms gap, 0 in other runs); a slow host
+    # saturated all run loses more at the senders (their queues full while they wait for a CPU)
+    least = host.bound(0.99, 0.97)
+    assert metrics["observer_delivery_min"] >= least and metrics["recorded_fraction"] >= least, (
+        metrics["observer_delivery_min"], metrics["recorded_fraction"], least, host.why, metrics["links"])
     assert metrics["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     from tests.hoststall import (  # here: this file also runs as the probes' script
         assert_matches_its_replay,
@@ -257,13 +262,14 @@ def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: 
     )
 
     fig = (metrics["ratio_to_replay"], metrics["replay_coverage"], metrics["ratio_to_sim"], metrics.get("worst_window"),
-           metrics.get("host_busy"), host_state())
+           host.why, host_state())
     # the error is unaffected: it is what the simulator computes from the run's own sample ages (so
     # every value every follower used was genuine), to rounding, however busy the host was
     assert_matches_its_replay(metrics, 1e-3)
     # and against the link model: 1.0-1.1 on a quiet host, a saturated one adds its stalls (1.82 and
-    # 2.41 at 97-98 % busy); 4x still catches a swarm the probes threw off
-    assert 0.67 <= float(metrics["ratio_to_sim"]) <= 4.0, fig
+    # 2.41 at 97-98 % busy, 4.04 in a CI run at a slow hour); 4x still catches a swarm the probes
+    # threw off, and 8x on a slow host saturated all run (a swarm thrown off stays near its ~20 at t = 0)
+    assert 0.67 <= float(metrics["ratio_to_sim"]) <= host.bound(4.0, 8.0), fig
 
 
 def main(argv: list[str] | None = None) -> int:

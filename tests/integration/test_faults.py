@@ -18,6 +18,7 @@ from mcap.records import Channel, Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from tests.conftest import ROOT
+from tests.hoststall import SlowHost
 from tests.integration.test_swarm import _host_state, tvf, unique_topology
 from tvf_mesh.agents.recorder import QUEUE_CAP
 from tvf_mesh.reports.netreport import agent_stalls, common_stalls, network_metrics
@@ -199,6 +200,7 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
     topo = unique_topology(tmp_path, base, "latekill")
     out = tmp_path / "run.mcap"
     log = tmp_path / "run.logs" / "recorder.log"
+    host = SlowHost()
     swarm = _swarm(topo, out, duration, "--restart", "1", *extra)
     try:
         pid = _pid(f"tvf_mesh.cli record .*--out {out}", time.monotonic() + 90)
@@ -221,7 +223,8 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
             swarm.kill()
     assert swarm.returncode == 0, err[-2000:]
     report = json.loads(out.with_suffix(".report.json").read_text())
-    state = f"{_host_state()}; common stalls {report.get('common_stalls')}"
+    host.judge(report)
+    state = f"{host.why}; common stalls {report.get('common_stalls')}"
     lost_s = (kill_ns - newest_ns) / 1e9
     first = read_run(out, parts=False)
     assert first.truncated and first.recorder
@@ -233,9 +236,12 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
                f"{report.get('recorder_cost_us')} us per message, dropped {report.get('recorder_dropped')}; {state}")
     assert n > 1000 and 0.0 <= lost_s <= 1.5, figures
     assert lag is not None and report.get("recorder_queue_max", 0) <= QUEUE_CAP + 100, figures  # + stats
-    # drops are allowed (counted, logged, reported): they are how the bound holds on a busy day
-    assert lag <= 1.0, figures
-    assert "WARNING: the recorder fell behind" not in stdout, figures  # and the report says so
+    # drops are allowed (counted, logged, reported): they are how the bound holds on a busy day. A
+    # slow host saturated all run starves even the real-time recorder at times (CI at a slow hour:
+    # 2.03 and 3.22 s, with the newest message on disk 0.18-0.19 s before the kill): held to 4 s
+    # there, and the report must say it fell behind whenever it did
+    assert lag <= host.bound(1.0, 4.0), figures
+    assert ("WARNING: the recorder fell behind" in stdout) is (lag > 1.0), figures
     print(f"{base} recorder SIGKILL at t = {kill_at:g} s: newest message on disk {lost_s:.3f} s before the kill; "
           f"recorder lag max {lag:.3f} s, cost {report.get('recorder_cost_us')} us per message, "
           f"CPU {report.get('recorder_cpu_share')} of a core; {_host_state()}")
@@ -256,6 +262,7 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
     3. follower 5's clock 20 ms ahead all along (within the 50 ms bound): the report measures it."""
     topo = unique_topology(tmp_path, "example1", "faults")
     out = tmp_path / "run.mcap"
+    host = SlowHost()
     swarm = _swarm(topo, out, 40.0, "--restart", "1", "--skew", "5:20ms")
     log3 = tmp_path / "run.logs" / "follower-3.log"
     lead = None
@@ -295,6 +302,7 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
     gaps = {a: float(np.max(np.diff(run.agents[a].t))) for a in (1, 2, 4, 5, 6)}
     assert max(gaps.values()) < 0.05, gaps  # the others never stopped ticking, in either fault
     net = network_metrics(run)
+    host.judge(net)
     from3 = {ln["dst"]: ln for ln in net["links"] if ln["src"] == 3}
     assert sorted(from3) == [1, 6]
     for ln in from3.values():  # 3's out-neighbours saw a restart, not loss
@@ -307,8 +315,12 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
     # every other follower's link delivers everything; the leader's two links lose samples of its
     # catch-up after the freeze (below): ~600 ticks run back to back, whose samples overflow its send
     # queue (16 batches) and are dropped, not queued (observer outputs are best-effort, DROP; the
-    # newest is what a receiver uses). Seen: 409 and 416 of the 600.
-    assert all(ln["delivery"] == 1.0 for ln in net["links"] if ln["dst"] != 3 and ln["src"] != 0), net["links"]
+    # newest is what a receiver uses). Seen: 409 and 416 of the 600. On a slow host saturated all
+    # run a sender waiting for a CPU past its queue's depth drops a few too (CI at a slow hour: 7
+    # of ~8 000 on one link): 0.5 % there
+    least = host.bound(1.0, 0.995)
+    assert all(ln["delivery"] >= least for ln in net["links"] if ln["dst"] != 3 and ln["src"] != 0), (
+        least, host.why, net["links"])
     from0 = [ln for ln in net["links"] if ln["src"] == 0]
     assert all(ln["lost"] <= 3.0 * 200 + 20 for ln in from0), from0
     assert net["recorded_fraction"] >= 0.98, net["recorded_fraction"]

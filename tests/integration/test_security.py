@@ -25,7 +25,7 @@ import pytest
 import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES
-from tests.hoststall import once_more_if_the_host_explains
+from tests.hoststall import SlowHost, once_more_if_the_host_explains
 from tests.integration.test_swarm import unique_topology
 from tests.security_probe import check_rogue_outcome
 from tvf_mesh.deploy.plan import Plan, make_plan, zenoh_client_config, zenoh_router_config
@@ -315,6 +315,7 @@ def _rogues_against_the_routed_swarm(tmp_path: Path, seen: dict[str, Any]) -> No
     topo = unique_topology(tmp_path, "example1", "sec")
     swarm = load_scenario(topo).name
     forged = forged_identity(tmp_path, swarm)
+    host = SlowHost()
     t0 = time.monotonic()
     with loopback_deployment(tmp_path, topo, 18.0) as dep:
         def at_t1() -> None:
@@ -330,7 +331,7 @@ def _rogues_against_the_routed_swarm(tmp_path: Path, seen: dict[str, Any]) -> No
     run = read_run(dep.work / "run.mcap")
     m = report(dep.work / "run.mcap")
     seen["worst_window"] = m.get("worst_window")
-    check_rogue_outcome(swarm, probes, m, run)
+    check_rogue_outcome(swarm, probes, m, run, host)
     print(f"secure loopback: {wall:.1f} s; rogue sent {sum(probes['rogue']['sent'].values())} messages in "
           f"{probes['rogue']['rounds']} rounds, delivered 0; intruders {probes['intruders']}; observers accepted "
           f"{probes['observer-3']['accepted']} / {probes['observer-1']['accepted']} genuine; ratio_to_sim "

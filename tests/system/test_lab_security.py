@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 
 from tests.conftest import ROOT, TOPOLOGIES
+from tests.hoststall import SlowHost
 from tests.integration.test_security import Deployment, forged_identity, run_probes
 from tests.security_probe import check_rogue_outcome
 from tvf_mesh.deploy.lab import LabHost, Layout, setup_commands
@@ -47,6 +48,7 @@ def intruder_commands(prefix: str) -> list[list[str]]:
 
 def test_rogue_sessions_cannot_reach_the_secure_lab(tmp_path: Path) -> None:
     out = tmp_path / "lab.mcap"
+    host = SlowHost()
     t0 = time.monotonic()
     lab = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "lab", str(EX1), "--duration", "16", "--out", str(out),
                             "--compare-sim", "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -93,7 +95,7 @@ def test_rogue_sessions_cannot_reach_the_secure_lab(tmp_path: Path) -> None:
     assert prof["transport"] == "quic+tls" and prof["security"] == "mtls+acl"
     # the lab's CA signed the run's certificates and is gone: nothing more can be signed for this run
     assert not (tmp_path / "lab.lab" / "certs" / "ca.key").exists()
-    check_rogue_outcome("example1", probes, m, read_run(out))
+    check_rogue_outcome("example1", probes, m, read_run(out), host)
     print(f"secure lab: {wall:.1f} s; rogue sent {sum(probes['rogue']['sent'].values())} messages from "
           f"{INTRUDER}, delivered 0; intruders {probes['intruders']}; ratio_to_sim {m['ratio_to_sim']:.3f}")
     assert namespaces(prefix) == []

@@ -56,3 +56,27 @@ def test_a_failure_the_host_does_not_explain_fails_at_once(tmp_path: Path, ww: o
     with pytest.raises(AssertionError, match="a regression"):
         once_more_if_the_host_explains(body, tmp_path)
     assert tried == ["attempt-1"]
+
+
+def test_a_run_is_held_to_the_saturated_bounds_only_on_a_slow_and_saturated_host(monkeypatch: pytest.MonkeyPatch) -> None:
+    import tests.hoststall as hs
+
+    speeds = iter([2.0, 1.0, 1.0, 1.0, 1.0, 3.0])  # before / after of three runs (the loop's slowdown)
+    monkeypatch.setattr(hs, "loop_slowdown", lambda: next(speeds))
+    saturated = {"host_busy": {"vm": {"mean": 0.97, "max_1s": 1.0}}, "hosts_saturated": ["vm"]}
+    slow = hs.SlowHost()
+    assert slow.judge(saturated) and slow.bound(0.995, 0.98) == 0.98 and "saturated host's bounds" in slow.why
+    # a host of normal speed that the run saturated: a heavier product, held to the goal
+    normal = hs.SlowHost()
+    assert not normal.judge(saturated) and normal.bound(0.995, 0.98) == 0.995 and "goals" in normal.why
+    # slow (measured after the run) but not saturated: the goal
+    idle = hs.SlowHost()
+    assert not idle.judge({"host_busy": {"vm": {"mean": 0.6, "max_1s": 0.9}}, "hosts_saturated": []})
+    assert idle.bound(0.995, 0.98) == 0.995
+
+
+def test_the_loop_measures_this_host() -> None:
+    from tests.hoststall import loop_slowdown
+
+    s = loop_slowdown()
+    assert 0.05 < s < 20.0, s  # a few tenths of a second of a plain loop on any host this suite runs on
