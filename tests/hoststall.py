@@ -43,15 +43,18 @@ SLOW_FACTOR = 1.25
 LOOP_N = 2_000_000
 
 
+# the loop of docs/benchmarks.md's `loop`, as `python3 -c` runs it: at module level, its names
+# globals (a function's locals run it 2.3x faster)
+_LOOP = compile(f"s = 0\nfor i in range({LOOP_N}):\n    s += i\n", "<loop>", "exec")
+
+
 def loop_slowdown() -> float:
     """This host's speed now against a normal day: the best of two runs of 2 M additions, scaled to
     20 M, over NORMAL_LOOP_S (> 1: slower)."""
     best = float("inf")
     for _ in range(2):
         t0 = time.perf_counter()
-        s = 0
-        for i in range(LOOP_N):
-            s += i
+        exec(_LOOP, {})
         best = min(best, time.perf_counter() - t0)
     return best * (20_000_000 / LOOP_N) / NORMAL_LOOP_S
 
