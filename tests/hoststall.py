@@ -14,7 +14,7 @@ A host that is both slow and saturated for a whole run is another matter: on a d
 runs three times slower, Example 1 at 200 Hz (eight processes; eleven with the lab's router and
 queue) needs more CPU than its two cores have, and every attempt that day meets the same host.
 Such a run is held to the bounds the product keeps on a saturated host (SlowHost.bound: what
-degrades, and by how much at most; the report names the saturation, which is asserted), and only
+degrades, and by how much at most; the run's own report must name the saturation), and only
 when a plain Python loop timed outside the run measured the host slow as well: a regression that
 makes the product heavier saturates a host of normal speed, and that run is still held to the
 goals."""

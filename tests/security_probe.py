@@ -256,13 +256,10 @@ def check_rogue_outcome(swarm: str, probes: dict[str, dict[str, Any]], metrics: 
     assert metrics["observer_delivery_min"] >= least and metrics["recorded_fraction"] >= least, (
         metrics["observer_delivery_min"], metrics["recorded_fraction"], least, host.why, metrics["links"])
     assert metrics["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
-    from tests.hoststall import (  # here: this file also runs as the probes' script
-        assert_matches_its_replay,
-        host_state,
-    )
+    from tests.hoststall import assert_matches_its_replay  # here: this file also runs as the probes' script
 
     fig = (metrics["ratio_to_replay"], metrics["replay_coverage"], metrics["ratio_to_sim"], metrics.get("worst_window"),
-           host.why, host_state())
+           host.why)
     # the error is unaffected: it is what the simulator computes from the run's own sample ages (so
     # every value every follower used was genuine), to rounding, however busy the host was
     assert_matches_its_replay(metrics, 1e-3)
