@@ -45,12 +45,13 @@ def _spin(share: float, period_ns: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0], usage="%(prog)s SHARE [--period-ms MS] -- COMMAND ...")
     ap.add_argument("share", type=float, help="the share of every CPU taken, 0 < share < 0.95")
     ap.add_argument("--period-ms", type=float, default=2.0, help="the spinners' period (default 2 ms)")
-    ap.add_argument("command", nargs=argparse.REMAINDER, help="-- the command to run")
-    a = ap.parse_args(argv)
-    cmd = a.command[1:] if a.command[:1] == ["--"] else a.command
+    args = sys.argv[1:] if argv is None else argv
+    cut = args.index("--") if "--" in args else len(args)
+    a = ap.parse_args(args[:cut])  # the command follows "--" (its own options are not ours)
+    cmd = args[cut + 1:]
     if not 0.0 < a.share < 0.95 or not cmd:
         ap.error(f"expected a share in (0, 0.95) and a command after --, got share {a.share} and command {cmd}")
     spinners = []
