@@ -363,9 +363,10 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
     # the leader estimate drifts by u_0's change since the last sample: seen 1.6 (with u_0 taken as
     # 0 it was 3.7-4.8); an outage that changed nothing would leave it at its level before (0.1)
     assert 2.0 * track_pre < track_out < 3.0, (track_out, track_pre)
-    back_lost, tail = _recovery(t, mx, lost_to, skip=excused(run, t, lost_to))
-    assert back_lost < 10.0, back_lost
-    assert tail < 0.6, tail
+    steady = host.bound(0.6, 1.0)  # Example 1's steady state; a slow, saturated host's is higher
+    back_lost, tail = _recovery(t, mx, lost_to, steady, skip=excused(run, t, lost_to))
+    assert back_lost < 10.0, (back_lost, host.why)
+    assert tail < steady, (tail, host.why)
     # 3. the clock skew, measured against the recorder (short by the minimum one-way delay)
     clock = net["clock_offset_ms"]
     assert 19.0 < clock["5"] <= 20.0 and all(abs(v) < 1.0 for a, v in clock.items() if a != "5"), clock

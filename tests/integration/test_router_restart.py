@@ -32,25 +32,27 @@ pytestmark = pytest.mark.timeout(240)
 BOUND = 0.6  # Example 1's steady-state error bound (the fault tests' recovery criterion)
 
 
-def recovered(run: RunData, fault_t: float, back_t: float, within_s: float) -> tuple[float, float, float, float]:
-    """The tracking error under BOUND over the 2 s before the fault, its peak after it, how long after
-    `back_t` it is back under BOUND for good (asserted < within_s), and its max over the last 5 s
-    (asserted under BOUND): (before, peak, back after, last 5 s). A moment after a pause of the whole
-    host is left out of the last two (test_faults.excused)."""
+def recovered(run: RunData, fault_t: float, back_t: float, within_s: float,
+              bound: float = BOUND) -> tuple[float, float, float, float]:
+    """The tracking error under `bound` over the 2 s before the fault, its peak after it, how long after
+    `back_t` it is back under `bound` for good (asserted < within_s), and its max over the last 5 s
+    (asserted under `bound`): (before, peak, back after, last 5 s). A moment after a pause of the whole
+    host is left out of the last two (test_faults.excused). `bound`: BOUND, or a slow, saturated
+    host's (tests.hoststall.SlowHost: its steady state is higher, e.g. a compose twin of 0.70)."""
     t, _, mx = tracking_errors(run)
     before = float(mx[(t > fault_t - 2.0) & (t < fault_t)].max())
     peak = float(mx[t > fault_t].max())
     skip = excused(run, t, back_t)
-    back_s, tail = _recovery(t, mx, back_t, BOUND, skip=skip)
+    back_s, tail = _recovery(t, mx, back_t, bound, skip=skip)
     # on failure, say when it was above (and the stalls of single agents, which are not excused)
-    above = t[(t > back_t) & (mx > BOUND) & ~skip]
+    above = t[(t > back_t) & (mx > bound) & ~skip]
     late = {a: s["late_ms"].reshape(-1)[s.t > back_t] for a, s in run.agents.items() if s.get("late_ms") is not None}
-    where = (f"above {BOUND} at t = {above.min():.2f}..{above.max():.2f} s ({above.size} samples); largest "
+    where = (f"above {bound} at t = {above.min():.2f}..{above.max():.2f} s ({above.size} samples); largest "
              f"lateness after t = {back_t:.2f} s per agent: "
              + ", ".join(f"{a} {np.max(v, initial=0.0):.0f} ms" for a, v in late.items())) if above.size else ""
-    assert before < BOUND, before
-    assert back_s < within_s, (back_s, within_s, where)
-    assert tail < BOUND, (tail, where)
+    assert before < bound, (before, bound)
+    assert back_s < within_s, (back_s, within_s, bound, where)
+    assert tail < bound, (tail, bound, where)
     return before, peak, back_s, tail
 
 
@@ -176,7 +178,7 @@ def _restart_and_check(tmp_path: Path, seen: dict[str, Any]) -> None:
     # ... and their neighbours' samples, older than 0.5 s, were left out (stale edges)
     assert all(finals[a]["stale_edge_ticks"] > 0 for a in (2, 3, 5, 6)), {a: finals[a]["stale_edge_ticks"] for a in finals}
     # recovery: back under the steady-state bound (seen: 3.4-3.5 s after the return), under it for the last 5 s
-    before, peak, back_s, tail = recovered(run, t_kill, t_up, 8.0)
+    before, peak, back_s, tail = recovered(run, t_kill, t_up, 8.0, host.bound(BOUND, 1.0))
     per_link = ", ".join(f"{s}->{d} {ln['link_gap_max_s']:.2f}" for (s, d), ln in sorted(links.items()))
     print(f"router SIGKILL at t = {t_kill:.2f} s, accepting again at t = {t_up:.2f} s (down {downtime:.2f} s); "
           f"clients reconnected {reconnect:.2f} s after; link gaps "

@@ -163,7 +163,8 @@ def _cut_and_check(tmp_path: Path, seen: dict[str, Any]) -> None:
     lost = {d: links[(0, d)]["lost"] for d in (1, 4)}
     # recovery: back under the steady-state bound (seen: 0.24-5.4 s after the restore; 11.3 and 11.6 s
     # once each on a busy hour, every agent 45-87 ms late after the restore), under it for the last 5 s
-    before, peak, back_s, tail = recovered(run, cut_on, cut_off, 15.0)
+    # (an emulated slow host, 99 % busy: the tail 0.69 over the last 5 s; a slow, saturated host is held to 1.0)
+    before, peak, back_s, tail = recovered(run, cut_on, cut_off, 15.0, host.bound(BOUND, 1.0))
     gap_txt = ", ".join(f"0->{d} {links[(0, d)]['link_gap_max_s']:.2f}" for d in (1, 4))
     print(f"lab link cut (leader's host, t = {cut_on:.3f} -> {cut_off:.3f} s): {dropped} packets dropped; the host's "
           f"first packet {first_tx:.2f} s after the restore; leader links back at t = "
