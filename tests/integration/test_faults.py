@@ -237,7 +237,7 @@ def test_recorder_sigkill_late_in_the_run_loses_at_most_its_lag_bound(
     assert n > 1000 and 0.0 <= lost_s <= 1.5, figures
     assert lag is not None and report.get("recorder_queue_max", 0) <= QUEUE_CAP + 100, figures  # + stats
     # drops are allowed (counted, logged, reported): they are how the bound holds on a busy day. A
-    # slow host saturated all run starves even the real-time recorder at times (CI at a slow hour:
+    # slow host saturated all run starves even the real-time recorder at times (a suite run at loop 6 s:
     # 2.03 and 3.22 s, with the newest message on disk 0.18-0.19 s before the kill): held to 4 s
     # there, and the report must say it fell behind whenever it did
     assert lag <= host.bound(1.0, 4.0), figures
@@ -316,7 +316,7 @@ def test_follower_restart_leader_loss_and_clock_skew_in_one_run(tmp_path: Path) 
     # catch-up after the freeze (below): ~600 ticks run back to back, whose samples overflow its send
     # queue (16 batches) and are dropped, not queued (observer outputs are best-effort, DROP; the
     # newest is what a receiver uses). Seen: 409 and 416 of the 600. On a slow host saturated all
-    # run a sender waiting for a CPU past its queue's depth drops a few too (CI at a slow hour: 7
+    # run a sender waiting for a CPU past its queue's depth drops a few too (a suite run at loop 6 s: 7
     # of ~8 000 on one link): 0.5 % there
     least = host.bound(1.0, 0.995)
     assert all(ln["delivery"] >= least for ln in net["links"] if ln["dst"] != 3 and ln["src"] != 0), (
