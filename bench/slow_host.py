@@ -6,8 +6,10 @@ PERIOD, above every real-time and normal task, as a hypervisor's steal or a busy
 
 For reproducing, on a fast day, the slow hours at which this VM runs the suite 3-5 times slower
 (docs/benchmarks.md). Calibrated against those hours by the figures they produced, not by the loop:
-a plain Python loop slows by 1 / (1 - SHARE) (0.45: 1.8x, 0.65: 2.9x), the networked runs more,
-since a task woken inside a spinner's slice waits up to SHARE * PERIOD. At 0.45 (2 ms) the lab cut,
+the plain loop of 20 M additions (1.1 s that day) took 3.9-4.2 s at 0.65 of 2 ms, 2.0 s at 0.6 of
+2 ms, 1.85 s at 0.6 of 1 ms, 2.6 s at 0.7 of 1 ms (not 1 / (1 - SHARE): the kernel holds a deadline
+task to its budget only so finely), while the networked runs slow more, since a task woken inside a
+spinner's slice waits up to SHARE * PERIOD. At 0.45 (2 ms) the lab cut,
 the secure routed swarm, the router restart and the recorder kills passed with the goals' bounds
 (the lab 87 % busy); at 0.55 the lab was saturated (99.99 % busy) and lost 10-15 % of the samples
 of its uncut links, harsher than the slowest CI run on record (97 % busy, 0.994). Needs root (a
