@@ -31,6 +31,15 @@ class SimulationError(TvfError):
     """The simulator cannot run the request (bad option, numerical divergence)."""
 
 
+class SimulationDiverged(SimulationError):
+    """The simulated state became non-finite: a prediction (the configuration is unstable at this
+    step or under these links), not a malformed request; ``t`` is the first step that was."""
+
+    def __init__(self, message: str, t: float) -> None:
+        super().__init__(message)
+        self.t = t
+
+
 class RecordingError(TvfError):
     """An MCAP file cannot be written or read as a tvf_mesh run."""
 

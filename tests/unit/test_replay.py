@@ -152,3 +152,34 @@ def test_the_report_says_when_the_runs_ages_explain_its_excess(capsys: pytest.Ca
     assert "the 2.00x over the link model came with the ages the run had" in out
     _print_network({**base, "ratio_to_replay": 1.6})  # the replay does not explain it: no such line
     assert "came with the ages" not in capsys.readouterr().out
+
+
+def test_a_diverging_simulation_names_its_first_non_finite_step() -> None:
+    """A state that overflows (a leader started at 1e300: the adaptive gains square the error) is a
+    SimulationDiverged carrying the first step whose error is non-finite, not the end of the
+    20 000-step chunk the check runs after."""
+    from dataclasses import replace
+
+    from tvf_mesh.errors import SimulationDiverged
+
+    sc, gains = scenario_and_gains("example1")
+    huge = replace(sc, initial=replace(sc.initial, leader_x=(1e300,) * sc.dynamics.n))
+    with pytest.raises(SimulationDiverged, match=r"simulation diverged at t = \d+\.\d{3} s") as e:
+        simulate(huge, gains, duration=30.0, dt=DT, progress=False)
+    print(f"diverged at t = {e.value.t} s")
+    assert 0.0 <= e.value.t < 1.0, e.value.t
+    assert f"t = {e.value.t:.3f} s" in str(e.value)
+
+
+def test_the_report_says_when_a_twin_diverged(capsys: pytest.CaptureFixture[str]) -> None:
+    """A twin that diverges under the run's measured links is reported as that prediction (the run's
+    own figures kept), not as a failed report (netreport.compare_sim)."""
+    from tvf_mesh.cli.reports import _print_network
+
+    _print_network({"processes": 12, "tracking_error_max_last_10s": 7.5, "sim_tracking_error_max_last_10s": None,
+                    "sim_diverged_at_s": 51.695, "ratio_to_sim": None, "replay_tracking_error_max_last_10s": None,
+                    "replay_diverged_at_s": 55.0, "ratio_to_replay": None, "replay_coverage": 0.9})
+    out = capsys.readouterr().out
+    assert "digital twin: the simulator DIVERGED at t = 51.695 s under the run's measured links" in out, out
+    assert "network 7.5 over the last 10 s" in out, out
+    assert "replay twin (every link's sample ages, tick by tick): DIVERGED at t = 55.000 s" in out, out

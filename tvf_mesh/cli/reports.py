@@ -131,9 +131,15 @@ def _print_network(m: dict[str, Any]) -> None:
             f"{a} {v:+.2f} ms" for a, v in clock.items()) + f"; spread {f(m.get('clock_offset_spread_ms'), ' ms')}")
     if m.get("rejected"):
         print(f"rejected messages by reason: {m['rejected']}")
-    if "sim_tracking_error_max_last_10s" in m:
+    if m.get("sim_diverged_at_s") is not None:
+        print(f"digital twin: the simulator DIVERGED at t = {m['sim_diverged_at_s']:.3f} s under the run's measured links "
+              f"(it predicts this configuration unstable with them); network {f(m.get('tracking_error_max_last_10s'))} "
+              "over the last 10 s")
+    elif "sim_tracking_error_max_last_10s" in m:
         print(f"digital twin: network {f(m.get('tracking_error_max_last_10s'))} vs simulator "
               f"{f(m.get('sim_tracking_error_max_last_10s'))} over the last 10 s (ratio {f(m.get('ratio_to_sim'))})")
+    if m.get("replay_diverged_at_s") is not None:
+        print(f"replay twin (every link's sample ages, tick by tick): DIVERGED at t = {m['replay_diverged_at_s']:.3f} s")
     if m.get("replay_tracking_error_max_last_10s") is not None:
         cov = m.get("replay_coverage")
         print(f"replay twin (every link's sample ages, tick by tick; {f(None if cov is None else 100 * cov)} % of "

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from tvf_mesh.errors import RecordingError
+from tvf_mesh.errors import RecordingError, SimulationDiverged
 from tvf_mesh.runfile.recording import AgentSeries, RunData
 
 
@@ -588,24 +588,38 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None, *, link_mo
 
     out: dict[str, Any] = {}
     if link_model:
-        res = twin(None)
-        sim_last = res.summary.get("tracking_error_max_last_10s")
-        out = {
-            "sim_tracking_error_max_last_10s": sim_last,
-            "sim_tracking_error_final": res.summary.get("tracking_error_final"),
-            "sim_segments": res.summary.get("segments"),
-            "sim_c_bounded": res.summary.get("c_bounded"),
-            "ratio_to_sim": (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None,
-            "sim_settings": {"dt": dt, "duration": duration, "variant": settings.get("variant"),
-                             "compensation": comp, "adaptation": ad.to_json(), "exchange_period": xp,
-                             "links": [list(x) for x in links]},
-        }
+        # A twin that diverges is a prediction (these links make this configuration unstable), so it is
+        # reported as one, with the run's own figures kept, rather than ending the report (a saturated
+        # Example 2 measured holds on 76-88 % of the ticks, and both twins diverged at 55-60 s)
+        sim_settings = {"dt": dt, "duration": duration, "variant": settings.get("variant"), "compensation": comp,
+                        "adaptation": ad.to_json(), "exchange_period": xp, "links": [list(x) for x in links]}
+        try:
+            res = twin(None)
+        except SimulationDiverged as e:
+            out = {"sim_tracking_error_max_last_10s": None, "sim_tracking_error_final": None, "sim_segments": None,
+                   "sim_c_bounded": False, "ratio_to_sim": None, "sim_diverged_at_s": e.t, "sim_settings": sim_settings}
+        else:
+            sim_last = res.summary.get("tracking_error_max_last_10s")
+            out = {
+                "sim_tracking_error_max_last_10s": sim_last,
+                "sim_tracking_error_final": res.summary.get("tracking_error_final"),
+                "sim_segments": res.summary.get("segments"),
+                "sim_c_bounded": res.summary.get("c_bounded"),
+                "ratio_to_sim": (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None,
+                "sim_diverged_at_s": None,
+                "sim_settings": sim_settings,
+            }
     steps = int(round(duration / dt))
     trace, coverage = replay_trace(run, dt, steps, links)
     replay: dict[str, Any] = {"replay_tracking_error_max_last_10s": None, "replay_c_bounded": None,
-                              "ratio_to_replay": None, "replay_coverage": coverage}
+                              "ratio_to_replay": None, "replay_coverage": coverage, "replay_diverged_at_s": None}
+    rp = None
     if trace:
-        rp = twin(trace)
+        try:
+            rp = twin(trace)
+        except SimulationDiverged as e:
+            replay.update(replay_c_bounded=False, replay_diverged_at_s=e.t)
+    if rp is not None:
         # judged at the run's own samples (its telemetry rows, 50 Hz by default), not every step: at
         # 10 ms / 5 % the error's ripple between rows alone made the two maxima 5e-4 apart
         t_net, _, _ = tracking_errors(run)

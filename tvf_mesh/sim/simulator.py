@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import expm
 
-from tvf_mesh.errors import SimulationError
+from tvf_mesh.errors import SimulationDiverged, SimulationError
 from tvf_mesh.jit import jit
 from tvf_mesh.model.design import Gains
 from tvf_mesh.model.scenario import FloatArray, Scenario
@@ -616,10 +616,10 @@ def simulate(
                 if record or key in ("t", "c"):
                     rec[key].append(arr[:nrec].copy())
             if not np.isfinite(err[k0 + K - 1]):
-                raise SimulationError(
-                    f"simulation diverged at t = {(k0 + K) * h:.3f} s (non-finite state); "
-                    "expected finite gains and dt small enough for the plant"
-                )
+                t_bad = (k0 + int(np.flatnonzero(~np.isfinite(err[k0 : k0 + K]))[0])) * h
+                raise SimulationDiverged(
+                    f"simulation diverged at t = {t_bad:.3f} s (non-finite state); "
+                    "expected finite gains and dt small enough for the plant", t_bad)
             k0 += K
             bar.update(K)
         bar.close()
