@@ -357,6 +357,31 @@ def test_several_followers_per_process(tmp_path: Path) -> None:
         fin = [s for s in rows if s.get("final")][-1]
         assert fin["realtime"] is root and fin["net_priority"] == 0 and fin["net_threads_raised"] == 0, (aid, fin)
         assert fin["rt_demotions"] == 0, (aid, fin)
+    # no --cpus: every process may run on every CPU the launcher may
+    allowed = sorted(os.sched_getaffinity(0))
+    assert all(t["cpus"] == allowed for t in m["agent_timing"].values()), m["agent_timing"]  # type: ignore[attr-defined]
+
+
+def test_cpus_spread_puts_each_process_on_one_cpu_round_robin(tmp_path: Path) -> None:
+    """`--cpus spread`: every process on one CPU of its own, in start order (recorder, followers,
+    leader) round-robin, as each agent's statistics say (`agent_timing[id].cpus`, read by the process
+    itself); the run as good as ever. A CPU this process may not use is refused by name."""
+    allowed = sorted(os.sched_getaffinity(0))
+    bad = tvf("agent", str(ROOT / "topologies" / "example1.toml"), "--id", "1", "--cpu", str(max(allowed) + 64),
+              "--duration", "1")
+    assert bad.returncode != 0 and f"--cpu: expected one of the CPUs this process may run on {allowed}, got " \
+        f"{max(allowed) + 64}" in bad.stderr, bad.stderr[-2000:]
+    topo = unique_topology(tmp_path, "example1", "spread")
+    out = tmp_path / "spread.mcap"
+    m = swarm(topo, out, 8.0, "--cpus", "spread")
+    timing: dict[str, Any] = m["agent_timing"]  # type: ignore[assignment]
+    order = ["recorder", *(str(i) for i in range(1, 7)), "0"]  # the launcher's start order
+    want = {who: [allowed[j % len(allowed)]] for j, who in enumerate(order)}
+    got = {aid: t["cpus"] for aid, t in timing.items()}
+    print(f"cpus by agent: {got}; busy {m['host_busy']}")
+    assert got == {aid: want[aid] for aid in got} and len(got) == 7, (got, want)
+    assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999, m  # type: ignore[operator]
+    assert m["c_bounded"] is True and 0.67 <= float(m["ratio_to_sim"]) <= 1.5, m  # type: ignore[arg-type]
 
 
 def test_routed_swarm_through_the_python_router(tmp_path: Path) -> None:

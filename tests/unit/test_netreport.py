@@ -224,8 +224,10 @@ def test_agent_timing_host_busy_and_the_worst_window_from_periodic_statistics() 
     timing = agent_timing({0: {"final": True, "tick": a0[-1]["tick"]}, 1: a1[-1]})
     assert timing["1"] == {"tick_cpu_us": {"median": 120.0, "p99": 300.0, "max": 900.0}, "put_max_ms": 0.25,
                            "tick_lateness_max_ms": 0.5, "realtime": None, "zenoh_links": None,
-                           "zenoh_threads": None}
+                           "zenoh_threads": None, "cpus": None}
     assert timing["0"]["tick_cpu_us"] is None and timing["0"]["put_max_ms"] is None
+    # where the process could run, as its statistics say (--cpu: one CPU)
+    assert agent_timing({1: {**a1[-1], "cpus": [1]}})["1"]["cpus"] == [1]
 
 
 def test_a_saturated_host_is_named_and_the_report_says_what_helps(capsys: pytest.CaptureFixture[str]) -> None:

@@ -40,6 +40,7 @@ from tvf_mesh.model.local import local_view
 from tvf_mesh.model.scenario import Scenario
 from tvf_mesh.model.topology import load_scenario
 from tvf_mesh.net.router import setup_logging
+from tvf_mesh.net.sched import spread_cpus
 from tvf_mesh.runfile.recording import clear_run
 
 log = logging.getLogger(__name__)
@@ -459,7 +460,7 @@ def replace_earlier_run(out: Path) -> None:
 def run_swarm(
     path: str, out: str, settings: RunSettings, *, rows: dict[int, str] | None = None,
     grace_s: float = 20.0, per_process: int = 1, restarts: int = 0, gains_file: str | None = None,
-    skews: dict[int, float] | None = None, launched_ns: int | None = None,
+    skews: dict[int, float] | None = None, launched_ns: int | None = None, cpus: str = "off",
 ) -> SwarmResult:
     """Run a local swarm to completion. Raises AgentError naming every process that failed.
 
@@ -503,6 +504,14 @@ def run_swarm(
         raise AgentError("--skew and --per-process: expected one of them (agents sharing a process share its clock)")
     kids = swarm_children(path, outp, gains_path, settings, sc, log_dir, rows, per_process, skews)
     kids[0].argv += ["--launched-ns", str(launched_ns)]  # the recorder: into the manifest
+    if cpus == "spread":  # one CPU per process, in start order (a restarted one keeps its CPU)
+        placed = spread_cpus(len(kids))
+        if not placed:
+            raise AgentError("--cpus spread: expected a platform with CPU affinity (sched_setaffinity), got none")
+        for k, cpu in zip(kids, placed, strict=True):
+            k.argv += ["--cpu", str(cpu)]
+    elif cpus != "off":
+        raise AgentError(f"--cpus: expected off or spread, got {cpus!r}")
     fork = os.environ.get("TVF_SWARM_FORK", "1") != "0"
     threads = len(os.listdir("/proc/self/task"))
     if fork and threads > 1:  # e.g. `tvf experiment` after a simulation or a Zenoh session in-process

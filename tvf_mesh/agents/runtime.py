@@ -33,7 +33,13 @@ from tvf_mesh.agents.step import FollowerStep, LeaderStep, LinkBuffer, Prefetch
 from tvf_mesh.errors import AgentError, TvfError
 from tvf_mesh.model.local import LocalView
 from tvf_mesh.net.keys import SwarmKeys
-from tvf_mesh.net.sched import DEFAULT_NET_PRIORITY, TICK_PRIORITY, RealtimeGuard, net_priority_problem
+from tvf_mesh.net.sched import (
+    DEFAULT_NET_PRIORITY,
+    TICK_PRIORITY,
+    RealtimeGuard,
+    allowed_cpus,
+    net_priority_problem,
+)
 from tvf_mesh.net.ticker import TickStats, run_periodic
 from tvf_mesh.net.transport import (
     Inbox,
@@ -472,6 +478,7 @@ class _Agent:
             "rt_demotions": RT_GUARD.demotions,
             "host_steal_ms": host_steal_ms(),
             "guard_trips": self.guard_trips,
+            "cpus": allowed_cpus(),  # where this process may run (--cpu: one)
         }
         if final:  # what carried this run's traffic, by protocol and reliability (the report's data_plane)
             body["zenoh_links"] = session_links(self.session)

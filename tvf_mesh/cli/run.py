@@ -34,6 +34,7 @@ def cmd_agents(args: argparse.Namespace) -> int:
     from tvf_mesh.agents import launch as _launch
     from tvf_mesh.model.topology import load_scenario
 
+    _place(args)
     ids = _id_list("--ids", args.ids)
     if not ids:
         raise TvfError(f"--ids: expected at least one follower id, got {args.ids!r}")
@@ -51,11 +52,24 @@ def cmd_router(args: argparse.Namespace) -> int:
     return run_router(_net(args, "router"), _net_priority_given(args).get("net_priority", DEFAULT_NET_PRIORITY))
 
 
+def _place(args: argparse.Namespace) -> None:
+    """--cpu: this process (and every thread it starts later) on that CPU alone."""
+    from tvf_mesh.net.sched import cpu_problem, pin_to_cpu
+
+    if args.cpu is None:
+        return
+    bad = cpu_problem(args.cpu)
+    if bad:
+        raise TvfError(bad)
+    pin_to_cpu(args.cpu)
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     """`tvf agent`, `tvf leader`, `tvf record`: one process of a swarm."""
     from tvf_mesh.agents import launch
     from tvf_mesh.model.topology import load_scenario
 
+    _place(args)
     st = _settings(args)
     sc = load_scenario(args.file)
     _check_run_inputs(args, st, sc)
@@ -108,13 +122,13 @@ def cmd_swarm_args(args: argparse.Namespace) -> int:
     from tvf_mesh.agents.launch import command_time_ns
 
     return cmd_swarm(args.file, out, st, args.compare_sim, args.json, ids, args.per_process,
-                     args.restart, args.gains, skews, command_time_ns())
+                     args.restart, args.gains, skews, command_time_ns(), args.cpus)
 
 
 def cmd_swarm(
     path: str, out: str, settings: Any, compare: bool, as_json: bool, row_ids: Sequence[int], per_process: int = 1,
     restarts: int = 0, gains_path: str | None = None, skews: dict[int, float] | None = None,
-    launched_ns: int | None = None,
+    launched_ns: int | None = None, cpus: str = "off",
 ) -> int:
     from tvf_mesh.agents.launch import run_swarm
     from tvf_mesh.model.local import row_toml
@@ -130,7 +144,7 @@ def cmd_swarm(
             f.write_text(row_toml(sc, i))
             rows[i] = str(f)
     res = run_swarm(path, out, settings, rows=rows, per_process=per_process, restarts=restarts, gains_file=gains_path,
-                    skews=skews, launched_ns=launched_ns)
+                    skews=skews, launched_ns=launched_ns, cpus=cpus)
     # with --json, standard output carries the report alone
     say = sys.stderr if as_json else sys.stdout
     print(f"swarm: {len(res.codes)} processes exited {sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s",
@@ -148,16 +162,23 @@ def _live_arg(p: Any) -> None:
                         f"(default {DEFAULT_LIVE}; Foxglove: Open connection, Foxglove WebSocket)")
 
 
+def _cpu_arg(p: Any) -> None:
+    p.add_argument("--cpu", type=int, default=None, metavar="CPU",
+                   help="run this process on CPU alone (tvf swarm --cpus spread sets one per process; default: any)")
+
+
 def add_parsers(sub: Any) -> None:
     """agent, agents, leader, record, router, swarm"""
     p = sub.add_parser("agent", help="run one follower (or the leader) as this process")
     p.add_argument("file")
     p.add_argument("--id", type=int, required=True, dest="agent_id")
     _run_args(p)
+    _cpu_arg(p)
     p = sub.add_parser("agents", help="run several followers in this process (one shared Zenoh session)")
     p.add_argument("file")
     p.add_argument("--ids", required=True, help="comma-separated follower ids")
     _run_args(p)
+    _cpu_arg(p)
     p = sub.add_parser("leader", help="run the leader: x0 under u0(t), observer w0; fixes the epoch")
     p.add_argument("file")
     p.add_argument("--await", dest="await_members", metavar="IDS",
@@ -165,6 +186,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--start-lead", type=_positive("--start-lead"), default=1.0,
                    help="seconds between fixing the epoch and t = 0")
     _run_args(p)
+    _cpu_arg(p)
     p = sub.add_parser("record", help="record every message of the swarm to MCAP")
     p.add_argument("file")
     p.add_argument("--out", required=True)
@@ -174,6 +196,7 @@ def add_parsers(sub: Any) -> None:
                    help="wall-clock ns of the command that launched the run (tvf swarm passes it: startup_s; "
                         "default: $TVF_LAUNCHED_NS)")
     _run_args(p, timed=False)
+    _cpu_arg(p)
     _live_arg(p)
     p = sub.add_parser("router", help="run a Zenoh router (for deployments without zenohd)")
     p.add_argument("--log-level", type=_log_level, default="INFO", help="DEBUG, INFO, WARNING, ERROR or CRITICAL")
@@ -195,5 +218,8 @@ def add_parsers(sub: Any) -> None:
                    help="restart a follower process or the recorder that dies, up to N times each (a follower "
                         "takes its plant over, a recorder writes the run's next part); default 0: a death stops "
                         "the swarm")
+    p.add_argument("--cpus", choices=["off", "spread"], default="off",
+                   help="spread: each process on one CPU of its own, round-robin (CPU per tick -20-30 %% and the "
+                        "swarm's CPU -12-22 %%, but more late ticks when a CPU fills; docs/network.md); default off")
     _live_arg(p)
     _run_args(p)

@@ -75,6 +75,33 @@ RT_BUDGET_S = 1.0
 RT_KILL_S = 10.0
 
 
+def allowed_cpus() -> list[int]:
+    """The CPUs this process may run on (its affinity mask), in order."""
+    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+
+
+def cpu_problem(cpu: object) -> str | None:
+    """Why ``cpu`` is not a CPU this process may be placed on (None when it is)."""
+    allowed = allowed_cpus()
+    if isinstance(cpu, int) and not isinstance(cpu, bool) and cpu in allowed:
+        return None
+    return f"--cpu: expected one of the CPUs this process may run on {allowed}, got {cpu!r}"
+
+
+def pin_to_cpu(cpu: int) -> None:
+    """Run this process on ``cpu`` alone, before it starts a thread: Zenoh's threads, created when
+    the session opens, inherit the mask. Why it is an option (``tvf swarm --cpus spread``) and not the
+    default: docs/network.md, "CPU placement"."""
+    os.sched_setaffinity(0, {cpu})
+
+
+def spread_cpus(count: int) -> list[int]:
+    """One CPU for each of ``count`` processes, round-robin over the allowed CPUs (the launcher's
+    start order: recorder, followers, leader, so the two heaviest land on different CPUs)."""
+    allowed = allowed_cpus()
+    return [allowed[j % len(allowed)] for j in range(count)] if allowed else []
+
+
 def demote_realtime_threads() -> int:
     """Every SCHED_FIFO/SCHED_RR thread of this process back to SCHED_OTHER; returns how many."""
     n = 0

@@ -168,8 +168,9 @@ def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]
     CPU time (thread CPU over the tick: drain, decode, compensation, protocol step, plant, publish,
     telemetry), its longest publisher put, its largest lateness and whether its tick ran at
     SCHED_FIFO (``realtime``: a container or user without the privilege or a real-time budget
-    ticks at the normal policy, and the report says so). None where a sender did not measure it
-    (an older version)."""
+    ticks at the normal policy, and the report says so) and the CPUs its process could run on
+    (``cpus``: one with ``tvf swarm --cpus spread``). None where a sender did not measure it (an
+    older version)."""
     out: dict[str, dict[str, Any]] = {}
     for aid, st in sorted(finals.items()):
         tick: dict[str, Any] = st["tick"] if isinstance(st.get("tick"), dict) else {}
@@ -182,11 +183,13 @@ def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]
         rt = st.get("realtime")
         links = st.get("zenoh_links")
         threads = st.get("zenoh_threads")
+        cpus = st.get("cpus")
         out[str(aid)] = {"tick_cpu_us": cpu, "put_max_ms": None if put is None else float(put),
                          "tick_lateness_max_ms": None if late is None else float(late),
                          "realtime": None if rt is None else bool(rt),
                          "zenoh_links": links if isinstance(links, dict) else None,
-                         "zenoh_threads": threads if isinstance(threads, dict) else None}
+                         "zenoh_threads": threads if isinstance(threads, dict) else None,
+                         "cpus": [int(c) for c in cpus] if isinstance(cpus, list) else None}
     return out
 
 
