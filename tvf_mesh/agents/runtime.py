@@ -536,7 +536,8 @@ class Follower(_Agent):
         # the compiled step is loaded before the token is declared: ready means ready to tick
         self.core = FollowerStep(view, settings.variant, 1.0 / settings.rate, settings.compensation, settings.stale,
                                  settings.leader_timeout, adaptation=settings.adaptation_mode(),
-                                 adaptation_tau=settings.adaptation_tau())
+                                 adaptation_tau=settings.adaptation_tau(),
+                                 abi=os.environ.get("TVF_TICK_ABI", "1") != "0")  # 0: the dispatcher, for A/B
         self.core.warm()
         super().__init__(view, settings, session)
         self.h = Prefetch(view.signal, self.dt)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 
@@ -55,6 +56,19 @@ from tvf_mesh.protocols.predict import (
     mode_code,
     ring_slots,
 )
+
+
+def _tick_abi() -> Callable[..., None]:
+    """follower_tick's C entry point as a ctypes function (tvf_mesh.agents.tick_abi; loaded from
+    numba's cache, compiled once on a fresh clone)."""
+    import ctypes
+
+    from tvf_mesh.agents.tick_abi import follower_tick_abi
+
+    proto = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                             ctypes.c_int64, ctypes.c_bool)
+    fn: Callable[..., None] = proto(cast(int, follower_tick_abi.address))
+    return fn
 
 
 def all_finite(*arrays: FloatArray) -> bool:
@@ -119,10 +133,12 @@ class FollowerStep:
     def __init__(
         self, view: LocalView, variant: str | None, dt: float, compensation: str = "none",
         stale: float = DEFAULT_STALE, leader_timeout: float = DEFAULT_LEADER_TIMEOUT,
-        adaptation: str = "paper", adaptation_tau: float = 0.0,
+        adaptation: str = "paper", adaptation_tau: float = 0.0, abi: bool = True,
     ) -> None:
         """``adaptation``: the adaptive law of c_i (tvf_mesh.protocols.core.ADAPTATIONS), sized for
-        neighbour data ``adaptation_tau`` seconds old (tvf_mesh.protocols.params.adaptation_for)."""
+        neighbour data ``adaptation_tau`` seconds old (tvf_mesh.protocols.params.adaptation_for).
+        ``abi``: ticks call follower_tick through its C entry point (tvf_mesh.agents.tick_abi: the
+        same compiled step, without the dispatcher's per-argument checks); False: the dispatcher."""
         if view.role != "follower":
             raise ValueError("FollowerStep needs a follower's view")
         sc = view.scenario
@@ -194,6 +210,12 @@ class FollowerStep:
         self.PG = np.zeros((E, n, self.p))
         self._pred_out = np.zeros(2 * n)
         self._pred_rate = np.zeros(2 * n)
+        # the C entry point's tables (see _pack), for the arrays a tick passed last
+        self._abi = _tick_abi() if abi else None
+        self._h = np.zeros(n)  # h_i(t_k) copied here: the prefetched row's address changes every tick
+        self._packed: tuple[object, ...] = ()
+        self._tables: tuple[np.ndarray, ...] = ()
+        self._table_addrs: tuple[int, int, int, int] = (0, 0, 0, 0)
 
     @property
     def x(self) -> FloatArray:
@@ -242,7 +264,24 @@ class FollowerStep:
         if use_t and self.leader_edges:
             self._leader_beyond_tables(k * self.dt, have, ts)
         pl = self.plant
-        follower_tick(
+        if self._abi is None:
+            cast(Any, follower_tick)(*self._args(h, msgs, have, k, ts, use_t))
+            return bool(self.cnt[FINITE])
+        pk = self._packed
+        # the tables hold addresses: re-laid whenever an array they point to may have been replaced
+        # (a tick's other buffers, the plant's state after a rejoin or warm-up; the state file: below)
+        if not pk or msgs is not pk[0] or have is not pk[1] or ts is not pk[2] or pl.x is not pk[3] or pl.q is not pk[4]:
+            self._pack(msgs, have, ts)
+        self._h[:] = h
+        a, d, i, f = self._table_addrs
+        self._abi(a, d, i, f, k, use_t)
+        return bool(self.cnt[FINITE])
+
+    def _args(self, h: FloatArray, msgs: FloatArray, have: np.ndarray, k: int, ts: FloatArray,
+              use_t: bool) -> tuple[object, ...]:
+        """follower_tick's arguments, in its order: the one list both call paths (and _pack) use."""
+        pl = self.plant
+        return (
             self.P, self.MEAS, self.H, self.S, self.indptr, self.ea, self.emsg, self.erel, self.eleader, self.EC,
             self.ORACLE, self.dt, self.U, self.ws, self.stats, self.ERATE, self.MRATE,
             h, msgs, have, self.weights, k, ts, use_t, self.comp, self.stale, self.RT, self.RV, self.RO, self.RP,
@@ -251,7 +290,46 @@ class FollowerStep:
             self._last_u, self.cnt, pl.x, pl.q, pl.Phi, pl.Gam, pl.unicycle, pl.um, pl.uJ, pl.uL, UNICYCLE_SUBSTEPS,
             self.state_meas, self._store_head, self._store_vals, self._store_epoch, self._store_magic,
         )
-        return bool(self.cnt[FINITE])
+
+    def _pack(self, msgs: FloatArray, have: np.ndarray, ts: FloatArray) -> None:
+        """Lay the current arguments out as the C entry point's tables (tick_abi.LAYOUT): every
+        array's address and shape, every constant scalar. The arrays stay referenced here, so an
+        address in the tables never outlives its array."""
+        import inspect
+
+        from tvf_mesh.agents import tick_abi
+
+        names = list(inspect.signature(cast(Any, follower_tick).py_func).parameters)
+        vals = dict(zip(names, self._args(self._h, msgs, have, 0, ts, True), strict=True))
+        for fld in self.P._fields:
+            vals[f"P.{fld}"] = getattr(self.P, fld)
+        addrs: list[int] = []
+        dims: list[int] = []
+        ints: list[int] = []
+        flts: list[float] = []
+        keep: list[object] = []
+        for name, kind, det in tick_abi.LAYOUT:
+            if name in tick_abi.PER_CALL:
+                continue
+            v = vals[name]
+            if kind == "array":
+                dtype, ndim = cast(tuple[str, int], det)
+                if not (isinstance(v, np.ndarray) and v.dtype == np.dtype(dtype) and v.ndim == ndim
+                        and v.flags.c_contiguous):
+                    raise TypeError(f"follower_tick's {name}: expected a C-contiguous {dtype} array of {ndim} "
+                                    f"dimension(s), got {getattr(v, 'dtype', type(v))} {getattr(v, 'shape', '')}")
+                addrs.append(v.ctypes.data)
+                dims.extend(v.shape)
+                keep.append(v)
+            elif kind == "float":
+                flts.append(float(v))  # type: ignore[arg-type]
+            else:
+                ints.append(int(v))  # type: ignore[call-overload]
+        tables = (np.array(addrs, dtype=np.int64), np.array(dims or [0], dtype=np.int64),
+                  np.array(ints or [0], dtype=np.int64), np.array(flts or [0.0], dtype=np.float64))
+        self._tables = tables
+        self._table_addrs = tuple(int(t.ctypes.data) for t in tables)  # type: ignore[assignment]
+        self._packed = (msgs, have, ts, self.plant.x, self.plant.q, *keep)
 
     def _leader_beyond_tables(self, t: float, have: np.ndarray, t_samples: FloatArray) -> None:
         """e^{A a}, Γ(a) into PE[e], PG[e] for a lost leader edge whose age a is beyond the tables
@@ -300,6 +378,7 @@ class FollowerStep:
             raise ValueError(f"store_plant_state: expected head (4,) and vals ({self.n + 5},), got {head.shape}, {vals.shape}")
         self._store_head, self._store_vals = head, vals
         self._store_epoch, self._store_magic = int(epoch_ns), int(magic)
+        self._packed = ()  # the C entry point's tables point at the old arrays: re-laid at the next tick
 
     def plant_state(self) -> FloatArray:
         """The plant's state as one vector (linear state, then the unicycle's q): what a controller
