@@ -11,7 +11,10 @@ figure is the tick's own thread CPU time, the same one the agents put in their s
   place), so every put is routed and sent;
 
 and, as the baseline, a bare zenoh-python publisher putting a payload of the same size at the same
-rate to that same subscriber: the floor a tick that publishes once cannot go below.
+rate to that same subscriber: the floor a tick that publishes once cannot go below. Follower 1 also
+ticks through numba's dispatcher instead of the C entry point (tvf_mesh.agents.tick_abi), back to
+back and 5 ms apart (as the timer spaces ticks: every tick then starts with cold caches, the case
+the live swarm is in).
 
     .venv/bin/python bench/tick_cost.py [--ticks 4000] [--json out.json]
 """
@@ -57,10 +60,15 @@ def pct(a: np.ndarray) -> dict[str, float]:
     return {"p10": float(np.percentile(a, 10)), "median": float(np.median(a)), "p99": float(np.percentile(a, 99))}
 
 
-async def follower_ticks(fid: int, ticks: int, scouting: bool, state_dir: str) -> dict[str, float]:
+async def follower_ticks(fid: int, ticks: int, scouting: bool, state_dir: str, abi: bool = True,
+                         apart_s: float = 0.0) -> dict[str, float]:
     sc = load_scenario(str(ROOT / "topologies" / "example1.toml"))
     view = local_view(sc, design(sc), fid)
-    f = Follower(view, RunSettings(net=NetConfig(scouting=scouting), state_dir=state_dir, duration=None))
+    os.environ["TVF_TICK_ABI"] = "1" if abi else "0"  # the C entry point or numba's dispatcher
+    try:
+        f = Follower(view, RunSettings(net=NetConfig(scouting=scouting), state_dir=state_dir, duration=None))
+    finally:
+        os.environ.pop("TVF_TICK_ABI")
     if scouting:
         await asyncio.sleep(2.0)  # the subscriber found, its routes declared
     f.epoch_ns, f.k0 = time.time_ns(), 0
@@ -76,6 +84,8 @@ async def follower_ticks(fid: int, ticks: int, scouting: bool, state_dir: str) -
             f.inbox.items.append((keys[j], encode_observer(j, k + 1, (k + 1) * f.dt, time.time_ns(), zeros, zeros,
                                                            inc=1), time.time_ns()))
         f.on_tick(k, time.time_ns())
+        if apart_s:
+            time.sleep(apart_s)  # as the timer spaces them: the caches cold again at each tick
         if k >= 0:
             cpu[k] = f.ticks.cpu_us[-1]
     f.shutdown()
@@ -110,6 +120,11 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as d:
         for fid in (1, 4):  # two in-neighbours each (the leader among 1's)
             out[f"follower{fid}_alone"] = asyncio.run(follower_ticks(fid, args.ticks, False, d))
+        # the baseline of the C entry point: numba's dispatcher, back to back and 5 ms apart
+        out["follower1_alone_dispatcher"] = asyncio.run(follower_ticks(1, args.ticks, False, d, abi=False))
+        for abi in (True, False):
+            key = "follower1_alone_5ms_apart" + ("" if abi else "_dispatcher")
+            out[key] = asyncio.run(follower_ticks(1, args.ticks // 2, False, d, abi=abi, apart_s=0.005))
         sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(3 * args.ticks * 0.006 + 20)],
                                stdout=subprocess.DEVNULL)
         try:
@@ -127,6 +142,12 @@ def main() -> int:
         if isinstance(v, dict) and "median" in v:
             print(f"{k:26s} thread CPU per tick: p10 {v['p10']:7.1f} us  median {v['median']:7.1f} us  "
                   f"p99 {v['p99']:7.1f} us")
+    out["ratio_abi_to_dispatcher"] = {
+        "back_to_back": out["follower1_alone"]["median"] / out["follower1_alone_dispatcher"]["median"],
+        "5ms_apart": out["follower1_alone_5ms_apart"]["median"] / out["follower1_alone_5ms_apart_dispatcher"]["median"],
+    }
+    print("C entry point against numba's dispatcher (medians): " + ", ".join(
+        f"{k} {r:.2f}" for k, r in out["ratio_abi_to_dispatcher"].items()))
     print("ratio of the median to a bare put's: " + ", ".join(
         f"{k} {r:.2f}" for k, r in out["ratio_median_to_bare_put"].items()))
     print(f"load average before {out['load_before'][0]:.2f}, after {out['load_after'][0]:.2f}")
