@@ -219,7 +219,8 @@ def add_parsers(sub: Any) -> None:
                         "takes its plant over, a recorder writes the run's next part); default 0: a death stops "
                         "the swarm")
     p.add_argument("--cpus", choices=["off", "spread"], default="off",
-                   help="spread: each process on one CPU of its own, round-robin (CPU per tick -20-30 %% and the "
-                        "swarm's CPU -12-22 %%, but more late ticks when a CPU fills; docs/network.md); default off")
+                   help="spread: each process on one CPU of its own, round-robin in start order (less CPU per "
+                        "tick in most runs measured, but more late ticks when a CPU fills: docs/network.md); "
+                        "default off")
     _live_arg(p)
     _run_args(p)
