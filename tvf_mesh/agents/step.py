@@ -295,11 +295,10 @@ class FollowerStep:
         """Lay the current arguments out as the C entry point's tables (tick_abi.LAYOUT): every
         array's address and shape, every constant scalar. The arrays stay referenced here, so an
         address in the tables never outlives its array."""
-        import inspect
-
         from tvf_mesh.agents import tick_abi
 
-        names = list(inspect.signature(cast(Any, follower_tick).py_func).parameters)
+        # LAYOUT names follower_tick's parameters in order (P's fields in place of P)
+        names = ["P", *(n for n, _, _ in tick_abi.LAYOUT if not n.startswith("P."))]
         vals = dict(zip(names, self._args(self._h, msgs, have, 0, ts, True), strict=True))
         for fld in self.P._fields:
             vals[f"P.{fld}"] = getattr(self.P, fld)

@@ -593,25 +593,22 @@ def compare_sim(run: RunData, measured: dict[str, Any] | None = None, *, link_mo
     if link_model:
         # A twin that diverges is a prediction (these links make this configuration unstable), so it is
         # reported as one, with the run's own figures kept, rather than ending the report (a saturated
-        # Example 2 measured holds on 76-88 % of the ticks, and both twins diverged at 55-60 s)
-        sim_settings = {"dt": dt, "duration": duration, "variant": settings.get("variant"), "compensation": comp,
-                        "adaptation": ad.to_json(), "exchange_period": xp, "links": [list(x) for x in links]}
+        # Example 2 held 76-88 % of its ticks on every link, and its replay diverged at 51.7 s)
+        out = {"sim_tracking_error_max_last_10s": None, "sim_tracking_error_final": None, "sim_segments": None,
+               "sim_c_bounded": False, "ratio_to_sim": None, "sim_diverged_at_s": None,
+               "sim_settings": {"dt": dt, "duration": duration, "variant": settings.get("variant"),
+                                "compensation": comp, "adaptation": ad.to_json(), "exchange_period": xp,
+                                "links": [list(x) for x in links]}}
         try:
             res = twin(None)
         except SimulationDiverged as e:
-            out = {"sim_tracking_error_max_last_10s": None, "sim_tracking_error_final": None, "sim_segments": None,
-                   "sim_c_bounded": False, "ratio_to_sim": None, "sim_diverged_at_s": e.t, "sim_settings": sim_settings}
+            out["sim_diverged_at_s"] = e.t
         else:
             sim_last = res.summary.get("tracking_error_max_last_10s")
-            out = {
-                "sim_tracking_error_max_last_10s": sim_last,
-                "sim_tracking_error_final": res.summary.get("tracking_error_final"),
-                "sim_segments": res.summary.get("segments"),
-                "sim_c_bounded": res.summary.get("c_bounded"),
-                "ratio_to_sim": (float(net_last) / float(sim_last)) if net_last is not None and sim_last else None,
-                "sim_diverged_at_s": None,
-                "sim_settings": sim_settings,
-            }
+            out.update(sim_tracking_error_max_last_10s=sim_last,
+                       sim_tracking_error_final=res.summary.get("tracking_error_final"),
+                       sim_segments=res.summary.get("segments"), sim_c_bounded=res.summary.get("c_bounded"),
+                       ratio_to_sim=(float(net_last) / float(sim_last)) if net_last is not None and sim_last else None)
     steps = int(round(duration / dt))
     trace, coverage = replay_trace(run, dt, steps, links)
     replay: dict[str, Any] = {"replay_tracking_error_max_last_10s": None, "replay_c_bounded": None,
