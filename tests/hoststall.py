@@ -27,6 +27,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from tvf_mesh.reports.netreport import REFERENCE_LOOP_NS
+
 
 def host_state() -> str:
     """Load average and the CPUs' steal time so far."""
@@ -37,8 +39,9 @@ def host_state() -> str:
 
 # A plain Python loop of 20 M additions on this VM: ~2 s on a normal day, 1.1-1.5 s at a fast hour,
 # 4-6 s at the slow hours whose suites failed on saturation (docs/benchmarks.md). A host this much
-# slower than a normal day is slow.
-NORMAL_LOOP_S = 2.0
+# slower than a normal day is slow. (The agents time the same loop in every run: the report's
+# host_speed, against the same reference.)
+NORMAL_LOOP_S = REFERENCE_LOOP_NS * 20e6 / 1e9  # 2.0 s
 SLOW_FACTOR = 1.25
 LOOP_N = 2_000_000
 
@@ -61,8 +64,8 @@ def loop_slowdown() -> float:
 
 class SlowHost:
     """Which bounds a networked run is held to: made before the run (its loop is timed then) and
-    judged with the run's report. ``slow`` when the host was slow before or after the run (the
-    loop, outside the run) AND saturated over it (the report's ``hosts_saturated``: at least 0.9
+    judged with the run's report. ``slow`` when the host was slow before, during or after the run
+    (the loop, outside the run, and the run's own probes, its report's ``host_speed``) AND saturated over it (the report's ``hosts_saturated``: at least 0.9
     of its CPUs busy); ``bound(goal, saturated)`` is then the second. ``why`` says which and why,
     for every assertion message."""
 
@@ -74,12 +77,15 @@ class SlowHost:
 
     def judge(self, net: dict[str, Any]) -> bool:
         self.after = loop_slowdown()
-        slowdown = max(self.before, self.after)
+        # the run's own probes (its report's host_speed: the same loop, timed inside the run by every agent)
+        during = max((float(h["vs_reference"]) for h in (net.get("host_speed") or {}).values()), default=0.0)
+        slowdown = max(self.before, self.after, during)
         busy = net.get("host_busy") or {}
         means = [float(b["mean"]) for b in busy.values() if isinstance(b, dict) and "mean" in b]
         saturated = bool(net.get("hosts_saturated"))
         self.slow = slowdown >= SLOW_FACTOR and saturated
-        self.why = (f"host {self.before:.2f}x / {self.after:.2f}x a normal day's loop (before / after the run), "
+        self.why = (f"host {self.before:.2f}x / {during:.2f}x / {self.after:.2f}x a normal day's loop (before / during / "
+                    "after the run), "
                     f"busy {max(means, default=float('nan')):.3f} over the run, saturated {saturated}: "
                     + ("held to the saturated host's bounds" if self.slow else "held to the goals") + f"; {host_state()}")
         print(f"slow host? {self.why}")

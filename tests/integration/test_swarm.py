@@ -84,9 +84,9 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     # 1 leader + 6 followers + 1 recorder, each its own process
     assert m["processes"] == 8
     # the tick's own CPU, per agent (thread time over the tick, everything included): live on this
-    # machine 0.2 ms for the leader, 0.49-0.55 ms for a follower on a quiet day (the target, 0.25, is not met:
-    # docs/benchmarks.md says where it goes); 1.2 ms leaves a slower day its margin and still catches
-    # the 1.1-1.75 ms of the code before
+    # machine 73-145 us for a follower at a fast hour (loop 45-50 ns), 250-306 us at 127 ns
+    # (docs/benchmarks.md says where it goes); 1.2 ms leaves a 3x slower day its margin and still
+    # catches the 1.1-1.75 ms of the code of issue 13
     timing = m["agent_timing"]
     assert isinstance(timing, dict) and sorted(timing) == [str(i) for i in range(7)], timing
     # the report says whether every tick ran real-time (as root here it does)
@@ -121,6 +121,12 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     busy = m["host_busy"]
     assert isinstance(busy, dict) and len(busy) == 1, busy
     assert all(0.0 < b["mean"] <= b["max_1s"] <= 1.0 for b in busy.values()), busy
+    # the host's speed, timed by every agent each second (a plain loop: 45-55 ns an iteration at a
+    # fast hour, ~100 normal, 200-300 slow): one host, the run's own probes, the worst second's among them
+    speed = m["host_speed"]
+    assert sorted(speed) == sorted(busy), (speed, busy)
+    assert all(10.0 < s["loop_ns"] <= s["loop_ns_max_1s"] < 5000.0 for s in speed.values()), speed
+    assert ww["host_loop_ns"] is not None and 10.0 < ww["host_loop_ns"] < 5000.0 and isinstance(ww["slow_host"], bool), ww
     assert m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     # loopback accounting
     assert m["observer_delivery_min"] is not None and m["observer_delivery_min"] >= 0.999

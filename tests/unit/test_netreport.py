@@ -244,3 +244,39 @@ def test_a_saturated_host_is_named_and_the_report_says_what_helps(capsys: pytest
     out = capsys.readouterr().out
     assert "WARNING: host h was saturated (95 % busy over the run, 12 processes)" in out
     assert "--per-process 2" in out and "host b" in out and "WARNING: host b" not in out
+
+
+def test_the_hosts_speed_from_the_agents_probes_and_a_slow_worst_second(capsys: pytest.CaptureFixture[str]) -> None:
+    from tvf_mesh.cli.reports import _print_network
+    from tvf_mesh.reports.netreport import REFERENCE_LOOP_NS, SLOW_HOST_FACTOR, host_speed, worst_window
+
+    # two agents, a probe each per second: 50 ns (a fast hour) but 260-300 ns over t = 5-6, where
+    # agent 1 is 30 ms late on a host 60 % busy, no steal: the slow host is the cause, not saturation
+    def agent(late_at: int | None, loops: dict[int, float]) -> list[dict[str, Any]]:
+        return [{**_periodic(float(t), 30.0 if t == late_at else 0.4, 0, 10.0, 120 * t, 200 * t),
+                 "host_loop_ns": loops.get(t, 50.0)} for t in range(1, 9)]
+
+    run = run_with({0: agent(None, {5: 260.0, 6: 280.0}), 1: agent(5, {5: 300.0, 6: 290.0})})
+    sp = host_speed(run)["h"]
+    assert sp["loop_ns"] == pytest.approx(50.0) and sp["vs_reference"] == pytest.approx(50.0 / REFERENCE_LOOP_NS)
+    assert sp["loop_ns_max_1s"] == pytest.approx(285.0)  # t = 6: the median of 280 and 290
+    w = worst_window(run, [])
+    assert w is not None and (w["from_t"], w["to_t"]) == (4.0, 5.0)
+    assert w["host_loop_ns"] == pytest.approx(280.0) and w["slow_host"] is True  # the probes at t = 5: 260, 300
+    assert w["host_explains"] is False and w["saturated"] is False
+    _print_network({"processes": 8, "host_busy": {"h": {"mean": 0.6, "max_1s": 0.6}}, "host_speed": {"h": sp},
+                    "worst_window": w})
+    out = capsys.readouterr().out
+    assert "speed: a plain loop 50 ns an iteration (0.50x the reference machine's 100; slowest second 285)" in out, out
+    assert "cause: a slow host (a plain loop 2.8x the reference machine's time" in out, out
+    # the same second at the usual speed: the swarm's own, and the line says the speed was normal
+    fast = run_with({0: agent(None, {}), 1: agent(5, {})})
+    w = worst_window(fast, [])
+    assert w is not None and w["slow_host"] is False and w["host_loop_ns"] == pytest.approx(50.0)
+    _print_network({"processes": 8, "worst_window": w})
+    assert "cause: not the host (no steal, no common stall, CPUs to spare, speed normal)" in capsys.readouterr().out
+    # just under the factor is not slow; statistics without probes (an older sender): no speed at all
+    edge = run_with({1: agent(5, {5: SLOW_HOST_FACTOR * REFERENCE_LOOP_NS - 1.0})})
+    assert worst_window(edge, [])["slow_host"] is False  # type: ignore[index]
+    old = run_with({1: [{k: v for k, v in m.items() if k != "host_loop_ns"} for m in agent(5, {})]})
+    assert host_speed(old) == {} and worst_window(old, [])["host_loop_ns"] is None  # type: ignore[index]

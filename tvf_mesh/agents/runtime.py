@@ -289,6 +289,22 @@ def host_steal_ms() -> float | None:
         return None
 
 
+# The host-speed probe: a plain Python loop of HOST_LOOP_N additions at module level (the loop of
+# docs/benchmarks.md's `loop`, which takes 20 M of them), timed in this thread's CPU time, so a
+# preempted probe still measures the CPU's speed and not the queue for it. This VM runs it at
+# 45-55 ns an iteration at a fast hour, ~100 on a normal day and 200-300 at its slow hours, with no
+# steal to show for it: the one figure that tells a slow host from a heavy swarm. 0.2-1.2 ms a second.
+HOST_LOOP_N = 4000
+_HOST_LOOP = compile(f"s = 0\nfor i in range({HOST_LOOP_N}):\n    s += i\n", "<host-speed>", "exec")
+
+
+def host_loop_ns() -> float:
+    """Thread CPU ns per iteration of the host-speed loop (HOST_LOOP_N additions), measured now."""
+    c0 = time.thread_time_ns()
+    exec(_HOST_LOOP, {})  # a constant, compiled above: globals, as `python3 -c` runs it
+    return (time.thread_time_ns() - c0) / HOST_LOOP_N
+
+
 def host_cpu_jiffies() -> list[int] | None:
     """[busy, total] CPU jiffies of the host since boot (/proc/stat, all CPUs; busy = total - idle -
     iowait): two statistics give the host's busy fraction between them, for the report."""
@@ -477,6 +493,7 @@ class _Agent:
             "net_threads_raised": self.net_threads.raised if self.net_threads else 0,
             "rt_demotions": RT_GUARD.demotions,
             "host_steal_ms": host_steal_ms(),
+            "host_loop_ns": host_loop_ns(),  # the host's speed (HOST_LOOP_N): slow or busy, told apart
             "guard_trips": self.guard_trips,
             "cpus": allowed_cpus(),  # where this process may run (--cpu: one)
         }

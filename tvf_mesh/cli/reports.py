@@ -55,6 +55,8 @@ def report_metrics(path: str, compare: bool, plots: str | None) -> dict[str, Any
 
 
 def _print_network(m: dict[str, Any]) -> None:
+    from tvf_mesh.reports.netreport import REFERENCE_LOOP_NS
+
     def f(x: Any, unit: str = "") -> str:
         return "n/a" if x is None else f"{x:.4g}{unit}"
 
@@ -100,8 +102,13 @@ def _print_network(m: dict[str, Any]) -> None:
               + (f"; Zenoh runtime threads per agent (most): {threads}" if threads else "")
               + (f"; WARNING: no best-effort link at agents {', '.join(dp['agents_without_best_effort_link'])}"
                  " (their observer outputs went on a reliable link)" if dp["agents_without_best_effort_link"] else ""))
+    speed = m.get("host_speed") or {}
     for host, b in (m.get("host_busy") or {}).items():
-        print(f"host {host}: CPUs busy {100 * b['mean']:.0f} % over the run, {100 * b['max_1s']:.0f} % in its busiest second")
+        sp = speed.get(host)
+        print(f"host {host}: CPUs busy {100 * b['mean']:.0f} % over the run, {100 * b['max_1s']:.0f} % in its busiest second"
+              + (f"; speed: a plain loop {sp['loop_ns']:.0f} ns an iteration ({sp['vs_reference']:.2f}x the reference "
+                 f"machine's {REFERENCE_LOOP_NS:.0f}; slowest second {sp['loop_ns_max_1s']:.0f}): CPU figures scale with it"
+                 if sp else ""))
     for host in m.get("hosts_saturated") or []:
         print(f"WARNING: host {host} was saturated ({100 * m['host_busy'][host]['mean']:.0f} % busy over the run, "
               f"{m['processes']} processes): late ticks, a recorder behind and an error above the twin's follow "
@@ -109,12 +116,17 @@ def _print_network(m: dict[str, Any]) -> None:
               f"65-69 % busy on two cores (docs/network.md)")
     ww = m.get("worst_window")
     if ww:
+        loop = ww.get("host_loop_ns")
+        slow = (f"a slow host (a plain loop {loop / REFERENCE_LOOP_NS:.1f}x the reference machine's time, no steal "
+                "to show for it)" if ww.get("slow_host") and loop is not None else "")
         why = ("the host: " + ", ".join(x for x in (
             f"steal {ww['host_steal_ms']:.0f} ms" if ww["host_steal_ms"] > 0 else "",
-            f"a common stall of {ww['common_stall_ms']:.0f} ms" if ww["common_stall_ms"] > 0 else "") if x)
+            f"a common stall of {ww['common_stall_ms']:.0f} ms" if ww["common_stall_ms"] > 0 else "", slow) if x)
             if ww.get("host_explains")
             else "a saturated host (no steal, no common stall; every process waited for a CPU, the swarm's own included)"
-            if ww.get("saturated") else "not the host (no steal, no common stall, CPUs to spare): the swarm's own")
+            + (f", and {slow}" if slow else "")
+            if ww.get("saturated") else f"{slow}: CPUs to spare, but every figure slower"
+            if slow else "not the host (no steal, no common stall, CPUs to spare, speed normal): the swarm's own")
         print(f"worst second: t = {ww['from_t']:g}-{ww['to_t']:g} s, lateness up to {f(ww['late_max_ms'], ' ms')}, "
               f"{ww['deadline_misses']} deadline misses"
               + (f", host busy {100 * ww['host_busy_fraction']:.0f} %" if ww.get("host_busy_fraction") is not None else "")

@@ -269,13 +269,49 @@ def host_busy(run: RunData) -> dict[str, dict[str, float]]:
     return out
 
 
+# The host-speed probe's time (agents' statistics, runtime.host_loop_ns) on this project's 2-core VM
+# on a normal day: 20 M iterations in 2 s. A host at SLOW_HOST_FACTOR times that or more is slow: its
+# CPUs run everything that much slower (a tick's CPU included), with no steal to show for it.
+REFERENCE_LOOP_NS = 100.0
+SLOW_HOST_FACTOR = 1.5
+
+
+def _host_loops(run: RunData) -> dict[str, dict[int, list[float]]]:
+    """Per host and second of swarm time: the host-speed probes of every agent's statistics in it."""
+    per: dict[str, dict[int, list[float]]] = {}
+    for msgs in run.stats.values():
+        for m in msgs:
+            ns, t = m.get("host_loop_ns"), m.get("t")
+            if (isinstance(ns, int | float) and math.isfinite(ns) and ns > 0 and isinstance(t, int | float)
+                    and math.isfinite(t)):
+                per.setdefault(str(m.get("host")), {}).setdefault(int(math.floor(t)), []).append(float(ns))
+    return per
+
+
+def host_speed(run: RunData) -> dict[str, dict[str, float]]:
+    """Per host, its speed over the run from the agents' probes (ns per iteration of a plain loop):
+    ``loop_ns``, the median of all of them; ``loop_ns_max_1s``, the slowest second's (the median of
+    that second's probes, so one preempted or interrupted probe does not make a second); and
+    ``vs_reference``, loop_ns / REFERENCE_LOOP_NS (> 1: slower than this project's VM on a normal
+    day; every CPU figure of the run scales with it)."""
+    out: dict[str, dict[str, float]] = {}
+    for host, secs in _host_loops(run).items():
+        every = [x for v in secs.values() for x in v]
+        mid = float(np.median(every))
+        out[host] = {"loop_ns": mid, "loop_ns_max_1s": max(float(np.median(v)) for v in secs.values()),
+                     "vs_reference": mid / REFERENCE_LOOP_NS}
+    return out
+
+
 def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> dict[str, Any] | None:
     """The run's worst 1-second window of swarm time, by the largest tick lateness of any agent (then
     by deadline misses), with what else happened in it: misses, the hosts' steal time, a common stall
     (every agent behind at once), the host's busy fraction (``saturated`` at SATURATED_WINDOW_BUSY)
     and the recorder's lag. So a bad number can be told at once to come from the host (steal, a
-    pause of every process), from a host with no CPU to spare, or from the swarm itself. From the agents'
-    per-second statistics (each covers the last second's ticks); None without them."""
+    pause of every process), from a host with no CPU to spare (``saturated``), from a slow one
+    (``slow_host``: the agents' host-speed probes in it at SLOW_HOST_FACTOR times the reference's or
+    more, ``host_loop_ns`` their median), or from the swarm itself. From the agents' per-second
+    statistics (each covers the last second's ticks); None without them."""
     win: dict[int, dict[str, float]] = {}
     for msgs in run.stats.values():
         prev_miss: int | None = None
@@ -317,11 +353,15 @@ def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> 
         if len(inside) >= 2 and inside[-1][2] > inside[0][2]:
             b = (inside[-1][1] - inside[0][1]) / (inside[-1][2] - inside[0][2])
             busy = b if busy is None else max(busy, b)
+    # the probes of the statistics that made this window (each taken as its second ended)
+    loops = [x for secs in _host_loops(run).values() for x in secs.get(k, [])]
+    loop = float(np.median(loops)) if loops else None
     return {"from_t": lo, "to_t": hi, "late_max_ms": w["late"], "deadline_misses": int(w["misses"]),
             "host_steal_ms": w["steal"], "common_stall_ms": stall_ms, "host_busy_fraction": busy,
-            "recorder_lag_max_s": rec_lag,
+            "recorder_lag_max_s": rec_lag, "host_loop_ns": loop,
             "host_explains": bool(w["steal"] > STEAL_EXPLAINS_MS or stall_ms > 0.0),
-            "saturated": bool(busy is not None and busy >= SATURATED_WINDOW_BUSY)}
+            "saturated": bool(busy is not None and busy >= SATURATED_WINDOW_BUSY),
+            "slow_host": bool(loop is not None and loop >= SLOW_HOST_FACTOR * REFERENCE_LOOP_NS)}
 
 
 def network_metrics(run: RunData) -> dict[str, Any]:
@@ -431,6 +471,7 @@ def network_metrics(run: RunData) -> dict[str, Any]:
                          if finals and all("realtime" in f for f in finals.values()) else None),
         "host_busy": busy,
         "hosts_saturated": saturated_hosts(busy),
+        "host_speed": host_speed(run),
         "worst_window": worst_window(run, stalls),
         "ticks": ticks,
         "deadline_misses": misses,
