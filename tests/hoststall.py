@@ -95,9 +95,25 @@ class SlowHost:
         return saturated if self.slow else goal
 
 
+def note_windows(seen: dict[str, Any], report: dict[str, Any]) -> None:
+    """Keep what once_more_if_the_host_explains judges by: the report's worst second after the start
+    and the start-up's own (``worst_window``, ``startup_window``)."""
+    seen["worst_window"] = report.get("worst_window")
+    seen["startup_window"] = report.get("startup_window")
+
+
+def _host_part(w: Any) -> str | None:
+    """What of the host a window shows (None: nothing; the swarm's own)."""
+    if not isinstance(w, dict):
+        return None
+    return ("the host explains" if w.get("host_explains") else "spent on a saturated host" if w.get("saturated")
+            else "spent on a slow host" if w.get("slow_host") else None)
+
+
 def once_more_if_the_host_explains(body: Callable[[Path, dict[str, Any]], None], tmp_path: Path) -> None:
-    """``body(workdir, seen)`` runs and checks one attempt, storing its report's ``worst_window`` in
-    ``seen`` as soon as it has it."""
+    """``body(workdir, seen)`` runs and checks one attempt, storing its report's windows in ``seen``
+    (note_windows) as soon as it has them. Measured once more when either window shows the host:
+    steal or a common stall, saturation, or a slow CPU (the run's own probes)."""
     seen: dict[str, Any] = {}
     first = tmp_path / "attempt-1"
     first.mkdir()
@@ -105,12 +121,13 @@ def once_more_if_the_host_explains(body: Callable[[Path, dict[str, Any]], None],
         body(first, seen)
         return
     except AssertionError as e:
-        ww = seen.get("worst_window")
-        if not (isinstance(ww, dict) and (ww.get("host_explains") or ww.get("saturated"))):
+        parts = [(name, w, _host_part(w)) for name, w in (("worst second", seen.get("worst_window")),
+                                                          ("start-up", seen.get("startup_window")))]
+        shown = [(name, w, why) for name, w, why in parts if why is not None]
+        if not shown:
             raise
-        why = "the host explains" if ww.get("host_explains") else "spent on a saturated host"
-        print(f"attempt 1 failed in a run {why} (worst second {ww}; {host_state()}): {e!r:.2000}; "
-              "measuring once more")
+        name, w, why = shown[0]
+        print(f"attempt 1 failed in a run {why} ({name} {w}; {host_state()}): {e!r:.2000}; measuring once more")
     second = tmp_path / "attempt-2"
     second.mkdir()
     body(second, {})

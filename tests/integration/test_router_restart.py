@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT
-from tests.hoststall import SlowHost, once_more_if_the_host_explains
+from tests.hoststall import SlowHost, note_windows, once_more_if_the_host_explains
 from tests.integration.test_faults import _recovery, _swarm, excused
 from tests.integration.test_swarm import unique_topology
 from tvf_mesh.deploy.plan import router_health
@@ -114,7 +114,7 @@ def _restart_and_check(tmp_path: Path, seen: dict[str, Any]) -> None:
     assert swarm.returncode == 0, stdout[-1000:] + err[-2000:]
     run = read_run(out)
     net = network_metrics(run)
-    seen["worst_window"] = net["worst_window"]
+    note_windows(seen, net)
     host.judge(net)
     assert net["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     epoch_ns = int(run.stats[0][-1]["epoch_ns"])

@@ -25,7 +25,7 @@ import pytest
 import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES
-from tests.hoststall import SlowHost, once_more_if_the_host_explains
+from tests.hoststall import SlowHost, note_windows, once_more_if_the_host_explains
 from tests.integration.test_swarm import unique_topology
 from tests.security_probe import check_rogue_outcome
 from tvf_mesh.deploy.plan import Plan, make_plan, zenoh_client_config, zenoh_router_config
@@ -330,7 +330,7 @@ def _rogues_against_the_routed_swarm(tmp_path: Path, seen: dict[str, Any]) -> No
     wall = time.monotonic() - t0
     run = read_run(dep.work / "run.mcap")
     m = report(dep.work / "run.mcap")
-    seen["worst_window"] = m.get("worst_window")
+    note_windows(seen, m)
     check_rogue_outcome(swarm, probes, m, run, host)
     print(f"secure loopback: {wall:.1f} s; rogue sent {sum(probes['rogue']['sent'].values())} messages in "
           f"{probes['rogue']['rounds']} rounds, delivered 0; intruders {probes['intruders']}; observers accepted "

@@ -22,7 +22,7 @@ import zenoh
 
 from tests.conftest import ROOT, TOPOLOGIES, scenario_and_gains
 from tests.foxglove_check import channel_topics, check_schema, decoded
-from tests.hoststall import SlowHost, assert_matches_its_replay, once_more_if_the_host_explains
+from tests.hoststall import SlowHost, assert_matches_its_replay, note_windows, once_more_if_the_host_explains
 from tests.hoststall import host_state as _host_state  # the name the other tests import from here
 from tvf_mesh.agents.launch import warm_compiled
 from tvf_mesh.agents.runtime import RunSettings
@@ -118,6 +118,9 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     assert {"tx", "rx", "net"} <= set(m["data_plane"]["zenoh_threads_max"]), m["data_plane"]
     ww = m["worst_window"]  # named, with the host's share of it
     assert isinstance(ww, dict) and ww["to_t"] > ww["from_t"] and isinstance(ww["host_explains"], bool), ww
+    # ... after the start (statistics from t = 1 s on); the start-up's own second apart from it
+    sw = m["startup_window"]
+    assert ww["to_t"] >= 1.0 and isinstance(sw, dict) and sw["to_t"] < 1.0 <= ww["to_t"], (ww, sw)
     busy = m["host_busy"]
     assert isinstance(busy, dict) and len(busy) == 1, busy
     assert all(0.0 < b["mean"] <= b["max_1s"] <= 1.0 for b in busy.values()), busy
@@ -410,7 +413,7 @@ def _routed_swarm(tmp_path: Path, seen: dict[str, Any]) -> None:
         topo = unique_topology(tmp_path, "example1", "routed")
         host = SlowHost()
         m = swarm(topo, tmp_path / "routed.mcap", 8.0, "--mode", "client", "--connect", ep, "--no-scouting")
-        seen["worst_window"] = m.get("worst_window")
+        note_windows(seen, m)
         host.judge(m)
         fig = (m["observer_delivery_min"], m["recorded_fraction"], m["ratio_to_sim"], m.get("worst_window"), host.why)
         assert m["processes"] == 8

@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT
-from tests.hoststall import SlowHost, assert_matches_its_replay, host_state, once_more_if_the_host_explains
+from tests.hoststall import (
+    SlowHost,
+    assert_matches_its_replay,
+    host_state,
+    note_windows,
+    once_more_if_the_host_explains,
+)
 from tvf_mesh.deploy.engine import CheckResult, ensure_engine, mcap_finished, run_check
 from tvf_mesh.errors import DeployError
 from tvf_mesh.reports.report import tracking_errors
@@ -61,7 +67,7 @@ def _compose_mtls(work: Path, seen: dict[str, Any]) -> None:
     fig = f"{_figures(res)}; {host.why}"
     print(f"compose check ({work.name}): {fig}")
     r = res.report
-    seen["worst_window"] = r.get("worst_window")
+    note_windows(seen, r)
     # the agents' real-time budgets were watched through the run (every agent container has one);
     # a throttled one says so in the figures (its ticks and network threads stopped until its period ended)
     rt = r["engine_rt"]  # (the engine runs as root here, so the scheduler's debug file can be read)

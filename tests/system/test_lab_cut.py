@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import TOPOLOGIES
-from tests.hoststall import SlowHost, once_more_if_the_host_explains
+from tests.hoststall import SlowHost, note_windows, once_more_if_the_host_explains
 from tests.integration.test_router_restart import BOUND, recovered
 from tests.integration.test_swarm import _host_state
 from tvf_mesh.deploy.lab import LinkCut, run_lab
@@ -74,7 +74,7 @@ def _cut_and_check(tmp_path: Path, seen: dict[str, Any]) -> None:
 
     run = read_run(out)
     net = network_metrics(run)
-    seen["worst_window"] = net["worst_window"]
+    note_windows(seen, net)
     host.judge(net)
     assert net["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
     # a hang, not a slow day: 47-52 s seen; 95 and 100 s twice on a host that had been idle for minutes

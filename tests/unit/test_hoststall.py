@@ -80,3 +80,25 @@ def test_the_loop_measures_this_host() -> None:
 
     s = loop_slowdown()
     assert 0.05 < s < 20.0, s  # a few tenths of a second of a plain loop on any host this suite runs on
+
+
+@pytest.mark.parametrize("windows", [
+    {"worst_window": {"host_explains": False, "saturated": False, "slow_host": True, "host_loop_ns": 260.0}},
+    {"worst_window": {"host_explains": False, "saturated": False}, "startup_window": {"saturated": True}},
+])
+def test_a_slow_host_or_a_saturated_start_up_is_measured_once_more(tmp_path: Path, windows: dict[str, Any],
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.hoststall import note_windows
+
+    tried: list[str] = []
+
+    def body(work: Path, seen: dict[str, Any]) -> None:
+        tried.append(work.name)
+        note_windows(seen, windows)
+        assert len(tried) == 2, "tick CPU 310 us"
+
+    once_more_if_the_host_explains(body, tmp_path)
+    assert tried == ["attempt-1", "attempt-2"]
+    out = capsys.readouterr().out
+    assert ("spent on a slow host (worst second" in out) if "slow_host" in windows["worst_window"] else (
+        "spent on a saturated host (start-up" in out), out

@@ -280,3 +280,20 @@ def test_the_hosts_speed_from_the_agents_probes_and_a_slow_worst_second(capsys: 
     assert worst_window(edge, [])["slow_host"] is False  # type: ignore[index]
     old = run_with({1: [{k: v for k, v in m.items() if k != "host_loop_ns"} for m in agent(5, {})]})
     assert host_speed(old) == {} and worst_window(old, [])["host_loop_ns"] is None  # type: ignore[index]
+
+
+def test_the_start_up_second_is_reported_apart_from_the_runs_worst() -> None:
+    from tvf_mesh.reports.netreport import worst_window
+
+    # statistics at t = 0.4 cover the start-up (ticks up to 48 ms late, the host 100 % busy); the
+    # run's own worst second is t = 5 (9 ms): the run's window must name t = 5, not the start-up
+    rows = [_periodic(0.4, 48.0, 0, 0.0, 200, 200)] + [
+        _periodic(float(t), 9.0 if t == 5 else 0.3, 0, 0.0, 200 + 60 * t, 200 + 200 * t) for t in range(1, 9)]
+    run = run_with({1: rows})
+    w, sw = worst_window(run, []), worst_window(run, [], startup=True)
+    assert w is not None and (w["from_t"], w["to_t"], w["late_max_ms"]) == (4.0, 5.0, 9.0), w
+    assert sw is not None and (sw["to_t"], sw["late_max_ms"]) == (0.4, 48.0), sw
+    # a run of statistics sent before t = 1 only: its one window is both
+    short = run_with({1: rows[:1]})
+    assert worst_window(short, [])["late_max_ms"] == 48.0  # type: ignore[index]
+    assert worst_window(run_with({1: rows[1:]}), [], startup=True) is None

@@ -65,7 +65,11 @@ def _print_network(m: dict[str, Any]) -> None:
     age = m.get("link_age_ms") or {}
     print(f"processes: {m['processes']}   observer delivery (lowest link): {f(m.get('observer_delivery_min'))}"
           f"   recorded fraction: {f(m.get('recorded_fraction'))}")
-    print(f"start-up (command -> t = 0): {f(m.get('startup_s'), ' s')}")
+    sw = m.get("startup_window")
+    print(f"start-up (command -> t = 0): {f(m.get('startup_s'), ' s')}"
+          + (f"; its ticks up to {f(sw['late_max_ms'], ' ms')} late, {sw['deadline_misses']} deadline misses"
+             + (f", host busy {100 * sw['host_busy_fraction']:.0f} %" if sw.get("host_busy_fraction") is not None else "")
+             if sw else ""))
     print(f"link age (receive - send): median {f(age.get('median'), ' ms')}, p99 {f(age.get('p99'), ' ms')};"
           f" tick jitter p99 {f(m.get('tick_jitter_p99_ms'), ' ms')}; deadline misses {f(m.get('deadline_miss_fraction'))}")
     if m.get("recorder_lag_max_s") is not None:  # netreport.recorder_metrics
@@ -127,7 +131,7 @@ def _print_network(m: dict[str, Any]) -> None:
             + (f", and {slow}" if slow else "")
             if ww.get("saturated") else f"{slow}: CPUs to spare, but every figure slower"
             if slow else "not the host (no steal, no common stall, CPUs to spare, speed normal): the swarm's own")
-        print(f"worst second: t = {ww['from_t']:g}-{ww['to_t']:g} s, lateness up to {f(ww['late_max_ms'], ' ms')}, "
+        print(f"worst second after the start: t = {ww['from_t']:g}-{ww['to_t']:g} s, lateness up to {f(ww['late_max_ms'], ' ms')}, "
               f"{ww['deadline_misses']} deadline misses"
               + (f", host busy {100 * ww['host_busy_fraction']:.0f} %" if ww.get("host_busy_fraction") is not None else "")
               + (f", recorder lag {f(ww.get('recorder_lag_max_s'), ' s')}" if ww.get("recorder_lag_max_s") is not None else "")

@@ -303,7 +303,8 @@ def host_speed(run: RunData) -> dict[str, dict[str, float]]:
     return out
 
 
-def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> dict[str, Any] | None:
+def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None, *,
+                 startup: bool = False) -> dict[str, Any] | None:
     """The run's worst 1-second window of swarm time, by the largest tick lateness of any agent (then
     by deadline misses), with what else happened in it: misses, the hosts' steal time, a common stall
     (every agent behind at once), the host's busy fraction (``saturated`` at SATURATED_WINDOW_BUSY)
@@ -311,7 +312,11 @@ def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> 
     pause of every process), from a host with no CPU to spare (``saturated``), from a slow one
     (``slow_host``: the agents' host-speed probes in it at SLOW_HOST_FACTOR times the reference's or
     more, ``host_loop_ns`` their median), or from the swarm itself. From the agents' per-second
-    statistics (each covers the last second's ticks); None without them."""
+    statistics (each covers the last second's ticks); None without them.
+
+    The run's worst second is chosen among the statistics sent from t = 1 s on (their ticks all
+    after t = 0); the start-up's (eight processes starting on two cores: its second was the worst
+    of nearly every run, 100 % busy, and hid the run's own) is the one with ``startup``."""
     win: dict[int, dict[str, float]] = {}
     for msgs in run.stats.values():
         prev_miss: int | None = None
@@ -332,9 +337,10 @@ def worst_window(run: RunData, stalls: list[dict[str, float]] | None = None) -> 
                 if prev_steal is not None:
                     w["steal"] = max(w["steal"], float(steal) - prev_steal)
                 prev_steal = float(steal)
-    if not win:
+    keys = [i for i in win if i < 1] if startup else ([i for i in win if i >= 1] or list(win))
+    if not keys:
         return None
-    k = max(win, key=lambda i: (win[i]["late"], win[i]["misses"]))
+    k = max(keys, key=lambda i: (win[i]["late"], win[i]["misses"]))
     w = win[k]
     # each agent's statistics cover the second before they were sent, on its own phase (before
     # t = 0: the start-up, the first ticks catching up to the grid)
@@ -473,6 +479,7 @@ def network_metrics(run: RunData) -> dict[str, Any]:
         "hosts_saturated": saturated_hosts(busy),
         "host_speed": host_speed(run),
         "worst_window": worst_window(run, stalls),
+        "startup_window": worst_window(run, stalls, startup=True),
         "ticks": ticks,
         "deadline_misses": misses,
         "rejected": rejected,
