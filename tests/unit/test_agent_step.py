@@ -370,7 +370,7 @@ PERIOD = 0.01
 def msg(seq: int, t: float, sent_ns: int = 0, sender: int = 3, inc: int = 0) -> ObserverMsg:
     w = np.array([float(seq), t, 1.0])
     v = np.array([-float(seq), 2.0, 0.5])
-    return ObserverMsg(sender=sender, seq=seq, t=t, sent_ns=sent_ns, w=w, v=v, inc=inc)
+    return ObserverMsg.of(sender=sender, seq=seq, t=t, sent_ns=sent_ns, w=w, v=v, inc=inc)
 
 
 def test_link_restarted_sender_is_downtime_not_loss() -> None:

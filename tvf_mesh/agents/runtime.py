@@ -582,6 +582,7 @@ class Follower(_Agent):
         self.leader_episodes: list[dict[str, Any]] = []
         self.msgs = np.zeros((len(ins), 2 * self.core.n))
         self.have = np.zeros(len(ins), dtype=np.bool_)
+        self.had = [False] * len(ins)  # have's values, read without numpy
         self.t_samples = np.zeros(len(ins))
         # every tick's sample age per in-link (whole ticks; None: no sample yet), sent with the next
         # telemetry row: the replay twin (reports.netreport.replay_trace) re-runs the run on them
@@ -734,7 +735,6 @@ class Follower(_Agent):
         ages_tick: list[float | None] = []
         ages_rx: list[float | None] = []
         now_ns = self.now_ns() if self.samplers is not None else None
-        n = self.core.n
         ages = self.tick_ages
         for e, j in enumerate(self.order):
             held = self.links[j].select(t, now_ns)
@@ -744,11 +744,11 @@ class Follower(_Agent):
                     ages_tick.append(None)
                     ages_rx.append(None)
                 continue
-            self.have[e] = True
+            if not self.had[e]:  # the compiled step's flag, written once (a numpy write is ~1 us cold)
+                self.have[e] = self.had[e] = True
             m = held.msg
             ages.append(self.links[j].last_steps)
-            self.msgs[e, :n] = m.w
-            self.msgs[e, n:] = m.v
+            self.msgs[e] = m.wv
             self.t_samples[e] = m.t
             if want_tel:
                 ages_tick.append((t - m.t) * 1e3)

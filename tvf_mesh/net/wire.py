@@ -143,9 +143,26 @@ class ObserverMsg:
     seq: int
     t: float
     sent_ns: int
-    w: FloatArray  # float64 (n,), read-only
-    v: FloatArray  # float64 (n,), read-only
+    # float64 (2n,), read-only: w, then v, as the receiver's compiled step takes them (one copy
+    # into its row); w and v are views made when asked for, not on the receivers' hot path
+    wv: FloatArray
     inc: int = 0
+
+    @classmethod
+    def of(cls, sender: int, seq: int, t: float, sent_ns: int, w: FloatArray, v: FloatArray,
+           inc: int = 0) -> ObserverMsg:
+        """The message of w and v (n each)."""
+        wv = np.concatenate([np.asarray(w, dtype=np.float64), np.asarray(v, dtype=np.float64)])
+        wv.setflags(write=False)
+        return cls(sender, seq, t, sent_ns, wv, inc)
+
+    @property
+    def w(self) -> FloatArray:
+        return self.wv[: self.wv.shape[0] // 2]
+
+    @property
+    def v(self) -> FloatArray:
+        return self.wv[self.wv.shape[0] // 2:]
 
     # The generated __eq__ would compare arrays with == and raise on their truth value. (Defining
     # __eq__ makes the class unhashable, like its arrays.)
@@ -153,9 +170,7 @@ class ObserverMsg:
         if not isinstance(other, ObserverMsg):
             return NotImplemented
         head = (self.sender, self.inc, self.seq, self.t, self.sent_ns)
-        return head == (other.sender, other.inc, other.seq, other.t, other.sent_ns) and (
-            np.array_equal(self.w, other.w) and np.array_equal(self.v, other.v)
-        )
+        return head == (other.sender, other.inc, other.seq, other.t, other.sent_ns) and np.array_equal(self.wv, other.wv)
 
 
 @dataclass(frozen=True, slots=True)
@@ -467,16 +482,16 @@ def _layout_values(payload: bytes, lay: _ObsLayout) -> tuple[Any, ...] | None:
     return None
 
 
-def _checked_obs(sender: int, seq: int, t: float, sent_ns: int, both: Any, n: int, inc: int) -> ObserverMsg:
-    """The message of checked values; w and v read-only views of one array (one allocation)."""
+def _checked_obs(sender: int, seq: int, t: float, sent_ns: int, both: Any, inc: int) -> ObserverMsg:
+    """The message of checked values (w then v: 2n of them), read-only."""
     arr = np.array(both, dtype=np.float64)
     arr.setflags(write=False)
-    return ObserverMsg(sender, seq, t, sent_ns, arr[:n], arr[n:], inc)
+    return ObserverMsg(sender, seq, t, sent_ns, arr, inc)
 
 
 def _layout_obs(payload: bytes, lay: _ObsLayout) -> ObserverMsg | None:
     v = _layout_values(payload, lay)
-    return None if v is None else _checked_obs(v[0], v[2], v[3], v[4], v[5:], lay.n, v[1])
+    return None if v is None else _checked_obs(v[0], v[2], v[3], v[4], v[5:], v[1])
 
 
 def _structural(payload: bytes, n: int | None) -> ObserverMsg | RecordMsg:
@@ -502,14 +517,14 @@ def _structural(payload: bytes, n: int | None) -> ObserverMsg | RecordMsg:
         # anything else goes through the exact checks below, which say what is wrong
         both = _fast_obs_values(m, n, _NUMBER_TYPES)
         if both is not None:
-            return _checked_obs(m["id"], m["seq"], m["t"], m["sent_ns"], both, n, m["inc"])
+            return _checked_obs(m["id"], m["seq"], m["t"], m["sent_ns"], both, m["inc"])
     try:
         sender, inc, seq, t, sent_ns = _check_header(m)
         if kind == "obs":
             if n is None:
                 raise ValueError("decode: n (the observer dimension) is required to decode 'obs' messages")
             w, v = _check_vectors(m, n)
-            return ObserverMsg(sender, seq, t, sent_ns, w, v, inc)
+            return ObserverMsg.of(sender, seq, t, sent_ns, w, v, inc)
         return RecordMsg(kind, sender, seq, t, sent_ns, _check_body(m, kind), inc)
     except Rejection as r:
         raise Rejection(r.reason, r.detail, kind=kind) from None
