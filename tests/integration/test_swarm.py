@@ -369,6 +369,7 @@ def test_several_followers_per_process(tmp_path: Path) -> None:
     # no --cpus: every process may run on every CPU the launcher may
     allowed = sorted(os.sched_getaffinity(0))
     assert all(t["cpus"] == allowed for t in m["agent_timing"].values()), m["agent_timing"]  # type: ignore[attr-defined]
+    assert m["recorder_cpus"] == allowed, m["recorder_cpus"]
 
 
 def test_cpus_spread_puts_each_process_on_one_cpu_round_robin(tmp_path: Path) -> None:
@@ -387,8 +388,9 @@ def test_cpus_spread_puts_each_process_on_one_cpu_round_robin(tmp_path: Path) ->
     order = ["recorder", *(str(i) for i in range(1, 7)), "0"]  # the launcher's start order
     want = {who: [allowed[j % len(allowed)]] for j, who in enumerate(order)}
     got = {aid: t["cpus"] for aid, t in timing.items()}
-    print(f"cpus by agent: {got}; busy {m['host_busy']}")
-    assert got == {aid: want[aid] for aid in got} and len(got) == 7, (got, want)
+    got["recorder"] = m["recorder_cpus"]  # type: ignore[assignment]  # the recorder's own statistics
+    print(f"cpus by process: {got}; busy {m['host_busy']}")
+    assert got == want and len(got) == 8, (got, want)
     assert m["observer_delivery_min"] >= 0.999 and m["recorded_fraction"] >= 0.999, m  # type: ignore[operator]
     assert m["c_bounded"] is True and 0.67 <= float(m["ratio_to_sim"]) <= 1.5, m  # type: ignore[arg-type]
 

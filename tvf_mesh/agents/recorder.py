@@ -44,7 +44,7 @@ from tvf_mesh.errors import RecordingError
 from tvf_mesh.model.design import Gains
 from tvf_mesh.model.scenario import Scenario
 from tvf_mesh.net.keys import SwarmKeys
-from tvf_mesh.net.sched import RECORDER_BOOST_PRIORITY, RECORDER_PRIORITY
+from tvf_mesh.net.sched import RECORDER_BOOST_PRIORITY, RECORDER_PRIORITY, allowed_cpus
 from tvf_mesh.net.transport import (
     DROPPABLE,
     BoundedInbox,
@@ -460,6 +460,7 @@ class Recorder:
             "flushes": self.writer.flush_count, "realtime": self.realtime and RT_GUARD.demotions == 0,
             "boosted": self.boosted, "boosts": self.boosts, "boosts_from_rx": self.boosts_from_rx,
             "boosted_s": self.boosted_total_s(),
+            "cpus": allowed_cpus(),  # where this process may run (tvf swarm --cpus spread: one)
         }
         self.stats_seq += 1
         self._sec = {"taken": 0, "msgs": 0, "busy_s": 0.0, "wall_s": 0.0, "lag_max_s": 0.0, "queue_max": 0}

@@ -76,7 +76,9 @@ def _print_network(m: dict[str, Any]) -> None:
         dropped = {k: v for k, v in (m.get("recorder_dropped") or {}).items() if v}
         print(f"recorder: worst lag {f(m['recorder_lag_max_s'], ' s')} (bound {f(m.get('recorder_lag_bound_s'), ' s')}),"
               f" queue max {m.get('recorder_queue_max')}, {f(m.get('recorder_cost_us'), ' us')} per message,"
-              f" CPU {f(m.get('recorder_cpu_share'))} of a core, dropped {dropped or 'nothing'}"
+              f" CPU {f(m.get('recorder_cpu_share'))} of a core"
+              + (f" (CPU {m['recorder_cpus'][0]} only)" if len(m.get("recorder_cpus") or []) == 1 else "")
+              + f", dropped {dropped or 'nothing'}"
               + (f"; raised while behind {m['recorder_boosts']} time(s), {f(m.get('recorder_boosted_s'), ' s')}"
                  if m.get("recorder_boosts") else ""))
         if m.get("recorder_lag_exceeded") or dropped:

@@ -746,6 +746,9 @@ def recorder_metrics(run: RunData) -> dict[str, Any]:
         "recorder_boosts": _row_max(rows, "boosts", int),
         # ... of which Zenoh's receive thread raised it: the drain thread itself got no CPU to notice
         "recorder_boosts_from_rx": _row_max(rows, "boosts_from_rx", int),
+        # where it ran (its last statistics': one CPU with tvf swarm --cpus spread), as agent_timing's cpus
+        "recorder_cpus": next(([int(c) for c in r["cpus"]] for r in reversed(rows) if isinstance(r.get("cpus"), list)),
+                              None),
     }
 
 

@@ -188,6 +188,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                                                          "threads while behind, since the start"},
             "boosts_from_rx": {"type": "integer", "description": "of which raised by the receive thread "
                                                                  "(the drain thread had no CPU to notice)"},
+            "cpus": {"type": "array", "items": {"type": "integer"},
+                     "description": "the CPUs the recorder's process may run on (tvf swarm --cpus spread: one)"},
         },
         "required": ["seq", "lag_s", "queue"],
     },
