@@ -126,6 +126,9 @@ def cost_figures(m: dict[str, Any]) -> dict[str, Any]:
         "recorder_cost_us": m.get("recorder_cost_us"),
         "host_busy_mean": max((b["mean"] for b in busy.values()), default=None),
         "host_busy_max_1s": max((b["max_1s"] for b in busy.values()), default=None),
+        # the host's speed during the run (the agents' probes: ns per iteration of a plain loop, 100 =
+        # this VM on a normal day): the tick's and the recorder's CPU scale with it
+        "host_loop_ns": max((h["loop_ns"] for h in (m.get("host_speed") or {}).values()), default=None),
         "worst_window": m.get("worst_window"),
     }
 
@@ -213,7 +216,8 @@ def main() -> int:
     print(f"   cost: start-up {g(c['startup_s'], ' s')}; tick CPU median up to {g(c['tick_cpu_us_median_max'], ' us')} "
           f"(p99 up to {g(c['tick_cpu_us_p99_max'], ' us')}); recorder {g(c['recorder_cost_us'], ' us')} per message, "
           f"worst lag {g(c['recorder_lag_max_s'], ' s')}; host busy {g(c['host_busy_mean'])} "
-          f"(busiest second {g(c['host_busy_max_1s'])})")
+          f"(busiest second {g(c['host_busy_max_1s'])}); the host's loop during the run {g(c['host_loop_ns'], ' ns')} an "
+          "iteration")
     if ex1["common_stalls"]:  # a pause of the whole machine shows in every figure above; name it
         print("   common stalls (every agent behind at once: the machine paused): " + ", ".join(
             f"t = {x['from_t']:.2f} s, {x['ms']:.0f} ms" for x in ex1["common_stalls"]))

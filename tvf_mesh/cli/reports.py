@@ -113,7 +113,7 @@ def _print_network(m: dict[str, Any]) -> None:
         sp = speed.get(host)
         print(f"host {host}: CPUs busy {100 * b['mean']:.0f} % over the run, {100 * b['max_1s']:.0f} % in its busiest second"
               + (f"; speed: a plain loop {sp['loop_ns']:.0f} ns an iteration ({sp['vs_reference']:.2f}x the reference "
-                 f"machine's {REFERENCE_LOOP_NS:.0f}; slowest second {sp['loop_ns_max_1s']:.0f}): CPU figures scale with it"
+                 f"machine's {REFERENCE_LOOP_NS:.0f}; slowest second {sp['loop_ns_max_1s']:.0f}): CPU figures move with it"
                  if sp else ""))
     for host in m.get("hosts_saturated") or []:
         print(f"WARNING: host {host} was saturated ({100 * m['host_busy'][host]['mean']:.0f} % busy over the run, "
