@@ -293,7 +293,8 @@ def host_steal_ms() -> float | None:
 # docs/benchmarks.md's `loop`, which takes 20 M of them), timed in this thread's CPU time, so a
 # preempted probe still measures the CPU's speed and not the queue for it. This VM runs it at
 # 45-55 ns an iteration at a fast hour, ~100 on a normal day and 200-300 at its slow hours, with no
-# steal to show for it: the one figure that tells a slow host from a heavy swarm. 0.2-1.2 ms a second.
+# steal to show for it: what tells a slow CPU from a heavy swarm. It times the core, not the memory
+# (contention there shows in the ticks' CPU alone: docs/network.md). 0.2-1.2 ms a second.
 HOST_LOOP_N = 4000
 _HOST_LOOP = compile(f"s = 0\nfor i in range({HOST_LOOP_N}):\n    s += i\n", "<host-speed>", "exec")
 

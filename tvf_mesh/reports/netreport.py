@@ -293,7 +293,7 @@ def host_speed(run: RunData) -> dict[str, dict[str, float]]:
     ``loop_ns``, the median of all of them; ``loop_ns_max_1s``, the slowest second's (the median of
     that second's probes, so one preempted or interrupted probe does not make a second); and
     ``vs_reference``, loop_ns / REFERENCE_LOOP_NS (> 1: slower than this project's VM on a normal
-    day; every CPU figure of the run scales with it)."""
+    day; the run's CPU figures move with it, though not only with it)."""
     out: dict[str, dict[str, float]] = {}
     for host, secs in _host_loops(run).items():
         every = [x for v in secs.values() for x in v]
