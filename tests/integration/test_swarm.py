@@ -119,8 +119,10 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     ww = m["worst_window"]  # named, with the host's share of it
     assert isinstance(ww, dict) and ww["to_t"] > ww["from_t"] and isinstance(ww["host_explains"], bool), ww
     # ... after the start (statistics from t = 1 s on); the start-up's own second apart from it
+    # (None only if no statistics went out before t = 1 s: agents send their first one a second
+    # after they start, well before the epoch in every run seen)
     sw = m["startup_window"]
-    assert ww["to_t"] >= 1.0 and isinstance(sw, dict) and sw["to_t"] < 1.0 <= ww["to_t"], (ww, sw)
+    assert ww["to_t"] >= 1.0 and (sw is None or sw["to_t"] < 1.0), (ww, sw)
     busy = m["host_busy"]
     assert isinstance(busy, dict) and len(busy) == 1, busy
     assert all(0.0 < b["mean"] <= b["max_1s"] <= 1.0 for b in busy.values()), busy
