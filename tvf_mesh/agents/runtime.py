@@ -583,7 +583,6 @@ class Follower(_Agent):
         self.leader_episodes: list[dict[str, Any]] = []
         self.msgs = np.zeros((len(ins), 2 * self.core.n))
         self.have = np.zeros(len(ins), dtype=np.bool_)
-        self.had = [False] * len(ins)  # have's values, read without numpy
         self.t_samples = np.zeros(len(ins))
         # every tick's sample age per in-link (whole ticks; None: no sample yet), sent with the next
         # telemetry row: the replay twin (reports.netreport.replay_trace) re-runs the run on them
@@ -745,8 +744,7 @@ class Follower(_Agent):
                     ages_tick.append(None)
                     ages_rx.append(None)
                 continue
-            if not self.had[e]:  # the compiled step's flag, written once (a numpy write is ~1 us cold)
-                self.have[e] = self.had[e] = True
+            self.have[e] = True
             m = held.msg
             ages.append(self.links[j].last_steps)
             self.msgs[e] = m.wv

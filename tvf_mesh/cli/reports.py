@@ -125,14 +125,17 @@ def _print_network(m: dict[str, Any]) -> None:
         loop = ww.get("host_loop_ns")
         slow = (f"a slow host (a plain loop {loop / REFERENCE_LOOP_NS:.1f}x the reference machine's time, no steal "
                 "to show for it)" if ww.get("slow_host") and loop is not None else "")
-        why = ("the host: " + ", ".join(x for x in (
-            f"steal {ww['host_steal_ms']:.0f} ms" if ww["host_steal_ms"] > 0 else "",
-            f"a common stall of {ww['common_stall_ms']:.0f} ms" if ww["common_stall_ms"] > 0 else "", slow) if x)
-            if ww.get("host_explains")
-            else "a saturated host (no steal, no common stall; every process waited for a CPU, the swarm's own included)"
-            + (f", and {slow}" if slow else "")
-            if ww.get("saturated") else f"{slow}: CPUs to spare, but every figure slower"
-            if slow else "not the host (no steal, no common stall, CPUs to spare, speed normal): the swarm's own")
+        if ww.get("host_explains"):
+            why = "the host: " + ", ".join(x for x in (
+                f"steal {ww['host_steal_ms']:.0f} ms" if ww["host_steal_ms"] > 0 else "",
+                f"a common stall of {ww['common_stall_ms']:.0f} ms" if ww["common_stall_ms"] > 0 else "", slow) if x)
+        elif ww.get("saturated"):
+            why = ("a saturated host (no steal, no common stall; every process waited for a CPU, the swarm's own "
+                   "included)" + (f", and {slow}" if slow else ""))
+        elif slow:
+            why = f"{slow}: CPUs to spare, but every figure slower"
+        else:
+            why = "not the host (no steal, no common stall, CPUs to spare, speed normal): the swarm's own"
         print(f"worst second after the start: t = {ww['from_t']:g}-{ww['to_t']:g} s, lateness up to {f(ww['late_max_ms'], ' ms')}, "
               f"{ww['deadline_misses']} deadline misses"
               + (f", host busy {100 * ww['host_busy_fraction']:.0f} %" if ww.get("host_busy_fraction") is not None else "")
