@@ -62,10 +62,17 @@ def jit(fn: _F) -> _F:
     return out
 
 
+def jit_exact(fn: _F) -> _F:
+    """numba.njit without fast math: the same IEEE results as the Python it replaces (a division
+    stays a division), for code held bit for bit to a Python reference."""
+    out = cast(_F, numba.njit(cache=True, nogil=True)(fn))
+    return out
+
+
 def jit_inline(fn: _F) -> _F:
     """Small hot helpers: inlined at numba IR level so array reference counting is pruned."""
     out = cast(_F, numba.njit(cache=True, nogil=True, inline="always")(fn))
     return out
 
 
-__all__ = ["FASTMATH", "PackageCacheLocator", "jit", "jit_inline"]
+__all__ = ["FASTMATH", "PackageCacheLocator", "jit", "jit_exact", "jit_inline"]

@@ -29,7 +29,9 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from tvf_mesh.agents.step import FollowerStep, LeaderStep, LinkBuffer, Prefetch
+from tvf_mesh.agents import inlinks
+from tvf_mesh.agents.inlinks import InLinks
+from tvf_mesh.agents.step import FollowerStep, LeaderStep, Prefetch
 from tvf_mesh.errors import AgentError, TvfError
 from tvf_mesh.model.local import LocalView
 from tvf_mesh.net.keys import SwarmKeys
@@ -56,7 +58,6 @@ from tvf_mesh.net.transport import (
 from tvf_mesh.net.wire import (
     Decoder,
     ObserverEncoder,
-    ObserverMsg,
     RecordEncoder,
     RecordMsg,
     Rejection,
@@ -557,12 +558,12 @@ class Follower(_Agent):
                                  adaptation_tau=settings.adaptation_tau(),
                                  abi=os.environ.get("TVF_TICK_ABI", "1") != "0")  # 0: the dispatcher, for A/B
         self.core.warm()
+        inlinks.load()
         super().__init__(view, settings, session)
         self.h = Prefetch(view.signal, self.dt)
         self.h.at(0)
         ins = view.in_neighbours
         self.decoder = Decoder(self.keys, self.core.n, senders=set(ins))
-        self.links = {j: LinkBuffer(j, self.dt) for j in ins}
         self.order = list(ins)
         self.inbox = Inbox()
         on_rx = settings.net_priority > 0  # the receive thread is raised: stamp there (on_receive_thread)
@@ -581,19 +582,19 @@ class Follower(_Agent):
         self.degraded = False
         self.degraded_since: float | None = None
         self.leader_episodes: list[dict[str, Any]] = []
-        self.msgs = np.zeros((len(ins), 2 * self.core.n))
-        self.have = np.zeros(len(ins), dtype=np.bool_)
-        self.t_samples = np.zeros(len(ins))
-        # every tick's sample age per in-link (whole ticks; None: no sample yet), sent with the next
+        # every tick's sample age per in-link (whole ticks; None: no sample yet) goes with the next
         # telemetry row: the replay twin (reports.netreport.replay_trace) re-runs the run on them
-        self.tick_ages: list[int | None] = []
         self.tick_ages_width = self.tel_every * len(ins)
         imp = settings.impairment
         # receive-path impairment only where it does something beyond the sender's exchange grid
-        self.samplers: dict[int, LinkSampler] | None = None
+        self.samplers: list[LinkSampler] | None = None
         if any(imp.for_link(j, self.id).receive_active() for j in ins):
-            self.samplers = {j: imp.sampler(j, self.id) for j in ins}
-        self.impaired_lost = {j: 0 for j in ins}
+            self.samplers = [imp.sampler(j, self.id) for j in ins]
+        # the receive path, compiled (decode, order, hold, select): the step's msgs / have / t_samples
+        self.inlinks = InLinks(ins, self.core.n, self.dt, self.decoder, self.keys.obs,
+                               tick_ages_cap=4 * self.tick_ages_width + len(ins),
+                               max_delay_s=imp.max_delay() if self.samplers is not None else 0.0)
+        self.msgs, self.have, self.t_samples = self.inlinks.msgs, self.inlinks.have, self.inlinks.t_samples
         self.epoch_body: dict[str, Any] = {}
         self.state_file: PlantStateFile | None = None
         if settings.state_dir:
@@ -707,59 +708,27 @@ class Follower(_Agent):
             except TimeoutError:
                 pass
 
-    def _drain(self) -> None:
-        for key, payload, rx_host in self.inbox.drain():
-            rx = rx_host + self.off_ns
-            try:
-                m = self.decoder.decode(key, payload)
-            except Rejection as r:
-                if r.reason == "replayed":
-                    parsed = self.keys.parse(key)
-                    if parsed is not None and parsed[1] in self.links:
-                        self.links[int(parsed[1])].late()
-                continue
-            if isinstance(m, ObserverMsg):
-                if self.samplers is not None:
-                    d = float(self.samplers[m.sender].draw(1)[0])
-                    if d != d:  # NaN: the impairment drops it (a sequence gap: counted as lost)
-                        self.impaired_lost[m.sender] += 1
-                        continue
-                    rx += int(d * 1e9)  # released to the tick only once its extra delay has passed
-                self.links[m.sender].offer(m, rx)
+    def _delay(self, e: int) -> float:
+        """The in-process impairment's extra delay of a sample of in-link e (NaN: dropped)."""
+        assert self.samplers is not None
+        return float(self.samplers[e].draw(1)[0])
 
     def sample(self) -> tuple[np.ndarray, np.ndarray]:
         return self.core.w, self.core.v
 
     def step(self, k: int, t: float, want_tel: bool) -> dict[str, Any] | None:
-        self._drain()
-        ages_tick: list[float | None] = []
-        ages_rx: list[float | None] = []
+        # an impaired sample is released to the tick only once its extra delay has passed
         now_ns = self.now_ns() if self.samplers is not None else None
-        ages = self.tick_ages
-        for e, j in enumerate(self.order):
-            held = self.links[j].select(t, now_ns)
-            if held is None:
-                ages.append(None)
-                if want_tel:
-                    ages_tick.append(None)
-                    ages_rx.append(None)
-                continue
-            self.have[e] = True
-            m = held.msg
-            ages.append(self.links[j].last_steps)
-            self.msgs[e] = m.wv
-            self.t_samples[e] = m.t
-            if want_tel:
-                ages_tick.append((t - m.t) * 1e3)
-                ages_rx.append((held.rx_ns - m.sent_ns) / 1e6)
+        self.inlinks.tick(self.inbox.drain(), t, now_ns, self.off_ns, self._delay if self.samplers is not None else None)
         h = self.h.at(k)
         # telemetry of t_k, before the step; built only on the ticks that send it (every k-th)
         tel: dict[str, Any] | None = None
         if want_tel:
+            ages_tick, ages_rx = self.inlinks.ages_ms()
             tel = {
                 "role": "follower", "x": self.core.x.tolist(), "h": h.tolist(), "w": self.core.w.tolist(),
                 "v": self.core.v.tolist(), "c": self.core.c, "src": self.order, "age_tick_ms": ages_tick,
-                "age_rx_ms": ages_rx, "tick_ages": self._take_tick_ages(),
+                "age_rx_ms": ages_rx, "tick_ages": self.inlinks.take_tick_ages(self.tick_ages_width),
             }
         refused = self.core.guard_rejects
         finite = self.core.tick(h, self.msgs, self.have, k, self.t_samples)
@@ -778,23 +747,15 @@ class Follower(_Agent):
         # the plant-state file is written by the compiled tick itself (FollowerStep.store_plant_state)
         return tel
 
-    def _take_tick_ages(self) -> list[int | None]:
-        """The ages since the last row, tick-major (tick k - m + 1: link 0, 1, ..; .. tick k), m ticks
-        (a row every m-th tick); padded in front with None where the run began between rows."""
-        a = self.tick_ages
-        self.tick_ages = []
-        pad: list[int | None] = [None] * (self.tick_ages_width - len(a))
-        return pad + a
-
     def stats_body(self, final: bool) -> dict[str, Any]:
         body = super().stats_body(final)
-        body["links"] = {str(j): {**self.links[j].summary(self.recent(final)), "impaired_lost": self.impaired_lost[j]}
+        body["links"] = {str(j): {**self.inlinks.summary(j, self.recent(final)), "impaired_lost": self.inlinks.impaired_lost(j)}
                          for j in self.order}
         body["compensation"] = self.core.compensation
         body["stale_edge_ticks"] = self.core.stale_edges
         body["guard_refused_ticks"] = self.core.guard_rejects
         body["rejected"] = dict(self.decoder.rejected)
-        body["restarts_seen"] = {str(j): n for j, n in self.decoder.restarts.items()}
+        body["restarts_seen"] = {str(j): n for j, n in self.inlinks.restarts_seen().items()}
         body["clock_offset_to_leader_ms"] = None if self.clock_apparent is None else self.clock_apparent * 1e3
         body["leader_lost"] = {"episodes": len(self.leader_episodes), "degraded_ticks": self.core.degraded_ticks,
                                "degraded_now": self.degraded}

@@ -450,6 +450,26 @@ def _obs_layout(n: int) -> _ObsLayout | None:
     return lay
 
 
+def obs_layout_template(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fixed layout of n-vectors for compiled readers: its bytes with zeros for the values
+    (uint8), a mask of the constant bytes (1) and the offsets of the 5 + 2n big-endian 8-byte values
+    (id, inc, seq, t, sent_ns, w, v; int64)."""
+    lay = _obs_layout(n)
+    if lay is None:
+        raise ValueError(f"obs_layout_template: n: expected 1..{OBS_LAYOUT_MAX_N}, got {n!r}")
+    tmpl = bytearray()
+    mask = bytearray()
+    slots: list[int] = []
+    for c in lay.consts:
+        tmpl += c
+        mask += b"\x01" * len(c)
+        slots.append(len(tmpl))
+        tmpl += bytes(8)
+        mask += bytes(8)
+    return (np.frombuffer(bytes(tmpl), dtype=np.uint8).copy(), np.frombuffer(bytes(mask), dtype=np.uint8).copy(),
+            np.array(slots, dtype=np.int64))
+
+
 def _pack_obs(lay: _ObsLayout, args: list[Any], sender: int, inc: int, seq: int, t: float, sent_ns: int,
               both: list[Any]) -> bytes:
     """An "obs" message in ``lay`` from checked values; ``args`` is the sender's reusable argument
@@ -834,6 +854,11 @@ class Decoder:
         """The incarnation of (kind, sender) last accepted, None before the first."""
         last = self._last.get((kind, sender))
         return None if last is None else last[0]
+
+    def resume(self, kind: str, sender: int, inc: int, seq: int) -> None:
+        """(inc, seq) of (kind, sender) was accepted elsewhere (a compiled fast path of these same
+        checks, tvf_mesh.agents.inlinks): later messages are checked against it."""
+        self._last[(kind, sender)] = (inc, seq)
 
     def decode(self, key: str, payload: bytes) -> ObserverMsg | RecordMsg:
         try:
