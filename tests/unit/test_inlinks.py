@@ -221,3 +221,22 @@ def test_layout_template_is_the_encoders_bytes() -> None:
     assert [int.from_bytes(payload[o:o + 8], "big") for o in slots[:3]] == [9, 3, 11]
     with pytest.raises(ValueError, match=r"expected 1\.\.15"):
         obs_layout_template(16)
+
+
+def test_without_a_fixed_layout_every_sample_goes_through_the_decoder() -> None:
+    """n > 15 has no fixed layout: each sample is decoded by the Decoder, then offered."""
+    n = 16
+    fast = InLinks([4], n, PERIOD, Decoder(KEYS, n, senders={4}), KEYS.obs, tick_ages_cap=8)
+    enc = ObserverEncoder(4, n, inc=1)
+    payload = b""
+    for k in range(50):
+        w = np.full(n, float(k))
+        payload = enc.encode(k, k * PERIOD, 10**18 + k, w, -w)
+        fast.tick([(KEYS.obs(4), payload, 10**18 + k + 1_000)], k * PERIOD, None)
+        fast.take_tick_ages(1)
+        assert fast.have[0] and fast.msgs[0, 0] == k and fast.msgs[0, n] == -k and fast.t_samples[0] == k * PERIOD
+    fast.tick([(KEYS.obs(4), payload, 10**18)], 50 * PERIOD, None)  # a replay
+    s = fast.summary(4)
+    assert (s["received"], s["reordered"], s["delivery"]) == (50, 1, 1.0)
+    assert fast.decoder.accepted == 50 and fast.decoder.rejected == {"replayed": 1}
+    assert s["age_rx_ms"] == pytest.approx({"p50": 0.001, "p99": 0.001, "max": 0.001})

@@ -20,6 +20,7 @@ from __future__ import annotations
 import ctypes
 import logging
 import math
+import struct
 from array import array
 from collections.abc import Callable, Sequence
 from typing import Any, cast
@@ -56,8 +57,8 @@ from tvf_mesh.agents.inlinks_kernel import (
 )
 from tvf_mesh.net.ticker import Series
 from tvf_mesh.net.wire import (
+    OBS_LAYOUT_MAX_N,
     Decoder,
-    ObserverEncoder,
     ObserverMsg,
     Rejection,
     obs_layout_template,
@@ -104,7 +105,11 @@ class InLinks:
         self.period = float(period_s)
         self.decoder = decoder
         self.edge_of_key = {obs_key(j): e for e, j in enumerate(self.order)}
-        tmpl, mask, slots = obs_layout_template(n)
+        if 1 <= n <= OBS_LAYOUT_MAX_N:
+            tmpl, mask, slots = obs_layout_template(n)
+        else:  # no fixed layout: every sample through the Decoder, then offered
+            tmpl, mask, slots = np.zeros(0, np.uint8), np.zeros(0, np.uint8), np.zeros(5 + 2 * n, np.int64)
+        self._values = struct.Struct(">QQQdQ" + "d" * (2 * n))
         self.tmpl, self.mask, self.slots = tmpl, mask, slots
         P = 8 + 2 * int(math.ceil(max(0.0, max_delay_s) / self.period))
         W = 2 * n
@@ -209,13 +214,13 @@ class InLinks:
         self.offer(e, m, rx)
 
     def offer(self, e: int, m: ObserverMsg, rx: int) -> None:
-        """Link e receives m (already admitted), without a tick's selection."""
-        payload = ObserverEncoder(m.sender, self.n, inc=m.inc).encode(m.seq, m.t, m.sent_ns, m.w, m.v)
+        """Link e receives m (admitted by the Decoder), without a tick's selection."""
+        payload = self._values.pack(m.sender, m.inc, m.seq, m.t, m.sent_ns, *m.wv.tolist())
         meta = array("q", (e, rx, 0, len(payload), OFFER_ONLY))
         self.d[7] = len(payload)
         self.F[3] = 0.0
         q = self._fn(payload, meta.buffer_info()[0], 1, 0, self._ad, self._dd, self._fd, NOW_ANY)
-        if q != 1:  # the Decoder accepted what the layout's checks refuse: they disagree
+        if q != 1:  # the Decoder accepted what the kernel's range checks refuse: they disagree
             log.error("link %s: an accepted sample was refused by the fast path's checks: %r", self.order[e], m)
 
     def _log_restarts(self) -> None:

@@ -33,19 +33,30 @@ def u64(b: Any, o: int) -> Any:
         x = (x << np.uint64(8)) | np.uint64(b[o + q])
     return x
 
+
 @jit_exact
 def take(blob: Any, o: int, length: int, e: int, rx: int, flag: int, tmpl: Any, mask: Any, slots: Any,
          sender: Any, I: Any, scratch: Any, PT: Any, PRX: Any, PSENT: Any, PWV: Any, AGERX: Any,
          G: Any) -> bool:
     """One observer sample of link e (LinkBuffer.offer after Decoder.decode); False: not taken, no
-    state changed (Python decides why)."""
-    if e < 0 or length != tmpl.shape[0]:
+    state changed (Python decides why). OFFER_ONLY: a sample the Decoder accepted, as its 5 + 2n
+    values back to back (big-endian 8 bytes each), whatever its layout on the wire."""
+    nv = slots.shape[0]
+    if e < 0:
         return False
-    for q in range(length):
-        if mask[q] and blob[o + q] != tmpl[q]:
+    if flag == OFFER_ONLY:
+        if length != 8 * nv:
             return False
-    for q in range(slots.shape[0]):
-        scratch[q] = u64(blob, o + slots[q])
+        for q in range(nv):
+            scratch[q] = u64(blob, o + 8 * q)
+    else:
+        if length == 0 or length != tmpl.shape[0]:  # an empty template: no fixed layout (n > 15)
+            return False
+        for q in range(length):
+            if mask[q] and blob[o + q] != tmpl[q]:
+                return False
+        for q in range(nv):
+            scratch[q] = u64(blob, o + slots[q])
     fl = scratch.view(np.float64)
     if scratch[0] != np.uint64(sender[e]) or scratch[1] >= np.uint64(SENT_NS_LIMIT):
         return False
