@@ -18,8 +18,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from tvf_mesh.agents.inlinks import AGE_RING, InLinks
+from tvf_mesh.agents.inlinks import AGE_RING, InLinks, SampleWriter
 from tvf_mesh.agents.step import LinkBuffer
+from tvf_mesh.errors import WireError
 from tvf_mesh.net.keys import SwarmKeys
 from tvf_mesh.net.wire import Decoder, ObserverEncoder, ObserverMsg, Rejection, obs_layout_template
 
@@ -240,3 +241,26 @@ def test_without_a_fixed_layout_every_sample_goes_through_the_decoder() -> None:
     assert (s["received"], s["reordered"], s["delivery"]) == (50, 1, 1.0)
     assert fast.decoder.accepted == 50 and fast.decoder.rejected == {"replayed": 1}
     assert s["age_rx_ms"] == pytest.approx({"p50": 0.001, "p99": 0.001, "max": 0.001})
+
+
+def test_sample_writer_writes_the_encoders_bytes_and_refuses_what_it_refuses() -> None:
+    rng = np.random.default_rng(7)
+    row = np.zeros(2 * N + 1)  # a follower's state row: w, v, c
+    wv = row[: 2 * N]
+    writer = SampleWriter(9, N, 1_765_000_000_123_456, wv)
+    enc = ObserverEncoder(9, N, inc=1_765_000_000_123_456)
+    for k in range(500):
+        row[:] = rng.normal(scale=10.0 ** float(rng.integers(-3, 12)), size=2 * N + 1)
+        t, sent = float(rng.uniform(-1e9, 1e9)), int(rng.integers(0, 2**63 - 1))
+        assert writer.encode(k, t, sent) == enc.encode(k, t, sent, wv[:N].copy(), wv[N:].copy())
+    for bad in (np.nan, np.inf, 1.5e12):
+        row[1] = bad
+        with pytest.raises(WireError, match="field 'w'"):
+            writer.encode(1, 0.0, 0)
+    row[1] = 0.0
+    for seq, t, sent in ((-1, 0.0, 0), (2**53, 0.0, 0), (1, 2e9, 0), (1, float("nan"), 0), (1, 0.0, -5)):
+        with pytest.raises(WireError):
+            writer.encode(seq, t, sent)
+    assert writer.encode(3, 0.25, 7) == enc.encode(3, 0.25, 7, wv[:N].copy(), wv[N:].copy())
+    with pytest.raises(ValueError, match="C-contiguous float64"):
+        SampleWriter(9, N, 1, np.zeros((2, 2 * N))[:, 0])

@@ -21,6 +21,25 @@ PERIOD_NS = 10 * MS
 # -- TickStats -----------------------------------------------------------------------------------
 
 
+def test_tick_stats_fold_their_ticks_when_read_or_when_too_many_wait() -> None:
+    """A tick stores its stamps; the series get them when read, or every FOLD_TICKS ticks when
+    nothing reads them: the same figures either way, none lost, the per-second maxima in order."""
+    n = 2 * ticker.FOLD_TICKS + 37
+    per_s = 100  # 10 ms ticks
+    read, unread = TickStats(PERIOD_NS), TickStats(PERIOD_NS)
+    for k in range(n):
+        t = (k * PERIOD_NS, k * PERIOD_NS + (k % 7) * 1_000, k * PERIOD_NS + 2 * MS + k, 50_000 + k)
+        assert read.record(*t) is False and unread.record(*t) is False
+        if k % 150 == 0:
+            read.summary(recent=100)
+        assert len(unread._raw) < 4 * ticker.FOLD_TICKS  # bounded while nothing reads it
+    for st in (read, unread):
+        assert st.cpu_us.count == n and st.late_us.count == n and st.period_us.count == n - 1
+        assert st.cpu_us[-1] == 50.0 + (n - 1) / 1e3 and st.late_us.max == 6.0
+        assert st.late_max_per_s() == [0.006] * (n // per_s) + [0.006]
+    assert read.summary() == unread.summary()
+
+
 def test_tick_stats_summary_of_synthetic_ticks() -> None:
     st = TickStats(PERIOD_NS)
     # (scheduled, start, end, the tick thread's CPU) in ns

@@ -12,7 +12,7 @@ LinkBuffer stays the reference: tests/unit/test_inlinks.py holds this to it and 
 random sequences (gaps, duplicates, reordering, restarts, delayed release). Anything the fast path
 does not take (another layout, a value out of range, a replay, a foreign sender) returns to Python
 at that message, in arrival order, and goes through the Decoder, which says what is wrong and
-counts it; an accepted sample of another layout comes back in the fixed one.
+counts it; an accepted sample of another layout is then offered as its values.
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ from tvf_mesh.net.ticker import Series
 from tvf_mesh.net.wire import (
     OBS_LAYOUT_MAX_N,
     Decoder,
+    ObserverEncoder,
     ObserverMsg,
     Rejection,
     obs_layout_template,
@@ -73,6 +74,7 @@ def load() -> None:
     """Load the compiled kernel now (from numba's cache: ~0.1-0.4 s; compiled on a fresh clone),
     before an agent says it is ready."""
     _entry()
+    _writer_entry()
 
 
 def _entry() -> Any:
@@ -84,6 +86,56 @@ def _entry() -> Any:
                                  ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64)
         _ABI = (proto(cast(int, fn.address)), fn)  # the cfunc object stays referenced with its address
     return _ABI[0]
+
+
+_WRITE: Any = None
+
+
+def _writer_entry() -> Any:
+    global _WRITE
+    if _WRITE is None:
+        from tvf_mesh.agents.inlinks_abi import write as fn
+
+        proto = ctypes.CFUNCTYPE(ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_double,
+                                 ctypes.c_int64)
+        _WRITE = (proto(cast(int, fn.address)), fn)
+    return _WRITE[0]
+
+
+class SampleWriter:
+    """A follower's observer samples in the fixed layout, written by compiled code from where its
+    step keeps them: ``wv`` (2n float64, C-contiguous, never replaced: the step's state row). The
+    bytes are ObserverEncoder's (tests/unit/test_inlinks.py); a value it would refuse goes to
+    ObserverEncoder, which raises the WireError that names it. Why: the Python encoder's checks and
+    pack cost 8 us a sample warm and 16 cold, at every tick."""
+
+    def __init__(self, sender: int, n: int, inc: int, wv: np.ndarray) -> None:
+        if not (wv.dtype == np.float64 and wv.shape == (2 * n,) and wv.flags.c_contiguous):
+            raise ValueError(f"SampleWriter: wv: expected a C-contiguous float64 array of {2 * n}, got "
+                             f"{wv.dtype} {wv.shape}")
+        self.n = n
+        self.wv = wv
+        self.fallback = ObserverEncoder(sender, n, inc=inc)  # its checks of sender and inc, once
+        tmpl, _, slots = obs_layout_template(n)
+        self.out = tmpl.copy()
+        self.slots = slots
+        self.head = np.array([sender, inc], dtype=np.int64)
+        self.scratch = np.zeros(2 * n + 1)
+        arrays = (self.out, self.slots, self.wv, self.head, self.scratch)
+        self.a = np.array([x.ctypes.data for x in arrays], dtype=np.int64)
+        self.d = np.array([self.out.shape[0], slots.shape[0]], dtype=np.int64)
+        self._ad, self._dd = self.a.ctypes.data, self.d.ctypes.data
+        self._fn = _writer_entry()
+
+    @staticmethod
+    def available(n: int) -> bool:
+        return 1 <= n <= OBS_LAYOUT_MAX_N
+
+    def encode(self, seq: int, t: float, sent_ns: int) -> bytes:
+        if self._fn(self._ad, self._dd, seq, t, sent_ns):
+            return self.out.tobytes()
+        n = self.n
+        return self.fallback.encode(seq, t, sent_ns, self.wv[:n].copy(), self.wv[n:].copy())
 
 
 NOW_ANY = (1 << 63) - 1  # no release delay: every received sample is released
@@ -195,7 +247,7 @@ class InLinks:
 
     def _fallback(self, key: str, payload: bytes, rx: int, flag: int) -> None:
         """A message the fast path did not take: the Decoder's exact checks (it counts and logs a
-        rejection); an accepted sample is offered in the fixed layout."""
+        rejection); an accepted sample is offered (:meth:`offer`)."""
         e = self.edge_of_key.get(key, -1)
         if e >= 0 and self.I[e, ADM_INC] >= 0:  # the Decoder checks order against the fast path's state
             self.decoder.resume("obs", self.order[e], int(self.I[e, ADM_INC]), int(self.I[e, ADM_SEQ]))
@@ -305,4 +357,4 @@ class InLinks:
         return {j: n for j, n in out.items() if n}
 
 
-__all__ = ["InLinks"]
+__all__ = ["InLinks", "SampleWriter"]

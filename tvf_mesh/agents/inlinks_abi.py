@@ -11,7 +11,7 @@ from numba import carray, cfunc, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from tvf_mesh.agents.inlinks_kernel import META, NG, NI, select, take
+from tvf_mesh.agents.inlinks_kernel import META, NG, NI, select, take, write_obs
 
 
 @intrinsic
@@ -58,3 +58,16 @@ def receive(blob, meta, nmsg, start, a, d, f, now):
                carray(vp(a[19]), (TAN,), np.int64), G)
     return nmsg
 
+
+
+wsig = types.int64(types.CPointer(types.int64), types.CPointer(types.int64), types.int64, types.float64, types.int64)
+
+
+@cfunc(wsig, cache=True, nopython=True)
+def write(a, d, seq, t, sent):
+    """inlinks_kernel.write_obs on the tables of a SampleWriter: 1 written, 0 refused."""
+    S, nv = d[0], d[1]
+    ok = write_obs(carray(vp(a[0]), (S,), np.uint8), carray(vp(a[1]), (nv,), np.int64),
+                   carray(vp(a[2]), (nv - 5,), np.float64), carray(vp(a[3]), (2,), np.int64),
+                   carray(vp(a[4]), (nv - 4,), np.float64), seq, t, sent)
+    return 1 if ok else 0

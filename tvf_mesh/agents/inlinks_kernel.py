@@ -170,3 +170,35 @@ def select(t_tick: float, tol: float, period: float, now: int, I: Any, CUR_T: An
             TA[n] = steps
             G[TA_N] = n + 1
 
+
+
+@jit_inline
+def put_u64(b: Any, o: int, x: Any) -> None:
+    for q in range(8):
+        b[o + 7 - q] = np.uint8(x & np.uint64(0xFF))
+        x = x >> np.uint64(8)
+
+
+@jit_exact
+def write_obs(out: Any, slots: Any, wv: Any, head: Any, scratch: Any, seq: int, t: float, sent: int) -> bool:
+    """An observer sample in the fixed layout: ``out`` holds its constant bytes; the header (sender,
+    inc in ``head``; seq, t, sent_ns) and w, v (``wv``, 2n) go to their slots. False, nothing
+    written: a value the decoder would refuse (ObserverEncoder's checks; Python then names it)."""
+    if seq < 0 or seq >= SEQ_LIMIT or sent < 0 or not (-MAX_ABS_T <= t <= MAX_ABS_T):
+        return False
+    m = wv.shape[0]
+    for q in range(m):
+        x = wv[q]
+        if not (-MAX_ABS_OBS <= x <= MAX_ABS_OBS):  # NaN fails too
+            return False
+        scratch[1 + q] = x
+    scratch[0] = t
+    bits = scratch.view(np.uint64)
+    put_u64(out, slots[0], np.uint64(head[0]))
+    put_u64(out, slots[1], np.uint64(head[1]))
+    put_u64(out, slots[2], np.uint64(seq))
+    put_u64(out, slots[3], bits[0])
+    put_u64(out, slots[4], np.uint64(sent))
+    for q in range(m):
+        put_u64(out, slots[5 + q], bits[1 + q])
+    return True

@@ -30,7 +30,7 @@ import numpy as np
 import zenoh
 
 from tvf_mesh.agents import inlinks
-from tvf_mesh.agents.inlinks import InLinks
+from tvf_mesh.agents.inlinks import InLinks, SampleWriter
 from tvf_mesh.agents.step import FollowerStep, LeaderStep, Prefetch
 from tvf_mesh.errors import AgentError, TvfError
 from tvf_mesh.model.local import LocalView
@@ -386,6 +386,7 @@ class _Agent:
         self.inc = time.time_ns() // 1000
         self.obs_enc = ObserverEncoder(self.id, view.scenario.dynamics.n, inc=self.inc)
         self.rec_enc = RecordEncoder(self.id, inc=self.inc)
+        self.writer: SampleWriter | None = None  # set by the roles whose sample has a fixed home
         self.put_max_ns = 0  # the longest publisher put (wall clock): a put must never wait on the network
         self.realtime = False  # set by run_agent once every subscription exists
         self.net_threads: NetThreads | None = None  # set with it (shared by a process's agents)
@@ -455,10 +456,17 @@ class _Agent:
 
     # -- publishing ----------------------------------------------------------------------------
     def put_obs(self, t: float, w: np.ndarray, v: np.ndarray) -> None:
-        payload = self.obs_enc.encode(self.seq["obs"], t, self.now_ns(), w, v)
+        payload = self.encode_obs(self.seq["obs"], t, self.now_ns(), w, v)
         self._put(self.pub_obs, payload)
         self.obs_log.append(payload)
         self.seq["obs"] += 1
+
+    def encode_obs(self, seq: int, t: float, sent_ns: int, w: np.ndarray, v: np.ndarray) -> bytes:
+        """w, v: sample()'s. With a writer, compiled code writes them from where the step keeps
+        them (the writer's array, which sample() returns views of)."""
+        if self.writer is not None:
+            return self.writer.encode(seq, t, sent_ns)
+        return self.obs_enc.encode(seq, t, sent_ns, w, v)
 
     def put_obs_log(self) -> None:
         """The samples put since the last log, to the recorder (none waiting: nothing to send)."""
@@ -595,6 +603,10 @@ class Follower(_Agent):
                                tick_ages_cap=4 * self.tick_ages_width + len(ins),
                                max_delay_s=imp.max_delay() if self.samplers is not None else 0.0)
         self.msgs, self.have, self.t_samples = self.inlinks.msgs, self.inlinks.have, self.inlinks.t_samples
+        # the samples it sends, written by compiled code from the step's state row (w, v)
+        n = self.core.n
+        self.writer = (SampleWriter(self.id, n, self.inc, self.core.S[0, : 2 * n])
+                       if SampleWriter.available(n) else None)
         self.epoch_body: dict[str, Any] = {}
         self.state_file: PlantStateFile | None = None
         if settings.state_dir:
@@ -809,10 +821,13 @@ class Follower(_Agent):
 class Leader(_Agent):
     def __init__(self, view: LocalView, settings: RunSettings, session: zenoh.Session | None = None) -> None:
         self.core = LeaderStep(view, settings.variant, 1.0 / settings.rate, settings.compensation)
+        inlinks.load()
         super().__init__(view, settings, session)
         self.u0 = Prefetch(view.signal, self.dt)
         self.u0.at(0)
-        self.zero_v = np.zeros(self.core.n)  # the leader runs no v observer
+        n = self.core.n
+        self.zero_v = self.core.wv[n:]  # the leader runs no v observer: its half of the sample stays 0
+        self.writer = SampleWriter(self.id, n, self.inc, self.core.wv) if SampleWriter.available(n) else None
         # reliable, and a beacon (repeated every second): dropping one on a full queue beats
         # holding the leader's loop, and with it its ticks
         self.pub_epoch = self.session.declare_publisher(self.keys.epoch, congestion_control=zenoh.CongestionControl.DROP,

@@ -441,9 +441,15 @@ class LeaderStep:
         joint = compensation != "none" and self.P.proto >= core.DIRECTED_TRACKING
         self.plant = _Plant(view, dt)
         self.Pho, self.Gou, self.Gox = leader_observer_zoh(self.P, dt, joint)
-        self.w = np.zeros(self.n)
+        # the sample it sends, [w_0, v_0 = 0], in one array updated in place (agents.inlinks.SampleWriter
+        # reads it where it lives)
+        self.wv = np.zeros(2 * self.n)
         self.u = np.zeros(self.P.p)
         self.y = np.zeros(self.P.r)
+
+    @property
+    def w(self) -> FloatArray:
+        return self.wv[: self.n]
 
     @property
     def x(self) -> FloatArray:
@@ -457,7 +463,7 @@ class LeaderStep:
         x = self.plant.measure()
         self.y = self.P.Cm @ x
         self.u = np.array(u0, dtype=np.float64)
-        self.w = self.Pho @ self.w + self.Gou @ self.u + self.Gox @ x
+        self.wv[: self.n] = self.Pho @ self.w + self.Gou @ self.u + self.Gox @ x
         self.plant.advance(self.u)
 
 

@@ -165,6 +165,9 @@ async def run_periodic(
 # the soak's RSS (verdict against minute 1) grew 1.2 MB per follower-minute until it had.
 RECENT_KEEP = 8192  # >= a second of ticks at the fastest --rate (5000 Hz)
 RESERVOIR_KEEP = 1 << 14
+# TickStats folds its ticks into the series when read (1 Hz) or when this many wait (statistics
+# not read for seconds): a second of ticks at the fastest rate, so the reads always come first
+FOLD_TICKS = RECENT_KEEP
 
 
 class Series:
@@ -231,10 +234,10 @@ class TickStats:
 
     def __init__(self, period_ns: int) -> None:
         self.period_ns = int(period_ns)
-        self.late_us = Series(1)
-        self.period_us = Series(2)
-        self.busy_us = Series(3)
-        self.cpu_us = Series(4)
+        self._late_us = Series(1)
+        self._period_us = Series(2)
+        self._busy_us = Series(3)
+        self._cpu_us = Series(4)
         self.misses = 0
         self.ticks = 0
         self._last_start: int | None = None
@@ -243,33 +246,74 @@ class TickStats:
         self._late_max_s: list[float] = []
         self._late_max_cur = -math.inf
         self._late_n = 0
+        # a tick only stores its four stamps; they go into the series when the statistics are read
+        # (1 Hz) or FOLD_TICKS have waited: four Series.append a tick cost 4-8 us with cold caches
+        self._raw = array("q")
 
     def record(self, scheduled_ns: int, start_ns: int, end_ns: int, cpu_ns: int | None = None) -> bool:
         """Add one tick; returns True when it missed its deadline."""
         self.ticks += 1
-        if cpu_ns is not None:
-            self.cpu_us.append(cpu_ns / 1e3)
-        late = (start_ns - scheduled_ns) / 1e3
-        self.late_us.append(late)
-        if late > self._late_max_cur:
-            self._late_max_cur = late
-        self._late_n += 1
-        if self._late_n == self._per_s:
-            self._late_max_s.append(round(self._late_max_cur / 1e3, 3))
-            self._late_max_cur, self._late_n = -math.inf, 0
-        self.busy_us.append((end_ns - start_ns) / 1e3)
-        if self._last_start is not None:
-            self.period_us.append((start_ns - self._last_start) / 1e3)
-        self._last_start = start_ns
+        raw = self._raw
+        raw.extend((scheduled_ns, start_ns, end_ns, -1 if cpu_ns is None else cpu_ns))
+        if len(raw) >= 4 * FOLD_TICKS:
+            self._fold()
         miss = end_ns > scheduled_ns + self.period_ns
         if miss:
             self.misses += 1
         return miss
 
+    def _fold(self) -> None:
+        raw = self._raw
+        if not raw:
+            return
+        self._raw = array("q")
+        vals = raw.tolist()
+        late_s, period_s, busy_s, cpu_s = self._late_us, self._period_us, self._busy_us, self._cpu_us
+        last = self._last_start
+        for i in range(0, len(vals), 4):
+            scheduled_ns, start_ns, end_ns, cpu_ns = vals[i], vals[i + 1], vals[i + 2], vals[i + 3]
+            if cpu_ns >= 0:
+                cpu_s.append(cpu_ns / 1e3)
+            late = (start_ns - scheduled_ns) / 1e3
+            late_s.append(late)
+            if late > self._late_max_cur:
+                self._late_max_cur = late
+            self._late_n += 1
+            if self._late_n == self._per_s:
+                self._late_max_s.append(round(self._late_max_cur / 1e3, 3))
+                self._late_max_cur, self._late_n = -math.inf, 0
+            busy_s.append((end_ns - start_ns) / 1e3)
+            if last is not None:
+                period_s.append((start_ns - last) / 1e3)
+            last = start_ns
+        self._last_start = last
+
+    @property
+    def late_us(self) -> Series:
+        self._fold()
+        return self._late_us
+
+    @property
+    def period_us(self) -> Series:
+        self._fold()
+        return self._period_us
+
+    @property
+    def busy_us(self) -> Series:
+        self._fold()
+        return self._busy_us
+
+    @property
+    def cpu_us(self) -> Series:
+        self._fold()
+        return self._cpu_us
+
     def summary(self, recent: int | None = None) -> dict[str, float | int | list[float]]:
         """Percentiles in ms: lateness, |period - nominal| (jitter), busy time; miss count/fraction.
         ``recent``: percentiles over the last that many ticks only (cheap periodic reports); counts
         always cover the whole run."""
+        self._fold()
+
         def tail(a: Series) -> np.ndarray:
             return a.tail(recent) if recent else a.values()
 
@@ -308,6 +352,7 @@ class TickStats:
         """The largest lateness (ms) of each second of ticks, in tick order from the first (the
         final statistics carry it: a window whose periodic reports were lost, e.g. a cut link, is
         still accounted for)."""
+        self._fold()
         out = list(self._late_max_s)
         if self._late_n:  # the second in progress
             out.append(round(self._late_max_cur / 1e3, 3))
