@@ -55,6 +55,7 @@ from tvf_mesh.agents.inlinks_kernel import (
     TA_N,
     TAKE,
 )
+from tvf_mesh.agents.step import age_percentiles
 from tvf_mesh.net.ticker import Series
 from tvf_mesh.net.wire import (
     OBS_LAYOUT_MAX_N,
@@ -323,8 +324,6 @@ class InLinks:
 
     def summary(self, j: int, recent: int | None = None) -> dict[str, object]:
         """LinkBuffer.summary of link j (counters over the run, ages over the last ``recent``)."""
-        from tvf_mesh.agents.step import _pcts
-
         self.flush()
         e = self.order.index(j)
         i = self.I[e]
@@ -340,8 +339,8 @@ class InLinks:
             "delivery": self.delivery(e),
             "missing_ticks": int(i[MISSING]),
             "superseded": int(i[SUPERSEDED]),
-            "age_rx_ms": _pcts(self.age_rx[e], recent),
-            "age_tick_ms": _pcts(self.age_tick[e], recent),
+            "age_rx_ms": age_percentiles(self.age_rx[e], recent),
+            "age_tick_ms": age_percentiles(self.age_tick[e], recent),
             "age_steps": {str(k): v for k, v in sorted(self.age_steps[e].items())},
         }
 

@@ -4,7 +4,8 @@
   measurement, one protocol tick from :mod:`tvf_mesh.protocols.core` (a batch of one) per period.
 * :class:`LeaderStep`: x_0 under u_0(t) and the leader's observer w_0, exactly as the simulator.
 * :class:`LinkBuffer`: what one in-edge delivered; picks the sample used at a tick, keeps the
-  link's counters and ages.
+  link's counters and ages. The reference semantics: the agents run the compiled
+  :class:`tvf_mesh.agents.inlinks.InLinks`, which the tests hold to it.
 * :class:`Prefetch`: h_i(t) / u_0(t) evaluated in vectorised blocks of ticks.
 
 Publish-ahead: a tick integrates the observer from t_k to t_{k+1} with the neighbours' data held, so
@@ -467,7 +468,8 @@ class LeaderStep:
         self.plant.advance(self.u)
 
 
-def _pcts(a: Series, recent: int | None) -> dict[str, float | None]:
+def age_percentiles(a: Series, recent: int | None) -> dict[str, float | None]:
+    """p50, p99 and max of a link's ages: over the newest ``recent`` samples, else the run's."""
     v = a.tail(recent) if recent else a.values()
     if not v.size:
         return {"p50": None, "p99": None, "max": None}
@@ -576,8 +578,8 @@ class LinkBuffer:
             "delivery": self.delivery(),
             "missing_ticks": self.missing_ticks,
             "superseded": self.superseded,
-            "age_rx_ms": _pcts(self.age_rx_ms, recent),
-            "age_tick_ms": _pcts(self.age_tick_ms, recent),
+            "age_rx_ms": age_percentiles(self.age_rx_ms, recent),
+            "age_tick_ms": age_percentiles(self.age_tick_ms, recent),
             "age_steps": {str(k): v for k, v in sorted(self.age_steps.items())},
         }
 
