@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import scenario_and_gains
+from tvf_mesh.agents.inlinks import InLinks
 from tvf_mesh.agents.step import FollowerStep, LinkBuffer
 from tvf_mesh.model.local import local_view
 from tvf_mesh.net.keys import SwarmKeys
@@ -54,6 +55,12 @@ def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureF
     dec = Decoder(keys, n, senders=set(ins))
     step = FollowerStep(view, "continuous", DT, "derivative")
     links = {j: LinkBuffer(j, DT) for j in ins}
+    # the agents' path: the compiled in-links with their own Decoder, fed the same messages, ticking
+    # a second step; it must select what the Decoder + LinkBuffer path selects, tick by tick
+    # (this stream ticks once per 50-200 inputs: room for all of them, as LinkBuffer's list has)
+    fast = InLinks(ins, n, DT, Decoder(keys, n, senders=set(ins)), keys.obs, tick_ages_cap=64, pending=4096)
+    step2 = FollowerStep(view, "continuous", DT, "derivative")
+    batch: list[tuple[str, bytes, int]] = []
     rng = np.random.default_rng(20261214)
     seq = {j: 0 for j in ins}
     inc = {j: 1_765_000_000_000_000 for j in ins}  # per-sender incarnation (start time, us)
@@ -106,6 +113,8 @@ def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureF
                 for _ in range(int(rng.integers(1, 4))):
                     b[int(rng.integers(0, len(b)))] ^= 1 << int(rng.integers(0, 8))
                 payload = bytes(b)
+        if type(key) is str and type(payload) is bytes:
+            batch.append((key, payload, 10**18 + i))
         try:
             msg = dec.decode(key, payload)
         except Rejection as r:
@@ -134,8 +143,19 @@ def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureF
                     have[e] = True
                     ts[e] = held.msg.t
             step.tick(np.zeros(n), msgs, have, k, ts)
+            try:
+                fast.tick(batch, k * DT, None)
+            except Exception as e:  # the compiled path must not raise either
+                crashes.append(f"inputs to {i}: InLinks: {type(e).__name__}: {e}")
+            batch = []
+            assert np.array_equal(fast.have, have) and np.array_equal(fast.t_samples[have], ts[have]), f"input {i}"
+            assert np.array_equal(fast.msgs[have], msgs[have]), f"input {i}"
+            step2.tick(np.zeros(n), fast.msgs, fast.have, k, fast.t_samples)
             k += 1
-            assert step.finite(), f"agent state non-finite after input {i}"
+            assert step.finite() and step2.finite(), f"agent state non-finite after input {i}"
+    fast.tick(batch, k * DT, None)  # the inputs after the last tick, on both paths
+    for jj in ins:
+        links[jj].select(k * DT)
     rejected = sum(dec.rejected.values())
     with capsys.disabled():
         print(f"\nfuzz: {INPUTS} inputs tried ({dict(families)}); accepted {accepted}, rejected {rejected} "
@@ -152,3 +172,10 @@ def test_100k_generated_inputs_zero_crashes_finite_agent(capsys: pytest.CaptureF
     assert accepted > 10_000
     assert step.finite()
     assert step.guard_rejects > 0  # the huge-but-finite inputs did reach the guard (seeded: 14)
+    # the compiled path counted what the Decoder + LinkBuffer path counted
+    assert fast.decoder.rejected == dec.rejected
+    for j in ins:
+        want, got = links[j].summary(), fast.summary(j)
+        for f in ("received", "first_seq", "last_seq", "restarts", "delivery", "missing_ticks", "superseded",
+                  "age_steps"):
+            assert got[f] == want[f], (j, f)

@@ -264,3 +264,15 @@ def test_sample_writer_writes_the_encoders_bytes_and_refuses_what_it_refuses() -
     assert writer.encode(3, 0.25, 7) == enc.encode(3, 0.25, 7, wv[:N].copy(), wv[N:].copy())
     with pytest.raises(ValueError, match="C-contiguous float64"):
         SampleWriter(9, N, 1, np.zeros((2, 2 * N))[:, 0])
+
+
+def test_a_full_link_drops_its_oldest_sample_counted_superseded() -> None:
+    """Room for ``pending`` samples waiting for a tick: one more drops the oldest (a newer one is
+    there), counted superseded; the tick still takes the newest."""
+    fast = InLinks([4], N, PERIOD, Decoder(KEYS, N, senders={4}), KEYS.obs, tick_ages_cap=8, pending=2)
+    enc = ObserverEncoder(4, N, inc=1)
+    items = [(KEYS.obs(4), enc.encode(k, k * PERIOD, 10**18, np.full(N, float(k)), np.zeros(N)), 10**18)
+             for k in range(3)]
+    fast.tick(items, 2 * PERIOD, None)
+    s = fast.summary(4)
+    assert (s["received"], s["superseded"], fast.msgs[0, 0], fast.t_samples[0]) == (3, 1, 2.0, 2 * PERIOD)

@@ -146,11 +146,13 @@ class InLinks:
     """A follower's in-links j = order[e]: the messages of a tick in, the step's inputs out.
 
     ``msgs``/``have``/``t_samples`` are the arrays the compiled step reads (filled by :meth:`tick`);
-    ``summary(j)`` is LinkBuffer.summary of link j. ``pending`` samples per link: enough for
-    ``max_delay_s`` of in-process release delay (one more is the oldest dropped, counted superseded)."""
+    ``summary(j)`` is LinkBuffer.summary of link j. Each link holds up to ``pending`` samples
+    waiting for a tick, plus two per period of ``max_delay_s`` (the in-process impairment's longest
+    release delay): 64 is a 0.3 s stall of the tick at 200 Hz. One more drops the oldest, counted
+    superseded (LinkBuffer's list has no bound; a newer sample is there)."""
 
     def __init__(self, order: Sequence[int], n: int, period_s: float, decoder: Decoder, obs_key: Any,
-                 tick_ages_cap: int, max_delay_s: float = 0.0) -> None:
+                 tick_ages_cap: int, max_delay_s: float = 0.0, pending: int = 64) -> None:
         self.order = list(order)
         E = len(self.order)
         self.E = E
@@ -164,7 +166,7 @@ class InLinks:
             tmpl, mask, slots = np.zeros(0, np.uint8), np.zeros(0, np.uint8), np.zeros(5 + 2 * n, np.int64)
         self._values = struct.Struct(">QQQdQ" + "d" * (2 * n))
         self.tmpl, self.mask, self.slots = tmpl, mask, slots
-        P = 8 + 2 * int(math.ceil(max(0.0, max_delay_s) / self.period))
+        P = max(1, pending) + 2 * int(math.ceil(max(0.0, max_delay_s) / self.period))
         W = 2 * n
         self.sender = np.array(self.order, dtype=np.int64)
         self.I = np.zeros((max(E, 1), NI), dtype=np.int64)
