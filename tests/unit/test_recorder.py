@@ -263,16 +263,30 @@ def test_recorder_fed_faster_than_its_cap_drops_counts_and_says_so(
             pubs = {k: tx.declare_publisher(k) for k in (keys.telemetry(1), keys.obslog(1), keys.stats(1), keys.epoch)}
             await asyncio.sleep(0.5)
             pubs[keys.epoch].put(encode_record("epoch", 0, 0, 0.0, time.time_ns(), {"epoch_ns": time.time_ns()}))
-            for i in range(600):  # ~3 s of one agent's streams at once, nobody draining
+            for j in range(6):
+                pubs[keys.stats(1)].put(encode_record("stats", 1, j, 0.0, time.time_ns(), {"final": False}))
+
+            def obs(i: int) -> bytes:  # each sample in an observer log of its own (the recorder takes them from the logs)
+                return encode_obs_log([encode_observer(1, i, i * 0.005, time.time_ns(), np.ones(n), np.zeros(n))])
+
+            async def settle(total: int) -> None:
+                deadline = time.monotonic() + 10
+                while time.monotonic() < deadline and len(rec.inbox.items) + sum(rec.inbox.dropped.values()) < total:
+                    await asyncio.sleep(0.05)
+
+            # in two phases, nobody draining: zenoh-python runs each subscription's callbacks on a
+            # thread of its own, so the order in which the kinds reach the cap is the scheduler's
+            # (a busy host ran one kind's whole backlog first); past half the cap it is not
+            for i in range(150):
+                pubs[keys.obslog(1)].put(obs(i))
+            await settle(157)
+            n0 = len(rec.inbox.items)
+            assert n0 == 157 and not any(rec.inbox.dropped.values()), (n0, rec.inbox.dropped)
+            for i in range(100):  # then 0.5 s of one agent's streams at once, past half the cap
                 pubs[keys.telemetry(1)].put(encode_record("tel", 1, i, i * 0.02, time.time_ns(),
                                                           {"role": "follower", "x": [0.0] * n, "y": [0.0]}))
-                # each sample in an observer log of its own (the recorder takes them from the logs)
-                pubs[keys.obslog(1)].put(encode_obs_log([encode_observer(1, i, i * 0.005, time.time_ns(), np.ones(n), np.zeros(n))]))
-                if i % 100 == 0:
-                    pubs[keys.stats(1)].put(encode_record("stats", 1, i // 100, 0.0, time.time_ns(), {"final": False}))
-            deadline = time.monotonic() + 10
-            while time.monotonic() < deadline and len(rec.inbox.items) + sum(rec.inbox.dropped.values()) < 1207:
-                await asyncio.sleep(0.05)
+                pubs[keys.obslog(1)].put(obs(150 + i))
+            await settle(357)
             oldest = rec.inbox.items[0][2]
             lag = rec.lag_s()
             assert abs(lag - (time.time_ns() - oldest) / 1e9) < 0.05 and lag > 0
@@ -292,12 +306,12 @@ def test_recorder_fed_faster_than_its_cap_drops_counts_and_says_so(
 
     rec = asyncio.run(main())
     dropped = rec.inbox.dropped
-    assert dropped["telemetry"] > 0 and dropped["obs"] < dropped["telemetry"]
+    # past half the cap every telemetry row is dropped and observer samples fill the rest of it
+    assert dropped == {"telemetry": 100, "obs": 100 - (200 - 157)}, dropped
     run = read_run(out)
     assert len(run.stats[1]) == 6  # statistics are never dropped
     assert run.metadata.get("tvf.epoch") is not None
-    assert len(run.agents[1]) + dropped["telemetry"] == 600 and len(run.observers[1]) + dropped["obs"] == 600
-    assert len(run.agents[1]) <= 100  # at most half the cap of telemetry waited
+    assert not run.agents.get(1) and len(run.observers[1]) + dropped["obs"] == 250
     assert run.recorder and run.recorder[-1]["final"] is True
     assert run.recorder[-1]["dropped"] == dropped and run.recorder[-1]["dropped_total"] == sum(dropped.values())
     assert max(s["queue_max"] for s in run.recorder) <= 200 + 6 + 1
