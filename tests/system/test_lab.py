@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT, TOPOLOGIES
-from tests.hoststall import SlowHost, assert_matches_its_replay
+from tests.hoststall import SlowHost, assert_matches_its_replay, note_windows, once_more_if_the_host_explains
 from tvf_mesh.deploy.lab import UDP_ERRORS
 from tvf_mesh.errors import LabError
 from tvf_mesh.reports.report import tracking_errors
@@ -54,7 +54,13 @@ def record_has_impairment_flag() -> bool:
 @pytest.mark.parametrize("secure", [True, False], ids=["mtls", "insecure"])
 def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secure: bool) -> None:
     """Datagrams: the 5 % the queue drops are lost samples (each link's delivery ~0.95), not
-    retransmission stalls; the error is the twin's that replays the measured links."""
+    retransmission stalls; the error is the twin's that replays the measured links. Held to the
+    goals unless the host was slow and saturated; measured once more when the run's worst second
+    shows the host."""
+    once_more_if_the_host_explains(lambda workdir, seen: _ten_ms_five_pct(workdir, seen, secure), tmp_path)
+
+
+def _ten_ms_five_pct(tmp_path: Path, seen: dict[str, Any], secure: bool) -> None:
     out = tmp_path / "lab.mcap"
     links_before = root_links()
     slow = SlowHost()
@@ -67,6 +73,7 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
     prefix = re.search(r"namespaces (tvflab-\d+)-\*", r.stderr)
     assert prefix is not None, r.stderr[:500]
     m: dict[str, Any] = json.loads(r.stdout)  # with --json, standard output is the report alone
+    note_windows(seen, m)
     assert f"report: {tmp_path / 'lab.report.json'}" in r.stderr
     slow.judge(m)
     host = (f"{slow.why}, worst second {m['worst_window']}, tick jitter p99 "
@@ -105,7 +112,11 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
           f"{m['tracking_error_max_last_10s']:.3f}, twin {m['sim_tracking_error_max_last_10s']:.3f}, ratio "
           f"{m['ratio_to_sim']:.3f}, replay ratio {m['ratio_to_replay']} over {m['replay_coverage']} of the ticks, "
           f"c_max {m['c_max']:.2f}; {host}; wall {wall:.1f} s; dropped unasked (kernel queue, UDP errors) {unasked}")
-    assert p99 <= 150.0, (p99, ages, host)
+    # the goal: the p99 of the ages in use <= 15 ms (seen 13.4-14.2 ms at 63-74 % busy, 2026-12-24);
+    # a slow, saturated host is held to the bound that tells datagrams from a stream. Each link's
+    # p99 over every sample it received is higher (16-22 ms that day): samples held together by
+    # QUIC's congestion window arrive in pairs and the older of a pair is never used (docs/delay.md)
+    assert p99 <= slow.bound(15.0, 150.0), (p99, ages, host)
     # every message is recorded or counted as shed (a lost datagram to the recorder is counted as
     # not recorded: its observer samples cross an impaired link too)
     shed = m["recorder_dropped"] or {}
@@ -113,12 +124,14 @@ def test_example1_in_the_lab_with_10ms_delay_and_5pct_loss(tmp_path: Path, secur
     state = (f"recorded fraction {m['recorded_fraction']}, shed {shed}, {host}")
     assert all(a["obs"]["recorded"] >= 0.9 * a["obs"]["sent"] for a in acc.values()), state
     assert m["recorder_lag_max_s"] is not None and m["recorder_lag_max_s"] <= 5.0, state  # seen 0.97-2.8 s
-    # the error: the twin replays each link's measured delay and loss. The goal (<= 0.8, <= 1.3x)
-    # held with the host 93-94 % busy (0.45-0.52 against 0.42-0.43, ratio 1.05-1.22); at 96-97 %
-    # busy (3-4 % deadline misses, ticks up to 0.34 s late) it was 1.2-3.1, ratio 1.9. The bounds
-    # below are the busy host's: converged and bounded, as the TCP-era test asked
+    # the error: the twin replays each link's measured delay and loss. The goal (<= 0.8, <= 1.3x,
+    # c bounded): 0.456-0.458, ratio 1.001-1.01 at 63-74 % busy (2026-12-24); at 96-97 % busy (3-4 %
+    # deadline misses, ticks up to 0.34 s late, 2026-12-17) 1.2-3.1, ratio 1.9. A slow, saturated
+    # host is held to the busy host's bounds: converged and bounded, as the TCP-era test asked
     assert m["c_max"] is not None and m["c_max"] <= 10.0, (m["c_max"], host)
-    assert m["ratio_to_sim"] is not None and m["ratio_to_sim"] >= 0.7, (m["ratio_to_sim"], host)
+    assert m["ratio_to_sim"] is not None and 0.7 <= m["ratio_to_sim"] <= slow.bound(1.3, 10.0), (m["ratio_to_sim"], host)
+    assert m["tracking_error_max_last_10s"] <= slow.bound(0.8, 12.0), (m["tracking_error_max_last_10s"], host)
+    assert m["c_bounded"] or slow.slow, (m["c_max"], m["c_growth"], host)
     # what the busy host adds is in the ages: given the run's own sample ages, tick by tick, the
     # simulator computes the run's error to rounding (telemetry is reliable: every row arrives)
     assert_matches_its_replay(m, 1e-3)

@@ -98,7 +98,7 @@ def _cut_and_check(tmp_path: Path, seen: dict[str, Any]) -> None:
     # behind), the receivers' UDP buffers (a process that did not read in time), else the sender.
     # A slow host saturated by the lab all run (a CI run at 97 % busy: 0.9937-0.9978 on the links shown)
     # loses up to 2 % at the senders, whose sending threads wait for a CPU past their queues' depth
-    least = host.bound(0.995, 0.98)
+    least = host.bound(0.999, 0.98)  # the goal; 1.0 on every link 2026-12-24 (59 % busy)
     assert all(d >= least for d in deliv.values()), (deliv, least, host.why, net["worst_window"], res.packets,
                                                      res.udp_errors)
     # seen: 25-220 ms (the router's forwarding to the cut host can hold the others' data briefly)
@@ -153,12 +153,13 @@ def _cut_and_check(tmp_path: Path, seen: dict[str, Any]) -> None:
 
     followers_late = others_late(cut_on - 1.0, cut_off)
     timing = net["agent_timing"]["0"]
-    # (the goal, 20 ms, held in two runs; a host 97-99 % busy made every agent late together, the
-    # leader 38 and 67 ms, the followers as late: the host's, not the network's doing. The longest put
-    # likewise: 0.14-0.24 ms, once 31 ms at 98 % busy, a preemption inside the call. The old reliable
-    # BLOCK publishers held the leader 5 s, which both bounds still catch)
+    # The goal, 20 ms, where the host is not slow and saturated (3.6 ms at 59 % busy, 2026-12-24);
+    # a host 97-99 % busy made every agent late together (the leader 38 and 67 ms, the followers as
+    # late), so a slow, saturated one is held to 60 ms, or to what the followers' own lateness shows.
+    # The longest put likewise: 0.14-0.24 ms, once 31 ms at 98 % busy, a preemption inside the call.
+    # The old reliable BLOCK publishers held the leader 5 s, which every bound still catches
     host_allows = 1.5 * followers_late + 10.0
-    assert late_cut <= max(60.0, host_allows) and timing["put_max_ms"] < max(5.0, min(host_allows, 100.0)), (
+    assert late_cut <= max(host.bound(20.0, 60.0), host_allows) and timing["put_max_ms"] < max(5.0, min(host_allows, 100.0)), (
         late_cut, followers_late, timing, net["host_busy"], net["worst_window"])
     lost = {d: links[(0, d)]["lost"] for d in (1, 4)}
     # recovery: back under the steady-state bound (seen: 0.24-5.4 s after the restore; 11.3 and 11.6 s
