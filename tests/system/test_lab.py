@@ -80,10 +80,13 @@ def _ten_ms_five_pct(tmp_path: Path, seen: dict[str, Any], secure: bool) -> None
             f"{m['tick_jitter_p99_ms']} ms, misses {m['deadline_miss_fraction']}, recorder lag {m['recorder_lag_max_s']} s")
     # 8 tvf processes report (recorder, leader, six followers; the router sends no statistics)
     assert m["processes"] == 8 and m["agents_with_final_stats"] == [0, 1, 2, 3, 4, 5, 6]
-    # on the wire: UDP only (QUIC streams and datagrams), every host
     wire = m["lab_wire_packets"]
     assert set(wire) == {"router", "recorder", "leader", *(f"follower-{i}" for i in range(1, 7))}, wire
-    assert all(c["tcp"] == 0 and c["udp"] > 1000 for c in wire.values()), wire
+    if secure:  # on the wire: UDP only (QUIC streams and datagrams), every host
+        assert all(c["tcp"] == 0 and c["udp"] > 1000 for c in wire.values()), wire
+    else:  # reliable traffic on TCP from every host; each agent's samples a datagram each (6 000 in 30 s)
+        assert all(c["tcp"] > 0 for c in wire.values()), wire
+        assert all(c["udp"] >= 5000 for h, c in wire.items() if h != "recorder"), wire
     # the injected loss: the queue dropped 5 % of the packets (seen 3767 of 74 560 = 5.05 %) ...
     counts = json.loads((tmp_path / "lab.netqueue.json").read_text())
     sent = sum(c["packets"] for c in counts.values())
@@ -112,10 +115,11 @@ def _ten_ms_five_pct(tmp_path: Path, seen: dict[str, Any], secure: bool) -> None
           f"{m['tracking_error_max_last_10s']:.3f}, twin {m['sim_tracking_error_max_last_10s']:.3f}, ratio "
           f"{m['ratio_to_sim']:.3f}, replay ratio {m['ratio_to_replay']} over {m['replay_coverage']} of the ticks, "
           f"c_max {m['c_max']:.2f}; {host}; wall {wall:.1f} s; dropped unasked (kernel queue, UDP errors) {unasked}")
-    # the goal: the p99 of the ages in use <= 15 ms (seen 13.4-14.2 ms at 63-74 % busy, 2026-12-24);
-    # a slow, saturated host is held to the bound that tells datagrams from a stream. Each link's
-    # p99 over every sample it received is higher (16-22 ms that day): samples held together by
-    # QUIC's congestion window arrive in pairs and the older of a pair is never used (docs/delay.md)
+    # the goal: the p99 of the ages in use <= 15 ms (2026-12-24: QUIC with mTLS 13.1-13.4 ms at 63 %
+    # busy, plain TCP + UDP 11.0 ms at 51 %); a slow, saturated host is held to the bound that tells
+    # datagrams from a stream. Over QUIC each link's p99 over every sample it received is higher
+    # (16-22 ms that day, 11.2-11.9 over plain UDP): QUIC's congestion window holds samples and
+    # sends them together, and the older of a pair is never used (docs/reliability.md)
     assert p99 <= slow.bound(15.0, 150.0), (p99, ages, host)
     # every message is recorded or counted as shed (a lost datagram to the recorder is counted as
     # not recorded: its observer samples cross an impaired link too)
@@ -145,7 +149,7 @@ def _ten_ms_five_pct(tmp_path: Path, seen: dict[str, Any], secure: bool) -> None
     prof = json.loads((tmp_path / "lab.impairment.json").read_text())
     assert prof["hosts"]["follower-1"] == {"delay_ms": 10.0, "jitter_ms": 0.0, "loss": 0.05}
     assert "router" not in prof["hosts"] and prof["backend"] in ("netem", "queue")
-    assert prof["transport"] == ("quic+tls" if secure else "quic")
+    assert prof["transport"] == ("quic+tls" if secure else "tcp+udp")
     if record_has_impairment_flag():
         assert run.manifest["impairment"] == prof
     # nothing left behind: no namespace of this lab, no new link in the root namespace

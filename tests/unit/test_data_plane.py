@@ -7,19 +7,23 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
 from tests.integration.test_security import _free_port
+from tvf_mesh.deploy.plan import zenoh_client_config, zenoh_router_config
 from tvf_mesh.net.transport import (
     DEFAULT_PEER_LISTEN,
     ONE_THREAD_RUNTIME,
     NetConfig,
     data_endpoint,
     open_session,
+    plain_endpoints,
     session_links,
     zenoh_config,
 )
@@ -104,3 +108,39 @@ def test_zenoh_runs_on_the_runtime_threads_it_is_given(user_runtime: str | None,
         assert user_runtime is not None or threads["rx"] == 2, threads
     else:  # the user's runtimes: two app workers, three rx workers, the others at zenoh's defaults
         assert threads.get("app") == 2 and threads.get("rx") == 3, threads
+
+
+def test_tvf_router_listens_where_its_config_file_says_and_clients_join_tcp_and_udp(tmp_path: Path) -> None:
+    """A plain plan's router config (TCP + UDP, plan.zenoh_router_config) run by a real `tvf router`
+    process: it listens on both, not on the product's default QUIC endpoint, and a client of the
+    plan's config opens a TCP link and a UDP link into one transport."""
+    port = _free_port()
+    router_cfg = tmp_path / "router.json5"
+    router_cfg.write_text(zenoh_router_config(plain_endpoints("127.0.0.1", port)))
+    client_cfg = tmp_path / "client.json5"
+    client_cfg.write_text(zenoh_client_config(plain_endpoints("127.0.0.1", port)))
+    proc = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "router", "--zenoh-config", str(router_cfg)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        c = None
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and c is None:
+            try:
+                c = open_session(NetConfig(mode="client", config_file=str(client_cfg), scouting=False))
+            except Exception:  # the router still starting
+                time.sleep(0.2)
+        assert c is not None, "no client session within 20 s"
+        try:
+            links: dict[str, dict[str, int]] = {}
+            while time.monotonic() < deadline and len(links) < 2:
+                links = session_links(c)
+                time.sleep(0.05)
+            assert links == {"tcp": {"reliable": 1}, "udp": {"best_effort": 1}}, links
+        finally:
+            c.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0, out[-2000:]
+    said = out.split("listening on", 1)[-1].split("\n")[0]  # the endpoints the router says it listens on
+    assert f"tcp/127.0.0.1:{port}" in said and f"udp/127.0.0.1:{port}" in said and "quic" not in said, out[-2000:]

@@ -134,6 +134,38 @@ def test_plan_refusals_say_expected_and_got() -> None:
     assert len(ex2.services) == 13 and ex2.service("follower-10").address == "10.213.0.14"
 
 
+def test_plain_plan_with_udp_links_joins_tcp_and_udp_and_refuses_tls() -> None:
+    """links="udp": the router listens on TCP and plain UDP, every client opens both into one
+    transport (allOf, TCP first) with room for two links; a secure plan refuses it, naming why."""
+    sc = load_scenario(EX1)
+    plan = make_plan(sc, "example1.toml", duration=30.0, links="udp")
+    cfg = {name: json5_body(text) for name, text in plan.generated}
+    router, client = cfg["zenoh-router.json5"], cfg["zenoh-client.json5"]
+    assert router["listen"]["endpoints"] == ["tcp/0.0.0.0:7447", "udp/0.0.0.0:7447"]
+    assert router["transport"]["unicast"]["max_links"] == 2 and "tls" not in json.dumps(router)
+    assert client["connect"]["endpoints"] == [
+        {"strategy": "allOf", "locators": ["tcp/10.213.0.2:7447", "udp/10.213.0.2:7447"]}]
+    assert client["transport"]["unicast"] == {"max_links": 2, "open_timeout": 1000}
+    assert plan.transport == "tcp+udp" and plan.router_endpoint == "tcp/10.213.0.2:7447" and not plan.secure
+    assert make_plan(sc, "example1.toml").transport == "quic"
+    assert make_plan(sc, "example1.toml", secure=True).transport == "quic+tls"
+    with pytest.raises(DeployError, match="links udp: expected a plan without TLS"):
+        make_plan(sc, "example1.toml", links="udp", secure=True)
+    with pytest.raises(DeployError, match="links: expected one of quic, udp, got 'tcp'"):
+        make_plan(sc, "example1.toml", links="tcp")  # type: ignore[arg-type]
+    # the CLI's --links: plain links by default with --insecure, QUIC otherwise; udp needs --insecure
+    from argparse import Namespace
+
+    from tvf_mesh.cli.deploy import _data_links
+    from tvf_mesh.errors import TvfError
+
+    assert _data_links(Namespace(links=None, insecure=True)) == "udp"
+    assert _data_links(Namespace(links=None, insecure=False)) == "quic"
+    assert _data_links(Namespace(links="quic", insecure=True)) == "quic"
+    with pytest.raises(TvfError, match="--links udp: expected --insecure with it"):
+        _data_links(Namespace(links="udp", insecure=False))
+
+
 def _compose(plan: Any) -> dict[str, Any]:
     sources = {c: f"./cfg/{c}" for c in plan.configs}
     secrets = {c: f"./cfg/{c}" for c in plan.secrets}

@@ -26,6 +26,7 @@ from tvf_mesh.cli.args import (
     _seed,
 )
 from tvf_mesh.cli.reports import _report_run
+from tvf_mesh.deploy.plan import LINKS, Links
 from tvf_mesh.errors import TvfError
 
 
@@ -66,7 +67,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                                                           args.seed, args.burst, args.tolerance)}
     if not args.sim_only:
         if args.lab:
-            runners["net"] = ex.lab_runner(args.file, args.duration, args.seed, args.tolerance)
+            runners["net"] = ex.lab_runner(args.file, args.duration, args.seed, args.tolerance,
+                                           secure=not args.insecure, data_links=_data_links(args))
         else:
             from tvf_mesh.agents.runtime import RunSettings
 
@@ -112,7 +114,7 @@ def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
     res = run_lab(args.file, str(out), args.duration, default=Netem(args.delay, args.jitter, args.loss),
                   links=links, compensation=args.compensation, backend=args.backend, seed=args.seed,
                   record_impairment=_accepts(ap, "record", "--impairment-json"), secure=not args.insecure,
-                  cuts=args.cut, skews=dict(args.skew))
+                  cuts=args.cut, skews=dict(args.skew), data_links=_data_links(args))
     say = sys.stderr if args.json else sys.stdout  # with --json, standard output carries the report alone
     print(f"lab: {len(res.codes)} processes in namespaces {res.prefix}-* exited "
           f"{sorted(set(res.codes.values()), key=str)} in {res.wall_s:.1f} s; impairment ({res.backend}): "
@@ -134,9 +136,29 @@ def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
     if res.protocols:
         udp = sum(c["udp"] for c in res.protocols.values())
         tcp = sum(c["tcp"] for c in res.protocols.values())
-        print(f"lab: on the wire {udp} UDP packets (QUIC: streams and datagrams), {tcp} TCP", file=say)
+        what = "plain datagrams" if _data_links(args) == "udp" else "QUIC: streams and datagrams"
+        print(f"lab: on the wire {udp} UDP packets ({what}), {tcp} TCP", file=say)
     extra = {"lab_packets": res.packets, "lab_wire_packets": res.protocols, "lab_udp_errors": res.udp_errors}
     return _report_run("lab", res.out, args.compare_sim, args.json, res.interrupted, extra)
+
+
+def _data_links(args: argparse.Namespace) -> Links:
+    """--links, or its default: plain TCP + UDP without TLS, QUIC with it."""
+    links: Links = args.links or ("udp" if args.insecure else "quic")
+    if links == "udp" and not args.insecure:
+        raise TvfError("--links udp: expected --insecure with it (plain UDP carries no certificate; the secure "
+                       "deployment runs on QUIC), got the secure lab")
+    return links
+
+
+def _links_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--insecure", action="store_true",
+                   help="no TLS, no certificates, no access control (default: QUIC with mutual TLS + an ACL from the "
+                        "topology)")
+    p.add_argument("--links", choices=list(LINKS), default=None,
+                   help="the data plane: quic (observer outputs as QUIC datagrams) or udp (--insecure only: a TCP link "
+                        "for reliable traffic and a plain UDP link for observer outputs, no congestion control); "
+                        "default udp with --insecure, else quic")
 
 
 def add_parsers(sub: Any) -> None:
@@ -164,6 +186,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--out", help="experiment folder (default runs/<scenario>/experiment); reused to resume")
     p.add_argument("--sim-only", action="store_true", help="only the simulator predictions")
     p.add_argument("--lab", action="store_true", help="networked runs in the netns lab (root) instead of locally")
+    _links_args(p)  # the lab's
     p.add_argument("--gains", help=argparse.SUPPRESS)
     p.add_argument("--rate", type=_positive("--rate"), default=200.0)
     p.add_argument("--variant", default="continuous", help=argparse.SUPPRESS)
@@ -184,9 +207,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--backend", choices=["auto", "netem", "queue"], default="auto",
                    help="tc netem, or NFQUEUE + tvf_mesh.deploy.netqueue where the kernel lacks netem (auto)")
     p.add_argument("--seed", type=_seed("--seed"), default=0, help="seed of the queue backend's jitter and loss")
-    p.add_argument("--insecure", action="store_true",
-                   help="QUIC without TLS, no certificates, no access control (default: QUIC with mutual TLS + an ACL "
-                        "from the topology)")
+    _links_args(p)
     p.add_argument("--cut", type=_cut, action="append", default=[], metavar="HOST:T0:DURATION",
                    help="cut HOST's link at swarm time T0 for DURATION s (100%% loss on its egress; queue backend)")
     p.add_argument("--skew", type=_lab_skew, action="append", default=[], metavar="SERVICE:S",

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from tvf_mesh.deploy.plan import Links
 from tvf_mesh.errors import TvfError
 from tvf_mesh.model.scenario import FloatArray
 from tvf_mesh.protocols.impair import Impairment
@@ -311,14 +312,16 @@ def swarm_runner(path: str, settings: Any, base_seed: int, burst: float = 1.0, t
     return run
 
 
-def lab_runner(path: str, duration: float, base_seed: int, tol: float = DEFAULT_TOL) -> Runner:
-    """Networked in the netns lab: every host's outgoing link impaired (netem, or the queue backend)."""
+def lab_runner(path: str, duration: float, base_seed: int, tol: float = DEFAULT_TOL, *, secure: bool = True,
+               data_links: Links = "quic") -> Runner:
+    """Networked in the netns lab: every host's outgoing link impaired (netem, or the queue backend);
+    `secure` and `data_links` as run_lab's."""
     from tvf_mesh.deploy.lab import Netem, run_lab
 
     def run(cell: Cell, out: Path) -> dict[str, Any]:
         out.parent.mkdir(parents=True, exist_ok=True)
         run_lab(path, str(out), duration, default=Netem(cell.delay, cell.jitter, cell.loss),
-                compensation=cell.compensation, seed=cell.seed(base_seed))
+                compensation=cell.compensation, seed=cell.seed(base_seed), secure=secure, data_links=data_links)
         return _net_metrics(out, duration, tol)
 
     return run

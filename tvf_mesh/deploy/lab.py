@@ -54,7 +54,7 @@ from typing import TYPE_CHECKING, Any
 
 from tvf_mesh.agents.launch import Child, failure_tails, replace_earlier_run, stop_children
 from tvf_mesh.deploy import security
-from tvf_mesh.deploy.plan import Plan, Service, make_plan
+from tvf_mesh.deploy.plan import Links, Plan, Service, make_plan
 from tvf_mesh.errors import LabError
 from tvf_mesh.protocols.params import exchange_age
 
@@ -331,7 +331,7 @@ def impairment_profile(plan: Plan, imp: Mapping[str, Netem], default: Netem, bac
     """What the run's manifest records about the network (the recorder's --impairment-json)."""
     extra = {"cuts": [c.to_json() for c in cuts]} if cuts else {}
     return {
-        "kind": "lab", "backend": backend, "seed": seed, "transport": "quic+tls" if plan.secure else "quic",
+        "kind": "lab", "backend": backend, "seed": seed, "transport": plan.transport,
         "security": "mtls+acl" if plan.secure else "none", "subnet": plan.subnet,
         "router": plan.router_endpoint,
         "applies_to": "egress of each host's link; default on every host but the router",
@@ -505,11 +505,13 @@ def run_lab(
     compensation: str | None = None, record_impairment: bool = True, backend: str = "auto", seed: int = 0,
     prefix: str | None = None, grace_s: float = 20.0, wait: float = 30.0, start_lead: float = 1.0,
     secure: bool = True, cuts: Sequence[LinkCut] = (), skews: Mapping[str, float] | None = None,
+    data_links: Links = "quic",
 ) -> LabResult:
     """Run the plan of topology `path` for `duration` s in namespaces; every namespace it made is
     deleted before this returns or raises (SIGINT/SIGTERM stop the run early, also during setup).
-    `secure`: mutual TLS and the topology's access control (the default). `cuts`: links cut at run
-    time (module docstring; the queue backend)."""
+    `secure`: mutual TLS and the topology's access control (the default). `data_links`: the plan's
+    links (``quic``, or ``udp`` without TLS: plan.make_plan). `cuts`: links cut at run time (module
+    docstring; the queue backend)."""
     from tvf_mesh.agents.launch import warm_compiled
     from tvf_mesh.agents.runtime import RunSettings
     from tvf_mesh.model.checks import require_assumptions
@@ -526,7 +528,8 @@ def run_lab(
     run_dir = outp.parent
     topo = Path(path)
     # the plan without impairment names the hosts; the impairment is then recorded in the real plan
-    probe = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", secure=secure, skews=skews)
+    probe = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", secure=secure, skews=skews,
+                      links=data_links)
     imp = impairments(probe, default, links or {})
     names = [sv.name for sv in probe.services]
     for c in cuts:
@@ -567,7 +570,7 @@ def run_lab(
         profile = impairment_profile(probe, imp, default, backend, seed, cuts)
         plan = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", compensation=compensation,
                          impairment=profile if record_impairment else None, wait=wait, start_lead=start_lead,
-                         secure=secure, skews=skews, max_clock_offset=clock_bound(imp),
+                         secure=secure, links=data_links, skews=skews, max_clock_offset=clock_bound(imp),
                          adaptation_delay=adaptation_age(imp))
         lay = layout(plan, prefix)
         run_dir.mkdir(parents=True, exist_ok=True)

@@ -8,11 +8,14 @@ start-up on an idle machine, and up to 2.9 s next to a running swarm.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
 import sys
 from dataclasses import replace
+
+import zenoh
 
 from tvf_mesh.net import transport
 from tvf_mesh.net.sched import RealtimeGuard
@@ -45,6 +48,17 @@ def _raise_nice() -> int | None:
     return ROUTER_NICE
 
 
+def _file_listen_endpoints(path: str | None) -> list[str]:
+    """The endpoints the Zenoh config file at `path` listens on (none without a file)."""
+    if not path:
+        return []
+    try:
+        return [str(e) for e in json.loads(zenoh.Config.from_file(path).get_json("listen/endpoints")) or []]
+    except Exception as e:  # zenoh's own error types: the session's open reports the file's fault
+        log.debug("router: %s not read for its listen endpoints: %s", path, e)
+        return []
+
+
 def run_router(net: NetConfig, net_priority: int) -> int:
     """Run until SIGINT/SIGTERM. Its Zenoh threads run at the agents' network priority when
     permitted: every routed message crosses them, and at the normal policy they forward behind the
@@ -58,9 +72,13 @@ def run_router(net: NetConfig, net_priority: int) -> int:
         nice = _raise_nice()
         log.info("router: nice %s%s", nice if nice is not None else os.getpriority(os.PRIO_PROCESS, 0),
                  "" if nice is not None else f" ({ROUTER_NICE} refused: no CAP_SYS_NICE)")
-        net = replace(net, mode="router", listen=net.listen or (transport.data_endpoint("0.0.0.0", 7447, secure=False),))
+        # the product's QUIC endpoint unless told where to listen (--listen, or a config file's own
+        # endpoints: a plain plan's TCP + UDP pair)
+        in_file = _file_listen_endpoints(net.config_file)
+        default = () if in_file else (transport.data_endpoint("0.0.0.0", 7447, secure=False),)
+        net = replace(net, mode="router", listen=net.listen or default)
         sess = transport.open_session(net)
-        log.info("router %s listening on %s", sess.zid(), list(net.listen))
+        log.info("router %s listening on %s", sess.zid(), list(net.listen) or in_file)
         threads = NetThreads(net_priority)
         guard = RealtimeGuard()
         if threads.priority and guard.arm():

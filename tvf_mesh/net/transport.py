@@ -65,6 +65,28 @@ def data_endpoint(host: str, port: int, *, secure: bool) -> str:
     return f"quic/{host}:{port}?{SECURE_DATAGRAMS}" if secure else f"udp/{host}:{port}?{PLAIN_DATAGRAMS}"
 
 
+# The plain routed deployment over a lossy network (`tvf lab --insecure --links udp`): a TCP link
+# for the reliable traffic and a plain UDP link for the observer outputs, two links of one zenoh
+# transport that each client opens in that order (connect strategy allOf, ``max_links`` 2; zenoh
+# sends a message on the link whose reliability matches). A sample is one datagram with no
+# congestion window: a lost packet is that sample, never a hold. QUIC's datagrams are
+# congestion-controlled: one sender at 20 ms / 30 % loss, p99 226 ms old and coalesced four to a
+# packet, where these links give the plain socket's 21 ms (bench/datagram_path.py,
+# docs/reliability.md). No TLS on either link: the secure deployment stays on QUIC.
+PLAIN_LINK_PROTOCOLS = ("tcp", "udp")
+PLAIN_MAX_LINKS = 2
+# Each attempt to open one of them gets 1 s (QUIC's links 3 s, OPEN_TIMEOUT_MS: its handshake
+# retransmits): a client behind 30 % loss opened both within ~2 s in 4 of 4 trials with 1 s, and
+# none of 3 within 15 s with 3 s (bench/datagram_path.py; the lab grid's 0 ms / 30 % cell lost a
+# follower that way: it never joined).
+PLAIN_OPEN_TIMEOUT_MS = 1000
+
+
+def plain_endpoints(host: str, port: int) -> tuple[str, ...]:
+    """The TCP and the UDP endpoint of ``host:port``, in the order a client opens them."""
+    return tuple(f"{proto}/{host}:{port}" for proto in PLAIN_LINK_PROTOCOLS)
+
+
 DATA_QUEUE_BATCHES = 16
 LINK_LEASE_MS = 4000
 KEEP_ALIVES_PER_LEASE = 10
@@ -470,4 +492,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "ONE_THREAD_RUNTIME", "PLAIN_DATAGRAMS", "SECURE_DATAGRAMS", "ZENOH_DEFAULT_RUNTIME", "ZENOH_RUNTIME_ENV", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "raise_network_threads", "session_links", "undeclare", "zenoh_config", "zenoh_threads"]
+__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "ONE_THREAD_RUNTIME", "PLAIN_DATAGRAMS", "PLAIN_LINK_PROTOCOLS", "PLAIN_MAX_LINKS", "PLAIN_OPEN_TIMEOUT_MS", "SECURE_DATAGRAMS", "ZENOH_DEFAULT_RUNTIME", "ZENOH_RUNTIME_ENV", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "plain_endpoints", "raise_network_threads", "session_links", "undeclare", "zenoh_config", "zenoh_threads"]
