@@ -8,8 +8,10 @@ telemetry and observer log. Three paths, one after the other:
 - ``raw``: a plain UDP socket (what the queue alone does: the reference);
 - ``quic``: zenoh's mixed-reliability QUIC, the product's data plane (samples best-effort, as
   QUIC datagrams; the reliable stream on the same connection);
-- ``multilink``: one zenoh client joined to the router by a TCP link and a plain UDP link of one
-  transport (``connect`` with ``{"strategy": "allOf", ...}``, ``max_links`` 2);
+- ``plain``: the plain lab's links (transport.plain_endpoints): a reliable QUIC link without TLS
+  and a plain UDP link of one transport, the client opening both (``connect`` with
+  ``{"strategy": "allOf", ...}``, ``max_links`` 2);
+- ``multilink``: the same with a TCP link for the reliable half;
 - ``multilink_from_router``: the same links, the other way: the router and the publisher behind
   the lossy egress, the subscriber a client beyond it (the router sends on the links it accepted).
 
@@ -93,6 +95,10 @@ def zenoh_config(mode: str, path: str, listen: bool) -> Any:
     ip = router_ip(path)
     if path == "quic":
         eps: list[Any] = [f"udp/{ip}:{PORT}?rel=1;mixed_rel=1"]
+    elif path == "plain":
+        from tvf_mesh.net.transport import plain_endpoints
+
+        eps = list(plain_endpoints(ip, PORT))
     else:
         eps = [f"tcp/{ip}:{PORT}", f"udp/{ip}:{PORT}"]
     if listen:
@@ -224,8 +230,9 @@ def main() -> None:
     ap.add_argument("--delay-ms", type=float, default=20.0)
     ap.add_argument("--loss", type=float, default=0.3)
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--paths", default="raw,quic,multilink,multilink_from_router")
-    ap.add_argument("--open-timeout-ms", type=int, default=3000, help="each link open attempt (the product's: 3000)")
+    ap.add_argument("--paths", default="raw,quic,plain,multilink,multilink_from_router")
+    ap.add_argument("--open-timeout-ms", type=int, default=1000,
+                    help="each link open attempt (the product's: 3000 for QUIC's mixed links, 1000 for the plain ones)")
     ap.add_argument("--out")
     a = ap.parse_args()
     os.environ["TVFDP_OPEN_TIMEOUT_MS"] = str(a.open_timeout_ms)  # the sides read it

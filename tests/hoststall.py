@@ -43,6 +43,8 @@ def host_state() -> str:
 # host_speed, against the same reference.)
 NORMAL_LOOP_S = REFERENCE_LOOP_NS * 20e6 / 1e9  # 2.0 s
 SLOW_FACTOR = 1.25
+QUIET_FACTOR = 1.1
+QUIET_BUSY = 0.8
 LOOP_N = 2_000_000
 
 
@@ -73,6 +75,7 @@ class SlowHost:
         self.before = loop_slowdown()
         self.after: float | None = None
         self.slow = False
+        self.quiet = False
         self.why = f"host at {self.before:.2f}x a normal day's loop, not judged yet"
 
     def judge(self, net: dict[str, Any]) -> bool:
@@ -84,15 +87,23 @@ class SlowHost:
         means = [float(b["mean"]) for b in busy.values() if isinstance(b, dict) and "mean" in b]
         saturated = bool(net.get("hosts_saturated"))
         self.slow = slowdown >= SLOW_FACTOR and saturated
+        # quiet: neither slower than a normal day nor busy (the bounds a loaded host moves most)
+        self.quiet = slowdown < QUIET_FACTOR and max(means, default=1.0) < QUIET_BUSY
         self.why = (f"host {self.before:.2f}x / {during:.2f}x / {self.after:.2f}x a normal day's loop (before / during / "
                     "after the run), "
                     f"busy {max(means, default=float('nan')):.3f} over the run, saturated {saturated}: "
-                    + ("held to the saturated host's bounds" if self.slow else "held to the goals") + f"; {host_state()}")
+                    + ("held to the saturated host's bounds" if self.slow else "held to the goals")
+                    + ("" if self.quiet else " (the busy host's where a test says so)") + f"; {host_state()}")
         print(f"slow host? {self.why}")
         return self.slow
 
     def bound(self, goal: float, saturated: float) -> float:
         return saturated if self.slow else goal
+
+    def unless_busy(self, goal: float, busy: float) -> float:
+        """`goal` on a quiet host (QUIET_FACTOR, QUIET_BUSY), else `busy`: for figures that move
+        with any load, not only with saturation (a latency's tail)."""
+        return goal if self.quiet else busy
 
 
 def note_windows(seen: dict[str, Any], report: dict[str, Any]) -> None:

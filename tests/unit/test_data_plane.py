@@ -110,10 +110,10 @@ def test_zenoh_runs_on_the_runtime_threads_it_is_given(user_runtime: str | None,
         assert threads.get("app") == 2 and threads.get("rx") == 3, threads
 
 
-def test_tvf_router_listens_where_its_config_file_says_and_clients_join_tcp_and_udp(tmp_path: Path) -> None:
-    """A plain plan's router config (TCP + UDP, plan.zenoh_router_config) run by a real `tvf router`
-    process: it listens on both, not on the product's default QUIC endpoint, and a client of the
-    plan's config opens a TCP link and a UDP link into one transport."""
+def test_tvf_router_listens_where_its_config_file_says_and_clients_join_both_links(tmp_path: Path) -> None:
+    """A plain plan's router config (plan.zenoh_router_config of transport.plain_endpoints) run by a
+    real `tvf router` process: it listens on both, not on the product's default endpoint, and a
+    client of the plan's config opens a reliable link and a best-effort link into one transport."""
     port = _free_port()
     router_cfg = tmp_path / "router.json5"
     router_cfg.write_text(zenoh_router_config(plain_endpoints("127.0.0.1", port)))
@@ -135,7 +135,7 @@ def test_tvf_router_listens_where_its_config_file_says_and_clients_join_tcp_and_
             while time.monotonic() < deadline and len(links) < 2:
                 links = session_links(c)
                 time.sleep(0.05)
-            assert links == {"tcp": {"reliable": 1}, "udp": {"best_effort": 1}}, links
+            assert links == {"udp": {"reliable": 1, "best_effort": 1}}, links
         finally:
             c.close()
     finally:
@@ -143,4 +143,5 @@ def test_tvf_router_listens_where_its_config_file_says_and_clients_join_tcp_and_
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, out[-2000:]
     said = out.split("listening on", 1)[-1].split("\n")[0]  # the endpoints the router says it listens on
-    assert f"tcp/127.0.0.1:{port}" in said and f"udp/127.0.0.1:{port}" in said and "quic" not in said, out[-2000:]
+    assert f"udp/127.0.0.1:{port}?rel=1" in said and f"udp/127.0.0.1:{port + 1}'" in said, out[-2000:]
+    assert "mixed_rel" not in said, out[-2000:]  # not the product's default (mixed-reliability QUIC)

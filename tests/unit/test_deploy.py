@@ -134,19 +134,20 @@ def test_plan_refusals_say_expected_and_got() -> None:
     assert len(ex2.services) == 13 and ex2.service("follower-10").address == "10.213.0.14"
 
 
-def test_plain_plan_with_udp_links_joins_tcp_and_udp_and_refuses_tls() -> None:
-    """links="udp": the router listens on TCP and plain UDP, every client opens both into one
-    transport (allOf, TCP first) with room for two links; a secure plan refuses it, naming why."""
+def test_plain_plan_with_udp_links_joins_quic_and_plain_udp_and_refuses_tls() -> None:
+    """links="udp": the router listens on reliable QUIC without TLS at its port and on plain UDP at
+    the next, every client opens both into one transport (allOf, the reliable link first) with room
+    for two links and 1 s per open attempt; a secure plan refuses it, naming why."""
     sc = load_scenario(EX1)
     plan = make_plan(sc, "example1.toml", duration=30.0, links="udp")
     cfg = {name: json5_body(text) for name, text in plan.generated}
     router, client = cfg["zenoh-router.json5"], cfg["zenoh-client.json5"]
-    assert router["listen"]["endpoints"] == ["tcp/0.0.0.0:7447", "udp/0.0.0.0:7447"]
+    assert router["listen"]["endpoints"] == ["udp/0.0.0.0:7447?rel=1", "udp/0.0.0.0:7448"]
     assert router["transport"]["unicast"]["max_links"] == 2 and "tls" not in json.dumps(router)
     assert client["connect"]["endpoints"] == [
-        {"strategy": "allOf", "locators": ["tcp/10.213.0.2:7447", "udp/10.213.0.2:7447"]}]
+        {"strategy": "allOf", "locators": ["udp/10.213.0.2:7447?rel=1", "udp/10.213.0.2:7448"]}]
     assert client["transport"]["unicast"] == {"max_links": 2, "open_timeout": 1000}
-    assert plan.transport == "tcp+udp" and plan.router_endpoint == "tcp/10.213.0.2:7447" and not plan.secure
+    assert plan.transport == "quic+udp" and plan.router_endpoint == "udp/10.213.0.2:7447?rel=1" and not plan.secure
     assert make_plan(sc, "example1.toml").transport == "quic"
     assert make_plan(sc, "example1.toml", secure=True).transport == "quic+tls"
     with pytest.raises(DeployError, match="links udp: expected a plan without TLS"):

@@ -143,7 +143,7 @@ def cmd_lab(args: argparse.Namespace, ap: argparse.ArgumentParser) -> int:
 
 
 def _data_links(args: argparse.Namespace) -> Links:
-    """--links, or its default: plain TCP + UDP without TLS, QUIC with it."""
+    """--links, or its default: plain UDP datagrams without TLS, QUIC's with it."""
     links: Links = args.links or ("udp" if args.insecure else "quic")
     if links == "udp" and not args.insecure:
         raise TvfError("--links udp: expected --insecure with it (plain UDP carries no certificate; the secure "
@@ -156,7 +156,7 @@ def _links_args(p: argparse.ArgumentParser) -> None:
                    help="no TLS, no certificates, no access control (default: QUIC with mutual TLS + an ACL from the "
                         "topology)")
     p.add_argument("--links", choices=list(LINKS), default=None,
-                   help="the data plane: quic (observer outputs as QUIC datagrams) or udp (--insecure only: a TCP link "
+                   help="the data plane: quic (observer outputs as QUIC datagrams) or udp (--insecure only: a QUIC link "
                         "for reliable traffic and a plain UDP link for observer outputs, no congestion control); "
                         "default udp with --insecure, else quic")
 

@@ -313,7 +313,7 @@ def swarm_runner(path: str, settings: Any, base_seed: int, burst: float = 1.0, t
 
 
 def lab_runner(path: str, duration: float, base_seed: int, tol: float = DEFAULT_TOL, *, secure: bool = True,
-               data_links: Links = "quic") -> Runner:
+               data_links: Links | None = None) -> Runner:
     """Networked in the netns lab: every host's outgoing link impaired (netem, or the queue backend);
     `secure` and `data_links` as run_lab's."""
     from tvf_mesh.deploy.lab import Netem, run_lab

@@ -18,7 +18,9 @@ tvf_mesh.deploy.netqueue holds their verdicts (this project's VMs have no sch_ne
 Zenoh runs over QUIC (the deployment's transport, tvf_mesh.net.transport.data_endpoint): reliable
 traffic on a QUIC stream, observer outputs as QUIC datagrams. A lost datagram is a lost sample (a
 sequence gap, counted in the receiver's delivery); a lost stream packet is retransmitted by QUIC
-(loss detection in about one round trip, not TCP's 200 ms timeout). The hub counts every host's
+(loss detection in about one round trip, not TCP's 200 ms timeout). Without TLS the plan's links
+are plain by default (``data_links="udp"``: a reliable QUIC link and a plain UDP link per client,
+observer outputs as plain datagrams with no congestion window, tvf_mesh.net.transport.plain_endpoints). The hub counts every host's
 packets per transport protocol (iptables count rules, whatever the backend: ``lab_wire_packets`` in
 the report), so what is on the wire is measured, not assumed.
 
@@ -31,7 +33,7 @@ cut host's ticks keep their schedule, and after the restore QUIC's next probe re
 
 Secure by default, like `tvf compose`: the plan's mutual TLS and access control (tvf_mesh.deploy.plan,
 tvf_mesh.deploy.security), with a CA made for the run in ``<run>.lab/certs/`` whose key is deleted once the
-run's certificates are signed (``secure=False`` runs the plan over QUIC without TLS).
+run's certificates are signed (``secure=False`` runs the plan without TLS).
 """
 
 from __future__ import annotations
@@ -505,13 +507,13 @@ def run_lab(
     compensation: str | None = None, record_impairment: bool = True, backend: str = "auto", seed: int = 0,
     prefix: str | None = None, grace_s: float = 20.0, wait: float = 30.0, start_lead: float = 1.0,
     secure: bool = True, cuts: Sequence[LinkCut] = (), skews: Mapping[str, float] | None = None,
-    data_links: Links = "quic",
+    data_links: Links | None = None,
 ) -> LabResult:
     """Run the plan of topology `path` for `duration` s in namespaces; every namespace it made is
     deleted before this returns or raises (SIGINT/SIGTERM stop the run early, also during setup).
     `secure`: mutual TLS and the topology's access control (the default). `data_links`: the plan's
-    links (``quic``, or ``udp`` without TLS: plan.make_plan). `cuts`: links cut at run time (module
-    docstring; the queue backend)."""
+    links (plan.make_plan; default ``quic`` with TLS, ``udp`` without). `cuts`: links cut at run
+    time (module docstring; the queue backend)."""
     from tvf_mesh.agents.launch import warm_compiled
     from tvf_mesh.agents.runtime import RunSettings
     from tvf_mesh.model.checks import require_assumptions
@@ -520,6 +522,7 @@ def run_lab(
 
     require_root()
     t0 = time.monotonic()
+    data_links = data_links or ("quic" if secure else "udp")
     sc = load_scenario(path)
     gains = design(sc)
     require_assumptions(sc, gains.K1)

@@ -118,8 +118,9 @@ class Plan:
 
     @property
     def transport(self) -> str:
-        """What carries the plan's traffic: ``quic+tls``, ``quic`` or ``tcp+udp``."""
-        return "tcp+udp" if self.links == "udp" else "quic+tls" if self.secure else "quic"
+        """What carries the plan's traffic: ``quic+tls``, ``quic`` or ``quic+udp`` (reliable QUIC
+        without TLS beside plain UDP datagrams)."""
+        return "quic+udp" if self.links == "udp" else "quic+tls" if self.secure else "quic"
 
     @property
     def secure(self) -> bool:
@@ -156,7 +157,7 @@ def _json5(what: str, body: Mapping[str, Any]) -> str:
 def zenoh_router_config(listen: str | Sequence[str] = data_endpoint("0.0.0.0", ZENOH_PORT, secure=False),
                         tls: Mapping[str, Any] | None = None, acl: Mapping[str, Any] | None = None) -> str:
     """The router's Zenoh config (JSON5): listen on `listen` (default: every address, plain QUIC;
-    several endpoints: the plain TCP + UDP links, transport.plain_endpoints), no multicast or gossip
+    several endpoints: a plain plan's pair, transport.plain_endpoints), no multicast or gossip
     scouting (clients are told the router's endpoint; scouting across hosts is neither needed nor
     wanted); a secure plan adds its TLS settings and access control."""
     eps = [listen] if isinstance(listen, str) else list(listen)
@@ -173,8 +174,8 @@ def zenoh_router_config(listen: str | Sequence[str] = data_endpoint("0.0.0.0", Z
 def zenoh_client_config(router_endpoint: str | Sequence[str], tls: Mapping[str, Any] | None = None) -> str:
     """Every other service's Zenoh config (JSON5): client of the one router, retrying its first
     connection for 20 s and reconnecting within 0.5 s of the router's return should it restart
-    (transport.CLIENT_RETRY, CLIENT_CONNECT_TIMEOUT_MS), no scouting; several endpoints are the
-    plain TCP + UDP links, opened in that order into one transport (strategy allOf); a secure
+    (transport.CLIENT_RETRY, CLIENT_CONNECT_TIMEOUT_MS), no scouting; several endpoints are a
+    plain plan's pair, opened in that order into one transport (strategy allOf); a secure
     plan adds the service's own certificate."""
     ep: Any = router_endpoint if isinstance(router_endpoint, str) else {
         "strategy": "allOf", "locators": list(router_endpoint)}
@@ -239,7 +240,7 @@ def make_plan(
     injects, which the beacon's receive - send includes). `state_dir`: the followers' --state-dir
     (relative to the working directory), so a restarted follower takes its plant from where it was.
     `links`: ``quic`` (one QUIC connection per client, observer outputs as its datagrams; TLS when
-    secure) or ``udp`` (a plain plan only: a TCP and a plain UDP link per client,
+    secure) or ``udp`` (a plain plan only: a reliable QUIC link and a plain UDP link per client,
     transport.plain_endpoints)."""
     if links not in LINKS:
         raise DeployError(f"links: expected one of {', '.join(LINKS)}, got {links!r}")
@@ -266,7 +267,7 @@ def make_plan(
     addr = dict(zip(names, _addresses(subnet, len(names)), strict=True))
     who = {p.service: p for p in security.principals(scenario)} if secure else {}
     endpoint = data_endpoint(addr["router"], port, secure=secure)
-    # what the clients connect to: the QUIC endpoint, or the plain TCP + UDP pair
+    # what the clients connect to: the QUIC endpoint, or the plain plan's pair
     connect: str | tuple[str, ...] = plain_endpoints(addr["router"], port) if links == "udp" else endpoint
     if links == "udp":
         endpoint = connect[0]

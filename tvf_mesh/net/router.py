@@ -73,7 +73,7 @@ def run_router(net: NetConfig, net_priority: int) -> int:
         log.info("router: nice %s%s", nice if nice is not None else os.getpriority(os.PRIO_PROCESS, 0),
                  "" if nice is not None else f" ({ROUTER_NICE} refused: no CAP_SYS_NICE)")
         # the product's QUIC endpoint unless told where to listen (--listen, or a config file's own
-        # endpoints: a plain plan's TCP + UDP pair)
+        # endpoints: a plain plan's pair, transport.plain_endpoints)
         in_file = _file_listen_endpoints(net.config_file)
         default = () if in_file else (transport.data_endpoint("0.0.0.0", 7447, secure=False),)
         net = replace(net, mode="router", listen=net.listen or default)

@@ -65,26 +65,31 @@ def data_endpoint(host: str, port: int, *, secure: bool) -> str:
     return f"quic/{host}:{port}?{SECURE_DATAGRAMS}" if secure else f"udp/{host}:{port}?{PLAIN_DATAGRAMS}"
 
 
-# The plain routed deployment over a lossy network (`tvf lab --insecure --links udp`): a TCP link
-# for the reliable traffic and a plain UDP link for the observer outputs, two links of one zenoh
-# transport that each client opens in that order (connect strategy allOf, ``max_links`` 2; zenoh
-# sends a message on the link whose reliability matches). A sample is one datagram with no
-# congestion window: a lost packet is that sample, never a hold. QUIC's datagrams are
-# congestion-controlled: one sender at 20 ms / 30 % loss, p99 226 ms old and coalesced four to a
-# packet, where these links give the plain socket's 21 ms (bench/datagram_path.py,
-# docs/reliability.md). No TLS on either link: the secure deployment stays on QUIC.
-PLAIN_LINK_PROTOCOLS = ("tcp", "udp")
+# The plain routed deployment over a lossy network (`tvf lab --insecure`, links "udp"): two links
+# of one zenoh transport per client, which it opens in this order (connect strategy allOf,
+# ``max_links`` 2; zenoh sends a message on the link whose reliability matches): a reliable QUIC
+# link without TLS at the router's port (``udp/...?rel=1``: the epoch, statistics, telemetry,
+# liveliness, declarations) and a plain UDP link at the next port (observer outputs). A sample is
+# one datagram with no congestion window: a lost packet is that sample, never a hold. QUIC's
+# datagrams are congestion-controlled: one sender at 20 ms / 30 % loss, p99 226 ms old and
+# coalesced four to a packet, where a plain UDP link gives the plain socket's 21 ms
+# (bench/datagram_path.py, docs/reliability.md). TCP for the reliable half was tried: at 20 and
+# 50 ms with 30 % loss its retransmission back-off held telemetry and final statistics for
+# seconds (the lab grid's two cells 5.4x and 22x their twin, their replays as far off). No TLS on
+# either link: the secure deployment stays on mixed-reliability QUIC.
 PLAIN_MAX_LINKS = 2
-# Each attempt to open one of them gets 1 s (QUIC's links 3 s, OPEN_TIMEOUT_MS: its handshake
-# retransmits): a client behind 30 % loss opened both within ~2 s in 4 of 4 trials with 1 s, and
-# none of 3 within 15 s with 3 s (bench/datagram_path.py; the lab grid's 0 ms / 30 % cell lost a
-# follower that way: it never joined).
+# Each attempt to open a link gets 1 s (QUIC's mixed links 3 s, OPEN_TIMEOUT_MS; the session's
+# open waits for both links): a TCP + UDP client behind 30 % loss opened its links within ~2 s in
+# 4 of 4 trials with 1 s, and in none of 3 within 15 s with 3 s (bench/datagram_path.py; the lab
+# grid's 0 ms / 30 % cell lost a follower that way); the plain links' grid (docs/delay.md) started
+# every cell with 1 s.
 PLAIN_OPEN_TIMEOUT_MS = 1000
 
 
-def plain_endpoints(host: str, port: int) -> tuple[str, ...]:
-    """The TCP and the UDP endpoint of ``host:port``, in the order a client opens them."""
-    return tuple(f"{proto}/{host}:{port}" for proto in PLAIN_LINK_PROTOCOLS)
+def plain_endpoints(host: str, port: int) -> tuple[str, str]:
+    """The reliable QUIC endpoint (``port``) and the plain UDP one (``port + 1``) of a plain plan's
+    router, in the order a client opens them."""
+    return f"udp/{host}:{port}?rel=1", f"udp/{host}:{port + 1}"
 
 
 DATA_QUEUE_BATCHES = 16
@@ -492,4 +497,4 @@ class Liveliness:
         undeclare(self._sub)
 
 
-__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "ONE_THREAD_RUNTIME", "PLAIN_DATAGRAMS", "PLAIN_LINK_PROTOCOLS", "PLAIN_MAX_LINKS", "PLAIN_OPEN_TIMEOUT_MS", "SECURE_DATAGRAMS", "ZENOH_DEFAULT_RUNTIME", "ZENOH_RUNTIME_ENV", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "plain_endpoints", "raise_network_threads", "session_links", "undeclare", "zenoh_config", "zenoh_threads"]
+__all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "CLIENT_RETRY", "DEFAULT_PEER_LISTEN", "DROPPABLE", "MODES", "ONE_THREAD_RUNTIME", "PLAIN_DATAGRAMS", "PLAIN_MAX_LINKS", "PLAIN_OPEN_TIMEOUT_MS", "SECURE_DATAGRAMS", "ZENOH_DEFAULT_RUNTIME", "ZENOH_RUNTIME_ENV", "BoundedInbox", "Inbox", "Liveliness", "NetConfig", "TransportError", "close_session", "data_endpoint", "network_threads", "open_session", "plain_endpoints", "raise_network_threads", "session_links", "undeclare", "zenoh_config", "zenoh_threads"]
