@@ -185,7 +185,7 @@ def zenoh_client_config(router_endpoint: str | Sequence[str], tls: Mapping[str, 
     if not isinstance(router_endpoint, str):
         body["transport"] = {"unicast": {"max_links": PLAIN_MAX_LINKS, "open_timeout": PLAIN_OPEN_TIMEOUT_MS}}
     if tls is not None:
-        body["transport"] = {"link": {"tls": dict(tls)}}
+        body.setdefault("transport", {})["link"] = {"tls": dict(tls)}
     return _json5("client", body)
 
 
