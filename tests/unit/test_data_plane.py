@@ -122,25 +122,29 @@ def test_tvf_router_listens_where_its_config_file_says_and_clients_join_both_lin
     proc = subprocess.Popen([sys.executable, "-m", "tvf_mesh.cli", "router", "--zenoh-config", str(router_cfg)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        c = None
+        # connect once the router says it listens (a client's open waits out its whole connect
+        # timeout, 20 s, when it starts before the router)
+        said_lines: list[str] = []
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            said_lines.append(line)
+            if "listening on" in line:
+                break
         deadline = time.monotonic() + 20.0
-        while time.monotonic() < deadline and c is None:
-            try:
-                c = open_session(NetConfig(mode="client", config_file=str(client_cfg), scouting=False))
-            except Exception:  # the router still starting
-                time.sleep(0.2)
-        assert c is not None, "no client session within 20 s"
+        c = open_session(NetConfig(mode="client", config_file=str(client_cfg), scouting=False))
         try:
-            links: dict[str, dict[str, int]] = {}
-            while time.monotonic() < deadline and len(links) < 2:
-                links = session_links(c)
+            want = {"udp": {"reliable": 1, "best_effort": 1}}  # zenoh lists both links as udp
+            links = session_links(c)
+            while time.monotonic() < deadline and links != want:
                 time.sleep(0.05)
-            assert links == {"udp": {"reliable": 1, "best_effort": 1}}, links
+                links = session_links(c)
+            assert links == want, links
         finally:
             c.close()
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=20)
+    out = "".join(said_lines) + out
     assert proc.returncode == 0, out[-2000:]
     said = out.split("listening on", 1)[-1].split("\n")[0]  # the endpoints the router says it listens on
     assert f"udp/127.0.0.1:{port}?rel=1" in said and f"udp/127.0.0.1:{port + 1}'" in said, out[-2000:]
