@@ -75,6 +75,23 @@ def test_a_run_is_held_to_the_saturated_bounds_only_on_a_slow_and_saturated_host
     assert idle.bound(0.995, 0.98) == 0.995
 
 
+def test_a_tail_is_held_to_its_goal_only_on_a_quiet_host(monkeypatch: pytest.MonkeyPatch) -> None:
+    """unless_busy: the goal below 1.1x a normal day and 80 % busy, else the busy host's bound."""
+    import tests.hoststall as hs
+
+    speeds = iter([1.0, 1.0, 1.0, 1.0, 1.15, 1.0])
+    monkeypatch.setattr(hs, "loop_slowdown", lambda: next(speeds))
+    quiet = hs.SlowHost()
+    quiet.judge({"host_busy": {"vm": {"mean": 0.6}}, "hosts_saturated": []})
+    assert quiet.quiet and quiet.unless_busy(15.0, 40.0) == 15.0 and "busy host's" not in quiet.why
+    busy = hs.SlowHost()
+    busy.judge({"host_busy": {"vm": {"mean": 0.85}}, "hosts_saturated": []})
+    assert not busy.quiet and busy.unless_busy(15.0, 40.0) == 40.0 and "busy host's" in busy.why
+    slower = hs.SlowHost()  # 1.15x before the run, idle: not quiet either
+    slower.judge({"host_busy": {"vm": {"mean": 0.5}}, "hosts_saturated": []})
+    assert not slower.quiet and slower.unless_busy(15.0, 40.0) == 40.0
+
+
 def test_the_loop_measures_this_host() -> None:
     from tests.hoststall import loop_slowdown
 
