@@ -15,8 +15,6 @@ import signal
 import sys
 from dataclasses import replace
 
-import zenoh
-
 from tvf_mesh.net import transport
 from tvf_mesh.net.sched import RealtimeGuard
 from tvf_mesh.net.transport import NetConfig, NetThreads
@@ -48,17 +46,6 @@ def _raise_nice() -> int | None:
     return ROUTER_NICE
 
 
-def _file_listen_endpoints(path: str | None) -> list[str]:
-    """The endpoints the Zenoh config file at `path` listens on (none without a file)."""
-    if not path:
-        return []
-    try:
-        return [str(e) for e in json.loads(zenoh.Config.from_file(path).get_json("listen/endpoints")) or []]
-    except Exception as e:  # zenoh's own error types: the session's open reports the file's fault
-        log.debug("router: %s not read for its listen endpoints: %s", path, e)
-        return []
-
-
 def run_router(net: NetConfig, net_priority: int) -> int:
     """Run until SIGINT/SIGTERM. Its Zenoh threads run at the agents' network priority when
     permitted: every routed message crosses them, and at the normal policy they forward behind the
@@ -74,7 +61,7 @@ def run_router(net: NetConfig, net_priority: int) -> int:
                  "" if nice is not None else f" ({ROUTER_NICE} refused: no CAP_SYS_NICE)")
         # the product's QUIC endpoint unless told where to listen (--listen, or a config file's own
         # endpoints: a plain plan's pair, transport.plain_endpoints)
-        in_file = _file_listen_endpoints(net.config_file)
+        in_file = json.loads(transport.zenoh_config(replace(net, mode="router")).get_json("listen/endpoints")) or []
         default = () if in_file else (transport.data_endpoint("0.0.0.0", 7447, secure=False),)
         net = replace(net, mode="router", listen=net.listen or default)
         sess = transport.open_session(net)
