@@ -75,7 +75,9 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     earlier_part = tmp_path / "run.part1.mcap"
     earlier_part.write_bytes(b"its second part")
     steal0 = _host_state()
+    host = SlowHost()
     m = swarm(topo, out, 16.0)
+    host.judge(m)
     assert part_paths(out) == [] and not earlier_part.exists(), part_paths(out)
     # command -> t = 0: the children are forked from the warmed launcher (measured 3.5-4 s on 2 busy
     # cores; exec'd interpreters took 18-23 s); 15 s is the margin of a 3x slower day
@@ -99,6 +101,16 @@ def test_example1_swarm_converges_accounts_and_matches_its_twin(tmp_path: Path) 
     # no put waits on the network (every publisher drops on a full queue after zenoh's 1 ms
     # wait_before_drop; seen 0.2-3.9 ms on a busy host, which a preempted put includes); with
     # BLOCK a stalled link could hold one for 5 s
+    # the 1 Hz statistics, run on the tick thread one step under the ticks and on each agent's own
+    # slot of the second: 0.9-1.5 ms of CPU each at 1.1x a normal day; all in one tick and at the
+    # tick's priority they made every tick 1-4 ms late once a second (jitter p99 1.1-1.5 ms; now
+    # 0.12-0.14 ms at the same speed)
+    stats_cpu = {a: t["stats_cpu_us"] for a, t in timing.items()}
+    assert all(c is not None and 0.0 < c["median"] <= c["max"] for c in stats_cpu.values()), stats_cpu
+    jit = float(m["tick_jitter_p99_ms"])  # type: ignore[arg-type]
+    assert jit < (1.0 if host.quiet else host.bound(2.5, 10.0)), (
+        f"tick jitter p99 {jit:.3f} ms, lateness p99 {m['tick_lateness_p99_ms']} ms; statistics' CPU "
+        f"{({a: round(c['median']) for a, c in stats_cpu.items()})} us; worst second {m['worst_window']}; {host.why}")
     puts = {a: t["put_max_ms"] for a, t in timing.items()}
     assert all(p is not None and 0.0 < p <= 50.0 for p in puts.values()), (puts, m["worst_window"], _host_state())
     assert all(t["tick_lateness_max_ms"] is not None for t in timing.values())

@@ -196,7 +196,7 @@ def test_agent_timing_host_busy_and_the_worst_window_from_periodic_statistics() 
     a0 = [_periodic(float(t), 0.4, 0, 10.0 * t, 50 * t, 200 * t) for t in range(1, 9)]
     a1 = [_periodic(float(t), 40.0 if t == 5 else 0.5, 3 if t >= 5 else 0, 10.0 * t + (60.0 if t >= 5 else 0.0),
                     50 * t + (100 if t >= 5 else 0), 200 * t) for t in range(1, 9)]
-    a1.append({**a1[-1], "final": True, "put_max_ms": 0.25,
+    a1.append({**a1[-1], "final": True, "put_max_ms": 0.25, "stats_cpu_us": {"median": 180.0, "max": 900.0},
                "tick": {**a1[-1]["tick"], "cpu_p50_us": 120.0, "cpu_p99_us": 300.0, "cpu_max_us": 900.0}})
     run = run_with({0: a0, 1: a1})
     w = worst_window(run, [])
@@ -223,9 +223,11 @@ def test_agent_timing_host_busy_and_the_worst_window_from_periodic_statistics() 
     assert 0.25 < hb["mean"] < 0.4 and hb["max_1s"] == pytest.approx(0.75)
     timing = agent_timing({0: {"final": True, "tick": a0[-1]["tick"]}, 1: a1[-1]})
     assert timing["1"] == {"tick_cpu_us": {"median": 120.0, "p99": 300.0, "max": 900.0}, "put_max_ms": 0.25,
+                           "stats_cpu_us": {"median": 180.0, "max": 900.0},
                            "tick_lateness_max_ms": 0.5, "realtime": None, "zenoh_links": None,
                            "zenoh_threads": None, "cpus": None}
     assert timing["0"]["tick_cpu_us"] is None and timing["0"]["put_max_ms"] is None
+    assert timing["0"]["stats_cpu_us"] is None
     # where the process could run, as its statistics say (--cpu: one CPU)
     assert agent_timing({1: {**a1[-1], "cpus": [1]}})["1"]["cpus"] == [1]
 

@@ -68,3 +68,31 @@ def test_the_guard_is_refused_quietly_without_rlimit_rttime(monkeypatch: pytest.
     monkeypatch.delattr(resource, "RLIMIT_RTTIME", raising=False)
     g = sched.RealtimeGuard()
     assert g.arm() is False and g.armed is False
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or CAP_SYS_NICE")
+def test_the_tick_thread_steps_under_the_ticks_for_its_statistics_and_back() -> None:
+    """set_own_fifo changes the calling thread only, and only from the priority it expects: a
+    thread the guard demoted is not raised again."""
+    import threading
+
+    from tvf_mesh.net.sched import STATS_PRIORITY, TICK_PRIORITY, set_own_fifo
+
+    out: dict[str, object] = {}
+
+    def tick_thread() -> None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY))
+        out["down"] = set_own_fifo(STATS_PRIORITY, TICK_PRIORITY)
+        out["at"] = os.sched_getparam(0).sched_priority
+        out["up"] = set_own_fifo(TICK_PRIORITY, STATS_PRIORITY)
+        out["back"] = os.sched_getparam(0).sched_priority
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # as the guard demotes
+        out["demoted_up"] = set_own_fifo(TICK_PRIORITY, STATS_PRIORITY)
+        out["policy"] = os.sched_getscheduler(0)
+
+    th = threading.Thread(target=tick_thread)
+    th.start()
+    th.join(10)
+    assert out == {"down": True, "at": STATS_PRIORITY, "up": True, "back": TICK_PRIORITY, "demoted_up": False,
+                   "policy": os.SCHED_OTHER}, out
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the test's own thread untouched

@@ -6,7 +6,7 @@ import itertools
 
 import pytest
 
-from tvf_mesh.agents.runtime import PHASE_SPAN, RunSettings, check_settings, phase_of
+from tvf_mesh.agents.runtime import PHASE_SPAN, RunSettings, check_settings, phase_of, stats_slot
 from tvf_mesh.errors import AgentError
 
 
@@ -18,6 +18,16 @@ def test_phases_are_spread_without_knowing_the_swarm_size() -> None:
     many = sorted(phase_of(i, None) for i in range(100))
     assert len(set(many)) == 100 and min(b - a for a, b in itertools.pairwise(many)) > 1e-4
     assert phase_of(3, 0.25) == 0.25  # an explicit phase wins
+
+
+def test_periodic_statistics_slots_are_spread_over_the_second() -> None:
+    """All agents' statistics in one tick made every tick of the swarm 1-4 ms late once a second."""
+    every, slot = stats_slot(0, 200.0)
+    assert (every, slot) == (200, 0)
+    slots = sorted(stats_slot(i, 200.0)[1] for i in range(12))  # Example 2's twelve processes
+    assert all(0 <= s < 200 for s in slots) and min(b - a for a, b in itertools.pairwise(slots)) >= 8, slots
+    assert stats_slot(5, 1.0) == (1, 0)  # one tick a second: every tick
+    assert stats_slot(5, 1000.0)[0] == 1000
 
 
 @pytest.mark.parametrize(

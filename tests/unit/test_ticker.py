@@ -338,3 +338,30 @@ def test_series_is_bounded_exact_at_the_extremes_and_unbiased_in_between() -> No
         p = q / 100.0
         rank = float(np.mean(xs <= np.percentile(s.values(), q)))
         assert abs(rank - p) < 4.0 * np.sqrt(p * (1.0 - p) / RESERVOIR_KEEP), (q, rank)
+
+
+def test_series_extend_keeps_what_appending_one_by_one_keeps_however_batched() -> None:
+    """TickStats and InLinks fold a second of samples with one ``extend`` (the 1 Hz fold appended
+    one by one cost 2.5-3.5 ms of the real-time tick thread); the kept samples, the reservoir's
+    draws past RESERVOIR_KEEP included, must not depend on how the samples were batched."""
+    import numpy as np
+
+    from tvf_mesh.net.ticker import RECENT_KEEP, RESERVOIR_KEEP, Series
+
+    rng = np.random.default_rng(3)
+    xs = rng.normal(size=3 * RESERVOIR_KEEP + 17)
+    one, batched = Series(5), Series(5)
+    for x in xs:
+        one.append(float(x))
+    i = 0
+    while i < xs.size:  # batches of 0 to 3000, across the reservoir's edge
+        n = int(rng.integers(0, 3000))
+        batched.extend(xs[i:i + n])
+        i += n
+    assert batched.count == one.count == xs.size
+    assert (batched.max, batched.min, batched[-1]) == (one.max, one.min, one[-1])
+    np.testing.assert_array_equal(batched.values(), one.values())
+    np.testing.assert_array_equal(batched.tail(RECENT_KEEP), one.tail(RECENT_KEEP))
+    assert len(batched._recent) <= 2 * RECENT_KEEP
+    # more replacements happened than a batch holds: a slot drawn twice in one batch kept the later
+    assert not np.array_equal(batched.values(), xs[:RESERVOIR_KEEP])

@@ -302,15 +302,14 @@ class InLinks:
         self.G[FLUSH] = 0
         for e in range(self.E):
             nr, na = int(self.I[e, NRX]), int(self.I[e, NAGE])
-            series = self.age_rx[e]
-            for x in self.AGERX[e, :nr].tolist():
-                series.append(x)
-            series = self.age_tick[e]
-            for x in self.AGETK[e, :na].tolist():
-                series.append(x)
-            hist = self.age_steps[e]
-            for s in self.AGESTEP[e, :na].tolist():
-                hist[s] = hist.get(s, 0) + 1
+            if nr:
+                self.age_rx[e].extend(self.AGERX[e, :nr])
+            if na:
+                self.age_tick[e].extend(self.AGETK[e, :na])
+                hist = self.age_steps[e]
+                steps, counts = np.unique(self.AGESTEP[e, :na], return_counts=True)
+                for s, c in zip(steps.tolist(), counts.tolist(), strict=True):
+                    hist[s] = hist.get(s, 0) + c
             self.I[e, NRX] = 0
             self.I[e, NAGE] = 0
 

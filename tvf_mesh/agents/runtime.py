@@ -37,12 +37,14 @@ from tvf_mesh.model.local import LocalView
 from tvf_mesh.net.keys import SwarmKeys
 from tvf_mesh.net.sched import (
     DEFAULT_NET_PRIORITY,
+    STATS_PRIORITY,
     TICK_PRIORITY,
     RealtimeGuard,
     allowed_cpus,
     net_priority_problem,
+    set_own_fifo,
 )
-from tvf_mesh.net.ticker import TickStats, run_periodic
+from tvf_mesh.net.ticker import Series, TickStats, percentiles, run_periodic
 from tvf_mesh.net.transport import (
     Inbox,
     Liveliness,
@@ -72,6 +74,7 @@ from tvf_mesh.protocols.predict import DEFAULT_LEADER_TIMEOUT, DEFAULT_STALE, MO
 log = logging.getLogger(__name__)
 
 STATS_INTERVAL_S = 1.0
+STATS_KEPT = 60  # the periodic statistics' own costs summarised (the last minute's)
 # observer logs a second at most (every round(rate / this) ticks): what the recorder receives of the
 # observer samples, and with FLUSH_INTERVAL_S how old its newest recorded sample can be
 OBS_LOG_RATE_HZ = 50.0
@@ -257,6 +260,17 @@ def phase_of(agent_id: int, phase: float | None) -> float:
     return ((agent_id * 0.6180339887498949) % 1.0) * PHASE_SPAN
 
 
+def stats_slot(agent_id: int, rate: float) -> tuple[int, int]:
+    """(every, slot): an agent sends its periodic statistics on the ticks k with k % every == slot,
+    once per STATS_INTERVAL_S, the agents' slots golden-ratio spread over the second (as phase_of,
+    computable without knowing the others). Timed from each agent's start instead, every agent's
+    statistics fell in the same one or two ticks, and their 1-2.5 ms of CPU each at the tick's
+    priority made every agent's tick 1-4 ms late at once, once a second: Example 1's tick jitter
+    p99 1.1-1.5 ms at 1.1-1.2x a normal day."""
+    every = max(1, int(round(rate * STATS_INTERVAL_S)))
+    return every, int(((agent_id * 0.6180339887498949) % 1.0) * every)
+
+
 # one per process: RLIMIT_RTTIME and its SIGXCPU handler are the process's (tvf_mesh.net.sched)
 RT_GUARD = RealtimeGuard()
 
@@ -280,14 +294,40 @@ def make_realtime(mode: str, priority: int = TICK_PRIORITY, what: str = "ticking
     return True
 
 
-def host_steal_ms() -> float | None:
-    """CPU time the hypervisor took from this machine since boot (/proc/stat "steal", all CPUs, in
-    10 ms jiffies): successive statistics tell a paused VM from a stall of our own."""
+_PROC_STAT: list[int] = []  # /proc/stat kept open: a pread of it costs half an open, read and close
+
+
+def _proc_stat_line() -> bytes:
+    if not _PROC_STAT:
+        _PROC_STAT.append(os.open("/proc/stat", os.O_RDONLY | os.O_CLOEXEC))
     try:
-        with open("/proc/stat") as f:
-            return float(f.readline().split()[8]) * 10.0
-    except (OSError, IndexError, ValueError):
-        return None
+        return os.pread(_PROC_STAT[0], 256, 0).split(b"\n", 1)[0]
+    except OSError:
+        os.close(_PROC_STAT.pop())
+        raise
+
+
+def host_stat() -> tuple[list[int] | None, float | None]:
+    """The host's CPU since boot from one read of /proc/stat's first line: [busy, total] jiffies of
+    all CPUs (busy = total - idle - iowait; two statistics give the busy fraction between them),
+    and the time the hypervisor took ("steal", in ms: successive statistics tell a paused VM from
+    a stall of our own)."""
+    try:
+        v = [int(x) for x in _proc_stat_line().split()[1:]]
+    except (OSError, ValueError):
+        return None, None
+    if len(v) < 8:
+        return None, None
+    total = sum(v[:8])  # guest time is already in user
+    return [total - v[3] - v[4], total], float(v[7]) * 10.0
+
+
+def host_cpu_jiffies() -> list[int] | None:
+    return host_stat()[0]
+
+
+def host_steal_ms() -> float | None:
+    return host_stat()[1]
 
 
 # The host-speed probe: a plain Python loop of HOST_LOOP_N additions at module level (the loop of
@@ -297,6 +337,10 @@ def host_steal_ms() -> float | None:
 # steal to show for it: what tells a slow CPU from a heavy swarm. It times the core, not the memory
 # (contention there shows in the ticks' CPU alone: docs/network.md). 0.2-1.2 ms a second.
 HOST_LOOP_N = 4000
+# ... in every other periodic statistics of an agent, alternating between agents (ids), so every
+# second still has probes: at 4000 iterations it was a third of the statistics' CPU, which runs on
+# the tick thread at its priority (fewer iterations read up to 6 % slow: the loop's set-up)
+PROBE_EVERY = 2
 _HOST_LOOP = compile(f"s = 0\nfor i in range({HOST_LOOP_N}):\n    s += i\n", "<host-speed>", "exec")
 
 
@@ -305,18 +349,6 @@ def host_loop_ns() -> float:
     c0 = time.thread_time_ns()
     exec(_HOST_LOOP, {})  # a constant, compiled above: globals, as `python3 -c` runs it
     return (time.thread_time_ns() - c0) / HOST_LOOP_N
-
-
-def host_cpu_jiffies() -> list[int] | None:
-    """[busy, total] CPU jiffies of the host since boot (/proc/stat, all CPUs; busy = total - idle -
-    iowait): two statistics give the host's busy fraction between them, for the report."""
-    try:
-        with open("/proc/stat") as f:
-            v = [int(x) for x in f.readline().split()[1:]]
-    except (OSError, ValueError):
-        return None
-    total = sum(v[:8])  # guest time is already in user
-    return [total - v[3] - v[4], total]
 
 
 def quiet_gc() -> None:
@@ -396,7 +428,10 @@ class _Agent:
         self.guard_trips = 0
         self.k0 = 1
         self.failure: BaseException | None = None
-        self._last_stats = time.monotonic()
+        self.stats_every, self.stats_slot = stats_slot(view.agent_id, settings.rate)
+        # the periodic statistics' own CPU on the tick thread (at the tick's priority), us: a
+        # second's bookkeeping done in one go must stay well under a period
+        self.stats_cpu = Series(5)
         self.closed = False
 
     def sample(self) -> tuple[np.ndarray, np.ndarray]:
@@ -434,7 +469,7 @@ class _Agent:
             self.put_obs((k + 1) * self.dt, *self.sample())
         if (k + 1) % self.log_every == 0:
             self.put_obs_log()
-        self.maybe_stats(t)
+        self.maybe_stats(k, t)
         self.k_last = k
         self.ticks.record(sched, start, time.time_ns(), time.thread_time_ns() - cpu0)
         return True
@@ -491,19 +526,22 @@ class _Agent:
         return None if final else max(1, int(self.s.rate))
 
     def stats_body(self, final: bool) -> dict[str, Any]:
+        cpu_jiffies, steal_ms = host_stat()
         body: dict[str, Any] = {
             "role": self.view.role, "final": final, "pid": os.getpid(), "host": _host(),
             "zid": str(self.session.zid()), "epoch_ns": self.epoch_ns, "rate": self.s.rate,
             "window": "run" if final else "last 1 s",
             "tick": self.ticks.summary(self.recent(final)), "sent": dict(self.seq), "k_last": self.k_last,
             "k0": self.k0,
-            "put_max_ms": self.put_max_ns / 1e6, "host_cpu": host_cpu_jiffies(),
+            "put_max_ms": self.put_max_ns / 1e6, "stats_cpu_us": self.stats_cpu_summary(),
+            "host_cpu": cpu_jiffies,
             "cpu_s": time.process_time(), "realtime": self.realtime,
             "net_priority": self.net_threads.priority if self.net_threads else 0,
             "net_threads_raised": self.net_threads.raised if self.net_threads else 0,
             "rt_demotions": RT_GUARD.demotions,
-            "host_steal_ms": host_steal_ms(),
-            "host_loop_ns": host_loop_ns(),  # the host's speed (HOST_LOOP_N): slow or busy, told apart
+            "host_steal_ms": steal_ms,
+            # the host's speed (HOST_LOOP_N): slow or busy, told apart; every PROBE_EVERY-th second
+            "host_loop_ns": host_loop_ns() if final or (self.seq["stats"] + self.id) % PROBE_EVERY == 0 else None,
             "guard_trips": self.guard_trips,
             "cpus": allowed_cpus(),  # where this process may run (--cpu: one)
         }
@@ -512,19 +550,32 @@ class _Agent:
             body["zenoh_threads"] = zenoh_threads()
         return body
 
-    def maybe_stats(self, t: float) -> None:
-        now = time.monotonic()
-        if now - self._last_stats >= STATS_INTERVAL_S:
-            self._last_stats = now
+    def stats_cpu_summary(self) -> dict[str, float] | None:
+        """The periodic statistics' CPU: median of the last minute's, and the run's worst (the first
+        ones, at the start-up, are the slowest)."""
+        c = self.stats_cpu
+        if not c.count:
+            return None
+        return {"median": percentiles(c.tail(STATS_KEPT), (50,))[0], "max": c.max}
+
+    def maybe_stats(self, k: int, t: float) -> None:
+        if k % self.stats_every == self.stats_slot:
             # after the tick (outside its timing), on the loop
             self.loop.call_soon(self._periodic_stats, t)
 
     def _periodic_stats(self, t: float) -> None:
         if self.closed:  # scheduled by the last tick, run after close(): its publisher is gone
             return
-        if self.net_threads is not None:
-            self.net_threads.scan()
-        self.put_record("stats", t, self.stats_body(False))
+        c0 = time.thread_time_ns()
+        lowered = self.realtime and set_own_fifo(STATS_PRIORITY, TICK_PRIORITY)
+        try:
+            if self.net_threads is not None:
+                self.net_threads.scan()
+            self.put_record("stats", t, self.stats_body(False))
+        finally:
+            if lowered:
+                set_own_fifo(TICK_PRIORITY, STATS_PRIORITY)
+        self.stats_cpu.append((time.thread_time_ns() - c0) / 1e3)
 
     def first_tick(self) -> int:
         """First tick k0: 0 when ready before the epoch, else the first slot at least half a period

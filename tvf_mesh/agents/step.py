@@ -27,7 +27,7 @@ import numpy as np
 from tvf_mesh.model.local import LocalView
 from tvf_mesh.model.scenario import STATE_PROTOCOLS, FloatArray
 from tvf_mesh.model.systems import unicycle_from_hand, unicycle_hand, unicycle_step, zoh
-from tvf_mesh.net.ticker import Series
+from tvf_mesh.net.ticker import Series, percentiles
 from tvf_mesh.net.wire import ObserverMsg
 from tvf_mesh.protocols import core
 from tvf_mesh.protocols.follower import (
@@ -473,7 +473,7 @@ def age_percentiles(a: Series, recent: int | None) -> dict[str, float | None]:
     v = a.tail(recent) if recent else a.values()
     if not v.size:
         return {"p50": None, "p99": None, "max": None}
-    p50, p99, mx = np.percentile(v, (50, 99, 100))
+    p50, p99, mx = percentiles(v, (50, 99, 100))
     return {"p50": float(p50), "p99": float(p99), "max": float(mx) if recent else a.max}
 
 

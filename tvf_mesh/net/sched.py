@@ -42,6 +42,10 @@ from collections.abc import Callable
 log = logging.getLogger(__name__)
 
 TICK_PRIORITY = 10
+# The tick thread while it assembles its 1 Hz statistics (0.5-1.5 ms of CPU on this VM): under every
+# tick, so another agent's tick that wakes on this CPU preempts it at once instead of waiting for
+# it; above Zenoh's threads and the recorder's, as the tick is.
+STATS_PRIORITY = TICK_PRIORITY - 1
 NET_PRIORITY = 5  # the measured choice for --net-priority
 # The recorder's drain thread: above every normal-policy process, so the agents it
 # records (ticks at 10, Zenoh at 5, both cores busy on Example 2) cannot starve its writer (at the
@@ -100,6 +104,18 @@ def spread_cpus(count: int) -> list[int]:
     start order: recorder, followers, leader, so the two heaviest land on different CPUs)."""
     allowed = allowed_cpus()
     return [allowed[j % len(allowed)] for j in range(count)] if allowed else []
+
+
+def set_own_fifo(priority: int, only_from: int) -> bool:
+    """SCHED_FIFO ``priority`` for the calling thread if it runs SCHED_FIFO ``only_from`` now (a
+    thread RealtimeGuard demoted stays demoted); True when changed."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO or os.sched_getparam(0).sched_priority != only_from:
+            return False
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError:
+        return False
+    return True
 
 
 def demote_realtime_threads() -> int:

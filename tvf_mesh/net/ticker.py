@@ -19,7 +19,6 @@ import errno
 import logging
 import math
 import os
-import random
 import time
 from array import array
 from collections.abc import Callable, Iterator
@@ -158,6 +157,29 @@ async def run_periodic(
         fire(int(behind) + 1)
 
 
+def percentiles(v: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """np.percentile(v, qs) (its default, linear method, bit for bit) for a 1-D array without NaN,
+    at a sort's cost: np.percentile's own overhead is ~40 us a call on this VM, and the 1 Hz
+    statistics run on the real-time tick thread."""
+    a = np.sort(v, kind="quicksort")
+    n = a.size
+    out = []
+    for q in qs:
+        f = q / 100.0
+        virtual = (n - 1) * f  # numpy's index for the linear method
+        lo = min(max(int(math.floor(virtual)), 0), n - 1)
+        hi = min(lo + 1, n - 1)
+        g = virtual - math.floor(virtual)
+        if virtual < 0:
+            g = 0.0
+        elif virtual >= n - 1:
+            lo, hi, g = n - 1, n - 1, 0.0
+        x0, x1 = float(a[lo]), float(a[hi])
+        d = x1 - x0
+        out.append(x1 - d * (1.0 - g) if g >= 0.5 else x0 + d * g)  # numpy's _lerp
+    return out
+
+
 # Per-tick samples are kept bounded, so that an hour-long run does not grow (bench/soak.py): the
 # newest RECENT_KEEP exactly (the periodic reports' last second), and for the whole run a uniform
 # reservoir of RESERVOIR_KEEP (exact while the run is shorter: 82 s at 200 Hz), the extremes exact.
@@ -173,14 +195,16 @@ FOLD_TICKS = RECENT_KEEP
 class Series:
     """One per-tick figure's samples, in bounded memory (see RESERVOIR_KEEP). Iterating, ``len``
     and ``values()`` give the run's kept samples (all of them while fewer than RESERVOIR_KEEP),
-    ``tail(n)`` the newest n (n <= RECENT_KEEP), ``[-1]`` the newest; ``max``/``min`` are exact."""
+    ``tail(n)`` the newest n (n <= RECENT_KEEP), ``[-1]`` the newest; ``max``/``min`` are exact.
+    ``extend`` adds a batch at numpy's speed and keeps what the same samples appended one by one
+    would (one reservoir draw per sample past RESERVOIR_KEEP, in order), however they are batched."""
 
     __slots__ = ("_keep", "_recent", "_rng", "count", "max", "min")
 
     def __init__(self, seed: int = 0) -> None:
         self._keep = array("d")
         self._recent = array("d")
-        self._rng = random.Random(seed)
+        self._rng = np.random.Generator(np.random.PCG64(seed))
         self.count = 0
         self.max = -math.inf
         self.min = math.inf
@@ -194,11 +218,45 @@ class Series:
         if self.count <= RESERVOIR_KEEP:
             self._keep.append(x)
         else:  # reservoir sampling: every sample of the run is kept with the same probability
-            j = self._rng.randrange(self.count)
+            j = int(self._rng.random() * self.count)
             if j < RESERVOIR_KEEP:
                 self._keep[j] = x
         r = self._recent
         r.append(x)
+        if len(r) > 2 * RECENT_KEEP:
+            del r[: len(r) - RECENT_KEEP]
+
+    def extend(self, xs: np.ndarray) -> None:
+        """Append every sample of ``xs`` (float64, in order). The 1 Hz fold of a second of ticks
+        appended one by one cost 2.5-3.5 ms of the tick thread (at SCHED_FIFO) on this VM: the
+        swarm's >1 ms late ticks, once a second in every agent."""
+        x = np.ascontiguousarray(xs, dtype=np.float64).ravel()
+        n = int(x.size)
+        if n == 0:
+            return
+        c0 = self.count
+        self.count = c0 + n
+        hi, lo = float(np.fmax.reduce(x)), float(np.fmin.reduce(x))  # NaN ignored, as append does
+        if hi > self.max:
+            self.max = hi
+        if lo < self.min:
+            self.min = lo
+        room = max(0, RESERVOIR_KEEP - c0)
+        if room:
+            self._keep.frombytes(x[:room].tobytes())
+        if n > room:  # count at each later sample: c0 + room + 1, ..., c0 + n
+            rest = x[room:]
+            counts = np.arange(c0 + room + 1, c0 + n + 1, dtype=np.float64)
+            j = (self._rng.random(rest.size) * counts).astype(np.int64)
+            hit = j < RESERVOIR_KEEP
+            if hit.any():
+                idx, val = j[hit][::-1], rest[hit][::-1]
+                slot, last = np.unique(idx, return_index=True)  # a slot drawn twice keeps the later
+                keep = np.frombuffer(self._keep, dtype=np.float64)
+                keep[slot] = val[last]
+                del keep
+        r = self._recent
+        r.frombytes(x[-2 * RECENT_KEEP:].tobytes())
         if len(r) > 2 * RECENT_KEEP:
             del r[: len(r) - RECENT_KEEP]
 
@@ -267,26 +325,34 @@ class TickStats:
         if not raw:
             return
         self._raw = array("q")
-        vals = raw.tolist()
-        late_s, period_s, busy_s, cpu_s = self._late_us, self._period_us, self._busy_us, self._cpu_us
-        last = self._last_start
-        for i in range(0, len(vals), 4):
-            scheduled_ns, start_ns, end_ns, cpu_ns = vals[i], vals[i + 1], vals[i + 2], vals[i + 3]
-            if cpu_ns >= 0:
-                cpu_s.append(cpu_ns / 1e3)
-            late = (start_ns - scheduled_ns) / 1e3
-            late_s.append(late)
-            if late > self._late_max_cur:
-                self._late_max_cur = late
-            self._late_n += 1
+        v = np.frombuffer(raw, dtype=np.int64).reshape(-1, 4)
+        scheduled, start, end, cpu = v[:, 0], v[:, 1], v[:, 2], v[:, 3]
+        cpu = cpu[cpu >= 0]
+        if cpu.size:
+            self._cpu_us.extend(cpu / 1e3)
+        late = (start - scheduled) / 1e3
+        self._late_us.extend(late)
+        self._per_second_max(late)
+        self._busy_us.extend((end - start) / 1e3)
+        if self._last_start is not None:
+            self._period_us.extend(np.diff(start, prepend=self._last_start) / 1e3)
+        elif start.size > 1:
+            self._period_us.extend(np.diff(start) / 1e3)
+        self._last_start = int(start[-1])
+
+    def _per_second_max(self, late: np.ndarray) -> None:
+        """The largest lateness of each completed second of ticks (``_per_s`` ticks)."""
+        i = 0
+        while i < late.size:
+            take = min(self._per_s - self._late_n, late.size - i)
+            m = float(np.fmax.reduce(late[i:i + take]))
+            if m > self._late_max_cur:
+                self._late_max_cur = m
+            self._late_n += take
+            i += take
             if self._late_n == self._per_s:
                 self._late_max_s.append(round(self._late_max_cur / 1e3, 3))
                 self._late_max_cur, self._late_n = -math.inf, 0
-            busy_s.append((end_ns - start_ns) / 1e3)
-            if last is not None:
-                period_s.append((start_ns - last) / 1e3)
-            last = start_ns
-        self._last_start = last
 
     @property
     def late_us(self) -> Series:
@@ -317,33 +383,36 @@ class TickStats:
         def tail(a: Series) -> np.ndarray:
             return a.tail(recent) if recent else a.values()
 
-        def pct(v: np.ndarray, q: float, scale: float = 1e-3) -> float:
-            return float(np.percentile(v, q)) * scale if v.size else 0.0
-
-        def top(a: Series, v: np.ndarray, scale: float = 1e-3) -> float:
-            """The maximum: exact over the run (the reservoir may have dropped it), else of v."""
-            return (a.max * scale if a.count else 0.0) if not recent else pct(v, 100, scale)
+        def pct(v: np.ndarray, qs: tuple[float, ...], scale: float = 1e-3) -> list[float]:
+            return [x * scale for x in percentiles(v, qs)] if v.size else [0.0] * len(qs)
 
         late, busy, cpu = tail(self.late_us), tail(self.busy_us), tail(self.cpu_us)
         nominal = self.period_ns / 1e3
         jit = np.abs(tail(self.period_us) - nominal)
-        jit_max = (max(self.period_us.max - nominal, nominal - self.period_us.min) * 1e-3 if self.period_us.count
-                   else 0.0) if not recent else pct(jit, 100)
+        late_p50, late_p99, late_top = pct(late, (50, 99, 100))
+        jit_p50, jit_p99, jit_top = pct(jit, (50, 99, 100))
+        busy_p50, busy_p99 = pct(busy, (50, 99))
+        cpu_p50, cpu_p99, cpu_top = pct(cpu, (50, 99, 100), 1.0)
+        if not recent:  # the maxima exact over the run (the reservoir may have dropped them)
+            late_top = self.late_us.max * 1e-3 if self.late_us.count else 0.0
+            cpu_top = self.cpu_us.max if self.cpu_us.count else 0.0
+            jit_top = (max(self.period_us.max - nominal, nominal - self.period_us.min) * 1e-3
+                       if self.period_us.count else 0.0)
         return {
             "ticks": self.ticks,
             "deadline_misses": self.misses,
             "deadline_miss_fraction": self.misses / self.ticks if self.ticks else 0.0,
-            "late_p50_ms": pct(late, 50),
-            "late_p99_ms": pct(late, 99),
-            "late_max_ms": top(self.late_us, late),
-            "jitter_p50_ms": pct(jit, 50),
-            "jitter_p99_ms": pct(jit, 99),
-            "jitter_max_ms": jit_max,
-            "busy_p50_ms": pct(busy, 50),
-            "busy_p99_ms": pct(busy, 99),
-            "cpu_p50_us": pct(cpu, 50, 1.0),
-            "cpu_p99_us": pct(cpu, 99, 1.0),
-            "cpu_max_us": top(self.cpu_us, cpu, 1.0),
+            "late_p50_ms": late_p50,
+            "late_p99_ms": late_p99,
+            "late_max_ms": late_top,
+            "jitter_p50_ms": jit_p50,
+            "jitter_p99_ms": jit_p99,
+            "jitter_max_ms": jit_top,
+            "busy_p50_ms": busy_p50,
+            "busy_p99_ms": busy_p99,
+            "cpu_p50_us": cpu_p50,
+            "cpu_p99_us": cpu_p99,
+            "cpu_max_us": cpu_top,
             "period_ms": self.period_ns / 1e6,
             **({} if recent else {"late_max_ms_per_s": self.late_max_per_s()}),
         }
@@ -359,4 +428,5 @@ class TickStats:
         return out
 
 
-__all__ = ["RECENT_KEEP", "RESERVOIR_KEEP", "PeriodicTimer", "Series", "TickStats", "run_periodic", "timerfd_available"]
+__all__ = ["RECENT_KEEP", "RESERVOIR_KEEP", "PeriodicTimer", "Series", "TickStats", "percentiles", "run_periodic",
+           "timerfd_available"]

@@ -20,7 +20,7 @@ import re
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Container, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -385,41 +385,57 @@ _ZENOH_THREAD = re.compile(r"^(tx|rx|net|acc|app)-\d+$")
 _CALLBACK_THREAD = "pyo3-closure"
 
 
-def network_threads() -> dict[int, str]:
-    """Native thread ids -> names of this process's Zenoh threads and zenoh-python callback threads."""
+def _task_names(skip: Container[int] = ()) -> dict[int, str]:
+    """Native thread ids -> kernel names (comm) of this process's threads not in ``skip``."""
     out: dict[int, str] = {}
     try:
         tids = os.listdir("/proc/self/task")
     except OSError:
         return out
     for t in tids:
+        tid = int(t)
+        if tid in skip:
+            continue
         try:
             with open(f"/proc/self/task/{t}/comm") as f:
-                name = f.read().strip()
+                out[tid] = f.read().strip()
         except OSError:  # the thread ended meanwhile
             continue
-        if _ZENOH_THREAD.match(name):
-            out[int(t)] = name
+    return out
+
+
+def network_threads() -> dict[int, str]:
+    """Native thread ids -> names of this process's Zenoh threads and zenoh-python callback threads."""
+    out = {tid: name for tid, name in _task_names().items() if _ZENOH_THREAD.match(name)}
     for th in threading.enumerate():
         if _CALLBACK_THREAD in th.name and th.native_id is not None:
             out[th.native_id] = th.name
     return out
 
 
-def raise_network_threads(priority: int, done: set[int]) -> int:
+def raise_network_threads(priority: int, done: set[int], passed: set[int] | None = None) -> int:
     """SCHED_FIFO ``priority`` for every Zenoh runtime thread not in ``done`` (each thread found is
     added to it); returns how many were raised now. zenoh-python's callback threads keep the normal
     policy (tvf_mesh.net.sched says why). Why raise at all: a sample's path from a sender's put to the
     receiver's callback crosses the sender's tx thread and the receiver's net and rx threads; at
     the normal policy each waits behind every other process's work on a busy host. Threads that
-    refuse (no permission, gone) are skipped."""
+    refuse (no permission, gone) are skipped.
+
+    ``passed``: threads seen once under another name. Seen so a second time (a thread names itself
+    just after it starts), a thread joins ``done`` and is not looked at again: a rescan then reads
+    only new threads' names (reading all ~20 each second cost 250-400 us of the tick thread)."""
+    callbacks = {th.native_id for th in threading.enumerate() if _CALLBACK_THREAD in th.name}
     n = 0
-    for tid, name in network_threads().items():
-        if tid in done:
+    for tid, name in _task_names(done).items():
+        if tid in callbacks or not _ZENOH_THREAD.match(name):
+            if passed is not None:
+                if tid in passed:
+                    done.add(tid)
+                    passed.discard(tid)
+                else:
+                    passed.add(tid)
             continue
         done.add(tid)
-        if _CALLBACK_THREAD in name:
-            continue
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         except OSError as e:
@@ -436,11 +452,12 @@ class NetThreads:
     def __init__(self, priority: int) -> None:
         self.priority = priority
         self.done: set[int] = set()
+        self.passed: set[int] = set()
         self.raised = 0
 
     def scan(self) -> None:
         if self.priority:
-            self.raised += raise_network_threads(self.priority, self.done)
+            self.raised += raise_network_threads(self.priority, self.done, self.passed)
 
     def stop_raising(self) -> None:
         """After a demotion (tvf_mesh.net.sched.RealtimeGuard): new threads keep the normal policy."""

@@ -166,7 +166,9 @@ STEAL_EXPLAINS_MS = 20.0
 def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per agent (ids as strings, the leader included), from its final statistics: the tick's own
     CPU time (thread CPU over the tick: drain, decode, compensation, protocol step, plant, publish,
-    telemetry), its longest publisher put, its largest lateness and whether its tick ran at
+    telemetry), its longest publisher put, the CPU its 1 Hz statistics took on the tick thread
+    (``stats_cpu_us``: median of the last minute's and the worst; at the tick's priority, long ones
+    delay other agents' ticks), its largest lateness and whether its tick ran at
     SCHED_FIFO (``realtime``: a container or user without the privilege or a real-time budget
     ticks at the normal policy, and the report says so) and the CPUs its process could run on
     (``cpus``: one with ``tvf swarm --cpus spread``). None where a sender did not measure it (an
@@ -179,12 +181,15 @@ def agent_timing(finals: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]
             cpu = {"median": float(tick["cpu_p50_us"]), "p99": float(tick["cpu_p99_us"]),
                    "max": float(tick.get("cpu_max_us", float("nan")))}
         put = st.get("put_max_ms")
+        stats_cpu = st.get("stats_cpu_us")
         late = tick.get("late_max_ms")
         rt = st.get("realtime")
         links = st.get("zenoh_links")
         threads = st.get("zenoh_threads")
         cpus = st.get("cpus")
         out[str(aid)] = {"tick_cpu_us": cpu, "put_max_ms": None if put is None else float(put),
+                         "stats_cpu_us": ({"median": float(stats_cpu["median"]), "max": float(stats_cpu["max"])}
+                                          if isinstance(stats_cpu, dict) else None),
                          "tick_lateness_max_ms": None if late is None else float(late),
                          "realtime": None if rt is None else bool(rt),
                          "zenoh_links": links if isinstance(links, dict) else None,
