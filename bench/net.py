@@ -122,6 +122,10 @@ def cost_figures(m: dict[str, Any]) -> dict[str, Any]:
         "tick_cpu_us_median_max": max((c["median"] for c in cpu.values()), default=None),
         "tick_cpu_us_p99_max": max((c["p99"] for c in cpu.values()), default=None),
         "put_max_ms": max(((t.get("put_max_ms") or 0.0) for t in timing.values()), default=None),
+        # the 1 Hz statistics' CPU on the tick thread (one step under the ticks, each agent on its slot)
+        "stats_cpu_us_median_max": max((t["stats_cpu_us"]["median"] for t in timing.values()
+                                        if t.get("stats_cpu_us")), default=None),
+        "tick_jitter_p99_ms": m.get("tick_jitter_p99_ms"),
         "recorder_lag_max_s": m.get("recorder_lag_max_s"),
         "recorder_cost_us": m.get("recorder_cost_us"),
         "host_busy_mean": max((b["mean"] for b in busy.values()), default=None),
