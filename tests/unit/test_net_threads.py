@@ -43,9 +43,20 @@ assert got.is_set(), "no sample over the link"
 done = set()
 first = raise_network_threads(5, done)
 again = raise_network_threads(5, done)
+# the rescan of every second: a thread under another name is looked at twice, then never again
+done2, passed2 = set(done), set()
+scans = [raise_network_threads(5, done2, passed2), len(passed2)]
+scans += [raise_network_threads(5, done2, passed2), len(passed2)]
+settled = len(done2)
+hold = threading.Event()
+late = threading.Thread(target=hold.wait)
+late.start()
+scans += [raise_network_threads(5, done2, passed2), len(passed2), late.native_id in passed2, len(done2) - settled]
+hold.set()
+late.join()
 def pol(tid):
     return [os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority]
-print(json.dumps({"first": first, "again": again, "main": pol(threading.get_native_id()),
+print(json.dumps({"first": first, "again": again, "main": pol(threading.get_native_id()), "scans": scans,
                   "threads": {str(t): [n, *pol(t)] for t, n in network_threads().items()}}))
 sub.undeclare()
 peer.close()
@@ -66,6 +77,10 @@ def test_network_threads_are_raised_below_the_tick_and_the_caller_is_not() -> No
     assert any("pyo3-closure" in n for n in names), names
     assert out["main"] == [os.SCHED_OTHER, 0]  # the caller keeps its policy
     assert out["again"] == 0  # each thread is raised once
+    # with `passed` (NetThreads' rescan): the other threads (main, callback, ...) wait in passed
+    # after one look, settle in done after the second, and a new thread is then the only one read
+    r1, p1, r2, p2, r3, p3, late_passed, new_done = out["scans"]
+    assert (r1, r2, r3) == (0, 0, 0) and p1 >= 2 and p2 == 0 and (p3, late_passed, new_done) == (1, True, 0), out["scans"]
     n_cb = sum("pyo3-closure" in n for n in names)
     if os.geteuid() == 0:  # permitted: Zenoh's at SCHED_FIFO 5, the callback threads left at the normal policy
         assert out["first"] == len(threads) - n_cb

@@ -323,10 +323,12 @@ def host_stat() -> tuple[list[int] | None, float | None]:
 
 
 def host_cpu_jiffies() -> list[int] | None:
+    """host_stat's [busy, total] jiffies alone."""
     return host_stat()[0]
 
 
 def host_steal_ms() -> float | None:
+    """host_stat's steal (ms since boot) alone."""
     return host_stat()[1]
 
 

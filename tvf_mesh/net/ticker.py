@@ -227,9 +227,9 @@ class Series:
             del r[: len(r) - RECENT_KEEP]
 
     def extend(self, xs: np.ndarray) -> None:
-        """Append every sample of ``xs`` (float64, in order). The 1 Hz fold of a second of ticks
-        appended one by one cost 2.5-3.5 ms of the tick thread (at SCHED_FIFO) on this VM: the
-        swarm's >1 ms late ticks, once a second in every agent."""
+        """Append every sample of ``xs`` (float64, in order). The 1 Hz fold of a second of ticks,
+        appended one by one, was most of the 2.5-3.5 ms the periodic statistics took on the tick
+        thread (at SCHED_FIFO) on this VM."""
         x = np.ascontiguousarray(xs, dtype=np.float64).ravel()
         n = int(x.size)
         if n == 0:
