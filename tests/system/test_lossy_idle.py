@@ -37,7 +37,11 @@ import json, sys, time
 from tvf_mesh.net.transport import NetConfig, open_session
 endpoint, n, idle = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
 ss = [open_session(NetConfig(mode="client", connect=(endpoint,), scouting=False)) for _ in range(n)]
-up = [True] * n
+# a session is up once its router is listed (an open at 30 % loss may list it a moment after it
+# returns: counted as a drop at t = 0.05 s before); a drop is a session that was up and is not
+up = [len(list(s.info.routers_zid())) > 0 for s in ss]
+ever = list(up)
+up_at_start = sum(up)
 drops = [0] * n
 drop_t = []
 t0 = last = time.monotonic()
@@ -49,10 +53,12 @@ while time.monotonic() - t0 < idle:
             drops[i] += 1
             drop_t.append(round(time.monotonic() - t0, 2))
         up[i] = now
+        ever[i] = ever[i] or now
     time.sleep(0.05)
     now_t = time.monotonic()
     gap, last = max(gap, now_t - last), now_t
-print(json.dumps({"drops": drops, "opened": n, "drop_t": drop_t, "poll_gap_max_s": round(gap, 3)}))
+print(json.dumps({"drops": drops, "opened": n, "up_at_start": up_at_start,
+                  "came_up": sum(ever), "drop_t": drop_t, "poll_gap_max_s": round(gap, 3)}))
 for s in ss:
     s.close()
 """
@@ -93,7 +99,7 @@ def test_idle_sessions_survive_30pct_loss(tmp_path: Path) -> None:
         print(f"attempt 1: a drop while the client was held {first['poll_gap_max_s']} s (the host's): {first}; "
               "measuring once more")
         first = _idle_sessions(tmp_path / "attempt-2")
-    assert first["opened"] == SESSIONS and sum(first["drops"]) == 0, first
+    assert first["opened"] == SESSIONS and first["came_up"] == SESSIONS and sum(first["drops"]) == 0, first
 
 
 def _idle_sessions(tmp_path: Path) -> dict[str, Any]:

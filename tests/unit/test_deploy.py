@@ -332,6 +332,17 @@ def test_impairments_default_spares_the_router_and_links_override() -> None:
         Netem(-1.0)
     prof = impairment_profile(plan, imp, d, "queue", 3)
     assert prof["hosts"]["follower-3"] == {"delay_ms": 20.0, "jitter_ms": 0.0, "loss": 0.1}
+    # where a host loses packets, every agent's session lingers after its final statistics (the
+    # recorder waits for them): the leader's and each follower's command carry it
+    from tvf_mesh.deploy.lab import LOSSY_LINGER_S, linger_for
+
+    assert linger_for(imp) == LOSSY_LINGER_S and linger_for({"router": Netem(0.001)}) is None
+    lossy = make_plan(load_scenario(EX1), "example1.toml", linger=linger_for(imp))
+    for svc in lossy.services:
+        if svc.role in ("leader", "follower"):
+            i = svc.args.index("--linger")
+            assert float(svc.args[i + 1]) == LOSSY_LINGER_S, svc.args
+    assert all("--linger" not in svc.args for svc in plan.services)
     assert prof["default"] == {"delay_ms": 10.0, "jitter_ms": 0.0, "loss": 0.05} and prof["seed"] == 3
     json.dumps(prof)
 

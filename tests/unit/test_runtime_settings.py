@@ -41,6 +41,7 @@ def test_periodic_statistics_slots_are_spread_over_the_second() -> None:
         (RunSettings(realtime="max"), "--realtime: expected auto, on or off, got 'max'"),
         (RunSettings(net_priority=10),
          "--net-priority: expected 0 (normal policy) or 1-9, below the tick's 10, got 10"),
+        (RunSettings(linger=-0.5), "--linger: expected seconds in [0, 60], got -0.5"),
         (RunSettings(net_priority=-1),
          "--net-priority: expected 0 (normal policy) or 1-9, below the tick's 10, got -1"),
     ],

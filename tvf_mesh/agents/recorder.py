@@ -101,8 +101,11 @@ TELEMETRY_DROP_AGE_S = 15.0 * RECORDER_LAG_BOUND_S
 OBS_DROP_AGE_S = 30.0 * RECORDER_LAG_BOUND_S
 LINGER_S = 0.5
 # ... and up to this long while an agent it heard from has not sent its final statistics yet: over a
-# lossy link (the lab) a retransmitted last segment can take 0.3-0.7 s.
-LINGER_MAX_S = 3.0
+# lossy link (the lab) a retransmitted last segment can take 0.3-0.7 s, and seconds at 30 % loss
+# (20 ms / 30 %: a follower's liveliness token left 3.4 s after the stop; another's final statistics
+# were not in within 3 s, its session closed 0.5 s after their put: the lab's agents now linger
+# LOSSY_LINGER_S there)
+LINGER_MAX_S = 6.0
 
 
 def _flat_link(dst: int, link: dict[str, Any]) -> dict[str, Any]:

@@ -90,6 +90,7 @@ DEFAULT_COMPENSATION = "derivative"  # wins in every case measured (docs/delay.m
 SWITCH_INTERVAL_S = 0.005
 PHASE_SPAN = 0.9  # tick phases spread over [0, 0.9) periods (see phase_of)
 EPOCH_INTERVAL_S = 0.5
+DEFAULT_LINGER_S = 0.5
 DEFAULT_MAX_CLOCK_OFFSET = 0.05  # s; the delay compensation's useful range is ~25 ms
 CLOCK_BEACONS = 3  # epoch beacons whose best offset must exceed the bound before a follower refuses
 
@@ -130,6 +131,9 @@ class RunSettings:
     # before it closes the loop
     clock_offset: float = 0.0
     max_clock_offset: float = DEFAULT_MAX_CLOCK_OFFSET
+    # seconds the session stays open after the final statistics (their put returns when queued: a
+    # lossy link retransmits them after it); the lab sets LOSSY_LINGER_S where its hosts lose packets
+    linger: float = DEFAULT_LINGER_S
     # the adaptive law of c_i (None: protocols.params.default_adaptation for the compensation) and
     # the age of neighbour data it is sized for (None: the in-process delay and jitter, and half a
     # period of holding; on a real network pass the link's delay)
@@ -163,7 +167,7 @@ class RunSettings:
             "await_members": list(self.await_members), "phase": self.phase, "net": self.net.to_json(),
             "compensation": self.compensation, "stale": self.stale, "impairment": self.impairment.to_json(),
             "state_dir": self.state_dir, "leader_timeout": self.leader_timeout,
-            "clock_offset": self.clock_offset, "max_clock_offset": self.max_clock_offset,
+            "clock_offset": self.clock_offset, "max_clock_offset": self.max_clock_offset, "linger": self.linger,
             "adaptation": self.adaptation_mode(), "adaptation_delay": self.adaptation_tau(), "live": self.live,
         }
 
@@ -191,6 +195,8 @@ def check_settings(s: RunSettings) -> None:
         raise AgentError(f"--clock-offset: expected seconds in [-3600, 3600], got {s.clock_offset}")
     if not (math.isfinite(s.max_clock_offset) and s.max_clock_offset > 0):
         raise AgentError(f"--max-clock-offset: expected a positive number of seconds, got {s.max_clock_offset}")
+    if not (math.isfinite(s.linger) and 0 <= s.linger <= 60):
+        raise AgentError(f"--linger: expected seconds in [0, 60], got {s.linger}")
     if s.live is not None:
         from tvf_mesh.agents.live import parse_live
 
@@ -592,6 +598,11 @@ class _Agent:
 
     def close(self, t: float) -> None:
         self.closed = True
+        # the final statistics (the whole run's percentiles, the links: a few ms) under the ticks:
+        # the other agents' last ticks, on later phases, come first (at the tick's priority they
+        # were 3-5 ms late, and the report's worst second was the run's last)
+        if self.realtime:
+            set_own_fifo(STATS_PRIORITY, TICK_PRIORITY)
         try:
             self.put_obs_log()  # the last ticks' samples
             # after the last tick: the final statistics may wait for room (they must arrive)
@@ -602,8 +613,9 @@ class _Agent:
             )
             self.seq["stats"] += 1
             # let the last samples leave before the session closes: a lossy link (the lab) can hold a
-            # retransmitted segment for 0.3-0.7 s, and closing drops what is still queued
-            time.sleep(0.5)
+            # retransmitted segment for 0.3-0.7 s (seconds at 30 % loss), and closing drops what is
+            # still queued
+            time.sleep(self.s.linger)
         except Exception as e:
             log.warning("agent %s: final statistics not sent: %s", self.id, e)
         undeclare(self.token, self.pub_obs, self.pub_obslog, self.pub_tel, self.pub_stats)

@@ -317,6 +317,9 @@ def _run_args(p: argparse.ArgumentParser, timed: bool = True) -> None:
         p.add_argument("--max-clock-offset", type=_seconds("--max-clock-offset"), default=0.05, metavar="S",
                        help="a follower refuses to close the loop when its clock and the leader's differ by more "
                             "(measured from the epoch beacon; default 0.05 s)")
+        p.add_argument("--linger", type=_seconds("--linger"), default=0.5, metavar="S",
+                       help="seconds the session stays open after the final statistics, for a lossy link to "
+                            "retransmit them (default 0.5; the lab sets 3 where its hosts lose packets)")
         p.add_argument("--clock-offset", type=_seconds_signed("--clock-offset"), default=0.0, metavar="S",
                        help="inject a clock skew: this agent's wall clock runs S ahead (testing; default 0)")
         p.add_argument("--state-dir", metavar="DIR", default=None,
@@ -351,6 +354,7 @@ def _settings(args: argparse.Namespace) -> Any:
         adaptation=args.adaptation, adaptation_delay=args.adaptation_delay,
         state_dir=getattr(args, "state_dir", None), leader_timeout=getattr(args, "leader_timeout", 0.2),
         clock_offset=getattr(args, "clock_offset", 0.0), max_clock_offset=getattr(args, "max_clock_offset", 0.05),
+        linger=getattr(args, "linger", 0.5),
         live=getattr(args, "live", None),
     )
 

@@ -315,6 +315,18 @@ def health_argv(lay: Layout, name: str, python: str) -> list[str] | None:
 LOSSY_BEACON_S = 1.0
 
 
+# how long an agent's session stays open after its final statistics where a host loses packets:
+# at 20 ms / 30 % the default 0.5 s lost a follower's final statistics (its session closed before
+# QUIC retransmitted them; its liveliness token never left either) while another's token took
+# 3.4 s; the recorder waits up to its LINGER_MAX_S (6 s) for them
+LOSSY_LINGER_S = 3.0
+
+
+def linger_for(imp: Mapping[str, Netem]) -> float | None:
+    """The agents' --linger in a lab whose hosts lose packets (None: the default stands)."""
+    return LOSSY_LINGER_S if any(v.loss > 0 for v in imp.values()) else None
+
+
 def clock_bound(imp: Mapping[str, Netem]) -> float | None:
     """The followers' clock-offset bound in a lab that delays the epoch beacon: the default plus
     the delay and jitter of the hosts it crosses (the leader's egress, the router's), plus
@@ -574,7 +586,7 @@ def run_lab(
         plan = make_plan(sc, topo.name, duration=duration, recording=f"../{outp.name}", compensation=compensation,
                          impairment=profile if record_impairment else None, wait=wait, start_lead=start_lead,
                          secure=secure, links=data_links, skews=skews, max_clock_offset=clock_bound(imp),
-                         adaptation_delay=adaptation_age(imp))
+                         linger=linger_for(imp), adaptation_delay=adaptation_age(imp))
         lay = layout(plan, prefix)
         run_dir.mkdir(parents=True, exist_ok=True)
         work = run_dir / f"{outp.stem}.lab"

@@ -228,6 +228,7 @@ def make_plan(
     port: int = ZENOH_PORT,
     skews: Mapping[str, float] | None = None,
     max_clock_offset: float | None = None,
+    linger: float | None = None,
     adaptation_delay: float | None = None,
     state_dir: str | None = None,
 ) -> Plan:
@@ -237,7 +238,8 @@ def make_plan(
     the topology's access control (module docstring); `port`: the router's. `skews`: service name
     (`leader`, `follower-<id>`) -> an injected clock offset in s (`--clock-offset`; testing the check).
     `max_clock_offset`: the followers' `--max-clock-offset` (the lab widens it by the delay it
-    injects, which the beacon's receive - send includes). `state_dir`: the followers' --state-dir
+    injects, which the beacon's receive - send includes). `linger`: the agents' --linger (the lab
+    lengthens it where its hosts lose packets). `state_dir`: the followers' --state-dir
     (relative to the working directory), so a restarted follower takes its plant from where it was.
     `links`: ``quic`` (one QUIC connection per client, observer outputs as its datagrams; TLS when
     secure) or ``udp`` (a plain plan only: a reliable QUIC link and a plain UDP link per client,
@@ -306,13 +308,14 @@ def make_plan(
                                 secrets=certs)]
     comp = ("--compensation", compensation) if compensation is not None else ()
     offset = ("--max-clock-offset", _fmt(max_clock_offset)) if max_clock_offset is not None else ()
+    stay = ("--linger", _fmt(linger)) if linger is not None else ()
     # followers start after the recorder and the leader after everyone, so compose stops them in the
     # reverse order, like the lab and `tvf swarm`: leader, followers, recorder (final stats recorded)
     for i in fol:
         net, cfg, certs = client(f"follower-{i}")
         services.append(Service(
             f"follower-{i}", "follower", i, addr[f"follower-{i}"],
-            ("agent", topology, "--id", str(i), *timed, *comp, *adapt, *skew(f"follower-{i}"), *offset,
+            ("agent", topology, "--id", str(i), *timed, *comp, *adapt, *skew(f"follower-{i}"), *offset, *stay,
              *(("--state-dir", state_dir) if state_dir is not None else ()), *net),
             (topology, cfg),
             (*healthy, ("recorder", "service_started")), secrets=certs))
@@ -322,7 +325,7 @@ def make_plan(
     net, cfg, certs = client("leader")
     services.append(Service(
         "leader", "leader", scenario.graph.leader, addr["leader"],
-        ("leader", topology, *timed, "--await", members, *lead, *skew("leader"), *net), (topology, cfg), healthy + after,
+        ("leader", topology, *timed, "--await", members, *lead, *skew("leader"), *stay, *net), (topology, cfg), healthy + after,
         secrets=certs))
     generated: tuple[tuple[str, str], ...]
     if secure:
