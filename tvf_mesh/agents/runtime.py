@@ -255,6 +255,11 @@ def install_signals(stop: asyncio.Event) -> None:
         loop.add_signal_handler(sig, stop.set)
 
 
+def golden_fraction(agent_id: int) -> float:
+    """The id's golden-ratio fraction in [0, 1): any number of ids well spread, none known."""
+    return (agent_id * 0.6180339887498949) % 1.0
+
+
 def phase_of(agent_id: int, phase: float | None) -> float:
     """Golden-ratio spread of ids over [0, PHASE_SPAN) periods: well spread for any number of
     agents, and computable without knowing how many there are. Measured on Example 1 (8 processes,
@@ -263,18 +268,18 @@ def phase_of(agent_id: int, phase: float | None) -> float:
     p99 0.98 -> 0.49 ms; late samples (one-tick holds) stay at 0.1-0.4 % of ticks."""
     if phase is not None:
         return phase
-    return ((agent_id * 0.6180339887498949) % 1.0) * PHASE_SPAN
+    return golden_fraction(agent_id) * PHASE_SPAN
 
 
 def stats_slot(agent_id: int, rate: float) -> tuple[int, int]:
     """(every, slot): an agent sends its periodic statistics on the ticks k with k % every == slot,
     once per STATS_INTERVAL_S, the agents' slots golden-ratio spread over the second (as phase_of,
     computable without knowing the others). Timed from each agent's start instead, every agent's
-    statistics fell in the same one or two ticks, and their 1-2.5 ms of CPU each at the tick's
+    statistics fell in the same one or two ticks, and their 2.5-3.5 ms of CPU each at the tick's
     priority made every agent's tick 1-4 ms late at once, once a second: Example 1's tick jitter
     p99 1.1-1.5 ms at 1.1-1.2x a normal day."""
     every = max(1, int(round(rate * STATS_INTERVAL_S)))
-    return every, int(((agent_id * 0.6180339887498949) % 1.0) * every)
+    return every, int(golden_fraction(agent_id) * every)
 
 
 # one per process: RLIMIT_RTTIME and its SIGXCPU handler are the process's (tvf_mesh.net.sched)
